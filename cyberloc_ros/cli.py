@@ -1,0 +1,53 @@
+"""The ``cyberloc`` command line: one entry point, one subcommand per public job."""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, Sequence
+
+from cyberloc_ros import __version__
+from cyberloc_ros.dds import ensure_host_local_dds
+
+__all__ = ["build_parser", "main"]
+
+# Each subcommand module exposes add_arguments(parser) and run(args) -> int; imported lazily so
+# `cyberloc --help` stays fast and a broken optional dependency only breaks its own command.
+_SUBCOMMANDS: dict[str, tuple[str, str]] = {}
+
+
+def _register(name: str, module: str, help_text: str) -> None:
+    _SUBCOMMANDS[name] = (module, help_text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argparse tree of every registered subcommand."""
+    import importlib
+
+    parser = argparse.ArgumentParser(
+        prog="cyberloc",
+        description="CyberLoc-ROS: long-term visual localization against multi-season maps.",
+    )
+    parser.add_argument("--version", action="version", version=f"cyberloc {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in _SUBCOMMANDS.items():
+        mod = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``cyberloc`` CLI and return its exit code."""
+    ensure_host_local_dds()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    run: Callable[[argparse.Namespace], int] | None = getattr(args, "_run", None)
+    if run is None:
+        parser.print_help()
+        return 0
+    return int(run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Pure conversions between ROS 2 messages (rclpy or rosbags classes) and numpy / core records."""
