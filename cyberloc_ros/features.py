@@ -1,0 +1,385 @@
+"""Image pre-processing, local features (RootSIFT default, ONNX extractors) and pairwise matchers.
+
+Keypoints are always returned in the pixel coordinates of the ORIGINAL image, whatever size
+the extractor ran at. ONNX models are only loaded from files the user supplies.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+__all__ = [
+    "PRESETS",
+    "FeatureConfig",
+    "FeatureError",
+    "Features",
+    "LocalFeatureExtractor",
+    "OnnxFeatureExtractor",
+    "OnnxPairMatcher",
+    "PairMatches",
+    "PairwiseMatcher",
+    "PreprocessConfig",
+    "Preprocessed",
+    "RootSiftExtractor",
+    "make_extractor",
+    "match_descriptors",
+    "preprocess",
+    "resize_keep_aspect",
+]
+
+
+class FeatureError(ValueError):
+    """Bad image or model input for feature extraction or matching (message names the input and fix)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class PreprocessConfig:
+    """Low-light enhancement, masking and the two working sizes (local features, global descriptor)."""
+
+    enhance: str = "auto"  # "none" | "clahe" | "gamma" | "auto" (CLAHE when the image is dark)
+    dark_mean_threshold: float = 70.0  # "auto": enhance when the mean intensity is below this
+    clahe_clip: float = 3.0
+    clahe_tiles: int = 8
+    gamma: float = 0.6
+    hood_rows: int = 40  # bottom rows of 4Seasons images show the car hood: no features there
+    local_max_side: int = 800  # longest side for local features (aspect kept)
+    global_max_side: int = 400  # longest side for the global descriptor
+    enhancer_onnx: str | None = None  # (1,1,H,W) float [0,1] -> same shape
+    segmenter_onnx: str | None = None  # (1,1,H,W) float [0,1] -> (1,C,H,W) logits or (1,H,W) labels
+    dynamic_classes: tuple[int, ...] = ()  # segmentation labels to mask (cars, people, ...)
+
+    def __post_init__(self) -> None:
+        if self.enhance not in ("none", "clahe", "gamma", "auto"):
+            raise FeatureError(f"enhance={self.enhance!r}; expected one of none, clahe, gamma, auto")
+        if self.local_max_side < 16 or self.global_max_side < 16 or self.hood_rows < 0:
+            raise FeatureError(f"invalid sizes in {self}")
+
+
+@dataclass(frozen=True)
+class Preprocessed:
+    """An enhanced image at the local-feature and global-descriptor sizes, with the feature mask."""
+
+    local: np.ndarray  # (h, w) uint8
+    local_mask: np.ndarray  # (h, w) uint8, 255 = features allowed
+    local_scale: float  # local pixel = original pixel * scale
+    global_image: np.ndarray
+    global_scale: float
+
+
+def resize_keep_aspect(image: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
+    """Resize so the longest side is at most `max_side` (never upsampled); returns (image, scale)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    s = min(1.0, max_side / max(h, w))
+    if s == 1.0:
+        return image, 1.0
+    out = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    return out, s
+
+
+class _OnnxModel:
+    """A user-supplied ONNX model with its declared input shape checked before every run."""
+
+    def __init__(self, path: str | Path, role: str) -> None:
+        import onnxruntime as ort
+
+        p = Path(path)
+        if not p.is_file():
+            raise FeatureError(f"{role} model {p} does not exist; pass the path of an ONNX file")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(p), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors for bad files
+            raise FeatureError(f"{role} model {p} cannot be loaded by onnxruntime: {exc}") from exc
+        self.path, self.role = p, role
+        self.inputs = self.session.get_inputs()
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def input_hw(self, index: int = 0) -> tuple[int | None, int | None]:
+        """Fixed (H, W) of an NCHW input, None where the dimension is dynamic."""
+        shape = self.inputs[index].shape
+        if len(shape) != 4:
+            raise FeatureError(f"{self.role} model {self.path}: input {self.inputs[index].name} has shape {shape}, "
+                               "expected NCHW")
+        return tuple(d if isinstance(d, int) else None for d in shape[2:])  # type: ignore[return-value]
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run after checking each feed against the declared shape."""
+        for inp in self.inputs:
+            arr = feeds[inp.name]
+            want = inp.shape
+            if len(want) != arr.ndim or any(isinstance(d, int) and d != a for d, a in zip(want, arr.shape)):
+                raise FeatureError(f"{self.role} model {self.path}: input {inp.name} needs shape {want}, "
+                                   f"got {arr.shape}; check the model matches this pipeline's image layout")
+        try:
+            outs = self.session.run(self.output_names, feeds)
+        except Exception as exc:  # onnxruntime's errors carry no stable type
+            raise FeatureError(f"{self.role} model {self.path} failed: {exc}") from exc
+        return dict(zip(self.output_names, outs))
+
+
+def _as_mono8(image: np.ndarray, what: str = "image") -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 3:
+        import cv2
+
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2 or img.dtype != np.uint8 or img.size == 0:
+        raise FeatureError(f"{what}: {img.shape=} {img.dtype=} but expected a non-empty (H, W) uint8 image")
+    return img
+
+
+def preprocess(image: np.ndarray, config: PreprocessConfig, *,
+               enhancer: _OnnxModel | None = None, segmenter: _OnnxModel | None = None) -> Preprocessed:
+    """Enhance (if dark or asked), mask the hood (and dynamic objects), resize for both uses."""
+    import cv2
+
+    img = _as_mono8(image)
+    mode = config.enhance
+    if mode == "auto":
+        mode = "clahe" if float(img.mean()) < config.dark_mean_threshold else "none"
+    if enhancer is not None:
+        x = img.astype(np.float32)[None, None] / 255.0
+        out = next(iter(enhancer.run({enhancer.inputs[0].name: x}).values()))
+        img = np.clip(np.asarray(out).reshape(img.shape) * 255.0, 0, 255).astype(np.uint8)
+    elif mode == "clahe":
+        clahe = cv2.createCLAHE(clipLimit=config.clahe_clip, tileGridSize=(config.clahe_tiles, config.clahe_tiles))
+        img = clahe.apply(img)
+    elif mode == "gamma":
+        lut = (255.0 * (np.arange(256) / 255.0) ** config.gamma).astype(np.uint8)
+        img = cv2.LUT(img, lut)
+    mask = np.full(img.shape, 255, np.uint8)
+    if config.hood_rows:
+        mask[-config.hood_rows:] = 0
+    if segmenter is not None and config.dynamic_classes:
+        x = img.astype(np.float32)[None, None] / 255.0
+        out = np.asarray(next(iter(segmenter.run({segmenter.inputs[0].name: x}).values())))
+        labels = out.argmax(axis=1)[0] if out.ndim == 4 else out.reshape(out.shape[-2:])
+        if labels.shape != img.shape:
+            labels = cv2.resize(labels.astype(np.int32), img.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        mask[np.isin(labels, config.dynamic_classes)] = 0
+    local, s_local = resize_keep_aspect(img, config.local_max_side)
+    local_mask = mask if s_local == 1.0 else cv2.resize(mask, local.shape[::-1], interpolation=cv2.INTER_NEAREST)
+    glob, s_glob = resize_keep_aspect(img, config.global_max_side)
+    return Preprocessed(local=local, local_mask=local_mask, local_scale=s_local, global_image=glob,
+                        global_scale=s_glob)
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints (N, 2) in original-image pixels, descriptors (N, D) float32, scores (N,)."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.keypoints)
+        if self.keypoints.shape != (n, 2) or len(self.descriptors) != n or self.scores.shape != (n,):
+            raise FeatureError(f"inconsistent features: {self.keypoints.shape=} {self.descriptors.shape=} "
+                               f"{self.scores.shape=}")
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+class LocalFeatureExtractor(Protocol):
+    """Anything that turns a pre-processed image into Features (in original-image pixels)."""
+
+    name: str
+
+    def extract(self, pre: Preprocessed) -> Features:
+        """Detect and describe keypoints."""
+        ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeatureConfig:
+    """Local feature settings (RootSIFT default, or an ONNX extractor)."""
+
+    extractor: str = "rootsift"  # "rootsift" | "onnx"
+    max_keypoints: int = 2000
+    sift_contrast_threshold: float = 0.02
+    onnx_path: str | None = None
+    match_ratio: float = 0.85
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+
+
+PRESETS: dict[str, FeatureConfig] = {
+    "fast": FeatureConfig(max_keypoints=1000),
+    "default": FeatureConfig(),
+    "accurate": FeatureConfig(max_keypoints=4000),
+}
+
+
+class RootSiftExtractor:
+    """OpenCV SIFT with the RootSIFT mapping (L1 normalise, square root), strongest N kept."""
+
+    name = "rootsift"
+
+    def __init__(self, max_keypoints: int = 2000, contrast_threshold: float = 0.02) -> None:
+        import cv2
+
+        self.max_keypoints = max_keypoints
+        self._sift = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=contrast_threshold)
+
+    def extract(self, pre: Preprocessed) -> Features:
+        """RootSIFT keypoints of `pre.local` within its mask."""
+        kps, desc = self._sift.detectAndCompute(pre.local, pre.local_mask)
+        if desc is None or not kps:
+            return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32))
+        pts = np.array([k.pt for k in kps], np.float32) / pre.local_scale
+        resp = np.array([k.response for k in kps], np.float32)
+        order = np.argsort(-resp, kind="stable")[: self.max_keypoints]
+        d = desc[order].astype(np.float32)
+        d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+        return Features(pts[order], np.sqrt(d), resp[order])
+
+
+class OnnxFeatureExtractor:
+    """A keypoint + descriptor ONNX model: input (1,1,H,W) float [0,1]; outputs keypoints (1,N,2) or (N,2)
+    in input pixels, descriptors (1,N,D) or (N,D), optional scores (1,N) or (N,)."""
+
+    name = "onnx"
+
+    def __init__(self, path: str | Path, max_keypoints: int = 2000) -> None:
+        self.model = _OnnxModel(path, "feature extractor")
+        self.max_keypoints = max_keypoints
+
+    def extract(self, pre: Preprocessed) -> Features:
+        """Run the model at its input size (or the image's, when dynamic) and map keypoints back."""
+        import cv2
+
+        h_in, w_in = self.model.input_hw()
+        img = pre.local
+        h, w = img.shape
+        th, tw = h_in or h, w_in or w
+        resized = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA) if (th, tw) != (h, w) else img
+        outs = list(self.model.run({self.model.inputs[0].name: resized.astype(np.float32)[None, None] / 255.0})
+                    .values())
+        if len(outs) < 2:
+            raise FeatureError(f"feature extractor model {self.model.path}: expected keypoints and descriptors "
+                               f"outputs, got {len(outs)}")
+        kp = np.asarray(outs[0], np.float32).reshape(-1, 2)
+        desc = np.asarray(outs[1], np.float32).reshape(len(kp), -1)
+        scores = (np.asarray(outs[2], np.float32).reshape(-1) if len(outs) > 2
+                  else np.ones(len(kp), np.float32))
+        kp = kp * np.array([w / tw, h / th], np.float32)
+        xi, yi = np.clip(kp[:, 0].astype(int), 0, w - 1), np.clip(kp[:, 1].astype(int), 0, h - 1)
+        keep = pre.local_mask[yi, xi] > 0
+        kp, desc, scores = kp[keep], desc[keep], scores[keep]
+        order = np.argsort(-scores, kind="stable")[: self.max_keypoints]
+        return Features(kp[order] / pre.local_scale, desc[order], scores[order])
+
+
+def make_extractor(config: FeatureConfig) -> LocalFeatureExtractor:
+    """The extractor a config names."""
+    if config.extractor == "rootsift":
+        return RootSiftExtractor(config.max_keypoints, config.sift_contrast_threshold)
+    if config.extractor == "onnx":
+        if not config.onnx_path:
+            raise FeatureError("extractor='onnx' needs onnx_path: the path of your keypoint/descriptor model")
+        return OnnxFeatureExtractor(config.onnx_path, config.max_keypoints)
+    raise FeatureError(f"unknown extractor {config.extractor!r}; expected 'rootsift' or 'onnx'")
+
+
+def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.85,
+                      mutual: bool = True) -> np.ndarray:
+    """Nearest-neighbour matches (M, 2) of row indices a -> b with Lowe's ratio test and mutual check."""
+    if len(desc_a) < 2 or len(desc_b) < 2:
+        return np.zeros((0, 2), np.int64)
+    if desc_a.shape[1] != desc_b.shape[1]:
+        raise FeatureError(f"descriptor sizes differ: {desc_a.shape=} {desc_b.shape=}")
+    a = np.ascontiguousarray(desc_a, np.float32)
+    b = np.ascontiguousarray(desc_b, np.float32)
+    # Squared L2 from dot products (unit-norm RootSIFT: ||a-b||^2 = 2 - 2 a.b).
+    d2 = np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T), 0.0)
+    nn2 = np.argpartition(d2, 1, axis=1)[:, :2]
+    d_nn = np.take_along_axis(d2, nn2, axis=1)
+    first = np.argmin(d_nn, axis=1)
+    best = nn2[np.arange(len(a)), first]
+    d1 = d_nn[np.arange(len(a)), first]
+    d2nd = d_nn[np.arange(len(a)), 1 - first]
+    ok = d1 < (ratio**2) * d2nd
+    if mutual:
+        back = np.argmin(d2, axis=0)
+        ok &= back[best] == np.arange(len(a))
+    idx = np.flatnonzero(ok)
+    return np.stack([idx, best[idx]], axis=1).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """Correspondences between two images: (M, 2) pixels in each original image, and scores (M,)."""
+
+    uv_a: np.ndarray
+    uv_b: np.ndarray
+    scores: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.uv_a.shape[0])
+
+
+class PairwiseMatcher(Protocol):
+    """Two images in, correspondences out (detector-free / dense matchers)."""
+
+    name: str
+
+    def match(self, image_a: np.ndarray, image_b: np.ndarray) -> PairMatches:
+        """Match two mono8 images; pixels in each image's original coordinates."""
+        ...
+
+
+class OnnxPairMatcher:
+    """A pairwise ONNX matcher with the XFeat-style interface: inputs image0/image1 (1,3,H,W) RGB in [0,1];
+    outputs kpts0/kpts1 (1,N,2) input pixels, matches (1,N) index into kpts1 or -1, mscores0 (1,N)."""
+
+    name = "onnx_pair"
+
+    def __init__(self, path: str | Path, min_score: float = 0.0) -> None:
+        self.model = _OnnxModel(path, "pairwise matcher")
+        names = {i.name for i in self.model.inputs}
+        if names != {"image0", "image1"}:
+            raise FeatureError(f"pairwise matcher model {self.model.path}: inputs {sorted(names)}, "
+                               "expected image0 and image1")
+        need = {"kpts0", "kpts1", "matches"}
+        if not need <= set(self.model.output_names):
+            raise FeatureError(f"pairwise matcher model {self.model.path}: outputs {self.model.output_names}, "
+                               f"expected {sorted(need)} (+ mscores0)")
+        self.min_score = min_score
+
+    def _fit(self, image: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, float]:
+        """Letterbox a mono8 image into (H, W): scale to fit, pad bottom/right with zeros."""
+        import cv2
+
+        th, tw = hw
+        h, w = image.shape
+        s = min(th / h, tw / w)
+        resized = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+        canvas = np.zeros((th, tw), np.float32)
+        canvas[: resized.shape[0], : resized.shape[1]] = resized / 255.0
+        return np.repeat(canvas[None, None], 3, axis=1), s
+
+    def match(self, image_a: np.ndarray, image_b: np.ndarray) -> PairMatches:
+        """Match two mono8 images with the model; coordinates mapped back to each original image."""
+        a, b = _as_mono8(image_a, "image_a"), _as_mono8(image_b, "image_b")
+        h_in, w_in = self.model.input_hw(0)
+        hw = (h_in or a.shape[0], w_in or a.shape[1])
+        xa, sa = self._fit(a, hw)
+        xb, sb = self._fit(b, hw)
+        out = self.model.run({"image0": xa, "image1": xb})
+        k0 = np.asarray(out["kpts0"], np.float32).reshape(-1, 2)
+        k1 = np.asarray(out["kpts1"], np.float32).reshape(-1, 2)
+        m = np.asarray(out["matches"]).reshape(-1)
+        sc = np.asarray(out.get("mscores0", np.ones(len(m))), np.float32).reshape(-1)
+        ok = (m >= 0) & (m < len(k1)) & (sc >= self.min_score)
+        uv_a = k0[ok] / sa
+        uv_b = k1[m[ok]] / sb
+        inside = ((uv_a[:, 0] < a.shape[1]) & (uv_a[:, 1] < a.shape[0]) & (uv_b[:, 0] < b.shape[1])
+                  & (uv_b[:, 1] < b.shape[0]))
+        return PairMatches(uv_a[inside], uv_b[inside], sc[ok][inside])

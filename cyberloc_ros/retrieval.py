@@ -1,0 +1,124 @@
+"""Global descriptors and image retrieval: VLAD over RootSIFT (default) or a user ONNX model.
+
+The VLAD vocabulary is learnt from the reference session's own descriptors (k-means), with
+intra-normalisation and signed square-root (power) normalisation, which keeps it discriminative
+under the appearance change between seasons.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cyberloc_ros.features import FeatureError, Preprocessed, _OnnxModel
+
+__all__ = [
+    "OnnxGlobalDescriptor",
+    "RetrievalDatabase",
+    "RetrievalError",
+    "VladVocabulary",
+    "learn_vocabulary",
+    "vlad",
+]
+
+
+class RetrievalError(ValueError):
+    """Retrieval inputs that do not fit (empty database, wrong descriptor size)."""
+
+
+@dataclass(frozen=True)
+class VladVocabulary:
+    """k visual words (k, D) float32 learnt by k-means on reference descriptors."""
+
+    centroids: np.ndarray
+
+    @property
+    def dim(self) -> int:
+        """Length of a VLAD vector (k * D)."""
+        return int(self.centroids.size)
+
+
+def learn_vocabulary(descriptors: np.ndarray, k: int = 64, seed: int = 0, max_samples: int = 100_000,
+                     iterations: int = 20) -> VladVocabulary:
+    """k-means (OpenCV, k-means++ init, seeded) on up to `max_samples` descriptors (N, D)."""
+    import cv2
+
+    d = np.asarray(descriptors, np.float32)
+    if d.ndim != 2 or len(d) < k:
+        raise RetrievalError(f"{d.shape=}: need at least k={k} descriptors (N, D) to learn a vocabulary")
+    rng = np.random.default_rng(seed)
+    if len(d) > max_samples:
+        d = d[rng.choice(len(d), max_samples, replace=False)]
+    cv2.setRNGSeed(seed)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, iterations, 1e-4)
+    _, _, centers = cv2.kmeans(np.ascontiguousarray(d), k, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    return VladVocabulary(centers.astype(np.float32))
+
+
+def vlad(descriptors: np.ndarray, vocabulary: VladVocabulary) -> np.ndarray:
+    """Intra- and power-normalised, L2-normalised VLAD vector (k*D,) float32 of local descriptors."""
+    c = vocabulary.centroids
+    d = np.asarray(descriptors, np.float32)
+    out = np.zeros_like(c)
+    if len(d):
+        if d.ndim != 2 or d.shape[1] != c.shape[1]:
+            raise RetrievalError(f"{d.shape=} but the vocabulary expects (N, {c.shape[1]})")
+        d2 = (d * d).sum(1)[:, None] + (c * c).sum(1)[None, :] - 2.0 * d @ c.T
+        assign = np.argmin(d2, axis=1)
+        np.add.at(out, assign, d - c[assign])
+        norms = np.linalg.norm(out, axis=1, keepdims=True)
+        out = np.where(norms > 0, out / np.maximum(norms, 1e-12), 0.0)
+    v = out.reshape(-1)
+    v = np.sign(v) * np.sqrt(np.abs(v))
+    n = float(np.linalg.norm(v))
+    return (v / n if n > 0 else v).astype(np.float32)
+
+
+class OnnxGlobalDescriptor:
+    """A global-descriptor ONNX model: input (1,1,H,W) or (1,3,H,W) float [0,1] -> (1, D)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.model = _OnnxModel(path, "global descriptor")
+
+    def describe(self, pre: Preprocessed) -> np.ndarray:
+        """L2-normalised descriptor of the global-size image."""
+        import cv2
+
+        shape = self.model.inputs[0].shape
+        channels = shape[1] if isinstance(shape[1], int) else 1
+        h_in, w_in = self.model.input_hw()
+        img = pre.global_image
+        if h_in and w_in and (h_in, w_in) != img.shape:
+            img = cv2.resize(img, (w_in, h_in), interpolation=cv2.INTER_AREA)
+        x = np.repeat(img.astype(np.float32)[None, None] / 255.0, channels, axis=1)
+        out = np.asarray(next(iter(self.model.run({self.model.inputs[0].name: x}).values())), np.float32)
+        v = out.reshape(-1)
+        if not np.all(np.isfinite(v)):
+            raise FeatureError(f"global descriptor model {self.model.path} returned non-finite values")
+        return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+@dataclass(frozen=True)
+class RetrievalDatabase:
+    """Global descriptors (N, D) of a map's database frames, searched by cosine similarity."""
+
+    descriptors: np.ndarray
+    frame_ns: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.descriptors.ndim != 2 or len(self.descriptors) != len(self.frame_ns):
+            raise RetrievalError(f"{self.descriptors.shape=} does not match {self.frame_ns.shape=}")
+
+    def search(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Top-k database rows and their similarities, best first (ties by row)."""
+        if len(self.descriptors) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.float32)
+        q = np.asarray(query, np.float32).reshape(-1)
+        if q.shape[0] != self.descriptors.shape[1]:
+            raise RetrievalError(f"query descriptor has {q.shape[0]} values, database has {self.descriptors.shape[1]}")
+        sims = self.descriptors @ q
+        k = min(k, len(sims))
+        top = np.argpartition(-sims, k - 1)[:k]
+        order = np.lexsort((top, -sims[top]))
+        return top[order].astype(np.int64), sims[top[order]]
