@@ -222,23 +222,43 @@ class RootSiftExtractor:
 
     name = "rootsift"
 
-    def __init__(self, max_keypoints: int = 2000, contrast_threshold: float = 0.02) -> None:
+    def __init__(self, max_keypoints: int = 2000, contrast_threshold: float = 0.02, upright: bool = True) -> None:
         import cv2
 
         self.max_keypoints = max_keypoints
+        self.upright = upright
         self._sift = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=contrast_threshold)
 
     def extract(self, pre: Preprocessed) -> Features:
-        """RootSIFT keypoints of `pre.local` within its mask."""
-        kps, desc = self._sift.detectAndCompute(pre.local, pre.local_mask)
+        """RootSIFT keypoints of `pre.local` within its mask (upright: orientation fixed to 0)."""
+        import cv2
+
+        kps = self._sift.detect(pre.local, pre.local_mask)
+        if not kps:
+            return _empty_features()
+        kps = sorted(kps, key=lambda k: -k.response)[: self.max_keypoints]
+        if self.upright:
+            # Vehicle cameras barely roll: one orientation avoids duplicate, ambiguous keypoints.
+            uniq = {}
+            for k in kps:
+                uniq.setdefault((round(k.pt[0], 2), round(k.pt[1], 2), round(k.size, 2)), k)
+            kps = [cv2.KeyPoint(k.pt[0], k.pt[1], k.size, 0.0, k.response, k.octave) for k in uniq.values()]
+        return self.describe(pre.local, kps, pre.local_scale)
+
+    def describe(self, image: np.ndarray, keypoints: list, scale: float = 1.0) -> Features:
+        """RootSIFT descriptors at given cv2.KeyPoints of `image` (pixels / `scale` = original pixels)."""
+        kps, desc = self._sift.compute(image, keypoints)
         if desc is None or not kps:
-            return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32))
-        pts = np.array([k.pt for k in kps], np.float32) / pre.local_scale
+            return _empty_features()
+        pts = np.array([k.pt for k in kps], np.float32) / scale
         resp = np.array([k.response for k in kps], np.float32)
-        order = np.argsort(-resp, kind="stable")[: self.max_keypoints]
-        d = desc[order].astype(np.float32)
+        d = desc.astype(np.float32)
         d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
-        return Features(pts[order], np.sqrt(d), resp[order])
+        return Features(pts, np.sqrt(d), resp)
+
+
+def _empty_features() -> Features:
+    return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.float32))
 
 
 class OnnxFeatureExtractor:

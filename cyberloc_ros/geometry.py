@@ -20,6 +20,7 @@ __all__ = [
     "transform_from_tq",
     "transform_points",
     "tq_from_transform",
+    "vio_interpolated_poses",
 ]
 
 WGS84_A = 6378137.0
@@ -230,3 +231,28 @@ class GeodeticAnchor:
         """Anchor at an ECEF position."""
         lat, lon, h = geodetic_from_ecef(ecef)
         return cls(lat_deg=lat, lon_deg=lon, height_m=h)
+
+
+def vio_interpolated_poses(key_poses: dict[int, np.ndarray], vio_poses: dict[int, np.ndarray],
+                           stamps: np.ndarray) -> dict[int, np.ndarray]:
+    """Poses for `stamps` between keyframes from the VIO: keyframes keep their pose; a stamp between
+    keyframes k0 < t < k1 gets the VIO motion from each neighbour applied to it, blended by time
+    (drift spread evenly). Stamps outside the keyframe span or without VIO get none."""
+    keys = np.array(sorted(k for k in key_poses if k in vio_poses), np.int64)
+    out: dict[int, np.ndarray] = {}
+    for ns in np.asarray(stamps, np.int64):
+        ns = int(ns)
+        if ns in key_poses:
+            out[ns] = key_poses[ns]
+            continue
+        if ns not in vio_poses or len(keys) < 2:
+            continue
+        j = int(np.searchsorted(keys, ns))
+        if j == 0 or j == len(keys):
+            continue
+        k0, k1 = int(keys[j - 1]), int(keys[j])
+        v = vio_poses[ns]
+        p0 = key_poses[k0] @ invert_transform(vio_poses[k0]) @ v
+        p1 = key_poses[k1] @ invert_transform(vio_poses[k1]) @ v
+        out[ns] = interpolate_transform(p0, p1, (ns - k0) / (k1 - k0))
+    return out

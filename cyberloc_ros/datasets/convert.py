@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from cyberloc_ros import __version__
+from cyberloc_ros.bagio import ANCHOR_KEY, SOURCE_KEY
 from cyberloc_ros.datasets.fourseasons import FourSeasonsError, Recording, read_recording
 from cyberloc_ros.geometry import GeodeticAnchor
 
@@ -38,9 +39,7 @@ __all__ = [
     "convert_recording",
 ]
 
-ANCHOR_KEY = "cyberloc.geodetic_anchor"
 ECEF_FROM_ODOM_KEY = "cyberloc.ecef_from_odom"
-SOURCE_KEY = "cyberloc.source"
 
 TOPICS: dict[str, str] = {
     "/cam0/image_rect": "sensor_msgs/msg/Image",

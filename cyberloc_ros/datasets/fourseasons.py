@@ -24,9 +24,9 @@ from cyberloc_ros.geometry import (
     GeodeticAnchor,
     GeometryError,
     ecef_from_geodetic,
-    interpolate_transform,
     invert_transform,
     transform_from_tq,
+    vio_interpolated_poses,
 )
 
 __all__ = [
@@ -164,32 +164,12 @@ class Recording:
         keyframe applied to that keyframe's ground truth, blended by time (drift spread evenly).
         """
         gt, vio = self.ground_truth, self.vio
-        vio_idx = vio.index()
-        key_ns = [int(ns) for ns in gt.frame_ns if int(ns) in vio_idx]
-        key_gt = {int(ns): gt.world_from_cam0[i] for i, ns in enumerate(gt.frame_ns)}
-        out_ns, out_pose, interp = [], [], []
-        if not key_ns:
-            return KeyframePoses(frame_ns=np.zeros(0, np.int64), world_from_cam0=np.zeros((0, 4, 4))), np.zeros(0, bool)
-        keys = np.asarray(key_ns, dtype=np.int64)
-        for ns in vio.frame_ns:
-            ns = int(ns)
-            if ns in key_gt:
-                out_ns.append(ns)
-                out_pose.append(key_gt[ns])
-                interp.append(False)
-                continue
-            j = int(np.searchsorted(keys, ns))
-            if j == 0 or j == len(keys):
-                continue  # outside the keyframe span: no ground truth, no extrapolation
-            k0, k1 = int(keys[j - 1]), int(keys[j])
-            v = vio.world_from_cam0[vio_idx[ns]]
-            p0 = key_gt[k0] @ invert_transform(vio.world_from_cam0[vio_idx[k0]]) @ v
-            p1 = key_gt[k1] @ invert_transform(vio.world_from_cam0[vio_idx[k1]]) @ v
-            out_ns.append(ns)
-            out_pose.append(interpolate_transform(p0, p1, (ns - k0) / (k1 - k0)))
-            interp.append(True)
-        return (KeyframePoses(frame_ns=np.asarray(out_ns, np.int64), world_from_cam0=np.stack(out_pose)),
-                np.asarray(interp, bool))
+        key = {int(ns): gt.world_from_cam0[i] for i, ns in enumerate(gt.frame_ns)}
+        odo = {int(ns): vio.world_from_cam0[i] for i, ns in enumerate(vio.frame_ns)}
+        poses = vio_interpolated_poses(key, odo, vio.frame_ns)
+        ns = np.array(sorted(poses), np.int64)
+        stacked = np.stack([poses[int(n)] for n in ns]) if len(ns) else np.zeros((0, 4, 4))
+        return KeyframePoses(frame_ns=ns, world_from_cam0=stacked), ~np.isin(ns, gt.frame_ns)
 
 
 # ----------------------------------------------------------------------------- parsing helpers
