@@ -12,11 +12,14 @@ __all__ = ["build_parser", "main"]
 
 # Each subcommand module exposes add_arguments(parser) and run(args) -> int; imported lazily so
 # `cyberloc --help` stays fast and a broken optional dependency only breaks its own command.
-_SUBCOMMANDS: dict[str, tuple[str, str]] = {}
-
-
-def _register(name: str, module: str, help_text: str) -> None:
-    _SUBCOMMANDS[name] = (module, help_text)
+_SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "convert": ("cyberloc_ros.commands.convert", "convert a 4Seasons recording folder into a ROS 2 MCAP bag"),
+    "bag-info": ("cyberloc_ros.commands.bag_info", "summarise a ROS 2 bag (topics, counts, stamps, anchor)"),
+    "synth": ("cyberloc_ros.commands.synth", "render a synthetic multi-season scene as 4Seasons recordings"),
+    "map": ("cyberloc_ros.commands.map", "build the four maps and the retrieval database of a reference bag"),
+    "map-info": ("cyberloc_ros.commands.map_info", "validate a map directory and print its summary"),
+    "bench": ("cyberloc_ros.commands.bench", "run a benchmark: print a markdown table, write JSON"),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,7 +33,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cyberloc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in _SUBCOMMANDS.items():
-        mod = importlib.import_module(module)
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            continue  # subcommand not installed in this build
         p = sub.add_parser(name, help=help_text, description=help_text)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
@@ -46,7 +54,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if run is None:
         parser.print_help()
         return 0
-    return int(run(args) or 0)
+    try:
+        return int(run(args) or 0)
+    except BrokenPipeError:  # `cyberloc ... | head`: the reader left, not an error of ours
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

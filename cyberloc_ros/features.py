@@ -317,18 +317,17 @@ def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8
         raise FeatureError(f"descriptor sizes differ: {desc_a.shape=} {desc_b.shape=}")
     a = np.ascontiguousarray(desc_a, np.float32)
     b = np.ascontiguousarray(desc_b, np.float32)
-    # Squared L2 from dot products (unit-norm RootSIFT: ||a-b||^2 = 2 - 2 a.b).
-    d2 = np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T), 0.0)
-    nn2 = np.argpartition(d2, 1, axis=1)[:, :2]
-    d_nn = np.take_along_axis(d2, nn2, axis=1)
-    first = np.argmin(d_nn, axis=1)
-    best = nn2[np.arange(len(a)), first]
-    d1 = d_nn[np.arange(len(a)), first]
-    d2nd = d_nn[np.arange(len(a)), 1 - first]
-    ok = d1 < (ratio**2) * d2nd
-    if mutual:
-        back = np.argmin(d2, axis=0)
-        ok &= back[best] == np.arange(len(a))
+    # Squared L2 from dot products; the second neighbour by a second argmin pass (faster than argpartition).
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    np.maximum(d2, 0.0, out=d2)
+    rows = np.arange(len(a))
+    best = np.argmin(d2, axis=1)
+    d1 = d2[rows, best].copy()
+    back = np.argmin(d2, axis=0) if mutual else None
+    d2[rows, best] = np.inf
+    ok = d1 < (ratio**2) * d2.min(axis=1)
+    if back is not None:
+        ok &= back[best] == rows
     idx = np.flatnonzero(ok)
     return np.stack([idx, best[idx]], axis=1).astype(np.int64)
 

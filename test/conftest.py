@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import random
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -89,3 +90,38 @@ def wait_future(executor: Any, future: Any, timeout_s: float = 10.0) -> Any:
 def spin() -> Callable[..., bool]:
     """The `spin_until(executor, predicate, timeout_s)` helper as a fixture."""
     return spin_until
+
+
+@pytest.fixture(scope="session")
+def synthetic_tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The tiny synthetic scene, rendered once per test session, with every session converted to a bag.
+
+    Returns {"scene_dir", "scene", "bags": {session name: bag dir}, "query": name, "references": [names]}.
+    """
+    from cyberloc_ros.datasets.convert import ConvertConfig, convert_recording
+    from cyberloc_ros.datasets.synth import PRESETS, generate
+
+    root = tmp_path_factory.mktemp("synthetic_tiny")
+    scene = generate(replace(PRESETS["tiny"], progress=False), root / "scene")
+    bags = {}
+    for plan in scene.sessions:
+        bags[plan.name] = root / "bags" / plan.name
+        convert_recording(root / "scene" / plan.name, root / "scene" / "calibration", bags[plan.name],
+                          ConvertConfig(progress=False))
+    return {"scene_dir": root / "scene", "scene": scene, "bags": bags,
+            "query": next(p.name for p in scene.sessions if p.role == "query"),
+            "references": [p.name for p in scene.sessions if p.role == "reference"]}
+
+
+@pytest.fixture(scope="session")
+def tiny_maps(synthetic_tiny: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Maps (all four kinds) of every reference session of the tiny scene, built once per test session."""
+    from cyberloc_ros.mapping import MappingConfig, build_map
+    from cyberloc_ros.session import load_session
+
+    root = tmp_path_factory.mktemp("tiny_maps")
+    out = {}
+    for name in synthetic_tiny["references"]:
+        out[name] = root / name
+        build_map(load_session(synthetic_tiny["bags"][name]), out[name], MappingConfig(progress=False, workers=1))
+    return out

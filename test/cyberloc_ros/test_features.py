@@ -86,6 +86,24 @@ def test_match_descriptors_mutual_ratio_test_on_known_pairs(rng: np.random.Gener
         match_descriptors(a, b[:, :8])
 
 
+def test_match_descriptors_equals_a_brute_force_reference(rng: np.random.Generator) -> None:
+    base = rng.normal(size=(300, 32)).astype(np.float32)
+    a = np.concatenate([base[:200] + rng.normal(scale=0.05, size=(200, 32)), rng.normal(size=(50, 32))])
+    b = np.concatenate([base[100:] + rng.normal(scale=0.05, size=(200, 32)), rng.normal(size=(80, 32))])
+    a, b = a.astype(np.float32), b.astype(np.float32)
+    d = ((a[:, None, :].astype(np.float64) - b[None, :, :]) ** 2).sum(-1)
+    for ratio, mutual in [(0.85, True), (0.95, False), (0.7, True)]:
+        want = []
+        for i in range(len(a)):
+            order = np.argsort(d[i])
+            j, j2 = order[0], order[1]
+            if d[i, j] < ratio**2 * d[i, j2] and (not mutual or np.argmin(d[:, j]) == i):
+                want.append((i, j))
+        got = match_descriptors(a, b, ratio, mutual)
+        assert len(want) > 50
+        np.testing.assert_array_equal(got, np.array(want))
+
+
 def _tiny_extractor_onnx(path: Path, h: int, w: int) -> None:
     """A 2-output ONNX graph: a fixed keypoint list and 8-D descriptors, input (1,1,h,w)."""
     import onnx

@@ -1,0 +1,113 @@
+"""``cyberloc bench mapping``: per-kind build time, point counts, accuracy and peak memory.
+
+Renders a synthetic scene (benchmark preset: 1,000-frame sessions; ``--quick``: demo preset),
+converts it with the real converter, builds every reference session's maps in a child process
+(`cyberloc map`) whose peak RSS is read from the kernel, scores each kind's 3D points against the
+scene's exact geometry, and measures the RSS of a process that loads the whole map set for
+localization. Writes JSON and prints a markdown table.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["run_mapping_benchmark"]
+
+_LOAD_PROBE = """
+import json, resource, sys
+import numpy as np
+from cyberloc_ros.mapstore import MapStore
+stores = [MapStore.open(p) for p in sys.argv[1:]]
+touched = 0
+for s in stores:
+    for name in s.names():
+        a = s.array(name)
+        # What localization keeps resident: retrieval descriptors and frame poses; the rest is paged on demand.
+        if name.startswith(("retrieval/", "frames/")):
+            touched += int(np.asarray(a).sum() != 0)
+print(json.dumps({"maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "maps": len(stores)}))
+"""
+
+
+def _child_peak_rss_mb(cmd: list[str]) -> tuple[float, float, str]:
+    """Run `cmd` to completion; (wall s, peak RSS MB of the largest waited-for descendant, stdout)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    # RUSAGE_CHILDREN keeps the maximum over all children so far: only a new maximum is attributable.
+    return wall, max(after, before) / 1024.0 if after > before else float("nan"), proc.stdout
+
+
+def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False) -> dict[str, Any]:
+    """Run the mapping benchmark; returns (and writes) the results."""
+    from cyberloc_ros.bench.mapping_accuracy import point_errors, summarize_errors
+    from cyberloc_ros.datasets.convert import ConvertConfig, convert_recording
+    from cyberloc_ros.datasets.synth import PRESETS, generate, load_scene
+    from cyberloc_ros.mapstore import MapStore
+
+    preset = "demo" if quick else "benchmark"
+    data_dir.mkdir(parents=True, exist_ok=True)
+    scene_dir = data_dir / f"synth_{preset}"
+    if not (scene_dir / "scene.json").is_file():
+        generate(PRESETS[preset], scene_dir, overwrite=True)
+    scene = load_scene(scene_dir)
+    results: dict[str, Any] = {"preset": preset, "host": platform.node(), "python": platform.python_version(),
+                               "sessions": []}
+    map_dirs = []
+    for plan in scene.sessions:
+        if plan.role != "reference":
+            continue
+        bag = data_dir / "bags" / plan.name
+        if not (bag / "metadata.yaml").is_file():
+            convert_recording(scene_dir / plan.name, scene_dir / "calibration", bag,
+                              ConvertConfig(progress=False, overwrite=True))
+        map_dir = data_dir / "maps" / plan.name
+        wall, peak_mb, _ = _child_peak_rss_mb([sys.executable, "-m", "cyberloc_ros.cli", "map", str(bag), "--out",
+                                               str(map_dir), "--overwrite", "--quiet"])
+        store = MapStore.open(map_dir)
+        acc = summarize_errors(point_errors(store, scene, plan.name))
+        entry = {"session": plan.name, "condition": plan.condition, "frames": plan.num_frames,
+                 "database_frames": store.counts.get("frames"), "wall_s": round(wall, 1),
+                 "peak_rss_mb": round(peak_mb, 1), "timings_s": store.manifest["meta"].get("timings_s", {}),
+                 "counts": store.counts, "accuracy_under_30m": acc}
+        results["sessions"].append(entry)
+        map_dirs.append(str(map_dir))
+    probe = subprocess.run([sys.executable, "-c", _LOAD_PROBE, *map_dirs], capture_output=True, text=True,
+                           check=True)
+    load = json.loads(probe.stdout.strip().splitlines()[-1])
+    results["map_set_load_rss_mb"] = round(load["maxrss_kb"] / 1024.0, 1)
+    results["targets"] = {"all_kinds_wall_s_max": 900, "peak_rss_mb_max": 6144, "map_set_load_rss_mb_max": 3072}
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(results, indent=1))
+    print(_table(results))
+    print(f"\nwrote {out_json}")
+    return results
+
+
+def _table(r: dict[str, Any]) -> str:
+    kinds = ("sfm", "slam", "dense", "disparity")
+    lines = [f"## Mapping benchmark ({r['preset']} preset)", "",
+             "| session | condition | frames | db frames | wall s | peak RSS MB | "
+             + " | ".join(f"{k} s" for k in kinds) + " | " + " | ".join(f"{k} pts" for k in kinds) + " | "
+             + " | ".join(f"{k} median err m" for k in kinds) + " |",
+             "|" + "---|" * (6 + 3 * len(kinds))]
+    for s in r["sessions"]:
+        t, c, a = s["timings_s"], s["counts"], s["accuracy_under_30m"]
+        lines.append(f"| {s['session']} | {s['condition']} | {s['frames']} | {s['database_frames']} | {s['wall_s']} | "
+                     f"{s['peak_rss_mb']} | " + " | ".join(f"{t.get(k, float('nan')):.1f}" for k in kinds) + " | "
+                     + " | ".join(str(c.get(f"{k}_points", "-")) for k in kinds) + " | "
+                     + " | ".join(f"{a[k]['median_m']:.3f}" if k in a else "-" for k in kinds) + " |")
+    lines.append("")
+    lines.append(f"map set loaded for localization: {r['map_set_load_rss_mb']} MB RSS "
+                 f"({len(r['sessions'])} maps)")
+    return "\n".join(lines)

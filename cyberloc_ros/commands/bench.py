@@ -1,0 +1,37 @@
+"""``cyberloc bench``: benchmarks that print markdown tables and write JSON (never timed tests)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["add_arguments", "run"]
+
+BENCHES = ("mapping", "consensus")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the arguments of ``cyberloc bench``."""
+    parser.add_argument("bench", choices=BENCHES, help="which benchmark")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench"), metavar="DIR",
+                        help="folder for the JSON results (default runs/bench)")
+    parser.add_argument("--quick", action="store_true", help="smaller problem sizes")
+    parser.add_argument("--data", type=Path, metavar="DIR",
+                        help="work folder for generated scenes, bags and maps (default: OUT/data)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run one benchmark."""
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.bench == "consensus":
+        from cyberloc_ros.bench.consensus_solvers import run_solver_benchmark
+
+        run_solver_benchmark(args.out / "consensus.json", quick=args.quick)
+        return 0
+    if args.bench == "mapping":
+        from cyberloc_ros.bench.mapping import run_mapping_benchmark
+
+        run_mapping_benchmark(args.out / "mapping.json", data_dir=args.data or args.out / "data", quick=args.quick)
+        return 0
+    print(f"cyberloc bench: unknown benchmark {args.bench}", file=sys.stderr)
+    return 2

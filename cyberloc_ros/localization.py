@@ -1,0 +1,637 @@
+"""Single-image localization of a query stereo frame against several reference maps.
+
+The stages are functions, called in order by :func:`localize_frame` (and one by one by nodes):
+
+1. :func:`extract_query_features`: RootSIFT (or the configured extractor) of cam0 and, for
+   the generalized camera, cam1; the query's VLAD per map, from each map's own vocabulary.
+2. :func:`retrieve`: top-K database frames per map by VLAD cosine similarity.
+3. :func:`match_to_maps`: query keypoints against each retrieved frame's keypoints (ratio
+   test + mutual check); a database keypoint's 3D point in each map kind (sfm, slam, dense,
+   disparity) makes a 2D-3D correspondence, expressed in the caller's common frame.
+4. :func:`solve_candidates`: per map, RANSAC-PnP per kind, removal of duplicates (one 3D point
+   per query keypoint: the one with least reprojection error), then one more RANSAC-PnP on the
+   kinds' merged inliers (report Sec. "Localization", Remark 2). Every map yields a
+   :class:`~cyberloc_ros.records.Candidate`: a pose or an explicit failure reason.
+
+:func:`localize_merged` is the report's "2D-3D merge" baseline: all maps' correspondences in
+one solve. :func:`match_consecutive` gives the query k-1 -> k matches of the tracks topic.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from cyberloc_ros.camera import PinholeCamera, StereoRig
+from cyberloc_ros.features import (
+    FeatureConfig,
+    Features,
+    LocalFeatureExtractor,
+    make_extractor,
+    match_descriptors,
+    preprocess,
+)
+from cyberloc_ros.geometry import GeodeticAnchor, check_transform, invert_transform
+from cyberloc_ros.mapstore import MapStore
+from cyberloc_ros.pnp import (
+    MIN_CORRESPONDENCES,
+    PnPConfig,
+    PnPResult,
+    SolverError,
+    camera_dict,
+    solve_generalized_pnp_ransac,
+    solve_pnp_ransac,
+)
+from cyberloc_ros.records import Candidate, TwoViewMatches
+from cyberloc_ros.retrieval import RetrievalDatabase, VladVocabulary, vlad
+
+__all__ = [
+    "KINDS",
+    "MERGE_MODES",
+    "PRESETS",
+    "Correspondences",
+    "LoadedMap",
+    "LocalizationConfig",
+    "LocalizationError",
+    "MapRetrieval",
+    "QueryFeatures",
+    "QueryFrame",
+    "extract_query_features",
+    "load_maps",
+    "localize_frame",
+    "localize_merged",
+    "make_query_features",
+    "match_consecutive",
+    "match_to_maps",
+    "remove_duplicate_matches",
+    "retrieve",
+    "solve_candidates",
+    "solve_merged",
+]
+
+KINDS = ("sfm", "slam", "dense", "disparity")
+MERGE_MODES = ("per_kind", "pooled")
+# Which keypoint set of the map a kind's kp_point column is aligned with.
+_KEYPOINT_SET = {"sfm": "features", "slam": "features", "disparity": "features", "dense": "dense"}
+
+
+class LocalizationError(ValueError):
+    """Localization inputs that do not fit together (maps, query images, descriptors, config)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class LocalizationConfig:
+    """Every single-image localization setting (retrieval, matching, PnP, merging)."""
+
+    top_k: int = 10  # retrieved database frames per map (the report uses 40)
+    min_retrieval_similarity: float = 0.0  # frames at or below this VLAD cosine similarity are not used
+    kinds: tuple[str, ...] = KINDS
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    match_ratio: float = 0.85  # Lowe's ratio test for query -> database matching
+    mutual: bool = True
+    pnp: PnPConfig = field(default_factory=PnPConfig)  # its min_inliers applies to every per-kind solve
+    min_inliers: int = 15  # a map's final pose needs this many inliers
+    use_stereo_generalized: bool = True  # also match cam1 and solve the rig as a generalized camera
+    merge_mode: str = "per_kind"  # "per_kind": RANSAC per kind, dedupe, solve again; "pooled": one RANSAC
+    consecutive_ratio: float = 0.85
+    consecutive_epipolar_px: float | None = 2.0  # essential-matrix check of k-1 -> k matches; None = off
+
+    def __post_init__(self) -> None:
+        bad = [k for k in self.kinds if k not in KINDS]
+        if bad or not self.kinds:
+            raise LocalizationError(f"unknown map kinds {bad or '(none)'}; choose from {', '.join(KINDS)}")
+        if self.merge_mode not in MERGE_MODES:
+            raise LocalizationError(f"merge_mode={self.merge_mode!r}; expected one of {', '.join(MERGE_MODES)}")
+        if self.top_k < 1 or not 0 < self.match_ratio <= 1 or not 0 < self.consecutive_ratio <= 1:
+            raise LocalizationError(f"invalid localization config: top_k={self.top_k} must be >= 1 and the "
+                                    f"ratios ({self.match_ratio}, {self.consecutive_ratio}) in (0, 1]")
+        if self.min_inliers < MIN_CORRESPONDENCES:
+            raise LocalizationError(f"min_inliers={self.min_inliers}; a pose needs at least {MIN_CORRESPONDENCES}")
+
+
+PRESETS: dict[str, LocalizationConfig] = {
+    "fast": LocalizationConfig(top_k=5, features=FeatureConfig(max_keypoints=1000), use_stereo_generalized=False,
+                               pnp=PnPConfig(max_iterations=2_000, success_probability=0.999)),
+    "default": LocalizationConfig(),
+    "accurate": LocalizationConfig(top_k=40, features=FeatureConfig(max_keypoints=4000)),
+}
+
+
+# ---------------------------------------------------------------------------- maps
+
+
+@dataclass(eq=False)
+class LoadedMap:
+    """A map store with its transform into the common frame and an LRU cache of decoded frame descriptors."""
+
+    map_id: str
+    store: MapStore
+    common_from_map: np.ndarray
+    cache_frames: int = 64
+    _cache: OrderedDict = field(default_factory=OrderedDict, init=False, repr=False)
+    _vocabulary: VladVocabulary | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.common_from_map = check_transform(self.common_from_map, f"map {self.map_id} common_from_map")
+        for name in ("frames/frame_ns", "retrieval/vocabulary", "retrieval/descriptors"):
+            if not self.store.has(name):
+                raise LocalizationError(f"map {self.map_id} ({self.store.root}) has no {name!r}; rebuild it with "
+                                        "`cyberloc map`")
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """Map kinds stored in this map."""
+        return tuple(k for k in self.store.kinds if k in KINDS)
+
+    @property
+    def num_frames(self) -> int:
+        """Number of database frames."""
+        return int(self.store.array("frames/frame_ns").shape[0])
+
+    @property
+    def vocabulary(self) -> VladVocabulary:
+        """This map's VLAD vocabulary (small, read once)."""
+        if self._vocabulary is None:
+            self._vocabulary = VladVocabulary(np.array(self.store.array("retrieval/vocabulary"), np.float32))
+        return self._vocabulary
+
+    @property
+    def database(self) -> RetrievalDatabase:
+        """The retrieval database over the memory-mapped VLAD descriptors."""
+        return RetrievalDatabase(self.store.array("retrieval/descriptors"), self.store.array("frames/frame_ns"))
+
+    def kp_point(self, kind: str) -> np.ndarray:
+        """Memory-mapped (N,) point index of each keypoint of `kind`'s keypoint set (-1 = none)."""
+        return self.store.array(f"{kind}/kp_point")
+
+    def points(self, kind: str) -> np.ndarray:
+        """Memory-mapped (P, 3) points of `kind` in this map's ENU frame."""
+        return self.store.array(f"{kind}/points")
+
+    def frame_features(self, keypoint_set: str, row: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """(uv (n, 2), float32 descriptors (n, D), index of the first keypoint) of database frame `row`."""
+        key = (keypoint_set, int(row))
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        offsets = self.store.array(f"{keypoint_set}/offsets")
+        if not 0 <= row < len(offsets) - 1:
+            raise LocalizationError(f"map {self.map_id}: frame row {row} outside 0..{len(offsets) - 2}")
+        a, b = int(offsets[row]), int(offsets[row + 1])
+        raw = self.store.array(f"{keypoint_set}/desc")[a:b]
+        desc = raw.astype(np.float32) / 255.0 if raw.dtype == np.uint8 else raw.astype(np.float32)
+        uv = np.array(self.store.array(f"{keypoint_set}/uv")[a:b], np.float64)
+        entry = (uv, desc, a)
+        self._cache[key] = entry
+        if len(self._cache) > self.cache_frames:
+            self._cache.popitem(last=False)
+        return entry
+
+
+def load_maps(map_dirs: Sequence[Path | str], common_anchor: GeodeticAnchor | None = None, *,
+              cache_frames: int = 64, verify_checksums: bool = True) -> list[LoadedMap]:
+    """Open maps and express each in the common frame (`common_anchor`, default: the first map's anchor)."""
+    if not map_dirs:
+        raise LocalizationError("no map directories given; pass at least one map built by `cyberloc map`")
+    stores = [MapStore.open(d, verify_checksums=verify_checksums) for d in map_dirs]
+    anchor = common_anchor or stores[0].anchor
+    out: list[LoadedMap] = []
+    seen: dict[str, int] = {}
+    for store in stores:
+        name = store.session
+        seen[name] = seen.get(name, 0) + 1
+        map_id = name if seen[name] == 1 else f"{name}#{seen[name]}"
+        out.append(LoadedMap(map_id=map_id, store=store, common_from_map=store.map_from_this(anchor),
+                             cache_frames=cache_frames))
+    return out
+
+
+# ---------------------------------------------------------------------------- query features
+
+
+@dataclass(frozen=True, kw_only=True)
+class QueryFrame:
+    """A query stereo frame: image stamp (ns), rectified mono8 cam0 image and optional cam1 image."""
+
+    stamp_ns: int
+    image0: np.ndarray
+    image1: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        for name, img in (("image0", self.image0), ("image1", self.image1)):
+            if img is None:
+                continue
+            a = np.asarray(img)
+            if a.ndim != 2 or a.dtype != np.uint8 or a.size == 0:
+                raise LocalizationError(f"query {self.stamp_ns} {name}: {a.shape=} {a.dtype=} but expected a "
+                                        "non-empty (H, W) uint8 image")
+
+
+@dataclass(frozen=True, kw_only=True)
+class QueryFeatures:
+    """Local features of the query's cam0 (and cam1) and its VLAD vector per map id."""
+
+    stamp_ns: int
+    cam0: Features
+    cam1: Features | None = None
+    vlad_by_map: Mapping[str, np.ndarray] = field(default_factory=dict, repr=False)
+    timings_s: Mapping[str, float] = field(default_factory=dict)
+
+
+def make_query_features(stamp_ns: int, cam0: Features, cam1: Features | None, maps: Sequence[LoadedMap], *,
+                        timings_s: Mapping[str, float] | None = None) -> QueryFeatures:
+    """QueryFeatures from extracted local features: VLAD of cam0's descriptors in each map's vocabulary."""
+    t0 = time.perf_counter()
+    vecs = {}
+    for m in maps:
+        voc = m.vocabulary
+        d = cam0.descriptors
+        if len(d) and d.shape[1] != voc.centroids.shape[1]:
+            raise LocalizationError(f"query descriptors have {d.shape[1]} values, map {m.map_id}'s vocabulary "
+                                    f"{voc.centroids.shape[1]}; localize with the extractor the map was built with")
+        vecs[m.map_id] = vlad(d, voc)
+    timings = dict(timings_s or {})
+    timings["vlad"] = time.perf_counter() - t0
+    return QueryFeatures(stamp_ns=int(stamp_ns), cam0=cam0, cam1=cam1, vlad_by_map=vecs, timings_s=timings)
+
+
+def extract_query_features(query: QueryFrame, maps: Sequence[LoadedMap], config: LocalizationConfig, *,
+                           extractor: LocalFeatureExtractor | None = None) -> QueryFeatures:
+    """Pre-process and describe the query images (cam1 only for the generalized camera) and its VLADs."""
+    ex = extractor or make_extractor(config.features)
+    t0 = time.perf_counter()
+    cam0 = ex.extract(preprocess(query.image0, config.features.preprocess))
+    cam1 = None
+    if config.use_stereo_generalized and query.image1 is not None:
+        cam1 = ex.extract(preprocess(query.image1, config.features.preprocess))
+    return make_query_features(query.stamp_ns, cam0, cam1, maps, timings_s={"features": time.perf_counter() - t0})
+
+
+# ---------------------------------------------------------------------------- retrieval
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapRetrieval:
+    """One map's retrieved database frames (rows of frames/*), best first, and their similarities."""
+
+    map_id: str
+    rows: np.ndarray
+    frame_ns: np.ndarray
+    similarity: np.ndarray
+    time_s: float = 0.0
+
+
+def retrieve(query_features: QueryFeatures, maps: Sequence[LoadedMap], config: LocalizationConfig) -> list[MapRetrieval]:
+    """Top-K database frames of every map by VLAD similarity (frames at or below the minimum dropped)."""
+    out = []
+    for m in maps:
+        t0 = time.perf_counter()
+        q = query_features.vlad_by_map.get(m.map_id)
+        if q is None:
+            raise LocalizationError(f"query {query_features.stamp_ns} has no VLAD for map {m.map_id}; build its "
+                                    "features with make_query_features over the same maps")
+        rows, sims = m.database.search(q, config.top_k)
+        keep = sims > config.min_retrieval_similarity
+        rows, sims = rows[keep], sims[keep]
+        frame_ns = np.asarray(m.store.array("frames/frame_ns")[rows], np.int64)
+        out.append(MapRetrieval(map_id=m.map_id, rows=rows, frame_ns=frame_ns, similarity=sims,
+                                time_s=time.perf_counter() - t0))
+    return out
+
+
+# ---------------------------------------------------------------------------- matching
+
+
+@dataclass(frozen=True, kw_only=True)
+class Correspondences:
+    """A table of 2D-3D correspondences, one row each; 3D points in the common frame.
+
+    Columns: map_index (into ``map_ids``), kind (into :data:`KINDS`), camera (0 = cam0, 1 = cam1),
+    query_kp (row of that camera's query keypoints), uv (query pixels of that camera),
+    points_in_world, point_id (row of the map's ``<kind>/points``), db_frame (row of the map's
+    ``frames/*``) and score (cosine similarity of the matched descriptors).
+    """
+
+    map_ids: tuple[str, ...]
+    map_index: np.ndarray
+    kind: np.ndarray
+    camera: np.ndarray
+    query_kp: np.ndarray
+    uv: np.ndarray
+    points_in_world: np.ndarray
+    point_id: np.ndarray
+    db_frame: np.ndarray
+    score: np.ndarray
+    matching_time_s: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        n = len(self.map_index)
+        cols = {"kind": self.kind, "camera": self.camera, "query_kp": self.query_kp, "point_id": self.point_id,
+                "db_frame": self.db_frame, "score": self.score}
+        bad = {k: v.shape for k, v in cols.items() if v.shape != (n,)}
+        if bad or self.uv.shape != (n, 2) or self.points_in_world.shape != (n, 3):
+            raise LocalizationError(f"correspondence table of {n} rows has columns {bad}, {self.uv.shape=}, "
+                                    f"{self.points_in_world.shape=}")
+
+    def __len__(self) -> int:
+        return int(self.map_index.shape[0])
+
+    def select(self, rows: np.ndarray) -> "Correspondences":
+        """The table restricted to `rows` (a boolean mask or indices)."""
+        return replace(self, map_index=self.map_index[rows], kind=self.kind[rows], camera=self.camera[rows],
+                       query_kp=self.query_kp[rows], uv=self.uv[rows], points_in_world=self.points_in_world[rows],
+                       point_id=self.point_id[rows], db_frame=self.db_frame[rows], score=self.score[rows])
+
+    @classmethod
+    def empty(cls, map_ids: Sequence[str] = ()) -> "Correspondences":
+        """A table without rows."""
+        z = np.zeros(0, np.int64)
+        return cls(map_ids=tuple(map_ids), map_index=z, kind=z, camera=z, query_kp=z, uv=np.zeros((0, 2)),
+                   points_in_world=np.zeros((0, 3)), point_id=z, db_frame=z, score=np.zeros(0, np.float32),
+                   matching_time_s=tuple(0.0 for _ in map_ids))
+
+    @classmethod
+    def concatenate(cls, map_ids: Sequence[str], parts: Sequence["Correspondences"],
+                    matching_time_s: Sequence[float] = ()) -> "Correspondences":
+        """Stack tables that share `map_ids`."""
+        if not parts:
+            return replace(cls.empty(map_ids), matching_time_s=tuple(matching_time_s))
+        cat = {name: np.concatenate([getattr(p, name) for p in parts])
+               for name in ("map_index", "kind", "camera", "query_kp", "uv", "points_in_world", "point_id",
+                            "db_frame", "score")}
+        return cls(map_ids=tuple(map_ids), matching_time_s=tuple(matching_time_s), **cat)
+
+
+def _as_float32(f: Features) -> Features:
+    d = np.ascontiguousarray(f.descriptors, np.float32)
+    return f if d is f.descriptors else Features(f.keypoints, d, f.scores)
+
+
+def _collapse_repeats(t: Correspondences) -> Correspondences:
+    """Keep one row (the best score) per (map, kind, camera, query keypoint, 3D point): the same
+    point seen in several retrieved frames is one correspondence, not several votes."""
+    if len(t) < 2:
+        return t
+    order = np.lexsort((-t.score, t.point_id, t.query_kp, t.camera, t.kind, t.map_index))
+    keys = np.stack([t.map_index, t.kind, t.camera, t.query_kp, t.point_id], axis=1)[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(keys[1:] != keys[:-1], axis=1)
+    return t.select(np.sort(order[first]))
+
+
+def match_to_maps(query_features: QueryFeatures, retrieval: Sequence[MapRetrieval], maps: Sequence[LoadedMap],
+                  config: LocalizationConfig) -> Correspondences:
+    """2D-3D correspondences of the query with every retrieved frame of every map, for each used kind."""
+    if len(retrieval) != len(maps):
+        raise LocalizationError(f"{len(retrieval)} retrieval results for {len(maps)} maps")
+    cams: list[tuple[int, Features]] = [(0, _as_float32(query_features.cam0))]
+    if config.use_stereo_generalized and query_features.cam1 is not None:
+        cams.append((1, _as_float32(query_features.cam1)))
+    map_ids = [m.map_id for m in maps]
+    parts: list[Correspondences] = []
+    times: list[float] = []
+    for mi, (m, r) in enumerate(zip(maps, retrieval)):
+        t0 = time.perf_counter()
+        if r.map_id != m.map_id:
+            raise LocalizationError(f"retrieval result {mi} is for map {r.map_id}, expected {m.map_id}")
+        by_set: dict[str, list[str]] = {}
+        for kind in config.kinds:
+            if kind in m.kinds:
+                by_set.setdefault(_KEYPOINT_SET[kind], []).append(kind)
+        map_parts: list[Correspondences] = []
+        for row in r.rows:
+            for kp_set, kinds in by_set.items():
+                uv_db, desc_db, start = m.frame_features(kp_set, int(row))
+                if len(desc_db) < 2:
+                    continue
+                for cam_index, feats in cams:
+                    if len(feats) < 2:
+                        continue
+                    if feats.descriptors.shape[1] != desc_db.shape[1]:
+                        raise LocalizationError(
+                            f"query descriptors have {feats.descriptors.shape[1]} values, map {m.map_id}'s "
+                            f"{kp_set} descriptors {desc_db.shape[1]}; use the extractor the map was built with")
+                    mt = match_descriptors(feats.descriptors, desc_db, config.match_ratio, config.mutual)
+                    if not len(mt):
+                        continue
+                    q, d = mt[:, 0], mt[:, 1]
+                    score = np.einsum("ij,ij->i", feats.descriptors[q], desc_db[d])
+                    for kind in kinds:
+                        pid = np.asarray(m.kp_point(kind)[start + d], np.int64)
+                        ok = pid >= 0
+                        if not ok.any():
+                            continue
+                        pts = np.asarray(m.points(kind)[pid[ok]], np.float64)
+                        pts = pts @ m.common_from_map[:3, :3].T + m.common_from_map[:3, 3]
+                        n = int(ok.sum())
+                        map_parts.append(Correspondences(
+                            map_ids=tuple(map_ids), map_index=np.full(n, mi, np.int64),
+                            kind=np.full(n, KINDS.index(kind), np.int64), camera=np.full(n, cam_index, np.int64),
+                            query_kp=q[ok].astype(np.int64), uv=np.asarray(feats.keypoints[q[ok]], np.float64),
+                            points_in_world=pts, point_id=pid[ok], db_frame=np.full(n, int(row), np.int64),
+                            score=score[ok].astype(np.float32)))
+        if map_parts:
+            parts.append(_collapse_repeats(Correspondences.concatenate(map_ids, map_parts)))
+        times.append(time.perf_counter() - t0)
+    return Correspondences.concatenate(map_ids, parts, times)
+
+
+# ---------------------------------------------------------------------------- solving
+
+
+def remove_duplicate_matches(camera: np.ndarray, query_kp: np.ndarray, errors_px: np.ndarray) -> np.ndarray:
+    """Sorted row indices that keep, per query keypoint (camera, keypoint), the row of least error."""
+    cam = np.asarray(camera)
+    kp = np.asarray(query_kp)
+    err = np.asarray(errors_px, np.float64)
+    if not (cam.shape == kp.shape == err.shape and cam.ndim == 1):
+        raise LocalizationError(f"{cam.shape=} {kp.shape=} {err.shape=}; expected three (N,) columns")
+    if not len(cam):
+        return np.zeros(0, np.int64)
+    order = np.lexsort((np.arange(len(err)), err, kp, cam))
+    c, k = cam[order], kp[order]
+    first = np.ones(len(order), bool)
+    first[1:] = (c[1:] != c[:-1]) | (k[1:] != k[:-1])
+    return np.sort(order[first]).astype(np.int64)
+
+
+def _solve_rows(t: Correspondences, rows: np.ndarray, rig: StereoRig, pnp: PnPConfig,
+                generalized: bool) -> tuple[np.ndarray, PnPResult]:
+    """Solve the table rows `rows`; returns the rows in the result's order and the result."""
+    if not generalized:
+        rows = rows[t.camera[rows] == 0]
+        return rows, solve_pnp_ransac(t.uv[rows], t.points_in_world[rows], rig.cam0, pnp)
+    r0, r1 = rows[t.camera[rows] == 0], rows[t.camera[rows] == 1]
+    res = solve_generalized_pnp_ransac([t.uv[r0], t.uv[r1]], [t.points_in_world[r0], t.points_in_world[r1]], rig, pnp)
+    return np.concatenate([r0, r1]), res
+
+
+def _failure(map_id: str, reason: str, stats: dict[str, float]) -> Candidate:
+    return Candidate(map_id=map_id, world_from_cam0=None, failure=reason, stats=stats)
+
+
+def _solve_group(map_id: str, t: Correspondences, rig: StereoRig, config: LocalizationConfig) -> Candidate:
+    """Per-kind RANSAC-PnP, duplicate removal, a final RANSAC-PnP on the merged inliers -> one Candidate."""
+    t0 = time.perf_counter()
+    stats: dict[str, float] = {"matches_total": float(len(t))}
+    for i, kind in enumerate(KINDS):
+        if kind in config.kinds:
+            stats[f"matches_{kind}"] = float(np.count_nonzero(t.kind == i))
+            stats[f"inliers_{kind}"] = 0.0
+    generalized = bool(config.use_stereo_generalized and np.any(t.camera == 1))
+    usable = np.arange(len(t)) if generalized else np.flatnonzero(t.camera == 0)
+    stats["matches_cam1"] = float(np.count_nonzero(t.camera[usable] == 1))
+    need = max(config.pnp.min_inliers, MIN_CORRESPONDENCES)
+
+    def done(reason: str) -> Candidate:
+        stats["time_pnp_s"] = time.perf_counter() - t0
+        return _failure(map_id, reason, stats)
+
+    if len(usable) < max(need, config.min_inliers):
+        return done(f"too few 2D-3D matches ({len(usable)})")
+    groups = ([(None, usable)] if config.merge_mode == "pooled"
+              else [(k, usable[t.kind[usable] == KINDS.index(k)]) for k in config.kinds])
+    kept_rows, kept_err, reasons = [], [], []
+    for kind, rows in groups:
+        if len(rows) < need:
+            reasons.append(f"{kind or 'all'}: {len(rows)} matches")
+            continue
+        try:
+            ordered, res = _solve_rows(t, rows, rig, config.pnp, generalized)
+        except SolverError as exc:
+            reasons.append(f"{kind or 'all'}: {exc}")
+            continue
+        inl_rows, inl_err = ordered[res.inliers], res.errors_px[res.inliers]
+        # The same query keypoint matched to several 3D points must not vote several times.
+        distinct = len(remove_duplicate_matches(t.camera[inl_rows], t.query_kp[inl_rows], inl_err))
+        if distinct < need:
+            reasons.append(f"{kind or 'all'}: {distinct} distinct query keypoints among the inliers")
+            continue
+        if kind is not None:
+            stats[f"inliers_{kind}"] = float(distinct)
+        kept_rows.append(inl_rows)
+        kept_err.append(inl_err)
+    if not kept_rows:
+        return done("PnP failed: " + "; ".join(reasons))
+    rows = np.concatenate(kept_rows)
+    keep = remove_duplicate_matches(t.camera[rows], t.query_kp[rows], np.concatenate(kept_err))
+    stats["inliers_before_dedupe"] = float(len(rows))
+    stats["duplicates_removed"] = float(len(rows) - len(keep))
+    rows = rows[keep]
+    if len(rows) < config.min_inliers:
+        return done(f"too few inliers after merging the kinds ({len(rows)} < min_inliers={config.min_inliers})")
+    try:
+        ordered, res = _solve_rows(t, rows, rig, replace(config.pnp, min_inliers=config.min_inliers), generalized)
+    except SolverError as exc:
+        return done(f"PnP failed on the merged inliers: {exc}")
+    final = ordered[res.inliers]
+    cam0 = final[t.camera[final] == 0]
+    stats["inliers_cam0"] = float(len(cam0))
+    stats["inliers_cam1"] = float(len(final) - len(cam0))
+    stats["inlier_error_px_median"] = float(np.median(res.errors_px[res.inliers]))
+    stats["time_pnp_s"] = time.perf_counter() - t0
+    return Candidate(map_id=map_id, world_from_cam0=invert_transform(res.cam_from_world), num_inliers=len(final),
+                     uv_inliers=t.uv[cam0], points_in_world=t.points_in_world[cam0], stats=stats)
+
+
+def solve_candidates(correspondences: Correspondences, rig: StereoRig, maps: Sequence[LoadedMap],
+                     config: LocalizationConfig, *,
+                     retrieval: Sequence[MapRetrieval] | None = None) -> list[Candidate]:
+    """One Candidate per map (pose in the common frame, or an explicit failure reason), in `maps` order."""
+    ids = tuple(m.map_id for m in maps)
+    if correspondences.map_ids != ids:
+        raise LocalizationError(f"correspondences are for maps {correspondences.map_ids}, not {ids}")
+    out = []
+    for mi, m in enumerate(maps):
+        if retrieval is not None and len(retrieval[mi].rows) == 0:
+            out.append(_failure(m.map_id, "no retrieval match", {"matches_total": 0.0}))
+            continue
+        out.append(_solve_group(m.map_id, correspondences.select(correspondences.map_index == mi), rig, config))
+    return out
+
+
+def _features_of(query: QueryFrame | QueryFeatures, maps: Sequence[LoadedMap], config: LocalizationConfig,
+                 extractor: LocalFeatureExtractor | None) -> QueryFeatures:
+    if isinstance(query, QueryFeatures):
+        return query
+    if isinstance(query, QueryFrame):
+        return extract_query_features(query, maps, config, extractor=extractor)
+    raise LocalizationError(f"query is a {type(query).__name__}; expected a QueryFrame or QueryFeatures")
+
+
+def _with_timings(c: Candidate, timings: dict[str, float]) -> Candidate:
+    return replace(c, stats={**c.stats, **timings})
+
+
+def localize_frame(query: QueryFrame | QueryFeatures, rig: StereoRig, maps: Sequence[LoadedMap],
+                   config: LocalizationConfig | None = None, *,
+                   extractor: LocalFeatureExtractor | None = None) -> list[Candidate]:
+    """Localize one query frame against every map: one Candidate per map, in `maps` order."""
+    cfg = config or LocalizationConfig()
+    if not maps:
+        raise LocalizationError("localize_frame needs at least one map")
+    qf = _features_of(query, maps, cfg, extractor)
+    ret = retrieve(qf, maps, cfg)
+    corr = match_to_maps(qf, ret, maps, cfg)
+    cands = solve_candidates(corr, rig, maps, cfg, retrieval=ret)
+    shared = {"time_features_s": float(qf.timings_s.get("features", 0.0)),
+              "num_query_keypoints_cam0": float(len(qf.cam0)),
+              "num_query_keypoints_cam1": float(len(qf.cam1) if qf.cam1 is not None else 0)}
+    vlad_s = float(qf.timings_s.get("vlad", 0.0)) / len(maps)
+    return [_with_timings(c, {**shared, "time_retrieval_s": vlad_s + r.time_s, "time_matching_s": tm,
+                              "retrieved_frames": float(len(r.rows))})
+            for c, r, tm in zip(cands, ret, corr.matching_time_s)]
+
+
+def localize_merged(query: QueryFrame | QueryFeatures, rig: StereoRig, maps: Sequence[LoadedMap],
+                    config: LocalizationConfig | None = None, *,
+                    extractor: LocalFeatureExtractor | None = None, map_id: str = "merged") -> Candidate:
+    """The "2D-3D merge" baseline: every map's correspondences in one solve (same per-kind pipeline)."""
+    cfg = config or LocalizationConfig()
+    if not maps:
+        raise LocalizationError("localize_merged needs at least one map")
+    qf = _features_of(query, maps, cfg, extractor)
+    ret = retrieve(qf, maps, cfg)
+    corr = match_to_maps(qf, ret, maps, cfg)
+    timings = {"time_features_s": float(qf.timings_s.get("features", 0.0)),
+               "time_retrieval_s": float(qf.timings_s.get("vlad", 0.0)) + sum(r.time_s for r in ret),
+               "time_matching_s": float(sum(corr.matching_time_s))}
+    return _with_timings(solve_merged(corr, rig, cfg, retrieval=ret, map_id=map_id), timings)
+
+
+def solve_merged(correspondences: Correspondences, rig: StereoRig, config: LocalizationConfig, *,
+                 retrieval: Sequence[MapRetrieval] | None = None, map_id: str = "merged") -> Candidate:
+    """One Candidate from all maps' correspondences together (the merge baseline's solve stage)."""
+    if retrieval is not None and all(len(r.rows) == 0 for r in retrieval):
+        return _failure(map_id, "no retrieval match", {"matches_total": 0.0})
+    return _solve_group(map_id, correspondences, rig, config)
+
+
+# ---------------------------------------------------------------------------- consecutive frames
+
+
+def match_consecutive(prev_features: QueryFeatures, features: QueryFeatures, config: LocalizationConfig, *,
+                      camera: PinholeCamera | None = None) -> TwoViewMatches:
+    """cam0 matches of query k-1 -> k (ratio test + mutual), essential-matrix filtered when `camera` is given."""
+    a, b = prev_features.cam0, features.cam0
+    m = match_descriptors(a.descriptors, b.descriptors, config.consecutive_ratio, mutual=True)
+    uv_a = np.asarray(a.keypoints[m[:, 0]], np.float64)
+    uv_b = np.asarray(b.keypoints[m[:, 1]], np.float64)
+    if camera is not None and config.consecutive_epipolar_px is not None and len(m) >= 8:
+        import poselib
+
+        cam = camera_dict(camera)
+        _, info = poselib.estimate_relative_pose(
+            uv_a, uv_b, cam, cam, {"max_epipolar_error": float(config.consecutive_epipolar_px),
+                                   "seed": int(config.pnp.seed), "min_iterations": 100,
+                                   "max_iterations": int(config.pnp.max_iterations)}, {})
+        inl = np.asarray(info.get("inliers", np.zeros(len(m))), bool)
+        if inl.shape != (len(m),) or inl.sum() < 5:
+            inl = np.zeros(len(m), bool)  # no epipolar geometry supports the matches: keep none
+        uv_a, uv_b = uv_a[inl], uv_b[inl]
+    return TwoViewMatches(stamp_a_ns=prev_features.stamp_ns, stamp_b_ns=features.stamp_ns, uv_a=uv_a, uv_b=uv_b)

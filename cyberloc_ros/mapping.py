@@ -1,0 +1,542 @@
+"""Mapping: four complementary 3D maps of one reference session, plus its retrieval database.
+
+Map layout (arrays of the map store; F database frames = keyframes with ground truth, N their
+keypoints, P a kind's points; every kind's points are in the map's ENU frame):
+
+- ``frames/frame_ns`` (F,) int64, ``frames/map_from_cam0`` (F, 4, 4)
+- ``retrieval/vocabulary`` (k, 128) float32, ``retrieval/descriptors`` (F, k*128) float32 (VLAD)
+- ``features/offsets`` (F+1,) int64; ``features/uv`` (N, 2) float32; ``features/desc`` (N, D) uint8
+  (RootSIFT * 255) or float16 (ONNX extractors): the database keypoints of the sfm, slam and
+  disparity kinds
+- ``dense/offsets``, ``dense/uv``, ``dense/desc``: grid keypoints of the dense kind
+- ``<kind>/points`` (P, 3) float64, ``<kind>/kp_point`` (N or N_dense,) int32 (-1: no point),
+  ``<kind>/point_views`` (P,) int32 for kind in sfm, slam, dense, disparity
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cyberloc_ros.features import (
+    FeatureConfig,
+    Features,
+    RootSiftExtractor,
+    make_extractor,
+    match_descriptors,
+    preprocess,
+)
+from cyberloc_ros.mapstore import MapWriter
+from cyberloc_ros.retrieval import RetrievalDatabase, learn_vocabulary, vlad
+from cyberloc_ros.session import SessionData
+from cyberloc_ros.triangulation import TrackFilter, Tracks, build_tracks, filter_tracks, refine_points, triangulate_dlt
+from cyberloc_ros.twoview import relative_pose, sampson_errors_px
+
+__all__ = ["ALL_KINDS", "PRESETS", "MapBuildReport", "MappingConfig", "MappingError", "build_map"]
+
+ALL_KINDS = ("sfm", "slam", "dense", "disparity")
+
+
+class MappingError(ValueError):
+    """A session that cannot be mapped (too few keyframes, no images) or a bad mapping config."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class MappingConfig:
+    """Every mapping setting, with defaults sized for this 2-core machine."""
+
+    kinds: tuple[str, ...] = ALL_KINDS
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    vocabulary_size: int = 64
+    pairs_per_frame: int = 10  # top-K retrieved database pairs per frame (the paper uses 40)
+    sequential_pairs: int = 2  # also pair each keyframe with its next n keyframes
+    pair_max_distance_m: float = 40.0  # known poses: retrieved pairs farther apart cannot overlap
+    pair_max_angle_deg: float = 60.0
+    epipolar_threshold_px: float = 2.0
+    track_filter: TrackFilter = field(default_factory=TrackFilter)
+    slam_fb_threshold_px: float = 0.5  # KLT forward-backward consistency
+    slam_merge_radius_px: float = 1.5  # a keyframe keypoint this close to a track joins it
+    slam_max_tracks: int = 3000
+    dense_grid_px: int = 4
+    dense_snap_px: float = 0.5  # a flow end point this close to a grid node is a match
+    dense_pairs_per_frame: int = 2
+    dense_fb_threshold_px: float = 0.5
+    dense_matcher_onnx: str | None = None  # pairwise ONNX matcher instead of optical flow
+    stereo_onnx: str | None = None  # (1,1,H,W) x2 -> (1,1,H,W) disparity; SGBM otherwise
+    stereo_num_disparities: int = 128
+    stereo_lr_threshold_px: float = 1.0
+    max_depth_m: float = 80.0
+    workers: int = 2
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        bad = [k for k in self.kinds if k not in ALL_KINDS]
+        if bad or not self.kinds:
+            raise MappingError(f"unknown map kinds {bad or '(none)'}; choose from {', '.join(ALL_KINDS)}")
+        if self.pairs_per_frame < 1 or self.dense_grid_px < 2 or self.workers < 1:
+            raise MappingError(f"invalid mapping config {self}")
+
+
+PRESETS: dict[str, MappingConfig] = {
+    "fast": MappingConfig(pairs_per_frame=5, features=FeatureConfig(max_keypoints=1000), dense_grid_px=6),
+    "default": MappingConfig(),
+    "accurate": MappingConfig(pairs_per_frame=40, features=FeatureConfig(max_keypoints=4000)),
+}
+
+
+@dataclass
+class MapBuildReport:
+    """What a map build produced: per-kind point counts and per-step wall times (s)."""
+
+    map_dir: Path
+    frames: int
+    counts: dict[str, int] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def _progress(it: Any, desc: str, cfg: MappingConfig, total: int | None = None) -> Any:
+    if not cfg.progress:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, desc=desc, total=total, leave=False, unit="it")
+
+
+# ---------------------------------------------------------------------------- parallel features
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_feature_worker(fcfg: FeatureConfig) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    _WORKER["extractor"] = make_extractor(fcfg)
+    _WORKER["pre"] = fcfg.preprocess
+
+
+def _extract_one(image: np.ndarray) -> Features:
+    return _WORKER["extractor"].extract(preprocess(image, _WORKER["pre"]))
+
+
+def extract_all(images: list[np.ndarray], fcfg: FeatureConfig, workers: int,
+                wrap: Callable[[Any, int], Any] = lambda it, n: it) -> list[Features]:
+    """Local features of many images, in a process pool when workers > 1 (order kept)."""
+    if workers <= 1 or len(images) < 8:
+        _init_feature_worker(fcfg)
+        return [_extract_one(im) for im in wrap(images, len(images))]
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    with ctx.Pool(workers, initializer=_init_feature_worker, initargs=(fcfg,)) as pool:
+        return list(wrap(pool.imap(_extract_one, images, chunksize=4), len(images)))
+
+
+# ---------------------------------------------------------------------------- helpers
+
+
+def _stack_features(feats: list[Features], dtype: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])]).astype(np.int64)
+    uv = np.concatenate([f.keypoints for f in feats]).astype(np.float32) if feats else np.zeros((0, 2), np.float32)
+    desc = np.concatenate([f.descriptors for f in feats]) if feats else np.zeros((0, 128), np.float32)
+    if dtype == "uint8":
+        desc = np.clip(np.rint(desc * 255.0), 0, 255).astype(np.uint8)
+    else:
+        desc = desc.astype(np.float16)
+    return offsets, uv, desc
+
+
+def _select_pairs(db: RetrievalDatabase, poses: np.ndarray, cfg: MappingConfig) -> np.ndarray:
+    """Retrieved top-K pairs plus sequential neighbours, filtered by the known poses; (E, 2), i < j."""
+    pairs: set[tuple[int, int]] = set()
+    n = len(poses)
+    centers = poses[:, :3, 3]
+    axes = poses[:, :3, 2]
+    for i in range(n):
+        idx, _ = db.search(db.descriptors[i], cfg.pairs_per_frame + 1)
+        cand = [int(j) for j in idx if j != i] + list(range(i + 1, min(n, i + 1 + cfg.sequential_pairs)))
+        for j in cand:
+            d = np.linalg.norm(centers[i] - centers[j])
+            ang = np.degrees(np.arccos(np.clip(axes[i] @ axes[j], -1, 1)))
+            if d <= cfg.pair_max_distance_m and ang <= cfg.pair_max_angle_deg:
+                pairs.add((min(i, j), max(i, j)))
+    return np.array(sorted(pairs), np.int64).reshape(-1, 2)
+
+
+def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingConfig,  # noqa: N803
+                 min_views: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """DLT + structure-only BA + filtering; returns (points (P,3), point_of_track (T,) or -1, views (P,))."""
+    flt = replace(cfg.track_filter, min_observations=min_views, max_depth_m=cfg.max_depth_m)
+    if tracks.num_points == 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int32)
+    x = triangulate_dlt(poses, K, tracks.obs_point, tracks.obs_frame, tracks.obs_uv, tracks.num_points)
+    keep_p, keep_o = filter_tracks(poses, K, x, tracks.obs_point, tracks.obs_frame, tracks.obs_uv,
+                                   replace(flt, max_reproj_px=4 * flt.max_reproj_px))
+    o = keep_o
+    x = refine_points(poses, K, np.where(keep_p[:, None], x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
+                      tracks.obs_uv[o])
+    keep_p, keep_o2 = filter_tracks(poses, K, x, tracks.obs_point[o], tracks.obs_frame[o], tracks.obs_uv[o], flt)
+    point_of_track = np.full(tracks.num_points, -1, np.int64)
+    point_of_track[keep_p] = np.arange(int(keep_p.sum()))
+    views = np.bincount(tracks.obs_point[o][keep_o2], minlength=tracks.num_points)[keep_p].astype(np.int32)
+    return x[keep_p], point_of_track, views
+
+
+def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: np.ndarray,
+                          frame_subset: np.ndarray | None = None) -> np.ndarray:
+    """Per-keypoint point id (N,) for the keypoint sets indexed by `offsets` (frames of `tracks`)."""
+    kp_point = np.full(int(offsets[-1]), -1, np.int32)
+    pid = point_of_track[tracks.obs_point]
+    ok = pid >= 0
+    frames = tracks.obs_frame[ok] if frame_subset is None else frame_subset[tracks.obs_frame[ok]]
+    sel = frames >= 0
+    kp_point[offsets[frames[sel]] + tracks.obs_kp[ok][sel]] = pid[ok][sel]
+    return kp_point
+
+
+# ---------------------------------------------------------------------------- the four kinds
+
+
+def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: np.ndarray,  # noqa: N803
+               cfg: MappingConfig, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    matches = []
+    for a, b in _progress(pairs, "sfm: match pairs", cfg):
+        m = match_descriptors(feats[a].descriptors, feats[b].descriptors, cfg.features.match_ratio)
+        if len(m):
+            rel = relative_pose(poses[a], poses[b])
+            err = sampson_errors_px(rel, feats[a].keypoints[m[:, 0]], feats[b].keypoints[m[:, 1]], K, K)
+            m = m[err < cfg.epipolar_threshold_px]  # epipolar pruning with the known poses
+        matches.append(m)
+    tracks = build_tracks(np.diff(offsets), pairs, matches, [f.keypoints for f in feats])
+    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=2)
+    return pts, _kp_point_from_tracks(tracks, pot, offsets), views
+
+
+def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features], offsets: np.ndarray,
+                K: np.ndarray, cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: N803
+    """Sequential KLT tracking over every frame; keyframe keypoints seed and join tracks."""
+    import cv2
+
+    all_poses = session.interpolated_ground_truth()
+    frames = [int(ns) for ns in session.frame_ns if int(ns) in all_poses]
+    frame_index = {ns: i for i, ns in enumerate(frames)}
+    key_index = {int(ns): i for i, ns in enumerate(key_ns)}
+    poses = np.stack([all_poses[ns] for ns in frames])
+    obs_t, obs_f, obs_uv, obs_key_kp = [], [], [], []  # track id, frame, uv, keyframe kp (global) or -1
+    active_uv = np.zeros((0, 2), np.float32)
+    active_id = np.zeros(0, np.int64)
+    next_id = 0
+    prev_img = None
+    lk = {"winSize": (21, 21), "maxLevel": 3,
+          "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
+    for ns in _progress(frames, "slam: track", cfg):
+        img = preprocess(session.images0[ns], cfg.features.preprocess).local
+        scale = img.shape[1] / session.images0[ns].shape[1]
+        f = frame_index[ns]
+        if prev_img is not None and len(active_uv):
+            p0 = (active_uv * scale).reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev_img, img, p0, None, **lk)
+            p0r, st2, _ = cv2.calcOpticalFlowPyrLK(img, prev_img, p1, None, **lk)
+            fb = np.linalg.norm((p0r - p0).reshape(-1, 2), axis=1) / scale
+            h, w = session.images0[ns].shape
+            uv = p1.reshape(-1, 2) / scale
+            ok = ((st.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.slam_fb_threshold_px)
+                  & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h - cfg.features.preprocess.hood_rows))
+            active_uv, active_id = uv[ok].astype(np.float32), active_id[ok]
+            obs_t.append(active_id)
+            obs_f.append(np.full(len(active_id), f))
+            obs_uv.append(active_uv.copy())
+            obs_key_kp.append(np.full(len(active_id), -1))
+        if ns in key_index:
+            k = key_index[ns]
+            kp = feats[k].keypoints
+            gidx = offsets[k] + np.arange(len(kp))
+            joined = np.full(len(kp), -1, np.int64)
+            if len(active_uv) and len(kp):
+                d = np.linalg.norm(kp[:, None, :] - active_uv[None, :, :], axis=2)
+                nn = d.argmin(axis=1)
+                close = d[np.arange(len(kp)), nn] < cfg.slam_merge_radius_px
+                # One keypoint per track: the nearest wins.
+                order = np.argsort(d[np.arange(len(kp)), nn])
+                taken: set[int] = set()
+                for i in order:
+                    if close[i] and int(nn[i]) not in taken:
+                        taken.add(int(nn[i]))
+                        joined[i] = active_id[nn[i]]
+            # The keyframe's observation of a joined track is its (detected) keypoint.
+            if obs_t and len(obs_t[-1]) and obs_f[-1][0] == f:
+                last_t, last_key = obs_t[-1], obs_key_kp[-1]
+                pos = {int(t): i for i, t in enumerate(last_t)}
+                for i in np.flatnonzero(joined >= 0):
+                    j = pos.get(int(joined[i]))
+                    if j is not None:
+                        obs_uv[-1][j] = kp[i]
+                        last_key[j] = gidx[i]
+            new = np.flatnonzero(joined < 0)
+            room = max(0, cfg.slam_max_tracks - len(active_id))
+            new = new[:room]
+            ids = np.arange(next_id, next_id + len(new))
+            next_id += len(new)
+            obs_t.append(ids)
+            obs_f.append(np.full(len(new), f))
+            obs_uv.append(kp[new].astype(np.float32))
+            obs_key_kp.append(gidx[new])
+            active_uv = np.concatenate([active_uv, kp[new].astype(np.float32)])
+            active_id = np.concatenate([active_id, ids])
+        prev_img = img
+    if not obs_t:
+        return np.zeros((0, 3)), np.full(int(offsets[-1]), -1, np.int32), np.zeros(0, np.int32)
+    t = np.concatenate(obs_t)
+    tracks = Tracks(obs_point=t, obs_frame=np.concatenate(obs_f).astype(np.int64), obs_kp=np.zeros(len(t), np.int64),
+                    obs_uv=np.concatenate(obs_uv).astype(np.float64), num_points=next_id)
+    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=3)
+    key_kp = np.concatenate(obs_key_kp)
+    kp_point = np.full(int(offsets[-1]), -1, np.int32)
+    has = (key_kp >= 0) & (pot[t] >= 0)
+    kp_point[key_kp[has]] = pot[t[has]]
+    return pts, kp_point, views
+
+
+def _dense_flow_matches(img_a: np.ndarray, img_b: np.ndarray, cfg: MappingConfig, mask_rows: int
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Grid-node matches a -> b by DIS optical flow with a forward-backward check, snapped to b's grid.
+
+    Returns grid node indices (M,) in a and in b (row-major over the grid)."""
+    import cv2
+
+    g = cfg.dense_grid_px
+    h, w = img_a.shape
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    fwd = dis.calc(img_a, img_b, None)
+    bwd = dis.calc(img_b, img_a, None)
+    gy, gx = np.mgrid[g // 2:h - mask_rows:g, g // 2:w:g]
+    xa = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
+    flow = fwd[xa[:, 1].astype(int), xa[:, 0].astype(int)]
+    xb = xa + flow
+    inside = (xb[:, 0] >= 0) & (xb[:, 1] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] <= h - 1 - mask_rows)
+    back = cv2.remap(bwd, np.clip(xb[:, 0], 0, w - 1).reshape(-1, 1), np.clip(xb[:, 1], 0, h - 1).reshape(-1, 1),
+                     cv2.INTER_LINEAR).reshape(-1, 2)
+    fb = np.linalg.norm(xb + back - xa, axis=1)
+    # Patch2Pix-style quantisation: a match counts only where it lands on one of b's grid nodes.
+    nb = np.rint((xb - g // 2) / g)
+    snapped = nb * g + g // 2
+    near = np.all(np.abs(xb - snapped) <= cfg.dense_snap_px, axis=1)
+    ok = inside & (fb < cfg.dense_fb_threshold_px) & near
+    cols = len(range(g // 2, w, g))
+    node_a = np.flatnonzero(ok)
+    rows_a = node_a // gx.shape[1]
+    cols_a = node_a % gx.shape[1]
+    ia = rows_a * cols + cols_a
+    ib = nb[ok, 1].astype(np.int64) * cols + nb[ok, 0].astype(np.int64)
+    return ia.astype(np.int64), ib
+
+
+def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pairs: np.ndarray,  # noqa: N803
+                 cfg: MappingConfig) -> tuple[list[Features], np.ndarray, np.ndarray, np.ndarray]:
+    """Grid keypoints matched by a dense matcher over near pairs, triangulated; keypoints get RootSIFT."""
+    import cv2
+
+    g = cfg.dense_grid_px
+    h, w = images[0].shape
+    hood = cfg.features.preprocess.hood_rows
+    cols = len(range(g // 2, w, g))
+    rows = len(range(g // 2, h, g))
+    node_uv = np.stack(np.meshgrid(np.arange(cols) * g + g // 2, np.arange(rows) * g + g // 2), axis=-1).reshape(-1, 2)
+    near_pairs = [p for p in pairs if p[1] - p[0] <= cfg.dense_pairs_per_frame]
+    matcher = None
+    if cfg.dense_matcher_onnx:
+        from cyberloc_ros.features import OnnxPairMatcher
+
+        matcher = OnnxPairMatcher(cfg.dense_matcher_onnx)
+    pre = [preprocess(im, cfg.features.preprocess).local for im in images]
+    pair_list, match_list = [], []
+    for a, b in _progress(near_pairs, "dense: match pairs", cfg):
+        if matcher is not None:
+            res = matcher.match(images[a], images[b])
+            ua = np.rint((res.uv_a - g // 2) / g)
+            ub = np.rint((res.uv_b - g // 2) / g)
+            ok = (np.all(np.abs(res.uv_b - (ub * g + g // 2)) <= cfg.dense_snap_px * 2, axis=1)
+                  & (ua[:, 0] < cols) & (ua[:, 1] < rows) & (ub[:, 0] < cols) & (ub[:, 1] < rows))
+            ia = (ua[ok, 1] * cols + ua[ok, 0]).astype(np.int64)
+            ib = (ub[ok, 1] * cols + ub[ok, 0]).astype(np.int64)
+        else:
+            ia, ib = _dense_flow_matches(pre[a], pre[b], cfg, hood)
+        if len(ia):
+            rel = relative_pose(poses[a], poses[b])
+            err = sampson_errors_px(rel, node_uv[ia].astype(np.float64), node_uv[ib].astype(np.float64), K, K)
+            keep = err < cfg.epipolar_threshold_px
+            ia, ib = ia[keep], ib[keep]
+        pair_list.append((a, b))
+        match_list.append(np.stack([ia, ib], axis=1))
+    n_nodes = rows * cols
+    tracks = build_tracks(np.full(len(images), n_nodes), np.array(pair_list, np.int64).reshape(-1, 2), match_list,
+                          [node_uv.astype(np.float64)] * len(images))
+    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=2)
+    # Keep only grid nodes that carry a point; describe them with upright RootSIFT.
+    used_nodes: list[np.ndarray] = [np.zeros(0, np.int64)] * len(images)
+    node_point: list[np.ndarray] = [np.zeros(0, np.int32)] * len(images)
+    pid = pot[tracks.obs_point]
+    ok = pid >= 0
+    for f in range(len(images)):
+        sel = ok & (tracks.obs_frame == f)
+        used_nodes[f] = tracks.obs_kp[sel]
+        node_point[f] = pid[sel].astype(np.int32)
+    sift = RootSiftExtractor(upright=True)
+    feats: list[Features] = []
+    kp_points: list[np.ndarray] = []
+    for f in _progress(range(len(images)), "dense: describe", cfg):
+        uv = node_uv[used_nodes[f]].astype(np.float32)
+        kps = [cv2.KeyPoint(float(u), float(v), 12.0, 0.0) for u, v in uv]
+        ft = sift.describe(pre[f], kps) if kps else sift.describe(pre[f], [])
+        # SIFT may drop keypoints near the border: re-associate by position.
+        lookup = {(round(float(u), 1), round(float(v), 1)): int(p) for (u, v), p in zip(uv, node_point[f])}
+        pts_of_kp = np.array([lookup.get((round(float(u), 1), round(float(v), 1)), -1) for u, v in ft.keypoints],
+                             np.int32)
+        feats.append(ft)
+        kp_points.append(pts_of_kp)
+    kp_point = np.concatenate(kp_points) if kp_points else np.zeros(0, np.int32)
+    return feats, pts, kp_point, views
+
+
+def _stereo_depth(img0: np.ndarray, img1: np.ndarray, cfg: MappingConfig, stereo_model: Any) -> np.ndarray:
+    """Disparity (px, NaN invalid) of a rectified pair: SGBM with a left-right check, or an ONNX model."""
+    import cv2
+
+    if stereo_model is not None:
+        x0 = img0.astype(np.float32)[None, None] / 255.0
+        x1 = img1.astype(np.float32)[None, None] / 255.0
+        names = [i.name for i in stereo_model.inputs]
+        out = np.asarray(next(iter(stereo_model.run({names[0]: x0, names[1]: x1}).values())), np.float32)
+        disp = out.reshape(img0.shape)
+        return np.where(disp > 0.5, disp, np.nan)
+    nd = cfg.stereo_num_disparities
+    bs = 5
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
+                                 disp12MaxDiff=-1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM)
+    left = sgbm.compute(img0, img1).astype(np.float32) / 16.0
+    # Right view by mirroring: disparity of the flipped pair (right image as the reference).
+    right = sgbm.compute(img1[:, ::-1].copy(), img0[:, ::-1].copy()).astype(np.float32)[:, ::-1] / 16.0
+    h, w = left.shape
+    xs = np.arange(w)[None, :] - left
+    xi = np.clip(np.rint(xs).astype(int), 0, w - 1)
+    lr = np.abs(left - right[np.arange(h)[:, None], xi])
+    valid = (left > 0.5) & (lr <= cfg.stereo_lr_threshold_px) & (xs >= 0)
+    return np.where(valid, left, np.nan)
+
+
+def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray, feats: list[Features],
+                     cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 3D point for every database keypoint with a valid stereo disparity (bilinear, consistent)."""
+    from cyberloc_ros.features import _OnnxModel
+
+    rig = session.rig
+    fx, cx, cy, fy = rig.cam0.fx, rig.cam0.cx, rig.cam0.cy, rig.cam0.fy
+    baseline = rig.baseline_m
+    model = _OnnxModel(cfg.stereo_onnx, "stereo") if cfg.stereo_onnx else None
+    pts_list, kp_list = [], []
+    count = 0
+    for k, ns in enumerate(_progress(key_ns, "disparity: stereo", cfg)):
+        disp = _stereo_depth(session.images0[int(ns)], session.images1[int(ns)], cfg, model)
+        uv = feats[k].keypoints
+        x0 = np.floor(uv[:, 0]).astype(int)
+        y0 = np.floor(uv[:, 1]).astype(int)
+        h, w = disp.shape
+        inb = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+        d = np.full(len(uv), np.nan)
+        if inb.any():
+            xa, ya = x0[inb], y0[inb]
+            ax, ay = uv[inb, 0] - xa, uv[inb, 1] - ya
+            q = np.stack([disp[ya, xa], disp[ya, xa + 1], disp[ya + 1, xa], disp[ya + 1, xa + 1]], axis=1)
+            # Only where the 2x2 neighbourhood agrees (no interpolation across depth edges).
+            ok = np.all(np.isfinite(q), axis=1) & (np.nanmax(q, axis=1) - np.nanmin(q, axis=1) < 1.0)
+            wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
+            val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
+            d[inb] = val
+        z = fx * baseline / d
+        valid = np.isfinite(z) & (z > 0) & (z <= cfg.max_depth_m)
+        pc = np.stack([(uv[valid, 0] - cx) / fx * z[valid], (uv[valid, 1] - cy) / fy * z[valid], z[valid]], axis=1)
+        pw = pc @ poses[k][:3, :3].T + poses[k][:3, 3]
+        kp = np.full(len(uv), -1, np.int32)
+        kp[valid] = np.arange(count, count + int(valid.sum()))
+        count += int(valid.sum())
+        pts_list.append(pw)
+        kp_list.append(kp)
+    pts = np.concatenate(pts_list) if pts_list else np.zeros((0, 3))
+    return pts, np.concatenate(kp_list) if kp_list else np.zeros(0, np.int32), np.ones(len(pts), np.int32)
+
+
+# ---------------------------------------------------------------------------- entry point
+
+
+def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig | None = None, *,
+              overwrite: bool = False) -> MapBuildReport:
+    """Build the retrieval database and the configured map kinds of one reference session."""
+    cfg = config or MappingConfig()
+    key_ns = session.keyframes
+    if len(key_ns) < 2:
+        raise MappingError(f"session {session.name}: {len(key_ns)} keyframes with images and ground truth; "
+                           "a map needs at least 2 (is this a query bag without ground truth?)")
+    rig = session.rig
+    K = rig.cam0.K  # noqa: N806
+    poses = np.stack([session.map_from_cam0_gt[int(ns)] for ns in key_ns])
+    images = [session.images0[int(ns)] for ns in key_ns]
+    report = MapBuildReport(map_dir=Path(out_dir), frames=len(key_ns))
+    writer = MapWriter(out_dir, overwrite=overwrite)
+    writer.add("frames/frame_ns", key_ns)
+    writer.add("frames/map_from_cam0", poses)
+
+    t0 = time.perf_counter()
+    feats = extract_all(images, cfg.features, cfg.workers,
+                        lambda it, n: _progress(it, "features", cfg, total=n))
+    report.timings_s["features"] = time.perf_counter() - t0
+    desc_dtype = "uint8" if cfg.features.extractor == "rootsift" else "float16"
+    offsets, uv, desc = _stack_features(feats, desc_dtype)
+    writer.add("features/offsets", offsets)
+    writer.add("features/uv", uv)
+    writer.add("features/desc", desc)
+
+    t0 = time.perf_counter()
+    all_desc = np.concatenate([f.descriptors for f in feats])
+    vocab = learn_vocabulary(all_desc, k=min(cfg.vocabulary_size, max(2, len(all_desc) // 20)), seed=cfg.seed)
+    gdesc = np.stack([vlad(f.descriptors, vocab) for f in feats])
+    db = RetrievalDatabase(gdesc, key_ns)
+    writer.add("retrieval/vocabulary", vocab.centroids)
+    writer.add("retrieval/descriptors", gdesc)
+    report.timings_s["retrieval"] = time.perf_counter() - t0
+    pairs = _select_pairs(db, poses, cfg)
+    report.counts["pairs"] = len(pairs)
+
+    builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
+        "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets),
+        "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg),
+        "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg),
+    }
+    for kind in cfg.kinds:
+        t0 = time.perf_counter()
+        if kind == "dense":
+            dfeats, pts, kp_point, views = _build_dense(images, poses, K, pairs, cfg)
+            d_off, d_uv, d_desc = _stack_features(dfeats, "uint8")
+            writer.add("dense/offsets", d_off)
+            writer.add("dense/uv", d_uv)
+            writer.add("dense/desc", d_desc)
+        else:
+            pts, kp_point, views = builders[kind]()
+        writer.add(f"{kind}/points", pts)
+        writer.add(f"{kind}/kp_point", kp_point)
+        writer.add(f"{kind}/point_views", views)
+        report.counts[f"{kind}_points"] = len(pts)
+        report.counts[f"{kind}_keypoints_with_point"] = int((kp_point >= 0).sum())
+        report.timings_s[kind] = time.perf_counter() - t0
+    report.counts["frames"] = len(key_ns)
+    report.counts["keypoints"] = int(offsets[-1])
+    writer.finish(session=session.name, anchor=session.anchor, rig=rig, kinds=cfg.kinds, counts=report.counts,
+                  meta={"feature_extractor": cfg.features.extractor, "descriptor_dtype": desc_dtype,
+                        "upright_descriptors": True, "dense_grid_px": cfg.dense_grid_px,
+                        "source_bag": str(session.bag_path), "timings_s": report.timings_s})
+    return report
+

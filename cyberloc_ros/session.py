@@ -1,0 +1,115 @@
+"""A recorded session read from a converted bag: stereo images, VIO odometry, ground truth, anchor.
+
+Used offline by mapping (reference sessions, with ground truth) and by the batch pipeline and
+evaluation. Images are decoded in one streaming pass; bad messages are skipped and counted.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cyberloc_ros.bagio import ANCHOR_KEY, open_bag
+from cyberloc_ros.camera import StereoRig
+from cyberloc_ros.geometry import GeodeticAnchor, vio_interpolated_poses
+
+__all__ = ["SessionData", "SessionError", "load_session"]
+
+IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
+INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
+ODOM_TOPIC = "/slam/odometry"
+GT_TOPIC = "/ground_truth/pose"
+
+
+class SessionError(ValueError):
+    """A bag that lacks what a session needs (images, camera info, poses, anchor)."""
+
+
+@dataclass
+class SessionData:
+    """One session: per-frame stereo images, VIO (odom) and ground-truth (map) cam0 poses."""
+
+    name: str
+    bag_path: Path
+    anchor: GeodeticAnchor
+    rig: StereoRig
+    frame_ns: np.ndarray  # (F,) frames with both images, ascending
+    images0: dict[int, np.ndarray]
+    images1: dict[int, np.ndarray]
+    odom_from_cam0: dict[int, np.ndarray]
+    map_from_cam0_gt: dict[int, np.ndarray]  # keyframes only
+    skipped: list[tuple[str, int, str]] = field(default_factory=list)  # (topic, stamp, reason)
+
+    @property
+    def keyframes(self) -> np.ndarray:
+        """Frames that have both images and a ground-truth pose."""
+        return np.array([ns for ns in self.frame_ns if int(ns) in self.map_from_cam0_gt], np.int64)
+
+    def interpolated_ground_truth(self) -> dict[int, np.ndarray]:
+        """Ground truth for every frame between two keyframes, VIO-interpolated (drift spread by time)."""
+        return vio_interpolated_poses(self.map_from_cam0_gt, self.odom_from_cam0, self.frame_ns)
+
+
+def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = True,
+                 anchor: GeodeticAnchor | None = None) -> SessionData:
+    """Read a converted bag in one pass; `anchor` re-expresses ground truth in another map frame."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from msg_bridges import (
+        BridgeError,
+        camera_infos_to_stereo_rig,
+        header_stamp_ns,
+        image_to_numpy,
+        odometry_to_record,
+        pose_to_transform,
+    )
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    path = Path(bag)
+    with open_bag(path) as b:
+        if ANCHOR_KEY not in b.custom_data:
+            raise SessionError(f"bag {path} has no {ANCHOR_KEY} in its metadata; convert it with `cyberloc convert`")
+        bag_anchor = GeodeticAnchor.from_dict(json.loads(b.custom_data[ANCHOR_KEY]))
+        wanted = [t for t in (*INFO_TOPICS, ODOM_TOPIC, GT_TOPIC, *(IMAGE_TOPICS if images else ())) if t in b.topics]
+        if images and not all(t in b.topics for t in (*IMAGE_TOPICS, *INFO_TOPICS)):
+            raise SessionError(f"bag {path} lacks stereo images or camera_info (has {sorted(b.topics)})")
+        infos: dict[str, object] = {}
+        im0: dict[int, np.ndarray] = {}
+        im1: dict[int, np.ndarray] = {}
+        odom: dict[int, np.ndarray] = {}
+        gt: dict[int, np.ndarray] = {}
+        skipped: list[tuple[str, int, str]] = []
+        for msg in b.messages(wanted):
+            try:
+                m = ts.deserialize_cdr(msg.data, msg.msgtype)
+            except (ValueError, KeyError, IndexError, AssertionError) as exc:
+                skipped.append((msg.topic, msg.log_time_ns, f"undecodable CDR: {exc}"))
+                continue
+            try:
+                stamp = header_stamp_ns(m.header)
+                if msg.topic in INFO_TOPICS:
+                    infos.setdefault(msg.topic, m)
+                elif msg.topic == IMAGE_TOPICS[0]:
+                    im0[stamp] = np.array(image_to_numpy(m), copy=True)
+                elif msg.topic == IMAGE_TOPICS[1]:
+                    im1[stamp] = np.array(image_to_numpy(m), copy=True)
+                elif msg.topic == ODOM_TOPIC:
+                    odom[stamp] = odometry_to_record(m).parent_from_child
+                elif msg.topic == GT_TOPIC and ground_truth:
+                    gt[stamp] = pose_to_transform(m.pose)
+            except BridgeError as exc:
+                skipped.append((msg.topic, msg.log_time_ns, str(exc)))
+    if not infos and images:
+        raise SessionError(f"bag {path}: no camera_info message could be read")
+    try:
+        rig = camera_infos_to_stereo_rig(infos[INFO_TOPICS[0]], infos[INFO_TOPICS[1]])
+    except KeyError as exc:
+        raise SessionError(f"bag {path}: missing {exc.args[0]}") from exc
+    frames = np.array(sorted(set(im0) & set(im1)) if images else sorted(odom), np.int64)
+    if anchor is not None and anchor != bag_anchor:
+        t = anchor.map_from_other(bag_anchor)
+        gt = {k: t @ v for k, v in gt.items()}
+    return SessionData(name=path.name, bag_path=path, anchor=anchor or bag_anchor, rig=rig, frame_ns=frames,
+                       images0=im0, images1=im1, odom_from_cam0=odom, map_from_cam0_gt=gt, skipped=skipped)

@@ -1,0 +1,65 @@
+"""Mapping on the synthetic scene: every kind is built, stored, and accurate against exact geometry."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cyberloc_ros.bench.mapping_accuracy import point_errors, summarize_errors
+from cyberloc_ros.mapping import MappingConfig, MappingError, build_map
+from cyberloc_ros.mapstore import MapStore
+from cyberloc_ros.session import load_session
+
+
+@pytest.fixture(scope="module")
+def built_map(synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Path]) -> tuple[MapStore, Any]:
+    return MapStore.open(tiny_maps[synthetic_tiny["references"][0]]), synthetic_tiny["scene"]
+
+
+def test_all_four_kinds_and_the_retrieval_database_are_stored(built_map: tuple[MapStore, Any]) -> None:
+    store, _ = built_map
+    assert store.kinds == ["sfm", "slam", "dense", "disparity"]
+    f = len(store.array("frames/frame_ns"))
+    assert f >= 5
+    assert store.array("retrieval/descriptors").shape[0] == f
+    n = int(store.array("features/offsets")[-1])
+    for kind in ("sfm", "slam", "disparity"):
+        kp_point = store.array(f"{kind}/kp_point")
+        assert kp_point.shape == (n,)
+        assert kp_point.max() < len(store.array(f"{kind}/points"))
+        assert store.counts[f"{kind}_points"] > 200
+    assert store.array("dense/kp_point").shape[0] == int(store.array("dense/offsets")[-1])
+
+
+def test_each_kind_is_accurate_against_the_renderer_geometry(built_map: tuple[MapStore, Any]) -> None:
+    store, scene = built_map
+    acc = summarize_errors(point_errors(store, scene, store.session, max_range_m=30.0))
+    # Bounds measured on this tiny scene (short baselines, forward motion); see `cyberloc bench mapping`.
+    assert acc["sfm"]["median_m"] < 0.30
+    assert acc["slam"]["median_m"] < 0.60
+    assert acc["dense"]["median_m"] < 0.60
+    assert acc["disparity"]["median_m"] < 0.40
+    for kind in acc:
+        assert acc[kind]["points"] > 100
+
+
+def test_a_bag_without_ground_truth_cannot_be_mapped(synthetic_tiny: dict[str, Any], tmp_path: Path) -> None:
+    session = load_session(synthetic_tiny["bags"][synthetic_tiny["query"]], ground_truth=False)
+    with pytest.raises(MappingError, match="keyframes with images and ground truth"):
+        build_map(session, tmp_path / "m", MappingConfig(progress=False))
+
+
+def test_unknown_kinds_are_refused() -> None:
+    with pytest.raises(MappingError, match="unknown map kinds"):
+        MappingConfig(kinds=("sfm", "lidar"))
+
+
+def test_map_points_lie_in_front_of_their_cameras(built_map: tuple[MapStore, Any]) -> None:
+    store, _ = built_map
+    poses = np.asarray(store.array("frames/map_from_cam0"))
+    pts = np.asarray(store.array("sfm/points"))
+    # Every point is within the depth limits of some database camera.
+    d = np.linalg.norm(pts[:, None, :] - poses[None, :, :3, 3], axis=2).min(axis=1)
+    assert np.all(d < 80.0)
