@@ -131,7 +131,8 @@ def extract_all(images: list[np.ndarray], fcfg: FeatureConfig, workers: int,
         return [_extract_one(im) for im in wrap(images, len(images))]
     import multiprocessing as mp
 
-    ctx = mp.get_context("fork")
+    # spawn, not fork: forking a process that already runs OpenCV/BLAS threads can deadlock the children.
+    ctx = mp.get_context("spawn")
     with ctx.Pool(workers, initializer=_init_feature_worker, initargs=(fcfg,)) as pool:
         return list(wrap(pool.imap(_extract_one, images, chunksize=4), len(images)))
 
@@ -453,7 +454,9 @@ def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray
             ax, ay = uv[inb, 0] - xa, uv[inb, 1] - ya
             q = np.stack([disp[ya, xa], disp[ya, xa + 1], disp[ya + 1, xa], disp[ya + 1, xa + 1]], axis=1)
             # Only where the 2x2 neighbourhood agrees (no interpolation across depth edges).
-            ok = np.all(np.isfinite(q), axis=1) & (np.nanmax(q, axis=1) - np.nanmin(q, axis=1) < 1.0)
+            finite = np.all(np.isfinite(q), axis=1)
+            qf = np.where(finite[:, None], q, 0.0)
+            ok = finite & (qf.max(axis=1) - qf.min(axis=1) < 1.0)
             wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
             val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
             d[inb] = val

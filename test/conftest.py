@@ -102,7 +102,7 @@ def synthetic_tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     from cyberloc_ros.datasets.synth import PRESETS, generate
 
     root = tmp_path_factory.mktemp("synthetic_tiny")
-    scene = generate(replace(PRESETS["tiny"], progress=False), root / "scene")
+    scene = generate(replace(PRESETS["tiny"], progress=False, workers=1), root / "scene")
     bags = {}
     for plan in scene.sessions:
         bags[plan.name] = root / "bags" / plan.name

@@ -14,6 +14,7 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -57,9 +58,9 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
 
     preset = "demo" if quick else "benchmark"
     data_dir.mkdir(parents=True, exist_ok=True)
-    scene_dir = data_dir / f"synth_{preset}"
+    scene_dir = data_dir / f"scene_{preset}"
     if not (scene_dir / "scene.json").is_file():
-        generate(PRESETS[preset], scene_dir, overwrite=True)
+        generate(replace(PRESETS[preset], progress=False), scene_dir, overwrite=True)
     scene = load_scene(scene_dir)
     results: dict[str, Any] = {"preset": preset, "host": platform.node(), "python": platform.python_version(),
                                "sessions": []}
@@ -67,11 +68,11 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
     for plan in scene.sessions:
         if plan.role != "reference":
             continue
-        bag = data_dir / "bags" / plan.name
+        bag = data_dir / "bags" / preset / plan.name
         if not (bag / "metadata.yaml").is_file():
             convert_recording(scene_dir / plan.name, scene_dir / "calibration", bag,
                               ConvertConfig(progress=False, overwrite=True))
-        map_dir = data_dir / "maps" / plan.name
+        map_dir = data_dir / "maps_bench" / preset / plan.name
         wall, peak_mb, _ = _child_peak_rss_mb([sys.executable, "-m", "cyberloc_ros.cli", "map", str(bag), "--out",
                                                str(map_dir), "--overwrite", "--quiet"])
         store = MapStore.open(map_dir)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "consensus")
+BENCHES = ("mapping", "localization", "consensus", "refinement")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +27,18 @@ def run(args: argparse.Namespace) -> int:
         from cyberloc_ros.bench.consensus_solvers import run_solver_benchmark
 
         run_solver_benchmark(args.out / "consensus.json", quick=args.quick)
+        return 0
+    if args.bench == "refinement":
+        from cyberloc_ros.bench.refinement_timing import run_timing_benchmark
+
+        run_timing_benchmark(args.out / "refinement_timing.json", quick=args.quick)
+        return 0
+    if args.bench == "localization":
+        from cyberloc_ros.bench.data import prepare_synthetic
+        from cyberloc_ros.bench.localization import run_localization_benchmark
+
+        data = prepare_synthetic(args.data or args.out / "data", "tiny" if args.quick else "demo")
+        run_localization_benchmark(data.maps, data.bags[data.query], out_json=args.out / "localization.json")
         return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark

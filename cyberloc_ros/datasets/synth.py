@@ -282,7 +282,7 @@ def _ranges(mask: np.ndarray) -> list[list[int]]:
 def hard_stretches(scene: Scene) -> list[dict[str, Any]]:
     """Per reference session: its re-textured stretch and the frames of every other session in it.
 
-    A frame counts when its cam0 is in the stretch but not in its last metres (from there the
+    A frame counts when its cam0 is in the stretch but not in its last 15 m (from there the
     camera sees mostly unchanged street ahead).
     """
     out = []
@@ -290,7 +290,7 @@ def hard_stretches(scene: Scene) -> list[dict[str, Any]]:
         if plan.hard_stretch_s_m is None:
             continue
         a, b = plan.hard_stretch_s_m
-        b_eff = b - min(10.0, 0.3 * (b - a))
+        b_eff = b - min(15.0, 0.3 * (b - a))
         frames, frame_ns = {}, {}
         for other in scene.sessions:
             if other.index == plan.index:
@@ -302,9 +302,10 @@ def hard_stretches(scene: Scene) -> list[dict[str, Any]]:
         out.append({
             "map_session": plan.name,
             "s_range_m": [a, b],
-            "reason": ("construction site: both facades behind scaffolding, tarps and hoarding, fresh asphalt "
-                       "with temporary markings in this session only, so its map shares no texture with the "
-                       "other sessions there"),
+            "reason": ("construction site in this session only: scaffolding and tarps on both facades, "
+                       "hoarding along both curbs hiding sidewalks and shop fronts, no parked cars, fresh "
+                       "asphalt with temporary markings, and a construction truck 7-9 m ahead blocking the "
+                       "view down the street; its map shares no texture with the other sessions there"),
             "frames": frames,
             "frame_ns": frame_ns,
         })
@@ -418,29 +419,43 @@ def _chunks(n: int, size: int) -> Iterator[list[int]]:
         yield list(range(i, min(n, i + size)))
 
 
-def _render_session(scene: Scene, plan: SessionPlan, rec: Path, workers: int, progress: bool) -> None:
+def _build_look(index: int) -> synth_render.SessionLook:
+    """The textures of session `index` of the scene in _WORKER (runs in a worker)."""
+    scene = _WORKER["scene"]
+    return synth_render.build_look(scene, scene.sessions[index])
+
+
+def _render_sessions(scene: Scene, out: Path, workers: int, progress: bool) -> None:
+    """Render every session; a worker builds the next session's textures while the others render."""
     from tqdm import tqdm
 
-    look = synth_render.build_look(scene, plan)
-    for sub in ("cam0", "cam1") + (("depth_cam0",) if scene.config.write_depth else ()):
-        (rec / "undistorted_images" / sub).mkdir(parents=True, exist_ok=True)
-    _WORKER.update(scene=scene, plan=plan, look=look, rec=rec, depth=scene.config.write_depth)
-    bar = tqdm(total=plan.num_frames, desc=f"{plan.name} ({plan.condition})", unit="frame",
-               disable=not progress, leave=True)
-    try:
-        chunks = list(_chunks(plan.num_frames, 4))
-        if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
-            for c in chunks:
-                bar.update(_render_frames(c))
-        else:
+    parallel = workers > 1 and "fork" in multiprocessing.get_all_start_methods()
+    look = synth_render.build_look(scene, scene.sessions[0])
+    for k, plan in enumerate(scene.sessions):
+        rec = out / plan.name
+        for sub in ("cam0", "cam1") + (("depth_cam0",) if scene.config.write_depth else ()):
+            (rec / "undistorted_images" / sub).mkdir(parents=True, exist_ok=True)
+        _WORKER.update(scene=scene, plan=plan, look=look, rec=rec, depth=scene.config.write_depth)
+        bar = tqdm(total=plan.num_frames, desc=f"{plan.name} ({plan.condition})", unit="frame",
+                   disable=not progress, leave=True)
+        nxt = k + 1 if k + 1 < len(scene.sessions) else None
+        try:
+            chunks = list(_chunks(plan.num_frames, 4))
+            if not parallel:
+                for c in chunks:
+                    bar.update(_render_frames(c))
+                look = synth_render.build_look(scene, scene.sessions[nxt]) if nxt is not None else None
+                continue
             # fork shares the textures with the workers without copying them; cv2.setNumThreads
             # must not be called in a forked worker (it waits for the parent's thread pool).
             with multiprocessing.get_context("fork").Pool(workers) as pool:
+                pending = pool.apply_async(_build_look, (nxt,)) if nxt is not None else None
                 for n in pool.imap_unordered(_render_frames, chunks):
                     bar.update(n)
-    finally:
-        bar.close()
-        _WORKER.clear()
+                look = pending.get() if pending is not None else None
+        finally:
+            bar.close()
+            _WORKER.clear()
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
@@ -471,7 +486,7 @@ def generate(config: SynthConfig, out_dir: Path | str, *, overwrite: bool = Fals
         _write_result(scene, plan, rec / "result.txt")
         _write_transformations(plan, rec / "Transformations.txt")
         _write_nmea(scene, plan, rec / "septentrio.nmea")
-        _render_session(scene, plan, rec, workers, config.progress)
+    _render_sessions(scene, out, workers, config.progress)
     tmp = out / (SCENE_FILE + ".tmp")
     tmp.write_text(json.dumps(_scene_dict(scene), indent=1) + "\n", encoding="utf-8")
     tmp.replace(out / SCENE_FILE)

@@ -58,8 +58,8 @@ LIGHTING: dict[str, Lighting] = {
     "dusk": Lighting(ambient=0.28, sky_horizon=165, sky_zenith=80, clouds=14, lit_windows=0.2, lamps=0.3,
                      headlights=1.2, gain=1.6, gamma=1.15, read_noise=2.5, shot_noise=0.18, exposure_ms=7.5,
                      emission=0.7),
-    "night": Lighting(ambient=0.05, sky_horizon=14, sky_zenith=4, clouds=3, lit_windows=0.3, lamps=0.6,
-                      headlights=2.5, gain=1.7, gamma=1.35, read_noise=3.5, shot_noise=0.3, exposure_ms=19.0,
+    "night": Lighting(ambient=0.035, sky_horizon=12, sky_zenith=3, clouds=3, lit_windows=0.3, lamps=0.5,
+                      headlights=2.5, gain=1.5, gamma=1.25, read_noise=3.0, shot_noise=0.3, exposure_ms=19.0,
                       emission=0.5),
     "snow": Lighting(ambient=0.9, sky_horizon=226, sky_zenith=212, clouds=8, gain=0.95, read_noise=1.3,
                      shot_noise=0.08, exposure_ms=0.9, snow=True, flakes=160),
@@ -423,8 +423,8 @@ def _facade_lighting(scene: Scene, plan: SessionPlan, light: Lighting, side: int
             ls, ll = route.locate(posts.cyl_center[lamp])
             for s_k, l_k in zip(ls, ll):
                 near = (l_k > 0) == (side == 0)
-                amp = light.lamps * (0.8 if near else 0.25)
-                illum += amp * np.exp(-((s[None, :] - s_k) ** 2 + (z[:, None] - 4.0) ** 2) / (2 * 4.0 ** 2))
+                amp = light.lamps * (0.5 if near else 0.12)
+                illum += amp * np.exp(-((s[None, :] - s_k) ** 2 + (z[:, None] - 4.0) ** 2) / (2 * 3.5 ** 2))
     return illum
 
 
@@ -619,7 +619,7 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
 
 def _car_atlas(scene: Scene, plan: SessionPlan, light: Lighting) -> tuple[Texture | None, np.ndarray]:
     """All parked cars of a session in one atlas: per car 4 sides + roof; (atlas, origins (N, 5, 2) texels)."""
-    objs = plan.objects
+    objs = plan.objects_with_truck(None)
     n = objs.num_boxes
     origins = np.zeros((n, 5, 2), np.float64)
     if n == 0:
@@ -631,7 +631,12 @@ def _car_atlas(scene: Scene, plan: SessionPlan, light: Lighting) -> tuple[Textur
         kind, albedo, tseed, _ = objs.box_style[i]
         rng = _rng(int(tseed), _R_CARTEX)
         a2, b2, hgt = 2 * objs.box_half_length[i], 2 * objs.box_half_width[i], objs.box_height[i]
-        faces.append(_car_faces(rng, int(kind), float(albedo), a2, b2, hgt, light, objs.box_heading[i], plan))
+        if kind == sc.FENCE_KIND:
+            faces.append(_fence_faces(rng, a2, b2, hgt, light))
+        elif kind == sc.TRUCK_KIND:
+            faces.append(_truck_faces(rng, a2, b2, hgt, light))
+        else:
+            faces.append(_car_faces(rng, int(kind), float(albedo), a2, b2, hgt, light, objs.box_heading[i], plan))
     widths = [sum(f.shape[1] + pad for f in fs) for fs in faces]
     row_w = max(max(widths), 2048)
     rows, x, y, row_h, placed = [], 0, 0, 0, []
@@ -652,11 +657,73 @@ def _car_atlas(scene: Scene, plan: SessionPlan, light: Lighting) -> tuple[Textur
     return Texture(atlas, t, levels=4), origins
 
 
+def _fence_faces(rng: np.random.Generator, length: float, width: float, height: float,
+                 light: Lighting) -> list[np.ndarray]:
+    """Radiance of a hoarding segment: plywood boards with posters and lettering on both long sides."""
+    def board() -> np.ndarray:
+        cv = _Canvas(length, height, CAR_TEXEL_M)
+        _wall(cv, rng, 0, rng.uniform(70, 210), 0.0, length, 0.0, height)
+        for x in np.arange(0.0, length, 1.25):
+            cv.fill(x, 0.0, x + 0.03, height, 40.0)
+        for x in np.arange(rng.uniform(0.1, 0.6), length - 1.0, rng.uniform(1.3, 2.2)):
+            if rng.random() < 0.75:
+                _poster(cv, rng, x, rng.uniform(0.3, 0.7), rng.uniform(0.7, 1.2), rng.uniform(0.9, 1.4))
+        if rng.random() < 0.5:
+            cv.text(str(rng.choice(["BAUSTELLE", "ZUTRITT VERBOTEN", "NEUBAU", "BAU GMBH"])), 0.2, 1.75,
+                    length - 0.2, 2.2, rng.uniform(0, 255), rng)
+        if light.snow:
+            cv.fill(0.0, 0.0, length, 0.25, 228.0)
+        return cv.albedo
+
+    end = np.full((int(math.ceil(height / CAR_TEXEL_M)), int(math.ceil(width / CAR_TEXEL_M)) + 1), 90.0, np.float32)
+    top = np.full((int(math.ceil(width / CAR_TEXEL_M)) + 1, int(math.ceil(length / CAR_TEXEL_M))), 90.0, np.float32)
+    return [f * light.ambient * 1.2 for f in (end, end, board(), board(), top)]
+
+
+def _truck_faces(rng: np.random.Generator, length: float, width: float, height: float,
+                 light: Lighting) -> list[np.ndarray]:
+    """Radiance of the construction truck: box body with rear doors, lettering on the tarp sides."""
+    t = CAR_TEXEL_M
+    base = rng.uniform(150, 220)
+
+    def rear() -> np.ndarray:
+        cv = _Canvas(width, height, t)
+        _wall(cv, rng, 0, base, 0.0, width, 0.0, height)
+        cv.fill(0.0, 0.0, width, 0.9, 35.0)  # chassis and bumper
+        cv.fill(width / 2 - 0.02, 0.95, width / 2 + 0.02, height - 0.1, 60.0)
+        for x in (0.25, width / 2 + 0.25):
+            cv.fill(x, 1.4, x + 0.05, 2.6, 70.0)  # door bars
+        for xl in (0.1, width - 0.4):
+            cv.fill(xl, 0.55, xl + 0.3, 0.75, 110.0)
+        cv.fill(width / 2 - 0.26, 0.35, width / 2 + 0.26, 0.46, 225.0)
+        cv.text("M " + str(rng.choice(["BG", "KT", "LK"])) + " " + str(int(rng.integers(100, 9999))),
+                width / 2 - 0.25, 0.35, width / 2 + 0.25, 0.46, 25.0, rng)
+        cv.text(str(rng.choice(["BAU LOGISTIK", "TIEFBAU", "BETON AG"])), 0.1, 2.7, width - 0.1, 3.3, 30.0, rng)
+        if light.snow:
+            cv.fill(0.0, height - 0.08, width, height, 235.0)
+        return cv.albedo
+
+    def side() -> np.ndarray:
+        cv = _Canvas(length, height, t)
+        _wall(cv, rng, 0, base * 0.9, 0.0, length, 0.0, height)
+        cv.fill(0.0, 0.0, length, 0.9, 35.0)
+        cv.text(str(rng.choice(["BAU LOGISTIK", "TIEFBAU", "BETON AG"])), 0.5, 1.5, length - 0.5, 2.8, 30.0, rng)
+        for xw in (1.0, length - 1.6, length - 0.6):
+            cv2.circle(cv.albedo, (cv.c(xw), cv.r(0.5)), int(0.5 / t), 18.0, -1, cv2.LINE_AA)
+        return cv.albedo
+
+    top = np.full((int(math.ceil(width / t)), int(math.ceil(length / t))), base, np.float32)
+    return [f * (light.ambient + 0.3 * light.sun) for f in (rear(), rear(), side(), side(), top)]
+
+
 def _car_faces(rng: np.random.Generator, kind: int, albedo: float, length: float, width: float, height: float,
                light: Lighting, heading: float, plan: SessionPlan) -> list[np.ndarray]:
     """Radiance of the faces +x (front), -x (back), +y (left), -y (right), roof of one car."""
     t = CAR_TEXEL_M
     van = kind == 2
+
+    lettering = str(rng.choice(["HANDWERK", "LIEFERDIENST", "MALER", "ELEKTRO", "UMZUG", "BAECKEREI"])) \
+        if van and rng.random() < 0.7 else ""
 
     def side(flip: bool) -> np.ndarray:
         cv = _Canvas(length, height, t)
@@ -674,9 +741,6 @@ def _car_faces(rng: np.random.Generator, kind: int, albedo: float, length: float
         for xd in (length * 0.5 - 1.0, length * 0.5, length * 0.5 + 1.0):
             cv.fill(xd, 0.35, xd + 0.015, win_lo, albedo * 0.6)
         cv.fill(length * 0.5 - 0.6, win_lo - 0.12, length * 0.5 - 0.45, win_lo - 0.08, 210.0)
-        if van and rng.random() < 0.7:
-            cv.text(str(rng.choice(["HANDWERK", "LIEFERDIENST", "MALER", "ELEKTRO", "UMZUG", "BAECKEREI"])),
-                    1.8, 0.9, length - 0.3, 1.6, 255 - albedo, rng)
         for xw in (0.8, length - 0.85):
             c = (cv.c(xw), cv.r(0.32))
             cv2.circle(cv.albedo, c, int(0.4 / t), albedo * 0.4, -1, cv2.LINE_AA)
@@ -687,8 +751,11 @@ def _car_faces(rng: np.random.Generator, kind: int, albedo: float, length: float
                 cv2.line(cv.albedo, c, (int(c[0] + 8 * math.cos(a)), int(c[1] + 8 * math.sin(a))), 60.0, 2)
         if light.snow:
             cv.fill(0, height - 0.06, length, height, 235.0)
-        img = cv.albedo
-        return img[:, ::-1] if flip else img
+        if flip:  # the front is at the other end of this face; lettering must still read left to right
+            cv.albedo = np.ascontiguousarray(cv.albedo[:, ::-1])
+        if van and lettering:
+            cv.text(lettering, 0.3 if flip else 1.8, 0.9, length - (1.8 if flip else 0.3), 1.6, 255 - albedo, rng)
+        return cv.albedo
 
     def end(front: bool) -> np.ndarray:
         cv = _Canvas(width, height, t)
@@ -798,9 +865,9 @@ def build_look(scene: Scene, plan: SessionPlan) -> SessionLook:
 
 
 def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: np.ndarray,
-              camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
+              camera: PinholeCamera, frame: int | None) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free radiance (H, W) float32 of the scene and its z-depth (inf: sky)."""
-    objects = plan.objects
+    objects = plan.objects_with_truck(frame)
     d, dz = sc.image_rays(camera, enu_from_cam)
     origin = enu_from_cam[:2, 3]
     cz = float(enu_from_cam[2, 3])
@@ -810,6 +877,7 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
     dn = np.linalg.norm(d, axis=1).astype(np.float32)
     route = scene.route
     flat_kind = kind.ravel()
+    out_f, t_f, layer_f, dz_r = out.ravel(), t.ravel(), layer.ravel(), dz[:, 0]
     order = np.argsort(flat_kind, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(np.bincount(flat_kind, minlength=sc.KIND_CYL + 1))])
     for k in (sc.KIND_GROUND, sc.KIND_FACADE, sc.KIND_WALL, sc.KIND_BOX, sc.KIND_ROOF, sc.KIND_CYL, sc.KIND_SKY):
@@ -817,38 +885,38 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
         if len(idx) == 0:
             continue
         rows, cols = np.divmod(idx, t.shape[1])
-        tt = t[rows, cols]
+        tt = t_f[idx]
         dist = tt * dn[cols]
         if k == sc.KIND_GROUND:
             s, l = sc.ground_coords(scene, origin, d, cols, tt)
             fp = np.sqrt(dist / camera.fx * dist * tt / (cz * camera.fy))
-            out[rows, cols] = look.ground.sample(s, route.half_width_left_m - l, fp)
+            out_f[idx] = look.ground.sample(s, route.half_width_left_m - l, fp)
         elif k == sc.KIND_FACADE:
             side = hits.facade_side[cols]
-            z = cz + tt * dz[rows, 0]
+            z = cz + tt * dz_r[rows]
             fp = dist / camera.fx / np.sqrt(np.maximum(hits.facade_cos[cols], 0.05))
             y = FACADE_TEX_HEIGHT_M - z
             for sd in (0, 1):
                 m = side == sd
                 if np.any(m):
-                    out[rows[m], cols[m]] = look.facades[sd].sample(hits.facade_coord[cols[m]], y[m], fp[m])
+                    out_f[idx[m]] = look.facades[sd].sample(hits.facade_coord[cols[m]], y[m], fp[m])
         elif k == sc.KIND_WALL:
             side = hits.facade_side[cols]
-            z = cz + tt * dz[rows, 0]
+            z = cz + tt * dz_r[rows]
             lat = hits.facade_coord[cols]
             x = np.where(side == 0, lat + route.half_width_right_m, route.half_width_left_m - lat)
             fp = dist / camera.fx
             for sd in (0, 1):
                 m = side == sd
                 if np.any(m):
-                    out[rows[m], cols[m]] = look.walls[sd].sample(x[m], FACADE_TEX_HEIGHT_M - z[m], fp[m])
+                    out_f[idx[m]] = look.walls[sd].sample(x[m], FACADE_TEX_HEIGHT_M - z[m], fp[m])
         elif k in (sc.KIND_BOX, sc.KIND_ROOF) and look.cars is not None:
-            lay = layer[rows, cols]
+            lay = layer_f[idx]
             oid = hits.obj_id[lay, cols]
             fp = dist / camera.fx
             if k == sc.KIND_BOX:
                 face = hits.obj_face[lay, cols].astype(np.int64)
-                z = cz + tt * dz[rows, 0]
+                z = cz + tt * dz_r[rows]
                 org = look.car_origins[oid, face]
                 x = org[:, 0] * CAR_TEXEL_M + hits.obj_coord[lay, cols]
                 y = org[:, 1] * CAR_TEXEL_M + (objects.box_height[oid] - z)
@@ -861,22 +929,22 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
                 org = look.car_origins[oid, 4]
                 x = org[:, 0] * CAR_TEXEL_M + (lx + objects.box_half_length[oid])
                 y = org[:, 1] * CAR_TEXEL_M + (objects.box_half_width[oid] - ly)
-            out[rows, cols] = look.cars.sample(x, y, fp)
+            out_f[idx] = look.cars.sample(x, y, fp)
         elif k == sc.KIND_CYL:
-            lay = layer[rows, cols]
+            lay = layer_f[idx]
             oid = hits.obj_id[lay, cols] - objects.num_boxes
-            z = cz + tt * dz[rows, 0]
+            z = cz + tt * dz_r[rows]
             ang = hits.obj_coord[lay, cols] / objects.cyl_radius[oid]
             alb = objects.cyl_style[oid, 1] * (0.8 + 0.2 * np.cos(ang))
             alb = np.where((z % 1.3) < 0.05, alb * 0.6, alb)
             val = alb * look.lighting.ambient * 1.2
             lamp_head = (objects.cyl_style[oid, 0] == 0) & (z > objects.cyl_height[oid] - 0.45)
             val = np.where(lamp_head, val + 260.0 * look.lighting.lamps, val)
-            out[rows, cols] = val
+            out_f[idx] = val
         elif k == sc.KIND_SKY:
             az = np.arctan2(d[cols, 1], d[cols, 0])
-            el = np.arctan2(dz[rows, 0], dn[cols])
-            out[rows, cols] = look.sky.sample((np.degrees(az) + 180.0) * 2.0, (90.0 - np.degrees(el)) * 2.0, 1.0)
+            el = np.arctan2(dz_r[rows], dn[cols])
+            out_f[idx] = look.sky.sample((np.degrees(az) + 180.0) * 2.0, (90.0 - np.degrees(el)) * 2.0, 1.0)
     return out, t
 
 
@@ -891,9 +959,9 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
         pose, camera = enu_from_cam0 @ np.linalg.inv(rig.cam1_from_cam0), rig.cam1
     else:
         raise sc.SynthError(f"camera {camera_name!r} is not 'cam0' or 'cam1'")
-    rad, depth = _radiance(scene, plan, look, pose, camera)
+    rad, depth = _radiance(scene, plan, look, pose, camera, frame_index)
     light = look.lighting
-    if light.headlights > 0:
+    if light.headlights > 0:  # multiplies what the static light lit, falls off with depth
         u = ((np.arange(camera.width) - camera.cx) / camera.fx)[None, :]
         vrow = ((np.arange(camera.height) - camera.cy) / camera.fy)[:, None]
         with np.errstate(invalid="ignore"):

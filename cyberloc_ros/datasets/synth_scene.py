@@ -496,12 +496,15 @@ def _parking_spots(cfg: SynthConfig, route: Route) -> tuple[np.ndarray, np.ndarr
     return np.array(spots_s), np.array(spots_side)
 
 
-def _session_cars(cfg: SynthConfig, route: Route, spots: tuple[np.ndarray, np.ndarray], session: int) -> ObjectSet:
+def _session_cars(cfg: SynthConfig, route: Route, spots: tuple[np.ndarray, np.ndarray], session: int,
+                  no_parking: tuple[float, float] | None = None) -> ObjectSet:
     """Parked cars of one session: residents (same car, same spot, often present) and visitors."""
     spot_s, spot_side = spots
     rng_s = _rng(cfg.seed, _R_CARS, session)
     centers_s, centers_l, heading_off, dims, style = [], [], [], [], []
     for i, (s, side) in enumerate(zip(spot_s, spot_side)):
+        if no_parking is not None and no_parking[0] - 3.0 <= s <= no_parking[1] + 3.0:
+            continue
         resident = _rng(cfg.seed, _R_CARS, 10_000, i)
         has_resident = resident.random() < 0.5
         res_params = resident.random(8)
@@ -528,6 +531,27 @@ def _session_cars(cfg: SynthConfig, route: Route, spots: tuple[np.ndarray, np.nd
     d = np.array(dims)
     return ObjectSet(box_center=xy, box_heading=th + np.array(heading_off), box_half_length=d[:, 0],
                      box_half_width=d[:, 1], box_height=d[:, 2], box_style=np.array(style))
+
+
+FENCE_KIND = 3.0  # box_style kind of a construction fence segment (0 car, 1 hatchback, 2 van)
+TRUCK_KIND = 4.0  # the construction truck driving ahead through a session's construction stretch
+TRUCK_HALF_LENGTH_M, TRUCK_HALF_WIDTH_M, TRUCK_HEIGHT_M = 4.0, 1.27, 3.5
+
+
+def _construction_fences(cfg: SynthConfig, route: Route, stretch: tuple[float, float], session: int) -> ObjectSet:
+    """Hoarding along both curbs of a construction stretch: 2.3 m high, in 5 m straight segments."""
+    a, b = stretch
+    n = max(1, int(math.ceil((b - a) / 5.0)))
+    edges = np.linspace(a, b, n + 1)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    length = np.diff(edges) + 0.05  # a little overlap so no gaps open on curves
+    s_all = np.concatenate([mid, mid])
+    l_all = np.concatenate([np.full(n, PARKING_L_M + 0.3), np.full(n, -PARKING_L_M - 0.3)])
+    xy, th, _ = route.frame_at(s_all, l_all)
+    seeds = _rng(cfg.seed, _R_CARS, 20_000 + session).integers(0, 1_000_000, 2 * n).astype(float)
+    style = np.stack([np.full(2 * n, FENCE_KIND), np.full(2 * n, 150.0), seeds, np.zeros(2 * n)], axis=1)
+    return ObjectSet(box_center=xy, box_heading=th, box_half_length=0.5 * np.concatenate([length, length]),
+                     box_half_width=np.full(2 * n, 0.06), box_height=np.full(2 * n, 2.3), box_style=style)
 
 
 def _merge(a: ObjectSet, b: ObjectSet) -> ObjectSet:
@@ -562,11 +586,35 @@ class SessionPlan:
     objects: ObjectSet = field(repr=False)
     sun_azimuth_rad: float = 0.0
     sun_elevation_rad: float = 0.0
+    truck_active: np.ndarray | None = field(default=None, repr=False)  # (F,) bool: a truck drives ahead
+    truck_xy: np.ndarray | None = field(default=None, repr=False)      # (F, 2) its centre
+    truck_heading: np.ndarray | None = field(default=None, repr=False)  # (F,)
 
     @property
     def num_frames(self) -> int:
         """Number of frames (times.txt lines)."""
         return int(self.frame_ns.shape[0])
+
+    def objects_with_truck(self, frame: int | None) -> ObjectSet:
+        """The session's objects, plus the truck ahead at `frame` (None: the truck at its first position).
+
+        The truck, when the session has one, is the last box, so box indices of the parked cars
+        and fences are the same with and without it.
+        """
+        if self.truck_active is None:
+            return self.objects
+        if frame is None:
+            k = int(np.argmax(self.truck_active))
+        else:
+            if not 0 <= frame < self.num_frames:
+                raise SynthError(f"frame {frame} out of range 0..{self.num_frames - 1} of session {self.name}")
+            if not self.truck_active[frame]:
+                return self.objects
+            k = frame
+        return _merge(self.objects, ObjectSet(
+            box_center=self.truck_xy[k:k + 1], box_heading=self.truck_heading[k:k + 1],
+            box_half_length=np.array([TRUCK_HALF_LENGTH_M]), box_half_width=np.array([TRUCK_HALF_WIDTH_M]),
+            box_height=np.array([TRUCK_HEIGHT_M]), box_style=np.array([[TRUCK_KIND, 200.0, 4242.0 + self.index, 0.0]])))
 
 
 def _berlin_utc_offset_h(utc: _dt.datetime) -> int:
@@ -609,12 +657,12 @@ def _coverage_and_stretch(k: int, n_ref: int, drive: tuple[float, float]) -> tup
     """
     a, b = drive
     cover = [(0.0, 1.0), (0.0, 0.7), (0.3, 1.0)]
-    stretch = [(0.40, 0.62), (0.06, 0.28), (0.72, 0.94)]
+    stretch = [(0.38, 0.63), (0.05, 0.30), (0.70, 0.95)]
     if k < 3:
         c, h = cover[k], stretch[k]
     else:
         # Further references: full or a long part, hard stretch outside the first reference's one.
-        slots = [(0.06, 0.28), (0.72, 0.94), (0.16, 0.36), (0.66, 0.86)]
+        slots = [(0.05, 0.30), (0.70, 0.95), (0.12, 0.36), (0.66, 0.90)]
         h = slots[(k - 3) % len(slots)]
         c = (0.0, 1.0) if (k - 3) % 2 == 0 else (max(0.0, h[0] - 0.2), min(1.0, h[1] + 0.2))
     lerp = lambda f: a + f * (b - a)  # noqa: E731
@@ -830,7 +878,17 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
         frame_ns = start_ns + np.arange(len(t), dtype=np.int64) * period_ns
         keyframes, vio = _keyframes_and_vio(len(t), rng)
         scale, blocks, enu_from_world = _world_frame(anchor, enu_from_cam0[0], rng)
-        objects = _merge(posts, _session_cars(cfg, route, spots, i))
+        objects = _merge(posts, _session_cars(cfg, route, spots, i, stretch))
+        if stretch is not None:
+            objects = _merge(objects, _construction_fences(cfg, route, stretch, i))
+        truck = {}
+        if stretch is not None:
+            # Through its construction stretch this session follows a construction truck 7-9 m ahead
+            # in its lane (it pulls out of the site at the start, turns back in 5 m before the end).
+            active = (s >= stretch[0]) & (s <= stretch[1] - 5.0)
+            gap = 8.0 + np.sin(2 * np.pi * t / rng.uniform(6.0, 10.0))
+            txy, tth, _ = route.frame_at(s + gap + TRUCK_HALF_LENGTH_M, l)
+            truck = dict(truck_active=active, truck_xy=txy, truck_heading=tth)
         sun_az, sun_el = rng.uniform(-np.pi, np.pi), math.radians(rng.uniform(38.0, 58.0))
         sessions.append(SessionPlan(
             index=i, name=name, role="query" if is_query else "reference", condition=conditions[i],
@@ -839,7 +897,7 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
             frame_ns=frame_ns, s_m=s, l_m=l, speed_mps=speed, enu_from_cam0=enu_from_cam0,
             keyframes=keyframes, vio_frames=vio, gnss_scale=scale, transforms_tq=blocks,
             enu_from_world=enu_from_world, objects=objects, sun_azimuth_rad=float(sun_az),
-            sun_elevation_rad=float(sun_el)))
+            sun_elevation_rad=float(sun_el), **truck))
     return Scene(config=cfg, anchor=anchor, route=route, building_s0=b_s0, building_height=b_h,
                  posts=posts, sessions=tuple(sessions))
 
@@ -1137,15 +1195,18 @@ def image_rays(camera: PinholeCamera, enu_from_cam: np.ndarray) -> tuple[np.ndar
 
 
 def render_depth(scene: Scene, enu_from_cam: np.ndarray, camera: PinholeCamera, *,
-                 session: int | str | None = None) -> np.ndarray:
+                 session: int | str | None = None, frame: int | None = None) -> np.ndarray:
     """(H, W) float32 z-depth (m) of the scene seen by `camera` at `enu_from_cam`; inf where the sky is.
 
-    `session` adds that session's parked cars (None: buildings, ground and posts only). Level
-    cameras (roll = pitch = 0, every generated frame) are traced per column; any other pose
-    per pixel. The hood painted into the images is not part of the scene (see `hood_mask`).
+    `session` adds that session's parked cars and construction fences (None: buildings, ground
+    and posts only); `frame` (with `session`) also the truck that session follows at that frame.
+    Level cameras (roll = pitch = 0, every generated frame) are traced per column, any other
+    pose per pixel. The hood painted into the images is not part of the scene (see `hood_mask`).
     """
     pose = _check_pose(scene, enu_from_cam)
-    objects = scene.objects(session)
+    if frame is not None and session is None:
+        raise SynthError("render_depth: `frame` needs `session` (the truck belongs to a session's drive)")
+    objects = scene.objects(session) if frame is None else scene.session(session).objects_with_truck(frame)
     if _check_level(pose):
         d, dz = image_rays(camera, pose)
         hits = _hits_2d(scene, objects, pose[:2, 3], d)

@@ -1,0 +1,111 @@
+"""The frame ledger of a run: every query frame accounted for (received, localized, failed with reason).
+
+Wall-clock times of when each frame's image, pose and completion were seen give end-to-end
+latency (image-to-pose) and throughput; per-stage times come from the nodes' diagnostics.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FrameEntry", "FrameLedger"]
+
+
+@dataclass
+class FrameEntry:
+    """What happened to one frame."""
+
+    stamp_ns: int
+    image_wall_s: float | None = None
+    pose_wall_s: float | None = None
+    done_wall_s: float | None = None
+    map_from_cam0: np.ndarray | None = None
+    covariance_ros: np.ndarray | None = None
+    failure: str | None = None
+
+
+@dataclass
+class FrameLedger:
+    """Per-stamp records, filled by the collector as messages arrive."""
+
+    entries: dict[int, FrameEntry] = field(default_factory=dict)
+    stage_times_s: dict[str, list[float]] = field(default_factory=dict)
+
+    def _entry(self, stamp_ns: int) -> FrameEntry:
+        e = self.entries.get(stamp_ns)
+        if e is None:
+            e = self.entries[stamp_ns] = FrameEntry(stamp_ns=stamp_ns)
+        return e
+
+    def image(self, stamp_ns: int, wall_s: float) -> None:
+        """The query image of `stamp_ns` entered the graph."""
+        e = self._entry(stamp_ns)
+        if e.image_wall_s is None:
+            e.image_wall_s = wall_s
+
+    def pose(self, stamp_ns: int, wall_s: float, map_from_cam0: np.ndarray, covariance_ros: np.ndarray | None) -> None:
+        """A pose was published for `stamp_ns`."""
+        e = self._entry(stamp_ns)
+        e.pose_wall_s = wall_s
+        e.map_from_cam0 = map_from_cam0
+        e.covariance_ros = covariance_ros
+        e.failure = None
+
+    def done(self, stamp_ns: int, wall_s: float, failure: str | None = None) -> None:
+        """The graph finished `stamp_ns` (with or without a pose)."""
+        e = self._entry(stamp_ns)
+        e.done_wall_s = wall_s
+        if e.map_from_cam0 is None and failure:
+            e.failure = failure
+
+    def stage_time(self, stage: str, seconds: float) -> None:
+        """A per-stage processing time reported by a node."""
+        self.stage_times_s.setdefault(stage, []).append(float(seconds))
+
+    @property
+    def received(self) -> int:
+        """Frames whose image was seen."""
+        return sum(1 for e in self.entries.values() if e.image_wall_s is not None)
+
+    @property
+    def finished(self) -> int:
+        """Frames the graph finished."""
+        return sum(1 for e in self.entries.values() if e.done_wall_s is not None or e.pose_wall_s is not None)
+
+    def poses(self) -> dict[int, np.ndarray]:
+        """map_from_cam0 of every localized frame."""
+        return {k: e.map_from_cam0 for k, e in sorted(self.entries.items()) if e.map_from_cam0 is not None}
+
+    def summary(self, frames_published: int | None = None) -> dict[str, Any]:
+        """Counts, latency p50/p95, throughput and the per-frame ledger (JSON-ready)."""
+        lat = np.array([e.pose_wall_s - e.image_wall_s for e in self.entries.values()
+                        if e.pose_wall_s is not None and e.image_wall_s is not None])
+        imgs = sorted(e.image_wall_s for e in self.entries.values() if e.image_wall_s is not None)
+        ends = [e.done_wall_s or e.pose_wall_s for e in self.entries.values() if (e.done_wall_s or e.pose_wall_s)]
+        span = (max(ends) - imgs[0]) if imgs and ends else 0.0
+        frames = []
+        for k, e in sorted(self.entries.items()):
+            status = ("localized" if e.map_from_cam0 is not None else
+                      "failed" if e.done_wall_s is not None else
+                      "lost" if e.image_wall_s is not None else "unknown")
+            frames.append({"stamp_ns": k, "status": status, "failure": e.failure if status != "localized" else None,
+                           "latency_s": (round(e.pose_wall_s - e.image_wall_s, 4)
+                                         if e.pose_wall_s is not None and e.image_wall_s is not None else None)})
+        counts = {s: sum(1 for f in frames if f["status"] == s) for s in ("localized", "failed", "lost", "unknown")}
+
+        def pct(a: list[float] | np.ndarray, q: float) -> float | None:
+            return float(np.percentile(a, q)) if len(a) else None
+
+        return {
+            "frames_published": frames_published,
+            "frames_received": self.received,
+            "frames_localized": counts["localized"],
+            "frames_failed": counts["failed"],
+            "frames_lost": counts["lost"] + (max(0, (frames_published or 0) - self.received)),
+            "latency_s": {"p50": pct(lat, 50), "p95": pct(lat, 95), "max": float(lat.max()) if len(lat) else None},
+            "throughput_fps": (self.finished / span) if span > 0 else None,
+            "stage_time_s": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_times_s.items()},
+            "frames": frames,
+        }

@@ -1,0 +1,66 @@
+"""Collector node (inside ``cyberloc localize``): fills the run's frame ledger from the live graph.
+
+Subscribes the query images (raw CDR: only the header stamp is read), ``/cyberloc/pose``,
+``/cyberloc/frame_done`` (std_msgs/Header; ``frame_id`` = "ok" or "no_pose: <reason>") and
+``/diagnostics`` (per-stage times as ``time_<stage>_s`` values).
+"""
+from __future__ import annotations
+
+import time
+
+from rclpy.node import Node
+from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+
+from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
+from cyberloc_ros.ledger import FrameLedger
+from cyberloc_ros.tables import FRAME_DONE, IMAGE0, POSE
+
+__all__ = ["CollectorNode"]
+
+RELIABLE = QoSProfile(reliability=QoSReliabilityPolicy.RELIABLE, history=QoSHistoryPolicy.KEEP_LAST, depth=200)
+
+
+class CollectorNode(Node):
+    """Records when each frame's image, pose and completion are seen (wall clock)."""
+
+    def __init__(self, ledger: FrameLedger, **kwargs: object) -> None:
+        super().__init__("cyberloc_collector", **kwargs)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from sensor_msgs.msg import Image
+        from std_msgs.msg import Header
+
+        self.ledger = ledger
+        self.create_subscription(Image, IMAGE0, self._on_image, RELIABLE, raw=True)
+        self.create_subscription(PoseWithCovarianceStamped, POSE, self._on_pose, RELIABLE)
+        self.create_subscription(Header, FRAME_DONE, self._on_done, RELIABLE)
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE)
+
+    def _on_image(self, raw: bytes) -> None:
+        self.ledger.image(raw_header_stamp_ns(raw), time.monotonic())
+
+    def _on_pose(self, msg: object) -> None:
+        from msg_bridges import BridgeError, pose_with_covariance_stamped_to_record
+
+        try:
+            rec = pose_with_covariance_stamped_to_record(msg, "cam0")
+        except BridgeError as exc:
+            self.get_logger().warning(f"undecodable /cyberloc/pose: {exc}")
+            return
+        self.ledger.pose(rec.stamp_ns, time.monotonic(), rec.parent_from_child, rec.covariance_ros)
+
+    def _on_done(self, msg: object) -> None:
+        from msg_bridges import header_stamp_ns
+
+        status = str(getattr(msg, "frame_id", ""))
+        self.ledger.done(header_stamp_ns(msg), time.monotonic(),
+                         None if status in ("", "ok") else status.removeprefix("no_pose:").strip())
+
+    def _on_diag(self, msg: object) -> None:
+        for st in getattr(msg, "status", []):
+            for kv in st.values:
+                if kv.key.startswith("time_") and kv.key.endswith("_s"):
+                    try:
+                        self.ledger.stage_time(f"{st.name}/{kv.key[5:-2]}", float(kv.value))
+                    except ValueError:
+                        continue

@@ -1,0 +1,480 @@
+"""Helpers shared by the pipeline nodes: parameters, QoS, stamp synchronisation, diagnostics, tables, main().
+
+Conventions every pipeline node follows:
+
+* ``maps`` (string array) lists the map directories in one order for the whole graph: a table's
+  ``map`` column is a position in that list.
+* Subscriptions of images are RELIABLE (depth ``image_qos_depth``) when ``reliable_inputs`` is
+  true (the replay publishes RELIABLE, so ``--rate 0`` loses nothing), else
+  ``qos_profile_sensor_data``; table topics are RELIABLE, depth ``table_qos_depth``.
+* Every input frame yields its outputs with the input's header (stamp and frame id), empty or
+  failed when the frame could not be processed; the failure is counted and reported on
+  ``/diagnostics`` with per-stage timings.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+from cyberloc_ros.camera import CameraError
+from cyberloc_ros.consensus import ConsensusError, Decision
+from cyberloc_ros.features import FeatureError, Features
+from cyberloc_ros.geometry import GeometryError, quat_xyzw_from_rotmat
+from cyberloc_ros.localization import (
+    PRESETS as LOCALIZATION_PRESETS,
+    Correspondences,
+    LoadedMap,
+    LocalizationConfig,
+    LocalizationError,
+    MapRetrieval,
+    load_maps,
+)
+from cyberloc_ros.mapstore import MapError
+from cyberloc_ros.pnp import SolverError
+from cyberloc_ros.records import RecordError
+from cyberloc_ros.retrieval import RetrievalError
+from cyberloc_ros.sync import StampSynchronizer, SyncConfig, SyncError, SyncGroup
+from cyberloc_ros.tables import CORRESPONDENCE_DTYPE, INLIER_DTYPE, RETRIEVAL_DTYPE, SELECTED_DTYPE, features_dtype
+from cyberloc_ros.twoview import TwoViewError
+from msg_bridges import BridgeError, pointcloud2_to_structured, structured_to_pointcloud2
+
+__all__ = [
+    "PIPELINE_ERRORS",
+    "Diagnostics",
+    "InputQoS",
+    "NodeConfigError",
+    "NodeInputError",
+    "StampSync",
+    "correspondences_from_table",
+    "correspondences_to_table",
+    "decision_to_tables",
+    "declare_input_qos",
+    "declare_localization_config",
+    "declare_maps",
+    "declare_parameter",
+    "decode_table",
+    "features_from_table",
+    "features_to_table",
+    "publish_table",
+    "retrieval_from_table",
+    "retrieval_to_table",
+    "run_node",
+]
+
+
+class NodeConfigError(ValueError):
+    """A node parameter that is missing or invalid (the message names the parameter and the fix)."""
+
+
+class NodeInputError(ValueError):
+    """An input message (or a missing one) that a node cannot process for one frame."""
+
+
+# Subsystem errors a node counts, reports and survives (one frame's output becomes empty / failed).
+PIPELINE_ERRORS: tuple[type[Exception], ...] = (
+    BridgeError, NodeInputError, LocalizationError, FeatureError, RetrievalError, SolverError, RecordError,
+    ConsensusError, TwoViewError, CameraError, GeometryError, MapError, SyncError)
+
+_NS = 1_000_000_000
+
+
+# ---------------------------------------------------------------------------- parameters
+
+
+def declare_parameter(node: Node, name: str, default: Any, description: str) -> Any:
+    """Declare one parameter (floats accept integers from the command line) and return its value."""
+    is_float = isinstance(default, float)
+    value = node.declare_parameter(
+        name, default, ParameterDescriptor(description=description, dynamic_typing=is_float)).value
+    if is_float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise NodeConfigError(f"parameter {name!r}={value!r} must be a number")
+        return float(value)
+    return value
+
+
+def declare_maps(node: Node) -> list[LoadedMap]:
+    """Declare ``maps`` (+ ``verify_map_checksums``) and open the maps in that order (index = position)."""
+    dirs = node.declare_parameter(
+        "maps", Parameter.Type.STRING_ARRAY,
+        ParameterDescriptor(description="map directories, in the same order on every node (map index = position)"),
+    ).value
+    verify = declare_parameter(node, "verify_map_checksums", True, "check every map array's SHA-256 at start-up")
+    if not dirs:
+        raise NodeConfigError("parameter 'maps' is empty; give the map directories (-p maps:=\"['/path/a', ...]\")")
+    return load_maps(list(dirs), verify_checksums=bool(verify))
+
+
+def _set_features(c: LocalizationConfig, **kw: Any) -> LocalizationConfig:
+    return replace(c, features=replace(c.features, **kw))
+
+
+def _set_pnp(c: LocalizationConfig, **kw: Any) -> LocalizationConfig:
+    return replace(c, pnp=replace(c.pnp, **kw))
+
+
+# parameter -> (read from a config, write into a config, description); float defaults accept ints.
+_LOCALIZATION_PARAMS: dict[str, tuple[Callable[[LocalizationConfig], Any],
+                                      Callable[[LocalizationConfig, Any], LocalizationConfig], str]] = {
+    "top_k": (lambda c: c.top_k, lambda c, v: replace(c, top_k=int(v)), "retrieved database frames per map"),
+    "min_retrieval_similarity": (lambda c: float(c.min_retrieval_similarity),
+                                 lambda c, v: replace(c, min_retrieval_similarity=v),
+                                 "database frames at or below this VLAD similarity are not used"),
+    "max_keypoints": (lambda c: c.features.max_keypoints, lambda c, v: _set_features(c, max_keypoints=int(v)),
+                      "local features kept per image"),
+    "match_ratio": (lambda c: float(c.match_ratio), lambda c, v: replace(c, match_ratio=v),
+                    "Lowe ratio of query -> database matching"),
+    "use_stereo_generalized": (lambda c: c.use_stereo_generalized,
+                               lambda c, v: replace(c, use_stereo_generalized=bool(v)),
+                               "also match cam1 and solve the rig as a generalized camera"),
+    "min_inliers": (lambda c: c.min_inliers, lambda c, v: replace(c, min_inliers=int(v)),
+                    "inliers a map's final pose needs"),
+    "pnp_max_reprojection_error_px": (lambda c: float(c.pnp.max_reprojection_error_px),
+                                      lambda c, v: _set_pnp(c, max_reprojection_error_px=v),
+                                      "RANSAC-PnP inlier threshold (px)"),
+    "consecutive_ratio": (lambda c: float(c.consecutive_ratio), lambda c, v: replace(c, consecutive_ratio=v),
+                          "Lowe ratio of frame k-1 -> k matching"),
+    "consecutive_epipolar_px": (lambda c: float(c.consecutive_epipolar_px or 0.0),
+                                lambda c, v: replace(c, consecutive_epipolar_px=v if v > 0 else None),
+                                "epipolar filter of frame k-1 -> k matches (px); <= 0 disables it"),
+}
+
+
+def declare_localization_config(node: Node, names: Sequence[str]) -> LocalizationConfig:
+    """Declare ``preset`` and the named overrides (defaults: the preset's values); the LocalizationConfig."""
+    preset = declare_parameter(node, "preset", "default",
+                               f"localization preset: {', '.join(LOCALIZATION_PRESETS)}")
+    if preset not in LOCALIZATION_PRESETS:
+        raise NodeConfigError(f"parameter 'preset'={preset!r}; choose one of {', '.join(LOCALIZATION_PRESETS)}")
+    config = LOCALIZATION_PRESETS[preset]
+    for name in names:
+        get, put, description = _LOCALIZATION_PARAMS[name]
+        config = put(config, declare_parameter(node, name, get(config), description))
+    return config
+
+
+@dataclass(frozen=True)
+class InputQoS:
+    """The QoS of a node's image and table subscriptions (and of its table publishers)."""
+
+    image: QoSProfile
+    table: QoSProfile
+
+
+def declare_input_qos(node: Node) -> InputQoS:
+    """Declare ``reliable_inputs``, ``image_qos_depth`` and ``table_qos_depth``; the profiles."""
+    reliable = declare_parameter(node, "reliable_inputs", True,
+                                 "RELIABLE image subscriptions (matches the replay; loses nothing at --rate 0); "
+                                 "false: qos_profile_sensor_data")
+    image_depth = declare_parameter(node, "image_qos_depth", 10, "KEEP_LAST depth of RELIABLE image subscriptions")
+    table_depth = declare_parameter(node, "table_qos_depth", 20, "KEEP_LAST depth of table topics (RELIABLE)")
+    if image_depth < 1 or table_depth < 1:
+        raise NodeConfigError(f"image_qos_depth={image_depth}, table_qos_depth={table_depth}; both must be >= 1")
+
+    def reliable_qos(depth: int) -> QoSProfile:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+
+    return InputQoS(image=reliable_qos(image_depth) if reliable else qos_profile_sensor_data,
+                    table=reliable_qos(table_depth))
+
+
+# ---------------------------------------------------------------------------- diagnostics
+
+
+@dataclass
+class _Timing:
+    count: int = 0
+    total_s: float = 0.0
+    max_s: float = 0.0
+    last_s: float = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.count += 1
+        self.total_s += seconds
+        self.max_s = max(self.max_s, seconds)
+        self.last_s = seconds
+
+
+class Diagnostics:
+    """One node's counters, per-stage timings and last error, published as a DiagnosticArray."""
+
+    def __init__(self, node: Node, *, period_s: float = 1.0, topic: str = "/diagnostics") -> None:
+        self._node = node
+        self.counts: Counter[str] = Counter()
+        self.timings: dict[str, _Timing] = {}
+        self.last_error = ""
+        self._errors_reported = 0
+        self._sources: list[Callable[[], Mapping[str, Any]]] = []
+        self._pub = node.create_publisher(DiagnosticArray, topic,
+                                          QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        if period_s > 0:  # steady clock: a paused /clock must not silence the diagnostics
+            node.create_timer(period_s, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def count(self, key: str, n: int = 1) -> None:
+        """Add `n` to counter `key`."""
+        self.counts[key] += n
+
+    def error(self, what: str, err: BaseException | str) -> None:
+        """Count an error of kind `what` and log it (throttled)."""
+        self.counts["errors"] += 1
+        self.counts[f"errors_{what}"] += 1
+        self.last_error = f"{what}: {err}"
+        self._node.get_logger().warning(self.last_error, throttle_duration_sec=1.0)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Time the enclosed block as stage `name` (also when it raises)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add_time(name, time.perf_counter() - t0)
+
+    def add_time(self, name: str, seconds: float) -> None:
+        """Record one duration of stage `name`."""
+        self.timings.setdefault(name, _Timing()).add(float(seconds))
+
+    def add_source(self, source: Callable[[], Mapping[str, Any]]) -> None:
+        """Add values (e.g. a synchroniser's counters) read at every publish."""
+        self._sources.append(source)
+
+    def status(self) -> DiagnosticStatus:
+        """The current status: WARN when errors happened since the last publish, else OK."""
+        values = {k: str(v) for k, v in sorted(self.counts.items())}
+        for source in self._sources:
+            values.update({k: str(v) for k, v in source().items()})
+        for name, t in sorted(self.timings.items()):
+            values[f"time_{name}_ms_last"] = f"{1e3 * t.last_s:.2f}"
+            values[f"time_{name}_ms_mean"] = f"{1e3 * t.total_s / max(t.count, 1):.2f}"
+            values[f"time_{name}_ms_max"] = f"{1e3 * t.max_s:.2f}"
+        fresh = self.counts["errors"] > self._errors_reported
+        return DiagnosticStatus(level=DiagnosticStatus.WARN if fresh else DiagnosticStatus.OK,
+                                name=self._node.get_fully_qualified_name(),
+                                message=self.last_error if fresh else "ok",
+                                hardware_id=self._node.get_name(),
+                                values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+    def publish(self) -> None:
+        """Publish the status now."""
+        status = self.status()
+        self._errors_reported = self.counts["errors"]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self._node.get_clock().now().to_msg()
+        self._pub.publish(msg)
+
+
+# ---------------------------------------------------------------------------- synchronisation
+
+
+class StampSync:
+    """A StampSynchronizer fed from subscriptions, timed by the steady clock, polled by a timer.
+
+    Declares ``sync_capacity`` and ``sync_timeout_s``; `on_group` gets every released group
+    (complete or not) in stamp order, inside the callback that released it.
+    """
+
+    def __init__(self, node: Node, keys: Sequence[str], on_group: Callable[[SyncGroup], None],
+                 diagnostics: Diagnostics, *, timeout_s: float = 2.0, capacity: int = 10) -> None:
+        capacity = declare_parameter(node, "sync_capacity", capacity,
+                                     "most frames waiting for their other inputs; the oldest goes out incomplete")
+        timeout_s = declare_parameter(node, "sync_timeout_s", float(timeout_s),
+                                      "a frame waits this long for its other inputs, then goes out incomplete")
+        try:
+            self.core = StampSynchronizer(SyncConfig(keys=tuple(keys), capacity=int(capacity),
+                                                     timeout_ns=int(timeout_s * _NS)))
+        except SyncError as err:
+            raise NodeConfigError(f"invalid synchroniser parameters: {err}") from err
+        self._on_group = on_group
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        diagnostics.add_source(lambda: {f"sync_{k}": v for k, v in self.core.counts.items()}
+                               | {"sync_pending": self.core.pending})
+        node.create_timer(min(0.1, max(timeout_s / 4, 0.01)), self.poll, clock=self._steady)
+
+    def add(self, key: str, stamp_ns: int, item: Any) -> None:
+        """Add one input; released groups are handled at once."""
+        self._emit(self.core.add(key, stamp_ns, item, self._steady.now().nanoseconds))
+
+    def poll(self) -> None:
+        """Release the frames whose wait timed out."""
+        self._emit(self.core.poll(self._steady.now().nanoseconds))
+
+    def flush(self) -> None:
+        """Release every pending frame."""
+        self._emit(self.core.flush())
+
+    def _emit(self, groups: list[SyncGroup]) -> None:
+        for g in groups:
+            self._on_group(g)
+
+
+# ---------------------------------------------------------------------------- tables
+
+
+def decode_table(msg: Any, dtype: np.dtype, topic: str) -> np.ndarray:
+    """A PointCloud2 table as `dtype` (columns checked by name and shape, values cast); NodeInputError else."""
+    raw = pointcloud2_to_structured(msg)
+    names = raw.dtype.names or ()
+    out = np.zeros(len(raw), dtype)
+    for name in dtype.names:
+        if name not in names:
+            raise NodeInputError(f"{topic}: table has columns {list(names)} but needs {list(dtype.names)}")
+        if raw.dtype[name].shape != dtype[name].shape:
+            raise NodeInputError(f"{topic}: column {name!r} has shape {raw.dtype[name].shape}, "
+                                 f"expected {dtype[name].shape}")
+        out[name] = raw[name]
+    return out
+
+
+def publish_table(publisher: Any, table: np.ndarray, stamp_ns: int, frame_id: str) -> None:
+    """Publish a table as PointCloud2 with the given header."""
+    publisher.publish(structured_to_pointcloud2(table, stamp_ns, frame_id))
+
+
+def _check_maps(table: np.ndarray, num_maps: int, topic: str) -> None:
+    if len(table) and int(table["map"].max()) >= num_maps:
+        raise NodeInputError(f"{topic}: map index {int(table['map'].max())} but only {num_maps} maps are loaded; "
+                             "give every node the same 'maps' list")
+
+
+def features_to_table(features: Features, descriptor_size: int, quantize: bool) -> np.ndarray:
+    """Keypoints (u, v, score, desc) of one image; RootSIFT descriptors quantised to uint8 (x 255) like the maps."""
+    n = len(features)
+    table = np.zeros(n, features_dtype(descriptor_size, "u1" if quantize else "<f4"))
+    if n:
+        d = np.asarray(features.descriptors, np.float32)
+        if d.shape[1] != descriptor_size:
+            raise NodeInputError(f"descriptors have {d.shape[1]} values, the maps' vocabulary {descriptor_size}")
+        table["u"], table["v"] = features.keypoints[:, 0], features.keypoints[:, 1]
+        table["score"] = features.scores
+        table["desc"] = np.clip(np.rint(d * 255.0), 0, 255).astype(np.uint8) if quantize else d
+    return table
+
+
+def features_from_table(msg: Any, topic: str) -> Features:
+    """Features of a features table (uint8 descriptors become float32 / 255, as the maps' are read)."""
+    raw = pointcloud2_to_structured(msg)
+    names = raw.dtype.names or ()
+    if not {"u", "v", "score", "desc"} <= set(names) or len(raw.dtype["desc"].shape) != 1:
+        raise NodeInputError(f"{topic}: table has columns {list(names)}; expected u, v, score and a desc vector")
+    desc = raw["desc"]
+    d = desc.astype(np.float32) / 255.0 if desc.dtype == np.uint8 else desc.astype(np.float32)
+    uv = np.stack([raw["u"], raw["v"]], axis=1).astype(np.float32)
+    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(d))):
+        raise NodeInputError(f"{topic}: non-finite keypoints or descriptors")
+    return Features(uv, np.ascontiguousarray(d), raw["score"].astype(np.float32))
+
+
+def retrieval_to_table(retrieval: Sequence[MapRetrieval]) -> np.ndarray:
+    """(map, db_row, score) rows of every map's retrieved frames, best first within a map."""
+    parts = []
+    for i, r in enumerate(retrieval):
+        t = np.zeros(len(r.rows), RETRIEVAL_DTYPE)
+        t["map"], t["db_row"], t["score"] = i, r.rows, r.similarity
+        parts.append(t)
+    return np.concatenate(parts) if parts else np.zeros(0, RETRIEVAL_DTYPE)
+
+
+def retrieval_from_table(table: np.ndarray, maps: Sequence[LoadedMap], topic: str) -> list[MapRetrieval]:
+    """One MapRetrieval per map (table order kept) from a retrieval table."""
+    _check_maps(table, len(maps), topic)
+    out = []
+    for i, m in enumerate(maps):
+        sel = table[table["map"] == i]
+        rows = sel["db_row"].astype(np.int64)
+        if len(rows) and int(rows.max()) >= m.num_frames:
+            raise NodeInputError(f"{topic}: map {m.map_id} has {m.num_frames} frames, row {int(rows.max())} "
+                                 "was retrieved; give every node the same 'maps' list")
+        frame_ns = np.asarray(m.store.array("frames/frame_ns")[rows], np.int64)
+        out.append(MapRetrieval(map_id=m.map_id, rows=rows, frame_ns=frame_ns,
+                                similarity=sel["score"].astype(np.float32)))
+    return out
+
+
+def correspondences_to_table(corr: Correspondences) -> np.ndarray:
+    """A correspondence table of the core's Correspondences."""
+    t = np.zeros(len(corr), CORRESPONDENCE_DTYPE)
+    t["map"], t["kind"], t["camera"] = corr.map_index, corr.kind, corr.camera
+    t["u"], t["v"] = corr.uv[:, 0], corr.uv[:, 1]
+    t["x"], t["y"], t["z"] = corr.points_in_world.T
+    t["point_id"], t["db_row"] = corr.point_id, corr.db_frame
+    t["score"], t["query_kp"] = corr.score, corr.query_kp
+    return t
+
+
+def correspondences_from_table(table: np.ndarray, map_ids: Sequence[str], topic: str) -> Correspondences:
+    """The core's Correspondences of a correspondence table."""
+    _check_maps(table, len(map_ids), topic)
+    i64 = np.int64
+    return Correspondences(
+        map_ids=tuple(map_ids), map_index=table["map"].astype(i64), kind=table["kind"].astype(i64),
+        camera=table["camera"].astype(i64), query_kp=table["query_kp"].astype(i64),
+        uv=np.stack([table["u"], table["v"]], axis=1).astype(np.float64),
+        points_in_world=np.stack([table["x"], table["y"], table["z"]], axis=1),
+        point_id=table["point_id"].astype(i64), db_frame=table["db_row"].astype(i64),
+        score=table["score"].astype(np.float32))
+
+
+def decision_to_tables(decision: Decision, map_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(selected (1,), inliers) of a consensus decision; "no global pose" is map -1 with a NaN pose."""
+    row = np.zeros(1, SELECTED_DTYPE)
+    c = decision.candidate
+    if c is None:
+        row["map"] = -1
+        for f in ("score", "tx", "ty", "tz", "qx", "qy", "qz", "qw"):
+            row[f] = np.nan
+        return row, np.zeros(0, INLIER_DTYPE)
+    m = list(map_ids).index(c.map_id)
+    t = c.world_from_cam0
+    row["map"], row["score"], row["num_inliers"] = m, decision.score, c.num_inliers
+    row["tx"], row["ty"], row["tz"] = t[:3, 3]
+    row["qx"], row["qy"], row["qz"], row["qw"] = quat_xyzw_from_rotmat(t[:3, :3])
+    inliers = np.zeros(len(c.uv_inliers), INLIER_DTYPE)
+    inliers["map"] = m
+    inliers["u"], inliers["v"] = c.uv_inliers[:, 0], c.uv_inliers[:, 1]
+    inliers["x"], inliers["y"], inliers["z"] = c.points_in_world.T
+    return row, inliers
+
+
+# ---------------------------------------------------------------------------- main
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None, *,
+             on_exit: Callable[[Node], None] | None = None) -> int:
+    """Jazzy main(): init, build the node, spin until shut down; `on_exit` runs before the node is destroyed.
+
+    Returns 0 on a normal or interrupted end, 2 when the node cannot start (bad parameters or maps).
+    """
+    rclpy.init(args=args)
+    node: Node | None = None
+    try:
+        node = factory()
+        rclpy.spin(node)
+        return 0
+    except (NodeConfigError, *PIPELINE_ERRORS) as err:
+        if node is not None:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            if on_exit is not None:
+                on_exit(node)
+            node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,0 +1,173 @@
+"""`cyberloc_matcher`: 2D-3D correspondences of each query frame with its retrieved frames, and k-1 -> k tracks.
+
+Subscribes ``/cyberloc/features`` and ``/cyberloc/retrieval`` (from the retrieval node) and, for
+the generalized camera, ``/cam1/image_rect`` (its features are extracted here), joined by stamp
+(bounded buffers, ``sync_timeout_s``); ``/cam0/camera_info`` gives the camera of the tracks'
+epipolar filter. Publishes, with the frame's header, ``/cyberloc/correspondences`` and
+``/cyberloc/tracks`` (cam0 matches with the previous frame; empty for the first frame, after a
+failure or a time jump). A frame missing features or retrieval gives empty tables; one missing
+its cam1 image is matched with cam0 only; both are counted on ``/diagnostics``.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Sequence
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from cyberloc_ros.camera import PinholeCamera
+from cyberloc_ros.dds import ensure_host_local_dds
+from cyberloc_ros.features import make_extractor, preprocess
+from cyberloc_ros.localization import QueryFeatures, make_query_features, match_consecutive, match_to_maps
+from cyberloc_ros.nodes.common import (
+    PIPELINE_ERRORS,
+    Diagnostics,
+    NodeInputError,
+    StampSync,
+    correspondences_to_table,
+    declare_input_qos,
+    declare_localization_config,
+    declare_maps,
+    declare_parameter,
+    decode_table,
+    features_from_table,
+    publish_table,
+    retrieval_from_table,
+    run_node,
+)
+from cyberloc_ros.sync import SyncGroup
+from cyberloc_ros.tables import (
+    CORRESPONDENCE_DTYPE,
+    CORRESPONDENCES,
+    FEATURES,
+    IMAGE1,
+    INFO0,
+    RETRIEVAL,
+    RETRIEVAL_DTYPE,
+    TRACK_DTYPE,
+    TRACKS,
+    tracks_to_table,
+)
+from msg_bridges import BridgeError, camera_info_to_pinhole, header_stamp_ns, image_to_numpy
+
+__all__ = ["MatcherNode", "main"]
+
+
+class MatcherNode(Node):
+    """Matches each frame's features with its retrieved database frames and with the previous frame."""
+
+    def __init__(self, *, node_name: str = "cyberloc_matcher", **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        try:
+            self._setup()
+        except BaseException:
+            super().destroy_node()  # a half-built node must not linger in the context
+            raise
+
+    def _setup(self) -> None:
+        self.maps = declare_maps(self)
+        self.config = declare_localization_config(
+            self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "consecutive_ratio",
+                   "consecutive_epipolar_px"))
+        qos = declare_input_qos(self)
+        self.diagnostics = Diagnostics(
+            self, period_s=declare_parameter(self, "diagnostics_period_s", 1.0, "seconds between /diagnostics"))
+        self._stereo = self.config.use_stereo_generalized
+        keys = ("features", "retrieval", *(("image1",) if self._stereo else ()))
+        self.sync = StampSync(self, keys, self._on_frame, self.diagnostics)
+        self._extractor = make_extractor(self.config.features) if self._stereo else None
+        self._camera0: PinholeCamera | None = None
+        self._previous: QueryFeatures | None = None
+        self._correspondences_pub = self.create_publisher(PointCloud2, CORRESPONDENCES, qos.table)
+        self._tracks_pub = self.create_publisher(PointCloud2, TRACKS, qos.table)
+        self.create_subscription(PointCloud2, FEATURES, lambda m: self._add("features", m), qos.table)
+        self.create_subscription(PointCloud2, RETRIEVAL, lambda m: self._add("retrieval", m), qos.table)
+        if self._stereo:
+            self.create_subscription(Image, IMAGE1, lambda m: self._add("image1", m), qos.image)
+        self.create_subscription(CameraInfo, INFO0, self._on_info0, qos.image)
+
+    def _add(self, key: str, msg: Any) -> None:
+        try:
+            stamp = header_stamp_ns(msg.header)
+        except BridgeError as err:
+            self.diagnostics.error(f"stamp_{key}", err)
+            return
+        self.sync.add(key, stamp, msg)
+
+    def _on_info0(self, msg: CameraInfo) -> None:
+        try:
+            camera = camera_info_to_pinhole(msg)
+        except BridgeError as err:
+            self.diagnostics.error("camera_info", err)
+            return
+        self._camera0 = camera
+
+    def _on_frame(self, group: SyncGroup) -> None:
+        t0 = time.perf_counter()
+        stamp = group.stamp_ns
+        frame_id = next(iter(group.items.values())).header.frame_id
+        corr = np.zeros(0, CORRESPONDENCE_DTYPE)
+        qf = None
+        try:
+            if "features" not in group.items or "retrieval" not in group.items:
+                raise NodeInputError(f"frame {stamp}: no {' or '.join(group.missing)} within the sync bounds "
+                                     f"({group.reason})")
+            cam0 = features_from_table(group.items["features"], FEATURES)
+            retrieval = retrieval_from_table(decode_table(group.items["retrieval"], RETRIEVAL_DTYPE, RETRIEVAL),
+                                             self.maps, RETRIEVAL)
+            with self.diagnostics.stage("features_cam1"):
+                cam1 = self._cam1_features(group)
+            qf = make_query_features(stamp, cam0, cam1, self.maps)
+            with self.diagnostics.stage("matching"):
+                corr = correspondences_to_table(match_to_maps(qf, retrieval, self.maps, self.config))
+        except PIPELINE_ERRORS as err:
+            self.diagnostics.error("frame", err)
+        tracks = self._tracks(qf, stamp)
+        self._previous = qf
+        publish_table(self._correspondences_pub, corr, stamp, frame_id)
+        publish_table(self._tracks_pub, tracks, stamp, frame_id)
+        self.diagnostics.count("frames_out")
+        self.diagnostics.add_time("total", time.perf_counter() - t0)
+
+    def _cam1_features(self, group: SyncGroup) -> Any:
+        """cam1 features for the generalized camera, or None (mono) when the image is missing or bad."""
+        if not self._stereo:
+            return None
+        msg = group.items.get("image1")
+        if msg is None:
+            self.diagnostics.count("frames_without_cam1")
+            return None
+        try:
+            return self._extractor.extract(preprocess(image_to_numpy(msg), self.config.features.preprocess))
+        except PIPELINE_ERRORS as err:
+            self.diagnostics.error("image1", err)
+            return None
+
+    def _tracks(self, qf: QueryFeatures | None, stamp: int) -> np.ndarray:
+        """cam0 matches previous -> this frame, empty without a usable previous frame."""
+        prev = self._previous
+        if qf is None or prev is None:
+            return np.zeros(0, TRACK_DTYPE)
+        if prev.stamp_ns >= stamp:
+            self.diagnostics.count("time_jumps")
+            return np.zeros(0, TRACK_DTYPE)
+        if self._camera0 is None and self.config.consecutive_epipolar_px is not None:
+            self.diagnostics.count("tracks_without_epipolar_check")  # no /cam0/camera_info yet
+        try:
+            with self.diagnostics.stage("tracks"):
+                return tracks_to_table(match_consecutive(prev, qf, self.config, camera=self._camera0))
+        except PIPELINE_ERRORS as err:
+            self.diagnostics.error("tracks", err)
+            return np.zeros(0, TRACK_DTYPE)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of `cyberloc_matcher`."""
+    ensure_host_local_dds()
+    return run_node(MatcherNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

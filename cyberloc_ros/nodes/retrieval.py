@@ -1,0 +1,99 @@
+"""`cyberloc_retrieval`: cam0 local features (extracted once per image) and top-K database frames per map.
+
+Subscribes ``/cam0/image_rect``; publishes, with the image's header, ``/cyberloc/features``
+(u, v, score, desc: RootSIFT x 255 as uint8, or float32 for ONNX extractors) and
+``/cyberloc/retrieval`` (map, db_row, score; best first per map). Every image yields both
+messages; an image that cannot be processed gives empty tables and a diagnostic.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Sequence
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import Image, PointCloud2
+
+from cyberloc_ros.dds import ensure_host_local_dds
+from cyberloc_ros.features import make_extractor
+from cyberloc_ros.localization import QueryFrame, extract_query_features, retrieve
+from cyberloc_ros.nodes.common import (
+    PIPELINE_ERRORS,
+    Diagnostics,
+    declare_input_qos,
+    declare_localization_config,
+    declare_maps,
+    declare_parameter,
+    features_to_table,
+    publish_table,
+    retrieval_to_table,
+    run_node,
+)
+from cyberloc_ros.tables import FEATURES, IMAGE0, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
+from msg_bridges import BridgeError, header_stamp_ns, image_to_numpy
+
+__all__ = ["RetrievalNode", "main"]
+
+
+class RetrievalNode(Node):
+    """Extracts the query's cam0 features and retrieves each map's most similar database frames."""
+
+    def __init__(self, *, node_name: str = "cyberloc_retrieval", **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        try:
+            self._setup()
+        except BaseException:
+            super().destroy_node()  # a half-built node must not linger in the context
+            raise
+
+    def _setup(self) -> None:
+        self.maps = declare_maps(self)
+        self.config = declare_localization_config(self, ("top_k", "min_retrieval_similarity", "max_keypoints"))
+        qos = declare_input_qos(self)
+        self.diagnostics = Diagnostics(
+            self, period_s=declare_parameter(self, "diagnostics_period_s", 1.0, "seconds between /diagnostics"))
+        self._extractor = make_extractor(self.config.features)
+        self._descriptor_size = int(self.maps[0].vocabulary.centroids.shape[1])
+        self._quantize = self.config.features.extractor == "rootsift"
+        self._no_features = np.zeros(0, features_dtype(self._descriptor_size, "u1" if self._quantize else "<f4"))
+        self._features_pub = self.create_publisher(PointCloud2, FEATURES, qos.table)
+        self._retrieval_pub = self.create_publisher(PointCloud2, RETRIEVAL, qos.table)
+        self.create_subscription(Image, IMAGE0, self._on_image, qos.image)
+        self.get_logger().info(f"retrieval over {len(self.maps)} maps ({', '.join(m.map_id for m in self.maps)}), "
+                               f"top_k={self.config.top_k}")
+
+    def _on_image(self, msg: Image) -> None:
+        t0 = time.perf_counter()
+        self.diagnostics.count("frames_in")
+        try:
+            stamp = header_stamp_ns(msg.header)
+        except BridgeError as err:  # no stamp to answer with: nothing downstream can wait for this frame
+            self.diagnostics.error("stamp", err)
+            return
+        try:
+            image = np.ascontiguousarray(image_to_numpy(msg))
+            qf = extract_query_features(QueryFrame(stamp_ns=stamp, image0=image), self.maps, self.config,
+                                        extractor=self._extractor)
+            features = features_to_table(qf.cam0, self._descriptor_size, self._quantize)
+            retrieval = retrieve(qf, self.maps, self.config)
+            rows = retrieval_to_table(retrieval)
+            self.diagnostics.add_time("features", qf.timings_s.get("features", 0.0))
+            self.diagnostics.add_time("vlad", qf.timings_s.get("vlad", 0.0))
+            self.diagnostics.add_time("retrieval", sum(r.time_s for r in retrieval))
+        except PIPELINE_ERRORS as err:
+            features, rows = self._no_features, np.zeros(0, RETRIEVAL_DTYPE)
+            self.diagnostics.error("frame", err)
+        publish_table(self._features_pub, features, stamp, msg.header.frame_id)
+        publish_table(self._retrieval_pub, rows, stamp, msg.header.frame_id)
+        self.diagnostics.count("frames_out")
+        self.diagnostics.add_time("total", time.perf_counter() - t0)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Entry point of `cyberloc_retrieval`."""
+    ensure_host_local_dds()
+    return run_node(RetrievalNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

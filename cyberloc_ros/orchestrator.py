@@ -1,0 +1,148 @@
+"""Process supervision for ``cyberloc localize``: start the node processes, restart crashed ones, stop cleanly.
+
+Restart policy: a node process that exits while the run is going is restarted after a short
+back-off, at most ``max_restarts`` times per node; every restart is logged and reported, and the
+frames that the graph did not finish meanwhile are accounted for by the run's frame ledger.
+No ROS imports here: the processes are plain subprocesses with ROS arguments.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+__all__ = ["GRAPH_NODES", "NodeProcess", "ProcessGraph", "RestartPolicy", "write_params_file"]
+
+# The five nodes of the graph, in data-flow order: (name, module with main()).
+GRAPH_NODES: tuple[tuple[str, str], ...] = (
+    ("retrieval", "cyberloc_ros.nodes.retrieval"),
+    ("matcher", "cyberloc_ros.nodes.matcher"),
+    ("pnp", "cyberloc_ros.nodes.pnp"),
+    ("consensus", "cyberloc_ros.nodes.consensus"),
+    ("refiner", "cyberloc_ros.nodes.refiner"),
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RestartPolicy:
+    """How crashed node processes come back."""
+
+    max_restarts: int = 3
+    backoff_s: float = 0.5
+
+
+def _yaml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_yaml_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(v)
+
+
+def write_params_file(path: Path, params: dict[str, dict[str, object]]) -> Path:
+    """A ROS 2 parameters YAML: {node name or '/**': {param: value}}."""
+    lines = []
+    for node, values in params.items():
+        lines.append(f"{node}:")
+        lines.append("  ros__parameters:")
+        for k, v in values.items():
+            lines.append(f"    {k}: {_yaml_value(v)}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@dataclass
+class NodeProcess:
+    """One supervised node process."""
+
+    name: str
+    module: str
+    argv: list[str]
+    log_path: Path
+    env: dict[str, str]
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    exits: list[int] = field(default_factory=list)
+    gave_up: bool = False
+    _log: IO[str] | None = None
+
+    def start(self) -> None:
+        """Start (or restart) the process, appending to its log."""
+        self._log = self.log_path.open("a")
+        self._log.write(f"--- start {time.strftime('%H:%M:%S')} ---\n")
+        self._log.flush()
+        self.proc = subprocess.Popen([sys.executable, "-m", self.module, *self.argv], env=self.env,
+                                     stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     start_new_session=True)
+
+    @property
+    def alive(self) -> bool:
+        """Whether the process is running."""
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 5.0) -> int | None:
+        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code."""
+        if self.proc is None:
+            return None
+        for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            if self.proc.poll() is not None:
+                break
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(wait)
+            except subprocess.TimeoutExpired:
+                continue
+        if self._log is not None:
+            self._log.close()
+        return self.proc.poll()
+
+
+class ProcessGraph:
+    """Start, watch and stop the graph's node processes."""
+
+    def __init__(self, nodes: list[NodeProcess], policy: RestartPolicy | None = None) -> None:
+        self.nodes = nodes
+        self.policy = policy or RestartPolicy()
+        self.events: list[dict[str, object]] = []
+
+    def start(self) -> None:
+        """Start every node."""
+        for n in self.nodes:
+            n.start()
+
+    def supervise(self) -> list[str]:
+        """Restart nodes that died (per the policy); returns the names restarted now."""
+        restarted = []
+        for n in self.nodes:
+            if n.proc is None or n.alive or n.gave_up:
+                continue
+            code = n.proc.returncode
+            n.exits.append(int(code) if code is not None else -1)
+            if n.restarts >= self.policy.max_restarts:
+                n.gave_up = True
+                self.events.append({"node": n.name, "event": "gave up", "exit_code": code, "t": time.time()})
+                continue
+            time.sleep(self.policy.backoff_s)
+            n.restarts += 1
+            n.start()
+            self.events.append({"node": n.name, "event": "restarted", "exit_code": code, "t": time.time()})
+            restarted.append(n.name)
+        return restarted
+
+    def all_alive(self) -> bool:
+        """Whether every node process runs."""
+        return all(n.alive for n in self.nodes)
+
+    def stop(self) -> dict[str, int | None]:
+        """Stop every node (reverse data-flow order so producers stop last)."""
+        return {n.name: n.stop() for n in reversed(self.nodes)}

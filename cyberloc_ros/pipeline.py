@@ -1,0 +1,156 @@
+"""The offline batch pipeline: the same stage functions the nodes call, chained over a query bag.
+
+localize every frame against every map -> consensus over the sequence -> EM refinement with the
+SLAM odometry and the 2D-2D tracks (-> optional polishing). The query's ground truth is never read.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from cyberloc_ros.consensus import PRESETS as CONSENSUS_PRESETS
+from cyberloc_ros.consensus import ConsensusConfig, select_consensus, select_greedy
+from cyberloc_ros.geometry import invert_transform
+from cyberloc_ros.localization import (
+    PRESETS as LOCALIZATION_PRESETS,
+)
+from cyberloc_ros.localization import (
+    LocalizationConfig,
+    QueryFrame,
+    extract_query_features,
+    load_maps,
+    localize_frame,
+    localize_merged,
+    match_consecutive,
+)
+from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
+from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
+from cyberloc_ros.refinement import RefineConfig, RefineFrame, refine_batch
+from cyberloc_ros.session import load_session
+
+__all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_sequence", "run_batch"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class BatchConfig:
+    """Settings of every stage of the offline pipeline."""
+
+    localization: LocalizationConfig = field(default_factory=lambda: LOCALIZATION_PRESETS["default"])
+    consensus: ConsensusConfig = field(default_factory=lambda: CONSENSUS_PRESETS["online"])
+    refinement: RefineConfig = field(default_factory=lambda: REFINE_PRESETS["pgba"])
+    every: int = 1  # localize every n-th frame
+    max_frames: int | None = None
+    merged_baseline: bool = True
+    variants: tuple[str, ...] = ("PGO", "PGO_2D2D", "PGO_2D3D", "PGBA")
+    progress: bool = True
+
+
+@dataclass
+class BatchResult:
+    """Per-frame candidates, tracks, the consensus choice and refined poses (map frame of maps[0])."""
+
+    stamps: list[int]
+    map_ids: list[str]
+    frames: list[FrameCandidates]
+    tracks: list[TwoViewMatches | None]
+    odom_from_cam0: dict[int, np.ndarray]
+    merged: dict[int, Candidate] = field(default_factory=dict)
+    consensus: dict[int, Candidate | None] = field(default_factory=dict)
+    greedy: dict[int, Candidate | None] = field(default_factory=dict)
+    refined: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    refined_weights: dict[str, dict[int, float]] = field(default_factory=dict)
+    refined_covariances: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    anchor: Any = None
+    camera: Any = None
+
+    def poses_of(self, method: str) -> dict[int, np.ndarray]:
+        """map_from_cam0 per stamp of one method: a map id (Ref_i), merged, greedy, consensus or a variant."""
+        if method in self.refined:
+            return self.refined[method]
+        if method == "merged":
+            return {k: c.world_from_cam0 for k, c in self.merged.items() if c.ok}
+        if method in ("consensus", "greedy"):
+            src = self.consensus if method == "consensus" else self.greedy
+            return {k: c.world_from_cam0 for k, c in src.items() if c is not None and c.ok}
+        i = self.map_ids.index(method)
+        return {f.stamp_ns: f.candidates[i].world_from_cam0 for f in self.frames if f.candidates[i].ok}
+
+
+def _progress(it: Any, desc: str, on: bool, total: int | None = None) -> Any:
+    if not on:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, desc=desc, total=total, leave=False, unit="frame")
+
+
+def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, config: BatchConfig) -> BatchResult:
+    """Stage 1 over the whole query: candidates per map, tracks k-1 -> k, and the merge baseline."""
+    maps = load_maps(map_dirs)
+    anchor = maps[0].store.anchor
+    session = load_session(query_bag, ground_truth=False, anchor=anchor)
+    stamps = [int(s) for s in session.frame_ns[:: config.every]]
+    if config.max_frames is not None:
+        stamps = stamps[: config.max_frames]
+    lcfg = config.localization
+    cam = session.rig.cam0
+    res = BatchResult(stamps=stamps, map_ids=[m.map_id for m in maps], frames=[], tracks=[],
+                      odom_from_cam0=session.odom_from_cam0, anchor=anchor, camera=cam)
+    prev = None
+    t_loc = 0.0
+    for ns in _progress(stamps, "localize", config.progress, len(stamps)):
+        t0 = time.perf_counter()
+        qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=session.images0.pop(ns),
+                                               image1=session.images1.pop(ns)), maps, lcfg)
+        cands = localize_frame(qf, session.rig, maps, lcfg)
+        res.frames.append(FrameCandidates(stamp_ns=ns, candidates=tuple(cands)))
+        res.tracks.append(match_consecutive(prev, qf, lcfg, camera=cam) if prev is not None else None)
+        if config.merged_baseline:
+            res.merged[ns] = localize_merged(qf, session.rig, maps, lcfg)
+        prev = qf
+        t_loc += time.perf_counter() - t0
+    res.timings_s["localization_per_frame"] = t_loc / max(len(stamps), 1)
+    return res
+
+
+def refine_sequence(res: BatchResult, config: BatchConfig) -> None:
+    """Stages 2-3: consensus, baselines, and each refinement variant, in place."""
+    t0 = time.perf_counter()
+    camera = res.camera
+    sel = select_consensus(res.frames, res.tracks, camera, config.consensus)
+    res.timings_s["consensus_total"] = time.perf_counter() - t0
+    res.consensus = {d.stamp_ns: d.candidate for d in sel.decisions}
+    res.greedy = {d.stamp_ns: d.candidate for d in select_greedy(res.frames)}
+    odo = res.odom_from_cam0
+    for variant in config.variants:
+        frames = []
+        prev_ns = None
+        for ns, tr in zip(res.stamps, res.tracks):
+            rel = None
+            if prev_ns is not None and prev_ns in odo and ns in odo:
+                rel = invert_transform(odo[prev_ns]) @ odo[ns]
+            frames.append(RefineFrame.from_candidate(ns, res.consensus.get(ns), camera, cam_prev_from_cam=rel,
+                                                     matches_prev=tr if prev_ns is not None else None))
+            prev_ns = ns
+        t0 = time.perf_counter()
+        out = refine_batch(frames, replace(config.refinement, variant=variant))
+        res.timings_s[f"refine_{variant}"] = time.perf_counter() - t0
+        res.refined[variant] = {int(s): out.world_from_cam0[i] for i, s in enumerate(out.stamps_ns) if out.valid[i]}
+        res.refined_weights[variant] = {int(s): float(out.weights[i]) for i, s in enumerate(out.stamps_ns)}
+        if out.covariances_ros is not None:
+            res.refined_covariances[variant] = {int(s): out.covariances_ros[i] for i, s in enumerate(out.stamps_ns)
+                                                if out.valid[i]}
+
+
+def run_batch(map_dirs: Sequence[Path | str], query_bag: Path | str, config: BatchConfig | None = None
+              ) -> BatchResult:
+    """The whole offline pipeline on one query bag."""
+    cfg = config or BatchConfig()
+    res = localize_sequence(map_dirs, query_bag, cfg)
+    refine_sequence(res, cfg)
+    return res

@@ -1,0 +1,402 @@
+"""Pose refinement: EM pose graph with 2D-3D / 2D-2D terms, fixed-lag window, polishing, factors."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from cyberloc_ros.camera import PinholeCamera
+from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
+from cyberloc_ros.refinement import (
+    PRESETS,
+    VARIANTS,
+    FixedLagRefiner,
+    FrameLink,
+    RefineConfig,
+    RefineError,
+    RefineFrame,
+    build_graph,
+    initial_poses,
+    make_synthetic_problem,
+    polish_candidates,
+    polish_frames,
+    prepare_problem,
+    refine_batch,
+    ros_covariance_from_gtsam,
+)
+from cyberloc_ros.refinement_factors import (
+    make_reprojection_factor,
+    make_sampson_factor,
+    solve_pose_from_points,
+)
+
+CAM = PinholeCamera(width=800, height=400, fx=500.0, fy=480.0, cx=400.0, cy=200.0)
+N_FRAMES = 80
+NO_POSE_BLOCK = (40, 8)
+
+
+def _trans_err(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(poses[:, :3, 3] - truth[:, :3, 3], axis=1)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """80 frames: ~8 cm global poses, 8 % outliers metres off, an 8-frame stretch without poses, a gap."""
+    return make_synthetic_problem(N_FRAMES, np.random.default_rng(7), no_pose_block=NO_POSE_BLOCK, gaps=(25,))
+
+
+@pytest.fixture(scope="module")
+def results(problem):
+    """Batch result of every variant on the shared problem (computed once)."""
+    return {v: refine_batch(problem.frames, PRESETS[v.lower()]) for v in VARIANTS}
+
+
+def _numeric_jacobians(factor, values, keys, eps=1e-6):
+    out = []
+    for key in keys:
+        cols = []
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = eps
+            plus, minus = gtsam.Values(values), gtsam.Values(values)
+            plus.update(key, values.atPose3(key).retract(d))
+            minus.update(key, values.atPose3(key).retract(-d))
+            cols.append((factor.unwhitenedError(plus) - factor.unwhitenedError(minus)) / (2 * eps))
+        out.append(np.stack(cols, axis=1))
+    return out
+
+
+def _scene(rng, n=60):
+    """Two camera poses b = a * rel and n points seen by both: (pose_a, pose_b, uv_a, uv_b, points)."""
+    pose_a = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.05, -0.3, 0.1), np.array([3.0, -2.0, 1.5]))
+    rel = gtsam.Pose3(gtsam.Rot3.RzRyRx(0.01, 0.03, -0.02), np.array([0.2, -0.05, 1.1]))
+    pose_b = pose_a.compose(rel)
+    pc_b = np.column_stack([rng.uniform(-4, 4, (n, 2)), rng.uniform(4, 30, n)])
+    pts = pc_b @ pose_b.rotation().matrix().T + pose_b.translation()
+    pc_a = (pts - pose_a.translation()) @ pose_a.rotation().matrix()
+    return pose_a, pose_b, CAM.project(pc_a), CAM.project(pc_b), pts
+
+
+# ---------------------------------------------------------------------------------- factors
+
+@pytest.mark.parametrize("robust", [None, ("huber", 3.0), ("cauchy", 3.0)])
+def test_sampson_factor_is_zero_for_exact_matches_and_its_jacobian_matches_numerical_differentiation(rng, robust):
+    pose_a, pose_b, uv_a, uv_b, _ = _scene(rng)
+    factor = make_sampson_factor(X(0), X(1), uv_a, uv_b, CAM, CAM, gtsam.noiseModel.Unit.Create(len(uv_a)),
+                                 sigma_px=1.0, robust=robust)
+    values = gtsam.Values()
+    values.insert(X(0), pose_a)
+    values.insert(X(1), pose_b)
+    np.testing.assert_allclose(factor.unwhitenedError(values), 0.0, atol=1e-9)
+    # Away from the optimum (and with noisy matches so the robust kernels bend) the Jacobian is exact.
+    noisy = make_sampson_factor(X(0), X(1), uv_a + rng.normal(size=uv_a.shape) * 4.0, uv_b, CAM, CAM,
+                                gtsam.noiseModel.Unit.Create(len(uv_a)), sigma_px=1.0, robust=robust)
+    values.update(X(1), pose_b.retract(rng.normal(size=6) * 0.01))
+    analytic = noisy.linearize(values).jacobian()[0]
+    numeric = _numeric_jacobians(noisy, values, [X(0), X(1)])
+    scale = max(np.abs(numeric[0]).max(), np.abs(numeric[1]).max())
+    np.testing.assert_allclose(analytic[:, :6], numeric[0], atol=1e-6 * scale)
+    np.testing.assert_allclose(analytic[:, 6:], numeric[1], atol=1e-6 * scale)
+
+
+def test_sampson_residual_magnitude_equals_the_twoview_sampson_error_in_pixels(rng):
+    twoview = pytest.importorskip("cyberloc_ros.twoview")
+    square = PinholeCamera(width=800, height=400, fx=500.0, fy=500.0, cx=400.0, cy=200.0)
+    pose_a, pose_b, uv_a, uv_b, _ = _scene(rng)
+    uv_a = uv_a + rng.normal(size=uv_a.shape)
+    factor = make_sampson_factor(X(0), X(1), uv_a, uv_b, square, square, gtsam.noiseModel.Unit.Create(len(uv_a)),
+                                 sigma_px=1.0, robust=None)
+    values = gtsam.Values()
+    values.insert(X(0), pose_a)
+    values.insert(X(1), pose_b)
+    cam_b_from_cam_a = pose_b.between(pose_a).matrix()
+    expected = twoview.sampson_errors_px(cam_b_from_cam_a, uv_a, uv_b, square, square)
+    np.testing.assert_allclose(np.abs(factor.unwhitenedError(values)), expected, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("robust", [None, ("huber", 3.0), ("cauchy", 3.0)])
+def test_reprojection_factor_is_zero_for_exact_points_and_its_jacobian_matches_numerical_differentiation(
+        rng, robust):
+    _, pose, _, uv, pts = _scene(rng)
+    factor = make_reprojection_factor(X(0), uv, pts, CAM, gtsam.noiseModel.Unit.Create(2 * len(uv)),
+                                      sigma_px=1.0, robust=robust, min_depth_m=0.1)
+    values = gtsam.Values()
+    values.insert(X(0), pose)
+    np.testing.assert_allclose(factor.unwhitenedError(values), 0.0, atol=1e-9)
+    noisy = make_reprojection_factor(X(0), uv + rng.normal(size=uv.shape) * 4.0, pts, CAM,
+                                     gtsam.noiseModel.Unit.Create(2 * len(uv)), sigma_px=1.0, robust=robust,
+                                     min_depth_m=0.1)
+    values.update(X(0), pose.retract(rng.normal(size=6) * 0.01))
+    analytic = noisy.linearize(values).jacobian()[0]
+    numeric = _numeric_jacobians(noisy, values, [X(0)])[0]
+    np.testing.assert_allclose(analytic, numeric, atol=1e-6 * np.abs(numeric).max())
+
+
+def test_cached_factor_returns_the_same_residual_and_jacobian_as_an_uncached_one(rng):
+    _, pose, _, uv, pts = _scene(rng)
+    uv = uv + rng.normal(size=uv.shape)
+    plain, cached = (make_reprojection_factor(X(0), uv, pts, CAM, gtsam.noiseModel.Unit.Create(2 * len(uv)),
+                                              sigma_px=1.0, robust=("huber", 3.0), min_depth_m=0.1, cache=c)
+                     for c in (False, True))
+    values = gtsam.Values()
+    for step in (0.0, 0.01):
+        values.insert_or_assign(X(0), pose.retract(np.full(6, step)))
+        for _ in range(2):
+            np.testing.assert_array_equal(cached.unwhitenedError(values), plain.unwhitenedError(values))
+            np.testing.assert_array_equal(cached.linearize(values).jacobian()[0],
+                                          plain.linearize(values).jacobian()[0])
+
+
+def test_pose_solver_recovers_the_pose_from_exact_correspondences(rng):
+    _, pose, _, uv, pts = _scene(rng)
+    start = pose.retract(np.array([0.02, -0.01, 0.03, 0.3, -0.2, 0.4])).matrix()
+    solved, cost = solve_pose_from_points(start, uv, pts, CAM)
+    np.testing.assert_allclose(solved, pose.matrix(), atol=1e-6)
+    assert cost < 1e-12
+
+
+# ---------------------------------------------------------------------------------- batch
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_each_variant_reduces_the_error_of_the_raw_global_poses(problem, results, variant):
+    truth = problem.world_from_cam0_true
+    inlier = problem.has_pose & ~problem.outlier
+    raw = _trans_err(problem.raw_poses(), truth)[inlier]
+    res = results[variant]
+    err = _trans_err(res.world_from_cam0, truth)
+    assert res.valid.all() and res.converged
+    assert err[inlier].mean() < 0.75 * raw.mean(), (variant, err[inlier].mean(), raw.mean())
+    assert np.mean(err < 0.1) > np.mean(np.where(problem.has_pose, _trans_err(problem.raw_poses(), truth), 1e9) < 0.1)
+    assert err.max() < 0.2          # outliers are metres off; refined poses all come back
+
+
+def test_pgba_is_at_least_as_good_as_pgo_in_mean_error_and_recall(problem, results):
+    truth = problem.world_from_cam0_true
+    pgo = _trans_err(results["PGO"].world_from_cam0, truth)
+    pgba = _trans_err(results["PGBA"].world_from_cam0, truth)
+    assert pgba.mean() <= pgo.mean()
+    assert np.mean(pgba < 0.1) >= np.mean(pgo < 0.1)
+    assert np.mean(pgba < 0.05) >= np.mean(pgo < 0.05)
+
+
+@pytest.mark.parametrize("variant", ["PGO", "PGBA"])
+def test_injected_outlier_poses_end_with_weight_below_0_1_and_inliers_above_0_5(problem, results, variant):
+    w = results[variant].weights
+    assert problem.outlier.sum() >= 3
+    assert np.all(w[problem.outlier] < 0.1), w[problem.outlier]
+    assert np.all(w[problem.has_pose & ~problem.outlier] > 0.5)
+    assert np.all(np.isnan(w[~problem.has_pose]))
+
+
+def test_frames_without_a_global_pose_are_bridged_by_odometry(problem, results):
+    start, length = NO_POSE_BLOCK
+    block = np.arange(start, start + length)
+    assert not problem.has_pose[block].any()
+    res = results["PGBA"]
+    assert res.valid[block].all()
+    err = _trans_err(res.world_from_cam0, problem.world_from_cam0_true)
+    assert err[block].max() < 0.15          # 8 frames of 2 cm-per-axis odometry noise: ~7 cm mid-bridge
+    # Poses stay consistent with the odometry across the bridge.
+    for k in block:
+        rel = np.linalg.inv(res.world_from_cam0[k - 1]) @ res.world_from_cam0[k]
+        z = problem.frames[k].cam_prev_from_cam
+        assert np.linalg.norm(rel[:3, 3] - z[:3, 3]) < 0.1
+
+
+# The generator's noise: P_k ~5 cm per axis (+ PnP noise), odometry 2 cm / 2 mrad (+1 % scale bias).
+MATCHED = dict(prior_sigma_trans_m=0.052, prior_sigma_rot_rad=0.004, odom_sigma_trans_m=0.02, odom_sigma_rot_rad=0.002)
+
+
+@pytest.mark.parametrize("sigmas", [{}, MATCHED], ids=["default-sigmas", "matched-sigmas"])
+def test_covariance_is_symmetric_psd_and_one_sigma_covers_about_68_percent_of_position_errors(sigmas):
+    prob = make_synthetic_problem(160, np.random.default_rng(11))
+    res = refine_batch(prob.frames, replace(PRESETS["pgba"], **sigmas))
+    cov = res.covariances_ros
+    assert cov.shape == (160, 6, 6)
+    np.testing.assert_allclose(cov, cov.transpose(0, 2, 1), atol=1e-15)
+    assert np.linalg.eigvalsh(cov).min() > 0
+    sigma = np.sqrt(np.diagonal(cov[:, :3, :3], axis1=1, axis2=2))
+    inside = np.abs(res.world_from_cam0[:, :3, 3] - prob.world_from_cam0_true[:, :3, 3]) < sigma
+    coverage = float(inside.mean())
+    print(f"1-sigma position coverage (PGBA, 160 frames x 3 axes, {sigmas or 'default'}): {coverage:.3f}")
+    assert 0.45 <= coverage <= 0.90
+    # Translations are metres, rotations radians: ROS order puts the ~5 cm block first.
+    assert np.median(sigma) > 5 * np.median(np.sqrt(np.diagonal(cov[:, 3:, 3:], axis1=1, axis2=2)))
+
+
+def test_ros_covariance_reorders_to_position_first_and_rotates_into_the_map_frame():
+    rot = gtsam.Rot3.Rz(np.pi / 2).matrix()
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[:3, 3] = [10.0, 5.0, 1.0]
+    body = np.diag([1e-4, 2e-4, 3e-4, 1.0, 4.0, 9.0])         # gtsam: [rot xyz, trans xyz] in the camera frame
+    ros = ros_covariance_from_gtsam(pose, body)
+    # Rz(90 deg) maps camera x to map y: map-frame position variances are (4, 1, 9).
+    np.testing.assert_allclose(np.diag(ros), [4.0, 1.0, 9.0, 2e-4, 1e-4, 3e-4], atol=1e-12)
+
+
+def test_single_frame_covariance_equals_the_weighted_prior_in_ros_order():
+    cfg = replace(PRESETS["pgo"], prior_sigma_rot_rad=0.02, prior_sigma_trans_m=0.3)
+    frame = RefineFrame(stamp_ns=1, camera=CAM, world_from_cam0=gtsam.Pose3(gtsam.Rot3.Ry(0.4),
+                                                                              np.array([1.0, 2, 3])).matrix())
+    res = refine_batch([frame], cfg)
+    w = res.weights[0]
+    assert w == pytest.approx(1.0)          # X = P: d2 = 0
+    np.testing.assert_allclose(np.diag(res.covariances_ros[0]), [0.09] * 3 + [4e-4] * 3, rtol=1e-6)
+
+
+def test_skip_constraints_enter_the_graph_and_keep_the_result_accurate():
+    prob = make_synthetic_problem(60, np.random.default_rng(5), skip_every=10, skip_length=5)
+    assert sum(len(f.skips) for f in prob.frames) >= 4
+    cfg = PRESETS["pgba"]
+    problem = prepare_problem(prob.frames, cfg)
+    assert sum(e.b - e.a == 5 for e in problem.edges) == sum(len(f.skips) for f in prob.frames)
+    poses = initial_poses(problem.frames, problem.edges, cfg.seed_min_inliers)
+    graph, values = build_graph(problem, {k: 1.0 for k in poses}, poses)
+    assert values.size() == 60
+    res = refine_batch(prob.frames, cfg, compute_covariance=False)
+    assert _trans_err(res.world_from_cam0, prob.world_from_cam0_true).mean() < 0.05
+
+
+def test_initialisation_starts_at_seeds_and_chains_odometry_from_the_most_recent_seed():
+    step = np.eye(4)
+    step[:3, 3] = [0.0, 0.0, 1.0]                              # each frame 1 m forward
+    seeds = {1: np.eye(4), 3: np.eye(4)}
+    seeds[3] = seeds[3].copy()
+    seeds[3][:3, 3] = [5.0, 0.0, 0.0]                          # deliberately inconsistent with frame 1
+    uv = np.zeros((60, 2))
+    pts = np.zeros((60, 3))
+    frames = []
+    for k in range(5):
+        pose = seeds.get(k)
+        frames.append(RefineFrame(stamp_ns=k + 1, camera=CAM, world_from_cam0=pose,
+                                  uv_inliers=uv if pose is not None else np.zeros((0, 2)),
+                                  points_in_world=pts if pose is not None else np.zeros((0, 3)),
+                                  cam_prev_from_cam=step if k else None))
+    problem = prepare_problem(frames, PRESETS["pgo"])
+    init = initial_poses(problem.frames, problem.edges, seed_min_inliers=50)
+    np.testing.assert_allclose(init[0][:3, 3], [0, 0, -1])     # before the first seed: backwards
+    np.testing.assert_allclose(init[2][:3, 3], [0, 0, 1])      # from the seed at 1
+    np.testing.assert_allclose(init[3][:3, 3], [5, 0, 0])      # seeds keep P_k
+    np.testing.assert_allclose(init[4][:3, 3], [5, 0, 1])      # from the most recent seed, 3
+
+
+def test_frames_unconnected_to_any_global_pose_are_reported_unobservable():
+    prob = make_synthetic_problem(12, np.random.default_rng(3), no_pose_fraction=0.0, outlier_fraction=0.0)
+    frames = list(prob.frames)
+    # A tracking gap at 8, and no global poses from 8 on: frames 8-11 float free.
+    for k in range(8, 12):
+        frames[k] = replace(frames[k], world_from_cam0=None, uv_inliers=np.zeros((0, 2)),
+                            points_in_world=np.zeros((0, 3)), num_inliers=None)
+    frames[8] = replace(frames[8], cam_prev_from_cam=None, matches_prev=None)
+    res = refine_batch(frames, PRESETS["pgba"])
+    assert res.valid[:8].all() and not res.valid[8:].any()
+    assert np.isnan(res.world_from_cam0[8:]).all()
+    assert res.pose(9).world_from_cam0 is None and "odometry" in res.pose(9).failure
+
+
+def test_inputs_with_wrong_shapes_or_stamps_are_rejected_with_named_errors():
+    with pytest.raises(RefineError, match="variant"):
+        RefineConfig(variant="BA")
+    with pytest.raises(RefineError, match=r"\(N, 3\)"):
+        RefineFrame(stamp_ns=1, camera=CAM, world_from_cam0=np.eye(4), uv_inliers=np.zeros((4, 2)),
+                    points_in_world=np.zeros((4, 2)))
+    matches = TwoViewMatches(stamp_a_ns=5, stamp_b_ns=2, uv_a=np.zeros((3, 2)), uv_b=np.zeros((3, 2)))
+    with pytest.raises(RefineError, match="matches_prev"):
+        RefineFrame(stamp_ns=3, camera=CAM, matches_prev=matches)
+    frames = [RefineFrame(stamp_ns=2, camera=CAM, world_from_cam0=np.eye(4)),
+              RefineFrame(stamp_ns=2, camera=CAM, world_from_cam0=np.eye(4))]
+    with pytest.raises(RefineError, match="increasing"):
+        refine_batch(frames, PRESETS["pgo"])
+    with pytest.raises(RefineError, match="later frame"):
+        RefineFrame(stamp_ns=3, camera=CAM, skips=(FrameLink(stamp_a_ns=4, cam_a_from_cam_b=np.eye(4)),))
+
+
+# ---------------------------------------------------------------------------------- online
+
+def test_fixed_lag_refiner_publishes_each_frame_at_once_and_ends_close_to_batch(problem, results):
+    refiner = FixedLagRefiner(PRESETS["pgba_online"], window=30)
+    for k, frame in enumerate(problem.frames):
+        out = refiner.push(frame)
+        assert out.stamp_ns == frame.stamp_ns
+        assert out.world_from_cam0 is not None and out.covariance_ros.shape == (6, 6)
+        assert np.isnan(out.weight) != problem.has_pose[k]
+    online = refiner.poses()
+    batch = results["PGBA"]
+    diff = _trans_err(online.world_from_cam0, batch.world_from_cam0)
+    assert online.valid.all()
+    assert diff.mean() < 0.005 and diff.max() < 0.03, (diff.mean(), diff.max())
+    truth = problem.world_from_cam0_true
+    assert _trans_err(online.world_from_cam0, truth).mean() < 1.1 * _trans_err(batch.world_from_cam0, truth).mean()
+    assert np.all(online.weights[problem.outlier] < 0.1)
+    assert refiner.stats["marginalised"] == len(problem.frames) - 30
+
+
+def test_fixed_lag_refiner_back_fills_frames_pushed_before_the_first_global_pose():
+    prob = make_synthetic_problem(20, np.random.default_rng(9), no_pose_fraction=0.0, outlier_fraction=0.0)
+    frames = [replace(f, world_from_cam0=None, uv_inliers=np.zeros((0, 2)), points_in_world=np.zeros((0, 3)),
+                      num_inliers=None) if k < 4 else f for k, f in enumerate(prob.frames)]
+    refiner = FixedLagRefiner(PRESETS["pgba_online"], window=10)
+    first = [refiner.push(f) for f in frames[:4]]
+    assert all(p.world_from_cam0 is None and p.failure for p in first)
+    for f in frames[4:]:
+        refiner.push(f)
+    err = _trans_err(refiner.poses().world_from_cam0, prob.world_from_cam0_true)
+    assert np.isfinite(err).all() and err.max() < 0.2
+
+
+def test_fixed_lag_refiner_rejects_out_of_order_stamps(problem):
+    refiner = FixedLagRefiner(PRESETS["pgo"], window=5)
+    refiner.push(problem.frames[1])
+    with pytest.raises(RefineError, match="not after"):
+        refiner.push(problem.frames[0])
+
+
+# ---------------------------------------------------------------------------------- polishing
+
+def test_polishing_prunes_correspondences_far_from_the_refined_pose_and_resolves_the_map_pose(rng):
+    _, pose, _, uv, pts = _scene(rng, n=120)
+    truth = pose.matrix()
+    uv = uv + rng.normal(size=uv.shape) * 0.5
+    # 40 matches that agree with another place (a pose 3 m away) pull a plain solve off.
+    wrong_pose = pose.compose(gtsam.Pose3(gtsam.Rot3.Rz(0.05), np.array([3.0, 0.0, 0.5]))).matrix()
+    pc = np.column_stack([rng.uniform(-4, 4, (40, 2)), rng.uniform(5, 30, 40)])
+    uv_bad = CAM.project(pc)
+    pts_bad = pc @ wrong_pose[:3, :3].T + wrong_pose[:3, 3]
+    biased, _ = solve_pose_from_points(truth, np.vstack([uv, uv_bad]), np.vstack([pts, pts_bad]), CAM)
+    assert np.linalg.norm(biased[:3, 3] - truth[:3, 3]) > 0.3
+    cand = Candidate(map_id="m1", world_from_cam0=biased, num_inliers=160, uv_inliers=np.vstack([uv, uv_bad]),
+                     points_in_world=np.vstack([pts, pts_bad]))
+    failed = Candidate(map_id="m2", world_from_cam0=None, failure="no retrieval")
+    refined = gtsam.Pose3(truth).retract(np.array([5e-4, -3e-4, 2e-4, 0.01, -0.008, 0.006])).matrix()
+    polished = polish_candidates(refined, [cand, failed], CAM)
+    assert polished[1] is failed
+    assert polished[0].num_inliers == 120 and polished[0].stats["polish_total"] == 160
+    assert np.linalg.norm(polished[0].world_from_cam0[:3, 3] - truth[:3, 3]) < 0.02
+    # Frame-level helper: frames without a refined pose pass through unchanged.
+    res = refine_batch([RefineFrame(stamp_ns=7, camera=CAM, world_from_cam0=refined)], PRESETS["pgo"],
+                       compute_covariance=False)
+    out = polish_frames(res, [FrameCandidates(stamp_ns=7, candidates=(cand,)),
+                              FrameCandidates(stamp_ns=8, candidates=(cand,))], CAM)
+    assert out[0].candidates[0].num_inliers == 120 and out[1].candidates[0] is cand
+
+
+def test_polishing_reports_a_failure_when_too_few_matches_agree_with_the_refined_pose(rng):
+    _, pose, _, uv, pts = _scene(rng, n=30)
+    far = pose.compose(gtsam.Pose3(gtsam.Rot3(), np.array([5.0, 0.0, 0.0]))).matrix()
+    cand = Candidate(map_id="m1", world_from_cam0=pose.matrix(), num_inliers=30, uv_inliers=uv, points_in_world=pts)
+    out = polish_candidates(far, [cand], CAM)[0]
+    assert not out.ok and "polish" in out.failure
+
+
+def test_refine_frame_from_candidate_takes_the_pose_and_inliers_or_nothing_on_failure(rng):
+    uv = rng.uniform(0, 400, (20, 2))
+    pts = rng.uniform(-5, 5, (20, 3)) + [0, 0, 10]
+    ok = Candidate(map_id="m", world_from_cam0=np.eye(4), num_inliers=25, uv_inliers=uv, points_in_world=pts)
+    frame = RefineFrame.from_candidate(5, ok, CAM, cam_prev_from_cam=np.eye(4))
+    assert frame.has_pose and frame.num_inliers == 25 and len(frame.uv_inliers) == 20
+    failed = RefineFrame.from_candidate(5, Candidate(map_id="m", world_from_cam0=None, failure="pnp"), CAM)
+    assert not failed.has_pose and failed.num_inliers == 0 and failed.cam_prev_from_cam is None
