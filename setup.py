@@ -6,6 +6,11 @@ PACKAGE = "cyberloc_ros"
 # One console script per node; the orchestrator and users start nodes by these names.
 NODE_ENTRY_POINTS = [
     "cyberloc_replay = cyberloc_ros.nodes.replay:main",
+    "cyberloc_retrieval = cyberloc_ros.nodes.retrieval:main",
+    "cyberloc_matcher = cyberloc_ros.nodes.matcher:main",
+    "cyberloc_pnp = cyberloc_ros.nodes.pnp:main",
+    "cyberloc_consensus = cyberloc_ros.nodes.consensus:main",
+    "cyberloc_refiner = cyberloc_ros.nodes.refiner:main",
 ]
 
 setup(

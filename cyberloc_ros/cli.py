@@ -18,6 +18,7 @@ _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("cyberloc_ros.commands.synth", "render a synthetic multi-season scene as 4Seasons recordings"),
     "map": ("cyberloc_ros.commands.map", "build the four maps and the retrieval database of a reference bag"),
     "map-info": ("cyberloc_ros.commands.map_info", "validate a map directory and print its summary"),
+    "localize": ("cyberloc_ros.commands.localize", "run the node graph on a replayed query bag: poses.tum, report.json"),
     "evaluate": ("cyberloc_ros.commands.evaluate", "recall of a run's poses against the query bag's ground truth"),
     "demo": ("cyberloc_ros.commands.demo", "synthetic scene -> bags -> maps -> localize -> evaluate (the main job)"),
     "bench": ("cyberloc_ros.commands.bench", "run a benchmark: print a markdown table, write JSON"),

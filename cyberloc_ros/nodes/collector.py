@@ -2,7 +2,7 @@
 
 Subscribes the query images (raw CDR: only the header stamp is read), ``/cyberloc/pose``,
 ``/cyberloc/frame_done`` (std_msgs/Header; ``frame_id`` = "ok" or "no_pose: <reason>") and
-``/diagnostics`` (per-stage times as ``time_<stage>_s`` values).
+``/diagnostics`` (per-stage times as ``time_<stage>_ms_last`` values).
 """
 from __future__ import annotations
 
@@ -59,8 +59,9 @@ class CollectorNode(Node):
     def _on_diag(self, msg: object) -> None:
         for st in getattr(msg, "status", []):
             for kv in st.values:
-                if kv.key.startswith("time_") and kv.key.endswith("_s"):
+                # Nodes report `time_<stage>_ms_last` (see nodes.common.Diagnostics).
+                if kv.key.startswith("time_") and kv.key.endswith("_ms_last"):
                     try:
-                        self.ledger.stage_time(f"{st.name}/{kv.key[5:-2]}", float(kv.value))
+                        self.ledger.stage_time(f"{st.hardware_id}/{kv.key[5:-8]}", float(kv.value) / 1e3)
                     except ValueError:
                         continue

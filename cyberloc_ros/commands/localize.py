@@ -1,0 +1,218 @@
+"""``cyberloc localize``: run the node graph on a replayed query bag and write poses.tum + report.json.
+
+By default the five nodes run as separate processes (supervised: a crashed node is restarted,
+see :mod:`cyberloc_ros.orchestrator`), the replay as a sixth; ``--single-process`` runs them all
+in this process. The run waits until the graph is ready (every node subscribed), replays, waits
+until every published frame is accounted for (or a stall timeout), and shuts down cleanly. The
+localizer never reads the query's ground truth.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_arguments", "run"]
+
+# Topic -> subscribers that must exist before replay starts (the collector adds one on images).
+READY_SUBSCRIPTIONS = {
+    "/cam0/image_rect": 2, "/cam1/image_rect": 1, "/cyberloc/features": 1, "/cyberloc/retrieval": 1,
+    "/cyberloc/correspondences": 1, "/cyberloc/candidates": 1, "/cyberloc/candidate_inliers": 1,
+    "/cyberloc/selected": 1, "/cyberloc/selected_inliers": 1, "/cyberloc/tracks": 2, "/slam/odometry": 1,
+    "/cyberloc/pose": 1, "/cyberloc/frame_done": 1,
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the arguments of ``cyberloc localize``."""
+    parser.add_argument("--maps", type=Path, nargs="+", required=True, metavar="MAP_DIR", help="reference maps")
+    parser.add_argument("--bag", type=Path, required=True, metavar="QUERY_BAG", help="query bag to replay")
+    parser.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run directory to write")
+    parser.add_argument("--rate", type=float, default=0.0,
+                        help="replay rate: 1.0 = recorded speed (frames the graph cannot take are dropped and "
+                             "counted), 0 = as fast as the graph takes it with back-pressure (default)")
+    parser.add_argument("--every", type=int, default=1, metavar="N", help="localize every N-th image only")
+    parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
+    parser.add_argument("--variant", default="PGBA", help="refinement variant (PGO, PGO_2D2D, PGO_2D3D, PGBA)")
+    parser.add_argument("--ready-timeout", type=float, default=180.0, metavar="S",
+                        help="give up if the graph is not ready after S seconds")
+    parser.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
+                        help="after the replay ends, stop when no frame finished for S seconds")
+    parser.add_argument("--max-restarts", type=int, default=3, help="restarts per crashed node process")
+
+
+def _params(args: argparse.Namespace) -> dict[str, dict[str, object]]:
+    maps = [str(p.resolve()) for p in args.maps]
+    return {"/**": {"maps": maps, "use_sim_time": True, "every": int(args.every)},
+            "/cyberloc_refiner": {"variant": args.variant}}
+
+
+def _wait_ready(node: Any, graph: Any, timeout_s: float) -> dict[str, int]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        counts = {t: node.count_subscribers(t) for t in READY_SUBSCRIPTIONS}
+        missing = {t: c for t, c in counts.items() if c < READY_SUBSCRIPTIONS[t]}
+        if not missing:
+            return counts
+        if graph is not None:
+            graph.supervise()
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"graph not ready after {timeout_s:.0f} s; topics without subscribers: {missing}")
+        time.sleep(0.2)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the graph; exit 0 when every frame is accounted for, 1 when some were lost, 2 on bad input."""
+    import psutil
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+
+    from cyberloc_ros.bagio import BagError, bag_summary
+    from cyberloc_ros.evaluation import write_tum
+    from cyberloc_ros.ledger import FrameLedger
+    from cyberloc_ros.mapstore import MapError, MapStore
+    from cyberloc_ros.nodes.collector import CollectorNode
+    from cyberloc_ros.orchestrator import GRAPH_NODES, NodeProcess, ProcessGraph, RestartPolicy, write_params_file
+
+    out: Path = args.out
+    try:
+        summary = bag_summary(args.bag)
+        stores = [MapStore.open(p, verify_checksums=False) for p in args.maps]
+    except (BagError, MapError) as exc:
+        print(f"cyberloc localize: error: {exc}", file=sys.stderr)
+        return 2
+    if "/cam0/image_rect" not in {t.name for t in summary.topics}:
+        print(f"cyberloc localize: error: bag {args.bag} has no /cam0/image_rect", file=sys.stderr)
+        return 2
+    anchor = stores[0].anchor
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    params = write_params_file(out / "params.yaml", _params(args))
+    env = dict(os.environ)
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    ledger = FrameLedger()
+    collector = CollectorNode(ledger, context=ctx)
+    nodes_inproc: list[Any] = []
+    graph = None
+    replay_proc = None
+    t_start = time.monotonic()
+    executor: Any
+    try:
+        if args.single_process:
+            from rclpy.parameter import Parameter
+
+            from cyberloc_ros.nodes.consensus import ConsensusNode
+            from cyberloc_ros.nodes.matcher import MatcherNode
+            from cyberloc_ros.nodes.pnp import PnPNode
+            from cyberloc_ros.nodes.refiner import RefinerNode
+            from cyberloc_ros.nodes.retrieval import RetrievalNode
+
+            common = [Parameter("maps", value=[str(p.resolve()) for p in args.maps]),
+                      Parameter("use_sim_time", value=True)]
+            nodes_inproc = [RetrievalNode(context=ctx, parameter_overrides=[*common, Parameter("every",
+                                                                                                value=args.every)]),
+                            MatcherNode(context=ctx, parameter_overrides=common),
+                            PnPNode(context=ctx, parameter_overrides=common),
+                            ConsensusNode(context=ctx, parameter_overrides=common),
+                            RefinerNode(context=ctx, parameter_overrides=[*common[1:],
+                                                                          Parameter("variant", value=args.variant)])]
+            executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+            for n in nodes_inproc:
+                executor.add_node(n)
+        else:
+            procs = [NodeProcess(name=name, module=module, env=env, log_path=out / "logs" / f"{name}.log",
+                                 argv=["--ros-args", "--params-file", str(params), "-r", f"__node:=cyberloc_{name}"])
+                     for name, module in GRAPH_NODES]
+            graph = ProcessGraph(procs, RestartPolicy(max_restarts=args.max_restarts))
+            graph.start()
+            executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(collector)
+        spin = threading.Thread(target=executor.spin, daemon=True)
+        spin.start()
+        ready = _wait_ready(collector, graph, args.ready_timeout)
+        t_ready = time.monotonic()
+        print(f"graph ready in {t_ready - t_start:.1f} s ({len(ready)} topics subscribed); replaying {args.bag}",
+              flush=True)
+        replay_cmd = [sys.executable, "-m", "cyberloc_ros.nodes.replay", "--bag", str(args.bag), "--rate",
+                      str(args.rate), "--summary", str(out / "replay.json")]
+        if args.rate == 0:
+            replay_cmd += ["--ack-topic", "/cyberloc/frame_done", "--max-in-flight", "2"]
+        with (out / "logs" / "replay.log").open("w") as log:
+            replay_proc = __import__("subprocess").Popen(replay_cmd, env=env, stdout=log, stderr=log)
+            rss_peak: dict[str, float] = {}
+            while replay_proc.poll() is None:
+                if graph is not None:
+                    graph.supervise()
+                _sample_rss(rss_peak, graph, replay_proc.pid)
+                time.sleep(0.25)
+        replay = json.loads((out / "replay.json").read_text()) if (out / "replay.json").is_file() else {}
+        published = int(replay.get("published", {}).get("/cam0/image_rect", 0))
+        expected = published if args.every <= 1 else len(range(0, published, args.every))
+        last_progress, last_finished = time.monotonic(), -1
+        while ledger.finished < expected:
+            if ledger.finished != last_finished:
+                last_finished, last_progress = ledger.finished, time.monotonic()
+            if time.monotonic() - last_progress > args.stall_timeout:
+                break
+            if graph is not None:
+                graph.supervise()
+            _sample_rss(rss_peak, graph, None)
+            time.sleep(0.25)
+        t_end = time.monotonic()
+    except TimeoutError as exc:
+        print(f"cyberloc localize: error: {exc} (logs in {out / 'logs'})", file=sys.stderr)
+        return 2
+    finally:
+        if replay_proc is not None and replay_proc.poll() is None:
+            replay_proc.terminate()
+        if graph is not None:
+            graph.stop()
+        for n in nodes_inproc:
+            n.destroy_node()
+        executor.shutdown(timeout_sec=2.0)
+        collector.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+    poses = ledger.poses()
+    write_tum(out / "poses.tum", poses)
+    rep = ledger.summary(frames_published=expected)
+    rep.update({
+        "mode": "single-process" if args.single_process else "multi-process",
+        "bag": str(args.bag), "maps": [str(p) for p in args.maps], "rate": args.rate, "every": args.every,
+        "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
+        "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
+        "replay": replay, "peak_rss_mb": rss_peak,
+        "restarts": graph.events if graph is not None else [],
+        "reads_query_ground_truth": False,
+    })
+    (out / "report.json").write_text(json.dumps(rep, indent=1))
+    lost = rep["frames_lost"]
+    print(f"{rep['frames_localized']}/{expected} frames localized, {rep['frames_failed']} failed, {lost} lost; "
+          f"latency p50 {rep['latency_s']['p50']} s p95 {rep['latency_s']['p95']} s; wrote {out}")
+    return 0 if lost == 0 else 1
+
+
+def _sample_rss(peak: dict[str, float], graph: Any, replay_pid: int | None) -> None:
+    import psutil
+
+    pids = {"orchestrator": os.getpid()}
+    if graph is not None:
+        pids.update({n.name: n.proc.pid for n in graph.nodes if n.alive})
+    if replay_pid is not None:
+        pids["replay"] = replay_pid
+    total = 0.0
+    for name, pid in pids.items():
+        try:
+            mb = psutil.Process(pid).memory_info().rss / 2**20
+        except psutil.Error:
+            continue
+        total += mb
+        peak[name] = max(peak.get(name, 0.0), round(mb, 1))
+    peak["total"] = max(peak.get("total", 0.0), round(total, 1))

@@ -1,0 +1,250 @@
+"""Refiner node: EM fixed-lag refinement of the selected poses with the SLAM odometry; publishes /cyberloc/pose.
+
+Subscribes ``/cyberloc/selected`` + ``/cyberloc/selected_inliers`` + ``/cyberloc/tracks`` (joined by
+stamp), ``/slam/odometry`` and ``/cam0/camera_info``. Publishes, for every frame it can refine,
+``/cyberloc/pose`` (geometry_msgs/PoseWithCovarianceStamped, frame ``map``, stamp = the image's,
+RELIABLE, covariance from the GTSAM marginals in ROS order), ``/cyberloc/odometry``
+(nav_msgs/Odometry), ``/cyberloc/path`` (nav_msgs/Path); for every frame ``/cyberloc/frame_done``
+(std_msgs/Header, frame_id "ok" or "no_pose: <reason>": the replay's back-pressure ack); and
+``/diagnostics``. The body frame is ``cam0`` by default, or ``base_link`` (any name) through the
+static ``base_from_cam0`` extrinsic. With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
+goes on ``/tf`` as robot_localization / AMCL do.
+"""
+from __future__ import annotations
+
+import numpy as np
+from rclpy.node import Node
+
+from cyberloc_ros.dds import ensure_host_local_dds
+from cyberloc_ros.geometry import check_transform, invert_transform, transform_from_tq
+from cyberloc_ros.nodes.common import (
+    PIPELINE_ERRORS,
+    Diagnostics,
+    NodeConfigError,
+    StampSync,
+    declare_input_qos,
+    declare_parameter,
+    decode_table,
+    run_node,
+)
+from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
+from cyberloc_ros.records import Candidate
+from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
+from cyberloc_ros.sync import SyncGroup
+from cyberloc_ros.tables import (
+    FRAME_DONE,
+    INFO0,
+    INLIER_DTYPE,
+    ODOMETRY,
+    POSE,
+    SELECTED,
+    SELECTED_DTYPE,
+    SELECTED_INLIERS,
+    TRACK_DTYPE,
+    TRACKS,
+    tracks_from_table,
+)
+
+__all__ = ["RefinerNode", "body_pose_and_covariance", "main"]
+
+MAP_FRAME = "map"
+
+
+def body_pose_and_covariance(map_from_cam0: np.ndarray, cov_ros: np.ndarray | None,
+                             base_from_cam0: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pose and ROS-order covariance of the body (base) frame from those of cam0 (static extrinsic)."""
+    cam0_from_base = invert_transform(base_from_cam0)
+    map_from_base = map_from_cam0 @ cam0_from_base
+    if cov_ros is None:
+        return map_from_base, None
+    lever = map_from_cam0[:3, :3] @ cam0_from_base[:3, 3]
+    jac = np.eye(6)
+    jac[:3, 3:] = -np.array([[0, -lever[2], lever[1]], [lever[2], 0, -lever[0]], [-lever[1], lever[0], 0]])
+    return map_from_base, jac @ cov_ros @ jac.T
+
+
+class RefinerNode(Node):
+    """Thin wiring around :class:`cyberloc_ros.online_refiner.OnlineRefiner`."""
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__("cyberloc_refiner", **kwargs)
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry, Path
+        from sensor_msgs.msg import CameraInfo, PointCloud2
+        from std_msgs.msg import Header
+
+        variant = declare_parameter(self, "variant", "PGBA", "refinement variant: PGO, PGO_2D2D, PGO_2D3D or PGBA")
+        window = declare_parameter(self, "window", 30, "fixed-lag window (frames)")
+        self.body_frame = declare_parameter(self, "body_frame", "cam0", "published body frame (cam0 or base_link)")
+        extr = declare_parameter(self, "base_from_cam0", [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+                                                          0.0, 0.0, 0.0, 0.0, 1.0],
+                                 "static extrinsic base_from_cam0, 16 values row-major (used unless body_frame=cam0)")
+        self.publish_tf = declare_parameter(self, "publish_tf", False, "broadcast map -> odom on /tf (needs tf2_msgs)")
+        self.path_length = declare_parameter(self, "path_length", 10000, "poses kept in /cyberloc/path")
+        presets = {"PGO": "pgo", "PGO_2D2D": "pgo_2d2d", "PGO_2D3D": "pgo_2d3d", "PGBA": "pgba_online"}
+        if variant not in presets:
+            raise NodeConfigError(f"parameter 'variant'={variant!r}; choose one of {', '.join(presets)}")
+        try:
+            self.base_from_cam0 = check_transform(np.asarray(extr, np.float64).reshape(4, 4), "base_from_cam0")
+        except ValueError as err:
+            raise NodeConfigError(f"parameter 'base_from_cam0': {err}") from err
+        self.config = OnlineRefinerConfig(refine=REFINE_PRESETS[presets[variant]], window=int(window))
+        qos = declare_input_qos(self)
+        self.diag = Diagnostics(self)
+        self.refiner: OnlineRefiner | None = None
+        self._tf_pub = self._make_tf_publisher() if self.publish_tf else None
+        self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, POSE, qos.table)
+        self.pub_odom = self.create_publisher(Odometry, "/cyberloc/odometry", qos.table)
+        self.pub_path = self.create_publisher(Path, "/cyberloc/path", qos.table)
+        self.pub_done = self.create_publisher(Header, FRAME_DONE, qos.table)
+        self._path: list = []
+        self._pending_odom: list = []
+        self._last_weight = float("nan")
+        self._header_cls = Header
+        self.diag.add_source(lambda: {"last_weight": f"{self._last_weight:.3f}"})
+        self.sync = StampSync(self, ("selected", "inliers", "tracks"), self._on_group, self.diag, timeout_s=5.0,
+                              capacity=50)
+        self.create_subscription(CameraInfo, INFO0, self._on_info, qos.table)
+        self.create_subscription(Odometry, ODOMETRY, self._on_odometry, qos.image)
+        for key, topic in (("selected", SELECTED), ("inliers", SELECTED_INLIERS), ("tracks", TRACKS)):
+            self.create_subscription(PointCloud2, topic, lambda m, k=key: self._on_table(k, m), qos.table)
+
+    def _make_tf_publisher(self) -> object | None:
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError:
+            self.get_logger().warning("publish_tf: tf2_msgs is not importable here; /tf is not published")
+            return None
+        return self.create_publisher(TFMessage, "/tf", 50)
+
+    def _on_info(self, msg: object) -> None:
+        from msg_bridges import camera_info_to_pinhole
+
+        if self.refiner is None:
+            try:
+                self.refiner = OnlineRefiner(camera_info_to_pinhole(msg), self.config)
+            except PIPELINE_ERRORS as err:
+                self.diag.error("camera_info", err)
+
+    def _on_odometry(self, msg: object) -> None:
+        from msg_bridges import odometry_to_record
+
+        if self.refiner is None:  # odometry before the first camera_info: keep the latest few
+            self._pending_odom = self._pending_odom[-200:] + [msg]
+            return
+        for m in self._pending_odom:
+            self._add_odometry(m, odometry_to_record)
+        self._pending_odom = []
+        self._add_odometry(msg, odometry_to_record)
+
+    def _add_odometry(self, msg: object, decode: object) -> None:
+        try:
+            rec = decode(msg)  # type: ignore[operator]
+        except PIPELINE_ERRORS as err:
+            self.diag.error("odometry", err)
+            return
+        assert self.refiner is not None
+        self.refiner.add_odometry(rec.stamp_ns, rec.parent_from_child)
+
+    def _on_table(self, key: str, msg: object) -> None:
+        from msg_bridges import header_stamp_ns
+
+        self.sync.add(key, header_stamp_ns(msg.header), msg)  # type: ignore[attr-defined]
+
+    def _selected(self, group: SyncGroup) -> Candidate | None:
+        if "selected" not in group.items:
+            raise ValueError("selection never arrived")
+        row = decode_table(group.items["selected"], SELECTED_DTYPE, SELECTED)
+        if len(row) != 1 or int(row["map"][0]) < 0:
+            return None
+        r = row[0]
+        inl = (decode_table(group.items["inliers"], INLIER_DTYPE, SELECTED_INLIERS) if "inliers" in group.items
+               else np.zeros(0, INLIER_DTYPE))
+        pose = transform_from_tq([r["tx"], r["ty"], r["tz"]], [r["qx"], r["qy"], r["qz"], r["qw"]], normalize=True)
+        return Candidate(map_id=f"map{int(r['map'])}", world_from_cam0=pose, num_inliers=int(r["num_inliers"]),
+                         uv_inliers=np.stack([inl["u"], inl["v"]], axis=1).astype(np.float64),
+                         points_in_world=np.stack([inl["x"], inl["y"], inl["z"]], axis=1))
+
+    def _on_group(self, group: SyncGroup) -> None:
+        stamp = group.stamp_ns
+        status = "ok"
+        try:
+            if self.refiner is None:
+                raise ValueError("no /cam0/camera_info received yet")
+            selected = self._selected(group)
+            tracks = None
+            if "tracks" in group.items:
+                tracks = tracks_from_table(decode_table(group.items["tracks"], TRACK_DTYPE, TRACKS), stamp)
+            with self.diag.stage("refine"):
+                result = self.refiner.add_frame(stamp, selected, tracks)
+            self.diag.count("frames")
+            self.diag.count("with_global_pose", int(result.had_global_pose))
+            self.diag.count("resets", int(result.reset))
+            pose = result.pose
+            if pose.world_from_cam0 is None:
+                status = f"no_pose: {pose.failure or 'not observable'}"
+                self.diag.count("no_pose")
+            else:
+                self._publish(stamp, pose.world_from_cam0, pose.covariance_ros)
+                self._last_weight = float(pose.weight)
+        except (*PIPELINE_ERRORS, ValueError) as err:
+            self.diag.error("frame", err)
+            status = f"no_pose: {err}"
+        done = self._header_cls()
+        done.stamp.sec, done.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
+        done.frame_id = status
+        self.pub_done.publish(done)
+
+    def _publish(self, stamp: int, map_from_cam0: np.ndarray, cov: np.ndarray | None) -> None:
+        from geometry_msgs.msg import PoseStamped
+
+        from msg_bridges import (
+            OdometryRecord,
+            StampedPoseWithCovariance,
+            make_header,
+            record_to_odometry,
+            record_to_pose_with_covariance_stamped,
+            transform_to_pose,
+        )
+
+        body = self.body_frame
+        pose, cov_b = (map_from_cam0, cov) if body == "cam0" else body_pose_and_covariance(map_from_cam0, cov,
+                                                                                          self.base_from_cam0)
+        cov_b = np.zeros((6, 6)) if cov_b is None else 0.5 * (cov_b + cov_b.T)
+        self.pub_pose.publish(record_to_pose_with_covariance_stamped(StampedPoseWithCovariance(
+            stamp_ns=stamp, parent_frame=MAP_FRAME, child_frame=body, parent_from_child=pose, covariance_ros=cov_b)))
+        self.pub_odom.publish(record_to_odometry(OdometryRecord(
+            stamp_ns=stamp, parent_frame=MAP_FRAME, child_frame=body, parent_from_child=pose,
+            pose_covariance_ros=cov_b, linear_velocity=np.zeros(3), angular_velocity=np.zeros(3),
+            twist_covariance_ros=np.zeros((6, 6)))))
+        ps = PoseStamped(header=make_header(stamp, MAP_FRAME), pose=transform_to_pose(pose))
+        self._path = (self._path + [ps])[-int(self.path_length):]
+        from nav_msgs.msg import Path
+
+        self.pub_path.publish(Path(header=make_header(stamp, MAP_FRAME), poses=self._path))
+        if self._tf_pub is not None and self.refiner is not None:
+            odo = self.refiner.odometry_at(stamp)
+            if odo is not None:
+                self._publish_tf(stamp, map_from_cam0 @ invert_transform(odo))
+
+    def _publish_tf(self, stamp: int, map_from_odom: np.ndarray) -> None:
+        from geometry_msgs.msg import TransformStamped, Vector3
+        from tf2_msgs.msg import TFMessage
+
+        from msg_bridges import make_header, transform_to_pose
+
+        p = transform_to_pose(map_from_odom)
+        tf = TransformStamped(header=make_header(stamp, MAP_FRAME), child_frame_id="odom")
+        tf.transform.translation = Vector3(x=p.position.x, y=p.position.y, z=p.position.z)
+        tf.transform.rotation = p.orientation
+        self._tf_pub.publish(TFMessage(transforms=[tf]))  # type: ignore[union-attr]
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point ``cyberloc_refiner``."""
+    ensure_host_local_dds()
+    return run_node(RefinerNode, args, on_exit=lambda n: n.sync.flush())  # type: ignore[attr-defined]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
