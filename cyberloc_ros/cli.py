@@ -20,6 +20,7 @@ _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "map-info": ("cyberloc_ros.commands.map_info", "validate a map directory and print its summary"),
     "localize": ("cyberloc_ros.commands.localize", "run the node graph on a replayed query bag: poses.tum, report.json"),
     "evaluate": ("cyberloc_ros.commands.evaluate", "recall of a run's poses against the query bag's ground truth"),
+    "export-mlad": ("cyberloc_ros.commands.export_mlad", "export poses in the 4Seasons challenge format (+ its metric)"),
     "demo": ("cyberloc_ros.commands.demo", "synthetic scene -> bags -> maps -> localize -> evaluate (the main job)"),
     "bench": ("cyberloc_ros.commands.bench", "run a benchmark: print a markdown table, write JSON"),
 }
@@ -36,12 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cyberloc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in _SUBCOMMANDS.items():
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue  # subcommand not installed in this build
+        mod = importlib.import_module(module)
         p = sub.add_parser(name, help=help_text, description=help_text)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)

@@ -183,3 +183,66 @@ def save_json(path: Path | str, obj: Any) -> None:
             return o.tolist()
         raise TypeError(type(o))
     Path(path).write_text(json.dumps(obj, indent=1, default=conv))
+
+
+def read_pairs(path: Path | str) -> list[tuple[int, int]]:
+    """A 4Seasons challenge pairs file: one `ref_ns query_ns` pair per line (`#` comments allowed)."""
+    out = []
+    for i, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        s = line.split("#")[0].strip()
+        if not s:
+            continue
+        parts = s.replace(",", " ").split()
+        if len(parts) != 2 or not all(p.isdigit() for p in parts):
+            raise EvaluationError(f"{path}:{i}: expected 'ref_ns query_ns' (two integers), got {line.strip()!r}")
+        out.append((int(parts[0]), int(parts[1])))
+    return out
+
+
+def mlad_relative_poses(pairs: list[tuple[int, int]], map_from_ref: Mapping[int, np.ndarray],
+                        map_from_query: Mapping[int, np.ndarray]) -> dict[tuple[int, int], np.ndarray]:
+    """query_cam0_from_ref_cam0 for every pair whose two poses are known (the challenge's pose)."""
+    out = {}
+    for ref, q in pairs:
+        if ref in map_from_ref and q in map_from_query:
+            out[(ref, q)] = invert_transform(map_from_query[q]) @ map_from_ref[ref]
+    return out
+
+
+def write_mlad(path: Path | str, poses: Mapping[tuple[int, int], np.ndarray]) -> None:
+    """Challenge submission lines `ref_ts query_ts tx ty tz qx qy qz qw` (stamps in ns)."""
+    lines = []
+    for (ref, q), t in poses.items():
+        qq = quat_xyzw_from_rotmat(t[:3, :3])
+        lines.append(f"{ref} {q} {t[0, 3]:.6f} {t[1, 3]:.6f} {t[2, 3]:.6f} {qq[0]:.9f} {qq[1]:.9f} {qq[2]:.9f} "
+                     f"{qq[3]:.9f}")
+    Path(path).write_text("\n".join(lines) + ("\n" if lines else ""))
+
+
+def read_mlad(path: Path | str) -> dict[tuple[int, int], np.ndarray]:
+    """Inverse of :func:`write_mlad`."""
+    out = {}
+    for i, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 9:
+            raise EvaluationError(f"{path}:{i}: expected 'ref_ts query_ts tx ty tz qx qy qz qw', got {len(parts)} values")
+        try:
+            vals = [float(v) for v in parts[2:]]
+            out[(int(parts[0]), int(parts[1]))] = transform_from_tq(vals[:3], vals[3:], normalize=True)
+        except ValueError as exc:
+            raise EvaluationError(f"{path}:{i}: {exc}") from exc
+    return out
+
+
+MLAD_THRESHOLDS_M = (0.1, 0.2, 0.5)
+
+
+def mlad_recall(estimated: Mapping[tuple[int, int], np.ndarray], truth: Mapping[tuple[int, int], np.ndarray],
+                thresholds: tuple[float, ...] = MLAD_THRESHOLDS_M) -> dict[str, float]:
+    """The challenge's public metric: translation recall of the relative poses over every true pair."""
+    errs = np.array([np.linalg.norm(estimated[p][:3, 3] - t[:3, 3]) if p in estimated else np.inf
+                     for p, t in truth.items()])
+    n = max(len(errs), 1)
+    return {f"{t:g}m": float((errs <= t).sum()) / n for t in thresholds}

@@ -1,0 +1,107 @@
+"""Evaluation: recall over ground-truth frames, TUM files (read back by evo), plots."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cyberloc_ros.evaluation import (
+    THRESHOLDS_M,
+    EvaluationError,
+    evaluate_poses,
+    format_recall_table,
+    plot_errors,
+    plot_trajectories,
+    read_tum,
+    write_tum,
+)
+from cyberloc_ros.geometry import make_transform, rotmat_from_quat_xyzw
+
+T0 = 1_602_074_877_390_449_152
+
+
+def _traj(n: int, rng: np.random.Generator) -> dict[int, np.ndarray]:
+    out = {}
+    for k in range(n):
+        q = rng.normal(size=4)
+        out[T0 + k * 33_000_000] = make_transform(rotmat_from_quat_xyzw(q / np.linalg.norm(q)), rng.normal(size=3) * 10)
+    return out
+
+
+def test_recall_counts_missing_frames_as_misses() -> None:
+    gt = {T0 + k: make_transform(np.eye(3), [k, 0, 0]) for k in range(10)}
+    est = {T0 + k: make_transform(np.eye(3), [k + 0.01 * k, 0, 0]) for k in range(8)}  # frames 8, 9 missing
+    r = evaluate_poses("x", est, gt)
+    assert r.frames == 10 and r.localized == 8
+    assert r.recall[0.05] == pytest.approx(0.6)  # errors 0.00 .. 0.07: k <= 5
+    assert r.recall[3.0] == pytest.approx(0.8)
+    assert list(r.recall) == list(THRESHOLDS_M)
+    assert "| 0.05 m | 60.0% |" in format_recall_table([r])
+
+
+def test_rotation_errors_are_reported_in_degrees() -> None:
+    gt = {T0: np.eye(4)}
+    c, s = np.cos(np.radians(2.0)), np.sin(np.radians(2.0))
+    est = {T0: make_transform(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [0, 0, 0])}
+    r = evaluate_poses("x", est, gt)
+    assert r.rotation_errors_deg[0] == pytest.approx(2.0, abs=1e-9)
+
+
+def test_tum_round_trip_is_exact_in_time_and_precise_in_pose(tmp_path: Path, rng: np.random.Generator) -> None:
+    traj = _traj(20, rng)
+    write_tum(tmp_path / "p.tum", traj)
+    back = read_tum(tmp_path / "p.tum")
+    assert list(back) == sorted(traj)  # nanosecond stamps survive
+    for k, t in traj.items():
+        np.testing.assert_allclose(back[k], t, atol=2e-6)
+
+
+def test_tum_file_loads_in_evo(tmp_path: Path, rng: np.random.Generator) -> None:
+    from evo.tools import file_interface
+
+    traj = _traj(15, rng)
+    write_tum(tmp_path / "p.tum", traj)
+    evo_traj = file_interface.read_tum_trajectory_file(str(tmp_path / "p.tum"))
+    assert evo_traj.num_poses == 15
+    stamps = sorted(traj)
+    np.testing.assert_allclose(evo_traj.timestamps, np.array(stamps, np.float64) * 1e-9, rtol=0, atol=1e-6)
+    for i, k in enumerate(stamps):
+        np.testing.assert_allclose(evo_traj.poses_se3[i], traj[k], atol=2e-6)
+
+
+def test_malformed_tum_lines_are_named(tmp_path: Path) -> None:
+    (tmp_path / "bad.tum").write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0\n")
+    with pytest.raises(EvaluationError, match=r"bad\.tum:2: expected 8 values"):
+        read_tum(tmp_path / "bad.tum")
+
+
+def test_plots_are_written(tmp_path: Path, rng: np.random.Generator) -> None:
+    gt = _traj(10, rng)
+    est = {k: v @ make_transform(np.eye(3), [0.1, 0, 0]) for k, v in gt.items()}
+    plot_trajectories(tmp_path / "t.png", gt, {"est": est})
+    plot_errors(tmp_path / "e.png", [evaluate_poses("est", est, gt)], sorted(gt))
+    assert (tmp_path / "t.png").stat().st_size > 5000 and (tmp_path / "e.png").stat().st_size > 5000
+
+
+def test_mlad_export_gives_query_from_reference_and_scores_with_the_public_metric(tmp_path: Path,
+                                                                                  rng: np.random.Generator) -> None:
+    from cyberloc_ros.evaluation import mlad_recall, mlad_relative_poses, read_mlad, read_pairs, write_mlad
+
+    ref = _traj(5, rng)
+    query_gt = {k + 7: v @ make_transform(np.eye(3), [1.0, 0, 0]) for k, v in ref.items()}
+    query_est = {k: v @ make_transform(np.eye(3), [0.15, 0, 0]) for k, v in query_gt.items()}
+    (tmp_path / "pairs.txt").write_text("".join(f"{r} {r + 7}\n" for r in sorted(ref)) + "# comment\n")
+    pairs = read_pairs(tmp_path / "pairs.txt")
+    est = mlad_relative_poses(pairs, ref, query_est)
+    write_mlad(tmp_path / "sub.txt", est)
+    back = read_mlad(tmp_path / "sub.txt")
+    truth = mlad_relative_poses(pairs, ref, query_gt)
+    # query_cam0_from_ref_cam0 maps a reference cam0 point into the query's cam0.
+    r0 = sorted(ref)[0]
+    p_ref = np.array([0.3, -0.2, 5.0, 1.0])
+    np.testing.assert_allclose(truth[(r0, r0 + 7)] @ p_ref, np.linalg.inv(query_gt[r0 + 7]) @ ref[r0] @ p_ref)
+    assert mlad_recall(back, truth) == {"0.1m": 0.0, "0.2m": 1.0, "0.5m": 1.0}
+    with pytest.raises(EvaluationError, match=r"pairs\.txt:1"):
+        (tmp_path / "pairs.txt").write_text("12 abc\n")
+        read_pairs(tmp_path / "pairs.txt")
