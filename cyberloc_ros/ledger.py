@@ -103,7 +103,7 @@ class FrameLedger:
             "frames_received": self.received,
             "frames_localized": counts["localized"],
             "frames_failed": counts["failed"],
-            "frames_lost": counts["lost"] + (max(0, (frames_published or 0) - self.received)),
+            "frames_lost": counts["lost"] + max(0, (frames_published or 0) - self.received),
             "latency_s": {"p50": pct(lat, 50), "p95": pct(lat, 95), "max": float(lat.max()) if len(lat) else None},
             "throughput_fps": (self.finished / span) if span > 0 else None,
             "stage_time_s": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_times_s.items()},

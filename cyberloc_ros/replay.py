@@ -74,6 +74,9 @@ class ReplayConfig:
     qos_depth: int = 50
     max_batch: int = 64
     summary_path: Path | None = None
+    every: int = 1  # replay every N-th frame of the frame topics (images and camera infos) only
+    frame_topics: tuple[str, ...] = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info",
+                                     "/cam1/camera_info")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "bag", Path(self.bag))
@@ -82,6 +85,8 @@ class ReplayConfig:
         if isinstance(self.topics, str):
             raise ReplayError(f"topics={self.topics!r} must be a sequence of topic names, not one string")
         object.__setattr__(self, "topics", tuple(self.topics))
+        if not isinstance(self.every, int) or isinstance(self.every, bool) or self.every < 1:
+            raise ReplayError(f"every={self.every!r} must be an integer >= 1")
         if not (isinstance(self.rate, (int, float)) and math.isfinite(self.rate) and self.rate >= 0):
             raise ReplayError(f"rate={self.rate!r} must be a finite number >= 0 (1.0 = recorded speed, "
                               f"0 = as fast as the graph acknowledges)")
@@ -194,6 +199,28 @@ class _InFlight(NamedTuple):
     deadline_ns: int | None
 
 
+def decimate_frames(messages: Iterable[BagMessage], every: int, frame_topics: Iterable[str]
+                    ) -> Iterator[BagMessage]:
+    """Keep every `every`-th frame of `frame_topics` (a frame = one header stamp shared by those topics,
+    counted in order of first appearance); other topics pass untouched."""
+    topics = set(frame_topics)
+    decided: dict[int, bool] = {}
+    count = 0
+    for m in messages:
+        if m.topic not in topics or not msgtype_has_header(m.msgtype):
+            yield m
+            continue
+        stamp = header_stamp_ns(m.data)
+        keep = decided.get(stamp)
+        if keep is None:
+            keep = decided[stamp] = count % every == 0
+            count += 1
+            if len(decided) > 64:  # frames are contiguous in log time: old stamps are never seen again
+                decided.pop(next(iter(decided)))
+        if keep:
+            yield m
+
+
 class ReplayScheduler:
     """Which messages are due at a given monotonic time; pure, so it is tested without ROS.
 
@@ -237,6 +264,8 @@ class ReplayScheduler:
     def from_plan(cls, plan: ReplayPlan, messages: Iterable[BagMessage]) -> "ReplayScheduler":
         """A scheduler configured by a plan, over that plan's messages."""
         c = plan.config
+        if c.every > 1:
+            messages = decimate_frames(messages, c.every, c.frame_topics)
         return cls(messages, rate=c.rate, pace_topic=plan.pace_topic, acks_enabled=c.acks_enabled,
                    max_in_flight=c.max_in_flight,
                    ack_timeout_ns=None if c.ack_timeout_s is None else round(c.ack_timeout_s * _NS),

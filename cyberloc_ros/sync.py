@@ -75,7 +75,7 @@ class StampSynchronizer:
 
     def __init__(self, config: SyncConfig) -> None:
         self.config = config
-        self.counts: dict[str, int] = {k: 0 for k in (*RELEASE_REASONS, "late", "duplicate", "jumps")}
+        self.counts: dict[str, int] = {k: 0 for k in (*RELEASE_REASONS, "late", "duplicate", "time_jumps")}
         self._pending: dict[int, _Pending] = {}
         self._released: OrderedDict[int, frozenset[str]] = OrderedDict()
         self._last_released: int | None = None
@@ -96,7 +96,7 @@ class StampSynchronizer:
             if had is not None and key not in had:
                 self.counts["late"] += 1
                 return out
-            self.counts["jumps"] += 1
+            self.counts["time_jumps"] += 1
             out.extend(self._flush("jump"))
             self._released.clear()
             self._last_released = None

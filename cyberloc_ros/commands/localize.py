@@ -28,6 +28,9 @@ READY_SUBSCRIPTIONS = {
 }
 
 
+REPLAYED_TOPICS = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info", "/slam/odometry")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the arguments of ``cyberloc localize``."""
     parser.add_argument("--maps", type=Path, nargs="+", required=True, metavar="MAP_DIR", help="reference maps")
@@ -44,11 +47,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
                         help="after the replay ends, stop when no frame finished for S seconds")
     parser.add_argument("--max-restarts", type=int, default=3, help="restarts per crashed node process")
+    parser.add_argument("--sync-timeout", type=float, default=60.0, metavar="S",
+                        help="how long a node waits for a frame's other inputs before processing it without them")
 
 
 def _params(args: argparse.Namespace) -> dict[str, dict[str, object]]:
     maps = [str(p.resolve()) for p in args.maps]
-    return {"/**": {"maps": maps, "use_sim_time": True, "every": int(args.every)},
+    # Stages run in order, so a frame's inputs arrive late only by the upstream processing time: the
+    # synchronisers wait long (bounded by their capacity) instead of releasing frames incomplete.
+    return {"/**": {"maps": maps, "use_sim_time": True, "sync_timeout_s": float(args.sync_timeout),
+                    "sync_capacity": 50},
             "/cyberloc_refiner": {"variant": args.variant}}
 
 
@@ -87,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
     except (BagError, MapError) as exc:
         print(f"cyberloc localize: error: {exc}", file=sys.stderr)
         return 2
-    if "/cam0/image_rect" not in {t.name for t in summary.topics}:
+    bag_topics = {t.name for t in summary.topics}
+    if "/cam0/image_rect" not in bag_topics:
         print(f"cyberloc localize: error: bag {args.bag} has no /cam0/image_rect", file=sys.stderr)
         return 2
     anchor = stores[0].anchor
@@ -115,13 +124,14 @@ def run(args: argparse.Namespace) -> int:
             from cyberloc_ros.nodes.retrieval import RetrievalNode
 
             common = [Parameter("maps", value=[str(p.resolve()) for p in args.maps]),
-                      Parameter("use_sim_time", value=True)]
-            nodes_inproc = [RetrievalNode(context=ctx, parameter_overrides=[*common, Parameter("every",
-                                                                                                value=args.every)]),
+                      Parameter("use_sim_time", value=True),
+                      Parameter("sync_timeout_s", value=float(args.sync_timeout)),
+                      Parameter("sync_capacity", value=50)]
+            nodes_inproc = [RetrievalNode(context=ctx, parameter_overrides=common),
                             MatcherNode(context=ctx, parameter_overrides=common),
                             PnPNode(context=ctx, parameter_overrides=common),
                             ConsensusNode(context=ctx, parameter_overrides=common),
-                            RefinerNode(context=ctx, parameter_overrides=[*common[1:],
+                            RefinerNode(context=ctx, parameter_overrides=[*common,
                                                                           Parameter("variant", value=args.variant)])]
             executor = MultiThreadedExecutor(num_threads=4, context=ctx)
             for n in nodes_inproc:
@@ -140,8 +150,13 @@ def run(args: argparse.Namespace) -> int:
         t_ready = time.monotonic()
         print(f"graph ready in {t_ready - t_start:.1f} s ({len(ready)} topics subscribed); replaying {args.bag}",
               flush=True)
+        # --every N: the replay publishes every N-th frame's images (odometry untouched), so no node sees the rest.
+        # Only what the localizer consumes is replayed (never the query's ground truth), and the replay
+        # starts once each of those topics has matched its subscribers, so no frame is lost at the start.
         replay_cmd = [sys.executable, "-m", "cyberloc_ros.nodes.replay", "--bag", str(args.bag), "--rate",
-                      str(args.rate), "--summary", str(out / "replay.json")]
+                      str(args.rate), "--summary", str(out / "replay.json"), "--every", str(args.every),
+                      "--topics", *[t for t in REPLAYED_TOPICS if t in bag_topics],
+                      "--wait-for-subscribers", "--wait-timeout", "30"]
         if args.rate == 0:
             replay_cmd += ["--ack-topic", "/cyberloc/frame_done", "--max-in-flight", "2"]
         with (out / "logs" / "replay.log").open("w") as log:
@@ -154,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(0.25)
         replay = json.loads((out / "replay.json").read_text()) if (out / "replay.json").is_file() else {}
         published = int(replay.get("published", {}).get("/cam0/image_rect", 0))
-        expected = published if args.every <= 1 else len(range(0, published, args.every))
+        expected = published
         last_progress, last_finished = time.monotonic(), -1
         while ledger.finished < expected:
             if ledger.finished != last_finished:

@@ -13,11 +13,18 @@
   the hard stretches, from which :func:`load_scene` rebuilds the exact geometry.
 
 Session ``config.query`` (default 0) is the query (overcast, full coverage, no changed
-stretch); the others are references, each with partial coverage and one re-textured stretch
-where its map is expected to fail while another reference's map does not.
+stretch); the others are references (the first full, the next two 70 % of the route), each
+with one construction stretch of its own (scaffolding, hoarding, fresh asphalt, no parked
+cars, a truck ahead) where its map is expected to fail while another reference's map does
+not; ``scene.json`` lists those frames per session.
+
+The GNSS antenna is ``ANTENNA_IN_CAM0_M`` = (-0.18, -0.15, -0.02) m in cam0 (0.24 m, as
+measured on the real sample). Poses are exact to the files' decimals: GNSS-scaled keyframes
+through the Transformations chain equal the true ENU poses to 1e-6 m.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import math
@@ -28,6 +35,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from cyberloc_ros.datasets import synth_render
 from cyberloc_ros.datasets.synth_scene import (
@@ -41,6 +49,8 @@ from cyberloc_ros.datasets.synth_scene import (
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
     PRESETS,
+    R_DRIFT,
+    R_NMEA,
     Route,
     Scene,
     SessionPlan,
@@ -51,10 +61,8 @@ from cyberloc_ros.datasets.synth_scene import (
     hood_mask,
     render_depth,
     rig,
+    rng_stream,
     true_poses,
-    _rng,
-    _R_DRIFT,
-    _R_NMEA,
 )
 from cyberloc_ros.geometry import geodetic_from_ecef, invert_transform, quat_xyzw_from_rotmat
 
@@ -65,8 +73,10 @@ __all__ = [
     "SessionPlan",
     "SynthConfig",
     "SynthError",
+    "antenna_enu",
     "cast_rays",
     "generate",
+    "hard_stretches",
     "hood_mask",
     "load_scene",
     "render_depth",
@@ -109,7 +119,7 @@ def _vio_trajectory(scene: Scene, plan: SessionPlan) -> np.ndarray:
     of up to 0.2 % of the distance and a small roll/pitch wobble: smooth, about 0.5-1 % of
     the distance travelled in position, from the session seed.
     """
-    rng = _rng(scene.config.seed, _R_DRIFT, plan.index)
+    rng = rng_stream(scene.config.seed, R_DRIFT, plan.index)
     world_from_enu = invert_transform(plan.enu_from_world)
     w = world_from_enu[None] @ plan.enu_from_cam0
     p, r = w[:, :3, 3], w[:, :3, :3]
@@ -126,8 +136,6 @@ def _vio_trajectory(scene: Scene, plan: SessionPlan) -> np.ndarray:
     deltas[:, 2] += z_rate * np.linalg.norm(step, axis=1)
     out = np.repeat(np.eye(4)[None], len(p), axis=0)
     out[:, :3, 3] = p[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(deltas, axis=0)])
-    from scipy.spatial.transform import Rotation
-
     wob = math.radians(0.05) * np.stack([np.sin(2 * np.pi * dist / 37.0 + rng.uniform(0, 6)),
                                          np.sin(2 * np.pi * dist / 53.0 + rng.uniform(0, 6)),
                                          np.zeros_like(dist)], axis=1)
@@ -157,8 +165,9 @@ def _eigen_row(values: np.ndarray) -> str:
     return " ".join(x.rjust(width) for x in s)
 
 
-def _write_text(path: Path, text: str, newline: str = "\n") -> None:
-    with open(path, "w", encoding="ascii", newline=newline) as f:
+def _write_text(path: Path, text: str) -> None:
+    """Write ASCII text with its line endings as given (no platform translation)."""
+    with open(path, "w", encoding="ascii", newline="") as f:
         f.write(text)
 
 
@@ -234,7 +243,7 @@ def antenna_enu(plan: SessionPlan, frames: np.ndarray) -> np.ndarray:
 
 
 def _write_nmea(scene: Scene, plan: SessionPlan, path: Path) -> None:
-    rng = _rng(scene.config.seed, _R_NMEA, plan.index)
+    rng = rng_stream(scene.config.seed, R_NMEA, plan.index)
     ant = antenna_enu(plan, plan.keyframes)
     noise = rng.normal(0.0, 1.0, ant.shape) * np.array([NMEA_NOISE_STD_M[k] for k in ("east", "north", "up")])
     ecef_from_enu = scene.anchor.ecef_from_map
@@ -425,6 +434,21 @@ def _build_look(index: int) -> synth_render.SessionLook:
     return synth_render.build_look(scene, scene.sessions[index])
 
 
+@contextlib.contextmanager
+def _no_helper_threads() -> Iterator[None]:
+    import cv2
+    from tqdm import tqdm
+
+    threads, monitor = cv2.getNumThreads(), tqdm.monitor_interval
+    cv2.setNumThreads(0)
+    tqdm.monitor_interval = 0
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(threads)
+        tqdm.monitor_interval = monitor
+
+
 def _render_sessions(scene: Scene, out: Path, workers: int, progress: bool) -> None:
     """Render every session; a worker builds the next session's textures while the others render."""
     from tqdm import tqdm
@@ -436,25 +460,27 @@ def _render_sessions(scene: Scene, out: Path, workers: int, progress: bool) -> N
         for sub in ("cam0", "cam1") + (("depth_cam0",) if scene.config.write_depth else ()):
             (rec / "undistorted_images" / sub).mkdir(parents=True, exist_ok=True)
         _WORKER.update(scene=scene, plan=plan, look=look, rec=rec, depth=scene.config.write_depth)
-        bar = tqdm(total=plan.num_frames, desc=f"{plan.name} ({plan.condition})", unit="frame",
-                   disable=not progress, leave=True)
         nxt = k + 1 if k + 1 < len(scene.sessions) else None
+        chunks = list(_chunks(plan.num_frames, 4))
+        desc = f"{plan.name} ({plan.condition})"
         try:
-            chunks = list(_chunks(plan.num_frames, 4))
             if not parallel:
-                for c in chunks:
-                    bar.update(_render_frames(c))
+                with tqdm(total=plan.num_frames, desc=desc, unit="frame", disable=not progress) as bar:
+                    for c in chunks:
+                        bar.update(_render_frames(c))
                 look = synth_render.build_look(scene, scene.sessions[nxt]) if nxt is not None else None
                 continue
-            # fork shares the textures with the workers without copying them; cv2.setNumThreads
-            # must not be called in a forked worker (it waits for the parent's thread pool).
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
+            # fork shares the textures with the workers without copying them (the pool is forked
+            # before the progress bar exists). A forked child must not inherit a live OpenCV thread
+            # pool or tqdm monitor (their locks could deadlock it): the parent's OpenCV and tqdm
+            # run without helper threads while the pool exists.
+            with _no_helper_threads(), multiprocessing.get_context("fork").Pool(workers) as pool:
                 pending = pool.apply_async(_build_look, (nxt,)) if nxt is not None else None
-                for n in pool.imap_unordered(_render_frames, chunks):
-                    bar.update(n)
+                with tqdm(total=plan.num_frames, desc=desc, unit="frame", disable=not progress) as bar:
+                    for n in pool.imap_unordered(_render_frames, chunks):
+                        bar.update(n)
                 look = pending.get() if pending is not None else None
         finally:
-            bar.close()
             _WORKER.clear()
 
 

@@ -4,9 +4,10 @@ Textures are procedural (numpy + OpenCV drawing, seeded): facades with windows, 
 signs and posters; asphalt with markings, curbs and pavers; parked cars; a sky panorama. Per
 session they change the way seasons do: lighting (day sun and shadows, overcast, dusk, night
 with lit windows, street lamps and headlights), snow, re-textured shop fronts and one long
-re-textured stretch (construction site) per reference session. Light that does not move with
-the vehicle is baked into the session's textures; an image is the traced surface's texture
-value, times the headlights, through a camera response (gain, gamma, vignetting, noise).
+construction stretch per reference session (scaffolding, hoarding, a truck ahead). Light
+that does not move with the vehicle is baked into the session's textures; an image is the
+traced surface's texture value, times the headlights, through a camera response (gain,
+gamma, vignetting, noise).
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import numpy as np
 
 from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.datasets import synth_scene as sc
-from cyberloc_ros.datasets.synth_scene import Scene, SessionPlan
+from cyberloc_ros.datasets.synth_scene import Scene, SessionPlan, rng_stream
 
 __all__ = ["LIGHTING", "Lighting", "SessionLook", "Texture", "build_look", "render_image"]
 
@@ -59,15 +60,11 @@ LIGHTING: dict[str, Lighting] = {
                      headlights=1.2, gain=1.6, gamma=1.15, read_noise=2.5, shot_noise=0.18, exposure_ms=7.5,
                      emission=0.7),
     "night": Lighting(ambient=0.035, sky_horizon=12, sky_zenith=3, clouds=3, lit_windows=0.3, lamps=0.5,
-                      headlights=2.5, gain=1.5, gamma=1.25, read_noise=3.0, shot_noise=0.3, exposure_ms=19.0,
+                      headlights=1.8, gain=1.35, gamma=1.25, read_noise=3.0, shot_noise=0.3, exposure_ms=19.0,
                       emission=0.5),
     "snow": Lighting(ambient=0.9, sky_horizon=226, sky_zenith=212, clouds=8, gain=0.95, read_noise=1.3,
                      shot_noise=0.08, exposure_ms=0.9, snow=True, flakes=160),
 }
-
-
-def _rng(*keys: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([int(k) for k in keys]))
 
 
 def _noise(shape: tuple[int, int], cell_px: float, rng: np.random.Generator) -> np.ndarray:
@@ -92,11 +89,6 @@ class Texture:
         self.widths = np.array([p.shape[1] for p in pyr], np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(self.heights * self.widths)[:-1]]).astype(np.int64)
         self.flat = np.concatenate([p.ravel() for p in pyr])
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        """(rows, columns) of the finest level."""
-        return int(self.heights[0]), int(self.widths[0])
 
     def sample(self, x_m: np.ndarray, y_m: np.ndarray, footprint_m: np.ndarray | float) -> np.ndarray:
         """Values at (x, y) metres (x along columns, y along rows) filtered for a pixel footprint."""
@@ -159,7 +151,7 @@ class _Canvas:
         """Fill a box with a value (or a broadcastable array)."""
         v = self.view(x0, z0, x1, z1)
         if v.size:
-            v[...] = value if np.isscalar(value) else np.broadcast_to(value, v.shape) if np.ndim(value) else value
+            v[...] = value
 
     def text(self, word: str, x0: float, z0: float, x1: float, z1: float, value: float, rng: np.random.Generator,
              emission: float = 0.0) -> None:
@@ -417,15 +409,19 @@ def _facade_lighting(scene: Scene, plan: SessionPlan, light: Lighting, side: int
         lit = z[:, None] > z_shadow[None, :]
         illum += (light.sun * lam)[None, :] * lit
     if light.lamps > 0:
-        posts = scene.posts
-        lamp = posts.cyl_style[:, 0] == 0 if posts.num_cylinders else np.zeros(0, bool)
-        if np.any(lamp):
-            ls, ll = route.locate(posts.cyl_center[lamp])
-            for s_k, l_k in zip(ls, ll):
-                near = (l_k > 0) == (side == 0)
-                amp = light.lamps * (0.5 if near else 0.12)
-                illum += amp * np.exp(-((s[None, :] - s_k) ** 2 + (z[:, None] - 4.0) ** 2) / (2 * 3.5 ** 2))
+        for s_k, l_k in zip(*_lamps(scene)):
+            amp = light.lamps * (0.5 if (l_k > 0) == (side == 0) else 0.12)  # the lamp's own side is lit most
+            illum += amp * np.exp(-((s[None, :] - s_k) ** 2 + (z[:, None] - 4.0) ** 2) / (2 * 3.5 ** 2))
     return illum
+
+
+def _lamps(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Route coordinates (s, l) of the lamp posts."""
+    posts = scene.posts
+    lamp = posts.cyl_style[:, 0] == 0 if posts.num_cylinders else np.zeros(0, bool)
+    if not np.any(lamp):
+        return np.zeros(0), np.zeros(0)
+    return scene.route.locate(posts.cyl_center[lamp])
 
 
 def _facade_texture(scene: Scene, plan: SessionPlan, light: Lighting, side: int) -> Texture:
@@ -441,10 +437,10 @@ def _facade_texture(scene: Scene, plan: SessionPlan, light: Lighting, side: int)
             continue
         sub = _Canvas(e - a, FACADE_TEX_HEIGHT_M, TEXEL_M)
         key = (cfg.seed, _R_BUILDING, side, b)
-        change = _rng(*sess_seed, b, 0).random(2)
-        look = _rng(*key, 1, plan.index) if change[0] < 0.06 else _rng(*key, 1)
-        gseed = _rng(*key, 2, plan.index) if change[1] < 0.22 else _rng(*key, 2)
-        _building(sub, 0.0, e - a, float(hgt), _rng(*key, 0), look, gseed, _rng(*sess_seed, b, 1), light)
+        change = rng_stream(*sess_seed, b, 0).random(2)
+        look = rng_stream(*key, 1, plan.index) if change[0] < 0.06 else rng_stream(*key, 1)
+        gseed = rng_stream(*key, 2, plan.index) if change[1] < 0.22 else rng_stream(*key, 2)
+        _building(sub, 0.0, e - a, float(hgt), rng_stream(*key, 0), look, gseed, rng_stream(*sess_seed, b, 1), light)
         alb, emi = sub.albedo, sub.emission
         if side == 1:  # the right facade is seen with s decreasing to the right: mirror so text reads
             alb, emi = alb[:, ::-1], emi[:, ::-1]
@@ -456,7 +452,7 @@ def _facade_texture(scene: Scene, plan: SessionPlan, light: Lighting, side: int)
     if plan.hard_stretch_s_m is not None:
         a, e = plan.hard_stretch_s_m
         sub = _Canvas(e - a, FACADE_TEX_HEIGHT_M, TEXEL_M)
-        _construction(sub, 0.0, e - a, _rng(*sess_seed, 99))
+        _construction(sub, 0.0, e - a, rng_stream(*sess_seed, 99))
         alb = sub.albedo if side == 0 else sub.albedo[:, ::-1]
         c0 = cv.c(a)
         n = min(cv.w - c0, alb.shape[1])
@@ -475,8 +471,8 @@ def _wall_texture(scene: Scene, plan: SessionPlan, light: Lighting, end: int) ->
     width = route.half_width_left_m + route.half_width_right_m
     cv = _Canvas(width, FACADE_TEX_HEIGHT_M, TEXEL_M)
     key = (cfg.seed, _R_BUILDING, 2 + end, 0)
-    _building(cv, 0.0, width, sc.END_WALL_HEIGHT_M, _rng(*key, 0), _rng(*key, 1), _rng(*key, 2),
-              _rng(cfg.seed, _R_LOOK, plan.index, 2 + end), light)
+    _building(cv, 0.0, width, sc.END_WALL_HEIGHT_M, rng_stream(*key, 0), rng_stream(*key, 1), rng_stream(*key, 2),
+              rng_stream(cfg.seed, _R_LOOK, plan.index, 2 + end), light)
     return Texture(np.clip(cv.albedo, 0, 255) * light.ambient * 1.1 + light.emission * cv.emission, TEXEL_M)
 
 
@@ -489,7 +485,7 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
     wl, wr = route.half_width_left_m, route.half_width_right_m
     h = int(math.ceil((wl + wr) / TEXEL_M)) + 2
     w = int(math.ceil((route.length_m + 1.0) / TEXEL_M))
-    rng = _rng(cfg.seed, _R_GROUND)
+    rng = rng_stream(cfg.seed, _R_GROUND)
     l = (wl - (np.arange(h) + 0.5) * TEXEL_M).astype(np.float32)[:, None]
     s = ((np.arange(w) + 0.5) * TEXEL_M).astype(np.float32)[None, :]
     al = np.abs(l)
@@ -557,7 +553,7 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
             p0, p1 = px(s_c - a - 0.1, l_c + b + 0.1), px(s_c + a + 0.1, l_c - b - 0.1)
             cv2.rectangle(occlusion, p0, p1, 0.35, -1)
         occlusion = cv2.GaussianBlur(occlusion, (0, 0), 0.25 / TEXEL_M)
-    srng = _rng(cfg.seed, _R_GROUND, 1000 + plan.index)
+    srng = rng_stream(cfg.seed, _R_GROUND, 1000 + plan.index)
     if plan.hard_stretch_s_m is not None:  # road works: fresh asphalt, temporary markings
         c0, c1 = px(plan.hard_stretch_s_m[0], 0)[0], px(plan.hard_stretch_s_m[1], 0)[0]
         sub = img[:, c0:c1]
@@ -598,18 +594,14 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
         dist = np.where(toward_left[None, :], (wl - l_c[:, None]) / np.maximum(lat, 1e-3)[None, :],
                         (l_c[:, None] + wr) / np.maximum(-lat, 1e-3)[None, :])
         s_hit = np.clip(s_c[None, :] + dist * tang[None, :], 0, route.length_m)
-        side_hit = np.where(toward_left[None, :], 0, 1) * np.ones_like(dist, np.int64)
+        side_hit = np.broadcast_to(np.where(toward_left, 0, 1)[None, :], dist.shape)
         hb = scene.building_heights(side_hit.ravel(), s_hit.ravel()).reshape(dist.shape)
         lit = dist * tan_el > hb
         illum += light.sun * math.sin(plan.sun_elevation_rad) * lit
     if light.lamps > 0:
-        posts = scene.posts
-        lamp = posts.cyl_style[:, 0] == 0 if posts.num_cylinders else np.zeros(0, bool)
-        if np.any(lamp):
-            ls, ll = route.locate(posts.cyl_center[lamp])
-            for s_k, l_k in zip(ls, ll):
-                r2 = (s_c[None, :] - s_k) ** 2 + (l_c[:, None] - l_k * 0.7) ** 2
-                illum += light.lamps * 1.6 * np.exp(-r2 / (2 * 4.5 ** 2))
+        for s_k, l_k in zip(*_lamps(scene)):
+            r2 = (s_c[None, :] - s_k) ** 2 + (l_c[:, None] - l_k * 0.7) ** 2
+            illum += light.lamps * 1.6 * np.exp(-r2 / (2 * 4.5 ** 2))
     illum = cv2.resize(illum, (w, h), interpolation=cv2.INTER_LINEAR) * occlusion
     return Texture(np.clip(img, 0, 255) * illum, TEXEL_M)
 
@@ -629,7 +621,7 @@ def _car_atlas(scene: Scene, plan: SessionPlan, light: Lighting) -> tuple[Textur
     faces = []
     for i in range(n):
         kind, albedo, tseed, _ = objs.box_style[i]
-        rng = _rng(int(tseed), _R_CARTEX)
+        rng = rng_stream(int(tseed), _R_CARTEX)
         a2, b2, hgt = 2 * objs.box_half_length[i], 2 * objs.box_half_width[i], objs.box_height[i]
         if kind == sc.FENCE_KIND:
             faces.append(_fence_faces(rng, a2, b2, hgt, light))
@@ -799,7 +791,7 @@ def _car_faces(rng: np.random.Generator, kind: int, albedo: float, length: float
 
 def _sky_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture:
     """Sky panorama: columns azimuth (-pi..pi, 0.5 deg), rows elevation (90..0 deg)."""
-    rng = _rng(scene.config.seed, _R_SKY, plan.index)
+    rng = rng_stream(scene.config.seed, _R_SKY, plan.index)
     w, h = 721, 181
     el = np.linspace(90, 0, h, dtype=np.float32)[:, None] / 90.0
     base = light.sky_zenith + (light.sky_horizon - light.sky_zenith) * (1 - el) ** 2
@@ -826,6 +818,7 @@ class SessionLook:
     hood: dict[str, tuple[np.ndarray, np.ndarray]] = field(repr=False)
     vignette: np.ndarray = field(repr=False)
     hot_pixels: np.ndarray = field(repr=False)
+    noise_bank: np.ndarray = field(repr=False)  # N(0, 1) samples; each image reads a window at a seeded offset
 
 
 def _hood(camera_name: str, light: Lighting) -> tuple[np.ndarray, np.ndarray]:
@@ -848,7 +841,7 @@ def build_look(scene: Scene, plan: SessionPlan) -> SessionLook:
     u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
     r2 = ((u - cam.cx) ** 2 + (v - cam.cy) ** 2) / (0.5 * cam.width) ** 2
     vignette = (1.0 - 0.22 * r2).astype(np.float32)
-    rng = _rng(scene.config.seed, _R_NOISE, plan.index)
+    rng = rng_stream(scene.config.seed, _R_NOISE, plan.index)
     hot = np.zeros((cam.height, cam.width), np.float32)
     if light.gain > 1.5:  # a high gain shows the sensor's hot pixels (same in every frame)
         idx = rng.choice(hot.size, 120, replace=False)
@@ -858,7 +851,7 @@ def build_look(scene: Scene, plan: SessionPlan) -> SessionLook:
         walls=(_wall_texture(scene, plan, light, 0), _wall_texture(scene, plan, light, 1)),
         ground=_ground_texture(scene, plan, light), cars=cars, car_origins=origins,
         sky=_sky_texture(scene, plan, light), hood={c: _hood(c, light) for c in ("cam0", "cam1")},
-        vignette=vignette, hot_pixels=hot)
+        vignette=vignette, hot_pixels=hot, noise_bank=rng.standard_normal(1 << 21, dtype=np.float32))
 
 
 # ----------------------------------------------------------------------------- image formation
@@ -871,8 +864,8 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
     d, dz = sc.image_rays(camera, enu_from_cam)
     origin = enu_from_cam[:2, 3]
     cz = float(enu_from_cam[2, 3])
-    hits = sc._hits_2d(scene, objects, origin, d)
-    t, kind, layer = sc._trace(hits, cz, dz, np.float32)
+    hits = sc.horizontal_hits(scene, objects, origin, d)
+    t, kind, layer = sc.nearest_surfaces(hits, cz, dz, np.float32)
     out = np.zeros(t.shape, np.float32)
     dn = np.linalg.norm(d, axis=1).astype(np.float32)
     route = scene.route
@@ -970,7 +963,7 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
         rad = rad * (1.0 + np.where(np.isfinite(depth), boost, 0.0)).astype(np.float32)
     mask, hood = look.hood[camera_name]
     rad = np.where(mask, hood, rad)
-    frame_rng = _rng(scene.config.seed, _R_NOISE, plan.index, frame_index, 0 if camera_name == "cam0" else 1)
+    frame_rng = rng_stream(scene.config.seed, _R_NOISE, plan.index, frame_index, 0 if camera_name == "cam0" else 1)
     exposure = exposure_drift(scene, plan, frame_index)
     img = rad * (light.gain * exposure) * look.vignette
     if light.flakes:
@@ -983,7 +976,8 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
         img = img * (1 - 0.8 * flakes) + 240.0 * 0.8 * flakes
     if noise:
         sigma = np.sqrt(light.read_noise ** 2 + light.shot_noise * np.maximum(img, 0.0))
-        img = img + sigma * frame_rng.standard_normal(img.shape, dtype=np.float32)
+        off = int(frame_rng.integers(0, look.noise_bank.size - img.size))
+        img = img + sigma * look.noise_bank[off:off + img.size].reshape(img.shape)
         img = img + look.hot_pixels
     # Gamma through a 1/16-level lookup table (exact to well under one grey level).
     lut = np.round(255.0 * (np.arange(4097) / 4096.0) ** (1.0 / light.gamma)).astype(np.uint8)
@@ -992,6 +986,6 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
 
 def exposure_drift(scene: Scene, plan: SessionPlan, frame_index: int) -> float:
     """Relative exposure of a frame (auto exposure adapting slowly, +-6 %)."""
-    ph = _rng(scene.config.seed, _R_NOISE, plan.index, 77).uniform(0, 2 * np.pi, 2)
+    ph = rng_stream(scene.config.seed, _R_NOISE, plan.index, 77).uniform(0, 2 * np.pi, 2)
     t = frame_index / scene.config.frame_rate_hz
     return float(1.0 + 0.04 * math.sin(2 * np.pi * t / 9.0 + ph[0]) + 0.02 * math.sin(2 * np.pi * t / 3.1 + ph[1]))

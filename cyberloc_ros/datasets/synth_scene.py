@@ -22,21 +22,25 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from cyberloc_ros.camera import PinholeCamera, StereoRig
 from cyberloc_ros.geometry import (
     GeodeticAnchor,
-    ecef_from_geodetic,
+    GeometryError,
+    check_transform,
     enu_from_ecef_rotation,
     geodetic_from_ecef,
     invert_transform,
     make_transform,
+    tq_from_transform,
     transform_from_tq,
 )
 
 __all__ = [
     "CONDITIONS",
     "PRESETS",
+    "HorizontalHits",
     "ObjectSet",
     "Route",
     "Scene",
@@ -45,8 +49,15 @@ __all__ = [
     "SynthError",
     "build_scene",
     "cast_rays",
-    "rig",
+    "ground_coords",
+    "hood_mask",
+    "horizontal_hits",
+    "image_rays",
+    "nearest_surfaces",
     "render_depth",
+    "rig",
+    "rng_stream",
+    "route_from_trajectory",
     "true_poses",
 ]
 
@@ -181,13 +192,14 @@ def rig() -> StereoRig:
     return StereoRig(cam0=cam, cam1=cam, cam1_from_cam0=cam1_from_cam0)
 
 
-def _rng(*keys: int) -> np.random.Generator:
+def rng_stream(*keys: int) -> np.random.Generator:
     """A generator for one named purpose: independent streams per (seed, purpose, index...)."""
     return np.random.default_rng(np.random.SeedSequence([int(k) for k in keys]))
 
 
 # Purposes of the random streams (stable numbers: changing one changes that part only).
-_R_ROUTE, _R_BUILDINGS, _R_POSTS, _R_SPOTS, _R_SESSION, _R_CARS, _R_DRIFT, _R_FRAME, _R_NMEA = range(1, 10)
+R_ROUTE, R_BUILDINGS, R_POSTS, R_SPOTS, R_SESSION, R_CARS, R_DRIFT = range(1, 8)
+R_NMEA = 9
 
 
 # ----------------------------------------------------------------------------- route
@@ -353,21 +365,19 @@ def _procedural_route(cfg: SynthConfig, length_m: float) -> Route:
     """Lines and arcs (radius 40-90 m, 20-60 degrees) that keep the street from folding onto itself."""
     w = cfg.street_half_width_m
     for attempt in range(50):
-        rng = _rng(cfg.seed, _R_ROUTE, attempt)
-        lengths, kappas, heading, total = [], [], 0.0, 0.0
-        first = rng.uniform(ROUTE_MARGIN_M + 5.0, ROUTE_MARGIN_M + 30.0)
-        lengths.append(first), kappas.append(0.0)
-        total = first
-        while total < length_m:
+        rng = rng_stream(cfg.seed, R_ROUTE, attempt)
+        lengths = [rng.uniform(ROUTE_MARGIN_M + 5.0, ROUTE_MARGIN_M + 30.0)]
+        kappas = [0.0]
+        heading = 0.0
+        while float(np.sum(lengths)) < length_m:
             radius = rng.uniform(max(40.0, w + 25.0), 90.0)
             angle = math.radians(rng.uniform(20.0, 60.0))
             sign = rng.choice([-1.0, 1.0])
             if abs(heading + sign * angle) > math.radians(95.0):
                 sign = -sign
             heading += sign * angle
-            lengths.append(radius * angle), kappas.append(sign / radius)
-            lengths.append(rng.uniform(20.0, 70.0)), kappas.append(0.0)
-            total = float(np.sum(lengths))
+            lengths += [radius * angle, rng.uniform(20.0, 70.0)]
+            kappas += [sign / radius, 0.0]
         # Trim the last pieces to the exact length.
         while float(np.sum(lengths[:-1])) >= length_m:
             lengths.pop(), kappas.pop()
@@ -413,22 +423,21 @@ def route_from_trajectory(path: Path | str, cfg: SynthConfig, length_m: float) -
     w = cfg.street_half_width_m
     kmax = 1.0 / (w + 12.0)
     piece = 10
-    lengths, kappas = [ROUTE_MARGIN_M], [0.0]
-    for i in range(0, len(heading) - piece, piece):
-        lengths.append(float(piece)), kappas.append(float(np.clip((heading[i + piece] - heading[i]) / piece, -kmax, kmax)))
-        if float(np.sum(lengths)) >= length_m - ROUTE_MARGIN_M:
+    turn = np.clip((heading[piece::piece] - heading[:-piece:piece]) / piece, -kmax, kmax)
+    n_pieces = min(len(turn), int(np.ceil((length_m - 2 * ROUTE_MARGIN_M) / piece)))
+    lengths = [ROUTE_MARGIN_M] + [float(piece)] * n_pieces
+    kappas = [0.0] + [float(k) for k in turn[:n_pieces]]
+    while True:  # crop the path before the street would run into an earlier part of itself
+        route = Route(start_xy=(0.0, 0.0), start_heading_rad=float(heading[0]),
+                      lengths_m=tuple(lengths + [ROUTE_MARGIN_M]), curvatures_per_m=tuple(kappas + [0.0]),
+                      half_width_left_m=w, half_width_right_m=w)
+        hit = _route_overlaps(route)
+        if hit is None:
             break
-    lengths.append(ROUTE_MARGIN_M), kappas.append(0.0)
-    route = Route(start_xy=(0.0, 0.0), start_heading_rad=float(heading[0]), lengths_m=tuple(lengths),
-                  curvatures_per_m=tuple(kappas), half_width_left_m=w, half_width_right_m=w)
-    hit = _route_overlaps(route)
-    if hit is not None:
-        cut = int(np.searchsorted(route.s0, hit - 3.0 * (2 * w + 6.0)))
-        if cut < 4:
+        cut = int(np.searchsorted(route.s0, hit - ROUTE_MARGIN_M - 2 * w, side="right")) - 1
+        if cut < 4 or cut >= len(lengths):
             raise SynthError(f"--trajectory {p}: the path turns back onto itself within its first metres")
-        lengths = list(lengths[:cut]) + [ROUTE_MARGIN_M]
-        kappas = list(kappas[:cut]) + [0.0]
-        route = replace(route, lengths_m=tuple(lengths), curvatures_per_m=tuple(kappas))
+        lengths, kappas = lengths[:cut], kappas[:cut]
     mid, _, _ = route.frame_at(np.array([0.5 * route.length_m]), np.zeros(1))
     return replace(route, start_xy=(float(-mid[0, 0]), float(-mid[0, 1])))
 
@@ -464,73 +473,69 @@ class ObjectSet:
 
 def _posts(cfg: SynthConfig, route: Route) -> ObjectSet:
     """Static lamp posts (every 24-34 m, alternating sides) and sign posts."""
-    rng = _rng(cfg.seed, _R_POSTS)
-    s_list, l_list, r_list, h_list, kind = [], [], [], [], []
+    rng = rng_stream(cfg.seed, R_POSTS)
+    rows = []  # (s, l, radius, height, kind: 0 lamp, 1 sign)
     s, side = rng.uniform(5.0, 15.0), 1.0
     while s < route.length_m - 5.0:
-        s_list.append(s), l_list.append(side * LAMP_L_M), r_list.append(0.09), h_list.append(5.6), kind.append(0)
+        rows.append((s, side * LAMP_L_M, 0.09, 5.6, 0.0))
         side, s = -side, s + rng.uniform(24.0, 34.0)
     s = rng.uniform(10.0, 30.0)
     while s < route.length_m - 5.0:
-        side = rng.choice([-1.0, 1.0])
-        s_list.append(s), l_list.append(side * (LAMP_L_M - 0.15)), r_list.append(0.035)
-        h_list.append(2.7), kind.append(1)
+        rows.append((s, rng.choice([-1.0, 1.0]) * (LAMP_L_M - 0.15), 0.035, 2.7, 1.0))
         s += rng.uniform(25.0, 60.0)
-    if not s_list:
+    if not rows:
         return ObjectSet()
-    xy, _, _ = route.frame_at(np.array(s_list), np.array(l_list))
-    albedo = rng.uniform(60, 150, len(s_list))
-    return ObjectSet(cyl_center=xy, cyl_radius=np.array(r_list), cyl_height=np.array(h_list),
-                     cyl_style=np.stack([np.array(kind, float), albedo], axis=1))
+    r = np.array(rows)
+    xy, _, _ = route.frame_at(r[:, 0], r[:, 1])
+    albedo = rng.uniform(60, 150, len(r))
+    return ObjectSet(cyl_center=xy, cyl_radius=r[:, 2], cyl_height=r[:, 3], cyl_style=np.stack([r[:, 4], albedo], 1))
 
 
 def _parking_spots(cfg: SynthConfig, route: Route) -> tuple[np.ndarray, np.ndarray]:
     """(s, side) of the parking spots along both curbs (6 m pitch, gaps for driveways)."""
-    rng = _rng(cfg.seed, _R_SPOTS)
-    spots_s, spots_side = [], []
+    rng = rng_stream(cfg.seed, R_SPOTS)
+    spots = []
     for side in (1.0, -1.0):
         s = rng.uniform(4.0, 10.0)
         while s < route.length_m - 4.0:
-            spots_s.append(s), spots_side.append(side)
+            spots.append((s, side))
             s += rng.uniform(5.6, 6.6) if rng.random() > 0.12 else rng.uniform(9.0, 16.0)
-    return np.array(spots_s), np.array(spots_side)
+    arr = np.array(spots).reshape(-1, 2)
+    return arr[:, 0], arr[:, 1]
 
 
 def _session_cars(cfg: SynthConfig, route: Route, spots: tuple[np.ndarray, np.ndarray], session: int,
                   no_parking: tuple[float, float] | None = None) -> ObjectSet:
     """Parked cars of one session: residents (same car, same spot, often present) and visitors."""
     spot_s, spot_side = spots
-    rng_s = _rng(cfg.seed, _R_CARS, session)
-    centers_s, centers_l, heading_off, dims, style = [], [], [], [], []
+    rng_s = rng_stream(cfg.seed, R_CARS, session)
+    rows = []  # (s, l, heading offset, half length, half width, height, kind, albedo, texture seed, resident)
     for i, (s, side) in enumerate(zip(spot_s, spot_side)):
         if no_parking is not None and no_parking[0] - 3.0 <= s <= no_parking[1] + 3.0:
             continue
-        resident = _rng(cfg.seed, _R_CARS, 10_000, i)
+        resident = rng_stream(cfg.seed, R_CARS, 10_000, i)  # the same car every time it is there
         has_resident = resident.random() < 0.5
-        res_params = resident.random(8)
-        u = rng_s.random(8)
+        car, jitter = resident.random(6), resident.random(3) - 0.5
+        u = rng_s.random(2)
         if has_resident and u[0] < 0.8:
-            p, is_res = res_params, 1.0
+            is_res = 1.0
         elif u[1] < 0.45:
-            p, is_res = u, 0.0
+            car, jitter, is_res = rng_s.random(6), rng_s.random(3) - 0.5, 0.0
         else:
             continue
-        van = p[2] < 0.12
-        length = 5.3 if van else 3.9 + 0.9 * p[3]
-        width = 2.0 if van else 1.74 + 0.14 * p[4]
-        height = 2.25 if van else 1.42 + 0.18 * p[5]
-        jitter = (rng_s.random(3) - 0.5) if not is_res else (p[5:8] - 0.5)
-        centers_s.append(s + 0.4 * jitter[0]), centers_l.append(side * (PARKING_L_M + 0.15 * jitter[1]))
-        heading_off.append(math.radians(3.0) * jitter[2])
-        dims.append((0.5 * length, 0.5 * width, height))
-        kind = 2.0 if van else (1.0 if p[3] < 0.35 else 0.0)
-        style.append((kind, 40.0 + 190.0 * p[6], float(int(p[7] * 1e6)), is_res))
-    if not centers_s:
+        van = car[0] < 0.12
+        length = 5.3 if van else 3.9 + 0.9 * car[1]
+        width = 2.0 if van else 1.74 + 0.14 * car[2]
+        height = 2.25 if van else 1.42 + 0.18 * car[3]
+        kind = 2.0 if van else (1.0 if car[1] < 0.35 else 0.0)
+        rows.append((s + 0.4 * jitter[0], side * (PARKING_L_M + 0.15 * jitter[1]), math.radians(3.0) * jitter[2],
+                     0.5 * length, 0.5 * width, height, kind, 40.0 + 190.0 * car[4], float(int(car[5] * 1e6)), is_res))
+    if not rows:
         return ObjectSet()
-    xy, th, _ = route.frame_at(np.array(centers_s), np.array(centers_l))
-    d = np.array(dims)
-    return ObjectSet(box_center=xy, box_heading=th + np.array(heading_off), box_half_length=d[:, 0],
-                     box_half_width=d[:, 1], box_height=d[:, 2], box_style=np.array(style))
+    r = np.array(rows)
+    xy, th, _ = route.frame_at(r[:, 0], r[:, 1])
+    return ObjectSet(box_center=xy, box_heading=th + r[:, 2], box_half_length=r[:, 3], box_half_width=r[:, 4],
+                     box_height=r[:, 5], box_style=r[:, 6:10])
 
 
 FENCE_KIND = 3.0  # box_style kind of a construction fence segment (0 car, 1 hatchback, 2 van)
@@ -548,7 +553,7 @@ def _construction_fences(cfg: SynthConfig, route: Route, stretch: tuple[float, f
     s_all = np.concatenate([mid, mid])
     l_all = np.concatenate([np.full(n, PARKING_L_M + 0.3), np.full(n, -PARKING_L_M - 0.3)])
     xy, th, _ = route.frame_at(s_all, l_all)
-    seeds = _rng(cfg.seed, _R_CARS, 20_000 + session).integers(0, 1_000_000, 2 * n).astype(float)
+    seeds = rng_stream(cfg.seed, R_CARS, 20_000 + session).integers(0, 1_000_000, 2 * n).astype(float)
     style = np.stack([np.full(2 * n, FENCE_KIND), np.full(2 * n, 150.0), seeds, np.zeros(2 * n)], axis=1)
     return ObjectSet(box_center=xy, box_heading=th, box_half_length=0.5 * np.concatenate([length, length]),
                      box_half_width=np.full(2 * n, 0.06), box_height=np.full(2 * n, 2.3), box_style=style)
@@ -635,7 +640,7 @@ _CONDITION_TIME = {  # condition -> (year, month, first day, local hour range)
 }
 
 
-def _session_start(cfg: SynthConfig, index: int, condition: str, rng: np.random.Generator) -> tuple[int, str]:
+def _session_start(index: int, condition: str, rng: np.random.Generator) -> tuple[int, str]:
     """(first frame ns on a 10 ms grid, recording folder name in Munich local time)."""
     year, month, day0, (h0, h1) = _CONDITION_TIME[condition]
     day = day0 + (index * 3 + int(rng.integers(0, 3))) % 24
@@ -649,7 +654,7 @@ def _session_start(cfg: SynthConfig, index: int, condition: str, rng: np.random.
     return start_ns, "recording_" + name_time.strftime("%Y-%m-%d_%H-%M-%S")
 
 
-def _coverage_and_stretch(k: int, n_ref: int, drive: tuple[float, float]) -> tuple[tuple[float, float], tuple[float, float]]:
+def _coverage_and_stretch(k: int, drive: tuple[float, float]) -> tuple[tuple[float, float], tuple[float, float]]:
     """Coverage and hard (re-textured) stretch of the k-th reference, as fractions laid on the drive.
 
     The first reference covers everything, the second the first 70 %, the third the last 70 %;
@@ -669,7 +674,7 @@ def _coverage_and_stretch(k: int, n_ref: int, drive: tuple[float, float]) -> tup
     return (lerp(c[0]), lerp(c[1])), (lerp(h[0]), lerp(h[1]))
 
 
-def _drive(cfg: SynthConfig, route: Route, coverage: tuple[float, float], lane: float,
+def _drive(cfg: SynthConfig, coverage: tuple[float, float], lane: float,
            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-frame (t_s, s, l, speed) of a drive over `coverage`: speed 5-10 m/s, a slow lateral weave."""
     v0 = float(np.clip(cfg.mean_speed_mps + rng.uniform(-0.8, 0.8), 3.0, 15.0))
@@ -677,9 +682,9 @@ def _drive(cfg: SynthConfig, route: Route, coverage: tuple[float, float], lane: 
     omega = 2 * np.pi / rng.uniform([25.0, 11.0, 6.0], [45.0, 20.0, 10.0])
     phase = rng.uniform(0, 2 * np.pi, 3)
 
-    def s_of_t(t: np.ndarray) -> np.ndarray:
-        return coverage[0] + v0 * t - np.sum(amp[:, None] / omega[:, None]
-                                             * (np.cos(omega[:, None] * t + phase[:, None]) - np.cos(phase[:, None])), axis=0)
+    def s_of_t(t: np.ndarray) -> np.ndarray:  # the integral of the speed profile below
+        wave = np.cos(omega[:, None] * t + phase[:, None]) - np.cos(phase[:, None])
+        return coverage[0] + v0 * t - np.sum(amp[:, None] / omega[:, None] * wave, axis=0)
 
     dt = 1.0 / cfg.frame_rate_hz
     n_max = int(np.ceil((coverage[1] - coverage[0]) / max(v0 - amp.sum(), 1.0) / dt)) + 2
@@ -711,8 +716,6 @@ def _cam0_poses(route: Route, t: np.ndarray, s: np.ndarray, l: np.ndarray, speed
 
 def _quantized(transform: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...], np.ndarray]:
     """(t, q_xyzw) rounded as Transformations.txt writes them (6 decimals) and the transform they mean."""
-    from cyberloc_ros.geometry import tq_from_transform
-
     t, q = tq_from_transform(transform)
     t6 = tuple(float(f"{v:.6f}") for v in t)
     q6 = tuple(float(f"{v:.6f}") for v in q)
@@ -749,8 +752,6 @@ def _world_frame(anchor: GeodeticAnchor, enu_from_cam0_first: np.ndarray, rng: n
     ecef_from_gpsw = make_transform(enu_from_ecef_rotation(lat, lon).T, gps_ecef)
     tilt_axis = rng.normal(size=3) * np.array([1.0, 1.0, 0.3])
     tilt = math.radians(rng.uniform(0.3, 2.0)) * tilt_axis / np.linalg.norm(tilt_axis)
-    from scipy.spatial.transform import Rotation
-
     s_from_as = make_transform(Rotation.from_rotvec(tilt).as_matrix(), np.zeros(3))
     t_sas, q_sas, T_sas = _quantized(s_from_as)  # noqa: N806 - names of the file
     t_eg, q_eg, T_eg = _quantized(ecef_from_gpsw)  # noqa: N806
@@ -825,15 +826,15 @@ class Scene:
 
 def _buildings(cfg: SynthConfig, route: Route) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """Block starts and heights along each side: 9-26 m long, 8-19 m high."""
-    starts, heights = [], []
+    blocks = []
     for side in (0, 1):
-        rng = _rng(cfg.seed, _R_BUILDINGS, side)
-        s, st, hs = -rng.uniform(0.0, 10.0), [], []
+        rng = rng_stream(cfg.seed, R_BUILDINGS, side)
+        s, rows = -rng.uniform(0.0, 10.0), []
         while s < route.length_m:
-            st.append(s), hs.append(rng.uniform(8.0, 19.0))
+            rows.append((s, rng.uniform(8.0, 19.0)))
             s += rng.uniform(9.0, 26.0)
-        starts.append(np.array(st)), heights.append(np.array(hs))
-    return (starts[0], starts[1]), (heights[0], heights[1])
+        blocks.append(np.array(rows))
+    return (blocks[0][:, 0], blocks[1][:, 0]), (blocks[0][:, 1], blocks[1][:, 1])
 
 
 def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
@@ -850,26 +851,25 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
     spots = _parking_spots(cfg, route)
     drive = (ROUTE_MARGIN_M, route.length_m - ROUTE_MARGIN_M)
     conditions = cfg.session_conditions()
-    n_ref = cfg.sessions - 1
     sessions, names = [], set()
     ref_k = 0
     for i in range(cfg.sessions):
-        rng = _rng(cfg.seed, _R_SESSION, i)
+        rng = rng_stream(cfg.seed, R_SESSION, i)
         is_query = i == cfg.query
         if is_query:
             coverage, stretch, lane = drive, None, RIGHT_LANE_L_M + rng.uniform(-0.15, 0.15)
         else:
-            coverage, stretch = _coverage_and_stretch(ref_k, n_ref, drive)
+            coverage, stretch = _coverage_and_stretch(ref_k, drive)
             offsets = (0.9, -0.6, 1.6, 0.3, -0.3, 1.2)
             lane = RIGHT_LANE_L_M + offsets[ref_k % len(offsets)] + rng.uniform(-0.2, 0.2)
             ref_k += 1
-        start_ns, name = _session_start(cfg, i, conditions[i], rng)
+        start_ns, name = _session_start(i, conditions[i], rng)
         while name in names:  # two sessions in the same second: shift by a minute
             start_ns += 60_000_000_000
             name_time = _dt.datetime.strptime(name[10:], "%Y-%m-%d_%H-%M-%S") + _dt.timedelta(minutes=1)
             name = "recording_" + name_time.strftime("%Y-%m-%d_%H-%M-%S")
         names.add(name)
-        t, s, l, speed = _drive(cfg, route, coverage, lane, rng)
+        t, s, l, speed = _drive(cfg, coverage, lane, rng)
         if len(t) < 4:
             raise SynthError(f"session {i} has only {len(t)} frames; raise --frames (route too short)")
         cam_h = CAMERA_HEIGHT_M + 0.01 * np.sin(2 * np.pi * t / rng.uniform(2.0, 4.0))
@@ -879,13 +879,12 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
         keyframes, vio = _keyframes_and_vio(len(t), rng)
         scale, blocks, enu_from_world = _world_frame(anchor, enu_from_cam0[0], rng)
         objects = _merge(posts, _session_cars(cfg, route, spots, i, stretch))
-        if stretch is not None:
-            objects = _merge(objects, _construction_fences(cfg, route, stretch, i))
         truck = {}
         if stretch is not None:
+            objects = _merge(objects, _construction_fences(cfg, route, stretch, i))
             # Through its construction stretch this session follows a construction truck 7-9 m ahead
             # in its lane (it pulls out of the site at the start, turns back in 5 m before the end).
-            active = (s >= stretch[0]) & (s <= stretch[1] - 5.0)
+            active = (s >= stretch[0]) & (s <= stretch[1] - min(5.0, 0.3 * (stretch[1] - stretch[0])))
             gap = 8.0 + np.sin(2 * np.pi * t / rng.uniform(6.0, 10.0))
             txy, tth, _ = route.frame_at(s + gap + TRUCK_HALF_LENGTH_M, l)
             truck = dict(truck_active=active, truck_xy=txy, truck_heading=tth)
@@ -915,7 +914,7 @@ KIND_SKY, KIND_GROUND, KIND_FACADE, KIND_WALL, KIND_BOX, KIND_ROOF, KIND_CYL = r
 
 
 @dataclass(frozen=True, kw_only=True)
-class _Hits2D:
+class HorizontalHits:
     """First-facade and object crossings of M horizontal directions from one origin."""
 
     t_facade: np.ndarray   # (M,)
@@ -1077,16 +1076,17 @@ def _object_hits(objects: ObjectSet, origin: np.ndarray, d: np.ndarray, t_limit:
     return (take(t_in_all), take(t_out_all), take(h_all), obj_id, take(face_all).astype(np.int8), take(coord_all))
 
 
-def _hits_2d(scene: Scene, objects: ObjectSet, origin_xy: np.ndarray, d: np.ndarray) -> _Hits2D:
+def horizontal_hits(scene: Scene, objects: ObjectSet, origin_xy: np.ndarray, d: np.ndarray) -> HorizontalHits:
     """All horizontal crossings for directions d (M, 2) from `origin_xy`."""
     t_f, kind, side, coord, height, cosv = _facade_hits(scene, origin_xy, d)
     t_in, t_out, h, oid, face, ocoord = _object_hits(objects, origin_xy, d, t_f)
-    return _Hits2D(t_facade=t_f, facade_kind=kind, facade_side=side, facade_coord=coord, facade_height=height,
+    return HorizontalHits(t_facade=t_f, facade_kind=kind, facade_side=side, facade_coord=coord, facade_height=height,
                    facade_cos=cosv, obj_t_in=t_in, obj_t_out=t_out, obj_height=h, obj_id=oid, obj_face=face,
                    obj_coord=ocoord)
 
 
-def _trace(hits: _Hits2D, cz: float, dz: np.ndarray, dtype: type = np.float64) -> tuple[np.ndarray, ...]:
+def nearest_surfaces(hits: HorizontalHits, cz: float, dz: np.ndarray,
+                     dtype: type = np.float64) -> tuple[np.ndarray, ...]:
     """Nearest surface of rays sharing the horizontal crossings `hits` of M directions.
 
     `dz` is the vertical rise per unit ray parameter: (H, 1) for the rows of an image whose
@@ -1136,14 +1136,18 @@ def _trace(hits: _Hits2D, cz: float, dz: np.ndarray, dtype: type = np.float64) -
 
 def ground_coords(scene: Scene, origin_xy: np.ndarray, d: np.ndarray, cols: np.ndarray,
                   t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Route coordinates (s, l) of ground points origin + t * d[cols] seen inside the canyon.
+    """Route coordinates (s, l) (float32) of ground points origin + t * d[cols] seen inside the canyon.
 
     The piece holding each point is the origin's piece plus the signed count of piece joints
-    (normal lines across the street) the horizontal ray crosses before reaching it.
+    (normal lines across the street) the horizontal ray crosses before reaching it. For
+    texturing: float32, relative to each piece, about 1 mm.
     """
     route = scene.route
-    s_o, _ = route.locate(np.asarray(origin_xy, np.float64)[None, :])
-    j = np.full(len(t), int(route.piece_of(s_o)[0]), np.int64)
+    origin_xy = np.asarray(origin_xy, np.float64)
+    s_o, _ = route.locate(origin_xy[None, :])
+    j_cam = int(route.piece_of(s_o)[0])
+    j = np.full(len(t), j_cam, np.int16)
+    t = np.asarray(t, np.float32)
     w = max(route.half_width_left_m, route.half_width_right_m) + 1.0
     for k in range(1, len(route.s0)):
         p, th = route.p0[k], route.th0[k]
@@ -1155,13 +1159,36 @@ def ground_coords(scene: Scene, origin_xy: np.ndarray, d: np.ndarray, cols: np.n
             tc = np.where(np.abs(den) > 1e-12, ((p - origin_xy) @ tk) / den, np.inf)
         lat = (origin_xy - p) @ nk + tc * (d @ nk)
         valid = (tc > 0) & (np.abs(lat) <= w)
-        step = np.where(valid, np.sign(den), 0.0).astype(np.int64)
-        if not step.any():
+        if not valid.any():
             continue
-        j += np.where(tc[cols] < t, step[cols], 0)
+        step = np.where(valid, np.sign(den), 0.0).astype(np.int16)
+        j += step[cols] * (tc.astype(np.float32)[cols] < t)
     j = np.clip(j, 0, len(route.s0) - 1)
-    xy = origin_xy[None, :] + t[:, None].astype(np.float64) * d[cols]
-    return route.locate_in_piece(xy, j)
+    s_out = np.empty(len(t), np.float32)
+    l_out = np.empty(len(t), np.float32)
+    d32 = d.astype(np.float32)
+    for jj in range(int(j.min()), int(j.max()) + 1) if len(j) else ():
+        m = j == jj
+        if not m.any():
+            continue
+        tt, dc = t[m], d32[cols[m]]
+        k, th = route.kappa[jj], route.th0[jj]
+        ref = route.p0[jj] if k == 0.0 else route.center[jj]
+        x = np.float32(origin_xy[0] - ref[0]) + tt * dc[:, 0]
+        y = np.float32(origin_xy[1] - ref[1]) + tt * dc[:, 1]
+        if k == 0.0:
+            sig = x * np.float32(math.cos(th)) + y * np.float32(math.sin(th))
+            lat = y * np.float32(math.cos(th)) - x * np.float32(math.sin(th))
+        else:
+            sg = math.copysign(1.0, k)
+            half = 0.5 * k * route.lengths[jj]
+            phi = np.arctan2(np.float32(sg) * x, np.float32(-sg) * y)
+            sig = (((phi - np.float32(th + half) + np.float32(np.pi)) % np.float32(2 * np.pi)) - np.float32(np.pi)
+                   + np.float32(half)) / np.float32(k)
+            lat = np.float32(1.0 / k) - np.float32(sg) * np.hypot(x, y)
+        s_out[m] = np.float32(route.s0[jj]) + sig
+        l_out[m] = lat
+    return s_out, l_out
 
 
 def _check_level(enu_from_cam: np.ndarray) -> bool:
@@ -1170,8 +1197,6 @@ def _check_level(enu_from_cam: np.ndarray) -> bool:
 
 
 def _check_pose(scene: Scene, enu_from_cam: np.ndarray) -> np.ndarray:
-    from cyberloc_ros.geometry import GeometryError, check_transform
-
     try:
         pose = check_transform(enu_from_cam, "enu_from_cam")
     except GeometryError as exc:
@@ -1209,8 +1234,8 @@ def render_depth(scene: Scene, enu_from_cam: np.ndarray, camera: PinholeCamera, 
     objects = scene.objects(session) if frame is None else scene.session(session).objects_with_truck(frame)
     if _check_level(pose):
         d, dz = image_rays(camera, pose)
-        hits = _hits_2d(scene, objects, pose[:2, 3], d)
-        t, _, _ = _trace(hits, float(pose[2, 3]), dz, np.float32)
+        hits = horizontal_hits(scene, objects, pose[:2, 3], d)
+        t, _, _ = nearest_surfaces(hits, float(pose[2, 3]), dz, np.float32)
         return t
     u, v = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
     rays_cam = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u, float)], axis=-1)
@@ -1225,8 +1250,8 @@ def _cast(scene: Scene, objects: ObjectSet, origin: np.ndarray, dirs: np.ndarray
     horiz = dirs[:, :2].copy()
     vertical = np.linalg.norm(horiz, axis=1) < 1e-12
     horiz[vertical] = [1e-12, 0.0]
-    hits = _hits_2d(scene, objects, origin[:2], horiz)
-    t, _, _ = _trace(hits, float(origin[2]), dirs[None, :, 2])
+    hits = horizontal_hits(scene, objects, origin[:2], horiz)
+    t, _, _ = nearest_surfaces(hits, float(origin[2]), dirs[None, :, 2])
     return t[0]
 
 

@@ -72,6 +72,8 @@ _PARAMS: dict[str, tuple[Any, str]] = {
     "qos_depth": (50, "KEEP_LAST depth of the RELIABLE publishers"),
     "max_batch": (64, "most messages published per timer callback"),
     "summary_path": ("", "write the per-topic counts as JSON here; empty disables"),
+    "every": (1, "replay every N-th frame of the frame topics only"),
+    "frame_topics": (None, "topics decimated by `every` (images and camera infos by default)"),
 }
 
 
@@ -120,7 +122,8 @@ def _from_params(values: dict[str, Any]) -> ReplayConfig:
         ack_timeout_s=none_if(float(values["ack_timeout_s"]), lambda v: v <= 0),
         wait_for_subscribers=bool(values["wait_for_subscribers"]), wait_timeout_s=float(values["wait_timeout_s"]),
         qos_depth=int(values["qos_depth"]), max_batch=int(values["max_batch"]),
-        summary_path=values["summary_path"] or None)
+        summary_path=values["summary_path"] or None, every=int(values["every"]),
+        frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default))
 
 
 class ReplayNode(Node):
@@ -146,7 +149,7 @@ class ReplayNode(Node):
         for name, (sentinel, description) in _PARAMS.items():
             default = _to_param(name, getattr(base, name)) if base is not None else sentinel
             desc = ParameterDescriptor(description=description, dynamic_typing=name in _FLOAT_PARAMS)
-            if name == "topics" and not default:
+            if name in ("topics", "frame_topics") and not default:
                 default = Parameter.Type.STRING_ARRAY
             values[name] = self.declare_parameter(name, default, desc).value
         if not values["bag"]:
@@ -331,6 +334,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-timeout", type=float, default=10.0, metavar="S")
     p.add_argument("--qos-depth", type=int, default=50)
     p.add_argument("--summary", type=Path, default=None, help="write per-topic counts as JSON here")
+    p.add_argument("--every", type=int, default=1, metavar="N",
+                   help="replay every N-th frame of the image/camera_info topics only (others unchanged)")
     return p
 
 
@@ -342,7 +347,7 @@ def config_from_args(ns: argparse.Namespace) -> ReplayConfig:
                         ack_topic=ns.ack_topic, max_in_flight=ns.max_in_flight,
                         ack_timeout_s=ns.ack_timeout if ns.ack_timeout > 0 else None,
                         wait_for_subscribers=ns.wait_for_subscribers, wait_timeout_s=ns.wait_timeout,
-                        qos_depth=ns.qos_depth, summary_path=ns.summary)
+                        qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every)
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -63,7 +63,7 @@ def test_an_item_for_a_stamp_released_without_it_is_a_late_straggler_and_dropped
     assert g.reason == "timeout"
     assert s.add("b", 7, "b7", 1) == []
     assert s.counts["late"] == 1 and s.pending == 0
-    assert s.counts["jumps"] == 0
+    assert s.counts["time_jumps"] == 0
 
 
 def test_a_stamp_going_back_in_time_flushes_the_pending_groups_and_restarts() -> None:
@@ -73,11 +73,11 @@ def test_a_stamp_going_back_in_time_flushes_the_pending_groups_and_restarts() ->
     s.add("a", 200, "a200", 0)  # pending, incomplete
     out = s.add("a", 50, "a50", 0)  # the input restarted before 100 (a already seen at 100)
     assert [(g.stamp_ns, g.reason) for g in out] == [(200, "jump")]
-    assert s.counts["jumps"] == 1 and s.pending == 1
+    assert s.counts["time_jumps"] == 1 and s.pending == 1
     s.add("b", 50, "b", 0)
     assert stamps(s.add("c", 50, "c", 0)) == [50]
     # A repeat of an already-released stamp with a key it had is a restart too, not a straggler.
-    assert s.add("a", 50, "again", 0) == [] and s.counts["jumps"] == 2
+    assert s.add("a", 50, "again", 0) == [] and s.counts["time_jumps"] == 2
 
 
 def test_a_duplicate_item_replaces_the_earlier_one_and_is_counted() -> None:

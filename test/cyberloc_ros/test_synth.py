@@ -27,6 +27,7 @@ from cyberloc_ros.datasets.synth import (
     render_depth,
     rig,
     true_poses,
+    vio_poses,
     world_poses,
 )
 from cyberloc_ros.geometry import (
@@ -91,19 +92,36 @@ def _gnss_poses(rec: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------- formats
 
 
-def test_calibration_files_are_the_real_rectified_rig(scene_dir: Path, fourseasons_sample: Path) -> None:
-    for name in ("undistorted_calib_0.txt", "undistorted_calib_1.txt", "undistorted_calib_stereo.txt"):
-        ours = (scene_dir / "calibration" / name).read_text()
-        real = (fourseasons_sample / "calibration" / name).read_text()
-        assert ours.split() == real.split(), name
-        assert [ln.split() for ln in ours.splitlines()] == [ln.split() for ln in real.splitlines()], name
+# What the real sample's files look like (checked against the sample itself below when it is there).
+REAL_GNSS_HEADER = ("# timestamp_ns, tran_x, tran_y, tran_z, quat_x, quat_y, quat_z, quat_w, scale, fusion_quality, v3")
+REAL_BLOCKS = [f"# {name}: translation vector, rotation quaternion" for name in (
+    "transform_S_AS", "TS_cam_imu", "transform_w_gpsw", "transform_gps_imu", "transform_e_gpsw")] + ["# GNSS scale"]
+REAL_GGA_FIELDS = 15
+REAL_CALIB_0 = ("Pinhole 501.4757919305817 501.4757919305817 421.7953735163109 167.65799492501083 0.0 0.0 0.0 0.0\n"
+                "800 400\ncrop\n800 400\n")
+REAL_CALIB_STEREO = "1.0 0.0 0.0 -0.3004961618953472\n0.0 1.0 0.0 0.0\n0.0 0.0 1.0 0.0\n0.0 0.0 0.0 1.0\n"
 
 
-def test_recording_text_files_have_the_real_formats(scene_dir: Path, scene, fourseasons_sample: Path) -> None:
+def test_the_format_facts_used_here_are_those_of_the_real_sample(fourseasons_sample: Path) -> None:
     real = fourseasons_sample / REAL_REC
-    real_gnss_header = (real / "GNSSPoses.txt").read_text().splitlines()[0]
-    real_blocks = [ln for ln in (real / "Transformations.txt").read_text().splitlines() if ln.startswith("#")]
-    real_gga = next(ln for ln in (real / "septentrio.nmea").read_text().splitlines() if ln.startswith("$GPGGA"))
+    assert (real / "GNSSPoses.txt").read_text().splitlines()[0] == REAL_GNSS_HEADER
+    assert [ln for ln in (real / "Transformations.txt").read_text().splitlines() if ln.startswith("#")] == REAL_BLOCKS
+    gga = next(ln for ln in (real / "septentrio.nmea").read_text().splitlines() if ln.startswith("$GPGGA"))
+    assert len(gga.split(",")) == REAL_GGA_FIELDS
+    assert len((real / "GNSSPoses.txt").read_text().splitlines()[1].split(",")) == 10
+    calib = fourseasons_sample / "calibration"
+    for name, text in (("undistorted_calib_0.txt", REAL_CALIB_0), ("undistorted_calib_1.txt", REAL_CALIB_0),
+                       ("undistorted_calib_stereo.txt", REAL_CALIB_STEREO)):
+        assert (calib / name).read_text() == text, name  # byte for byte
+
+
+def test_calibration_files_are_the_real_rectified_rig(scene_dir: Path) -> None:
+    for name, text in (("undistorted_calib_0.txt", REAL_CALIB_0), ("undistorted_calib_1.txt", REAL_CALIB_0),
+                       ("undistorted_calib_stereo.txt", REAL_CALIB_STEREO)):
+        assert (scene_dir / "calibration" / name).read_text() == text, name
+
+
+def test_recording_text_files_have_the_real_formats(scene_dir: Path, scene) -> None:
     for plan in scene.sessions:
         rec = _rec(scene_dir, plan)
         times = (rec / "times.txt").read_text().splitlines()
@@ -113,21 +131,21 @@ def test_recording_text_files_have_the_real_formats(scene_dir: Path, scene, four
             ns, unix, _ = ln.split()
             assert abs(int(ns) / 1e9 - float(unix)) < 1e-6
         gnss = (rec / "GNSSPoses.txt").read_text().splitlines()
-        assert gnss[0] == real_gnss_header
+        assert gnss[0] == REAL_GNSS_HEADER
         for ln in gnss[1:]:
             parts = ln.split(",")
-            assert len(parts) == len((real / "GNSSPoses.txt").read_text().splitlines()[1].split(",")) == 10
+            assert len(parts) == 10
             assert all(re.fullmatch(r"-?\d+\.\d{6}", p) for p in parts[1:9]) and parts[9] == "2"
         result = _read_table(rec / "result.txt", None)
         assert result.shape[1] == 8
         np.testing.assert_allclose(np.linalg.norm(result[:, 4:], axis=1), 1.0, atol=1e-12)
         blocks = [ln for ln in (rec / "Transformations.txt").read_text().splitlines() if ln.startswith("#")]
-        assert blocks == real_blocks
+        assert blocks == REAL_BLOCKS
         raw = (rec / "septentrio.nmea").read_bytes()
         assert raw.count(b"\r\n") == raw.count(b"\n") > 0  # CRLF like the receiver's file
         ggas = [ln for ln in raw.decode().splitlines() if ln.startswith("$GPGGA")]
         assert len(ggas) == len(plan.keyframes)
-        assert all(len(g.split(",")) == len(real_gga.split(",")) for g in ggas)
+        assert all(len(g.split(",")) == REAL_GGA_FIELDS for g in ggas)
         for sentence in raw.decode().splitlines():
             body, _, given = sentence[1:].partition("*")
             check = 0
@@ -281,12 +299,13 @@ def test_depth_files_are_render_depth_of_the_rebuilt_scene(scene_dir: Path, scen
     hood = hood_mask("cam0")
     assert 0.05 < hood.mean() < 0.12 and hood[-1].all() and not hood[:300].any()
     for plan in scene.sessions:
-        i = plan.num_frames // 3
+        # A frame behind the truck where the session has one, else one a third into the drive.
+        i = int(np.argmax(plan.truck_active)) + 1 if plan.truck_active is not None else plan.num_frames // 3
         ns = int(plan.frame_ns[i])
         stored = np.load(_rec(scene_dir, plan) / "undistorted_images" / "depth_cam0" / f"{ns}.npy")
         assert stored.dtype == np.float32 and stored.shape == (400, 800)
         assert np.isnan(stored[hood]).all()
-        depth = render_depth(scene, true_poses(scene, plan.name)[ns], cam, session=plan.name)
+        depth = render_depth(scene, true_poses(scene, plan.name)[ns], cam, session=plan.name, frame=i)
         np.testing.assert_array_equal(stored[~hood], depth[~hood])
         assert np.isinf(depth[:40]).any() and np.isfinite(depth[300:]).all()
 
@@ -348,25 +367,42 @@ def test_stereo_pair_shows_a_textured_point_shifted_by_fx_b_over_z(scene_dir: Pa
 
 
 def test_sessions_differ_like_seasons(scene_dir: Path, scene) -> None:
-    lo = max(p.coverage_s_m[0] for p in scene.sessions)
-    hi = min(p.coverage_s_m[1] for p in scene.sessions)
     means, ground = {}, {}
     for plan in scene.sessions:
-        i = int(np.argmin(np.abs(plan.s_m - 0.5 * (lo + hi))))  # the same place in every session
-        ns = int(plan.frame_ns[i])
         rec = _rec(scene_dir, plan) / "undistorted_images"
-        img = cv2.imread(str(rec / "cam0" / f"{ns}.png"), cv2.IMREAD_UNCHANGED)
-        depth = np.load(rec / "depth_cam0" / f"{ns}.npy")
-        means[plan.condition] = float(img.mean())
-        road = np.nan_to_num(depth, nan=np.inf) < 12.0
-        road[:250] = False
-        road[:, :250] = road[:, 550:] = False
-        ground[plan.condition] = float(img[road].mean())
+        m, g = [], []
+        for ns in plan.frame_ns[::3]:
+            img = cv2.imread(str(rec / "cam0" / f"{int(ns)}.png"), cv2.IMREAD_UNCHANGED)
+            depth = np.load(rec / "depth_cam0" / f"{int(ns)}.npy")
+            road = np.nan_to_num(depth, nan=np.inf) < 12.0  # the street just ahead
+            road[:250] = False
+            road[:, :250] = road[:, 550:] = False
+            m.append(img.mean())
+            g.append(img[road].mean())
+        means[plan.condition], ground[plan.condition] = float(np.mean(m)), float(np.mean(g))
     assert means["night"] < 0.5 * means["day"] and means["night"] < 0.5 * means["overcast"]
     assert ground["snow"] > ground["overcast"] + 50 and ground["snow"] > ground["day"] + 50
     lanes = sorted(p.lane_offset_m for p in scene.sessions)
     assert lanes[-1] - lanes[0] > 1.0  # sessions drive different lanes
     assert len({p.coverage_s_m for p in scene.sessions}) >= 3  # partial coverage
+
+
+def test_a_session_follows_a_truck_through_its_construction_stretch(scene) -> None:
+    cam = rig().cam0
+    for plan in scene.sessions:
+        if plan.hard_stretch_s_m is None:
+            assert plan.truck_active is None
+            continue
+        frames = np.nonzero(plan.truck_active)[0]
+        assert len(frames) and np.all(plan.s_m[frames] >= plan.hard_stretch_s_m[0])
+        k = int(frames[len(frames) // 2])
+        pose = plan.enu_from_cam0[k]
+        with_truck = render_depth(scene, pose, cam, session=plan.name, frame=k)
+        without = render_depth(scene, pose, cam, session=plan.name)
+        centre = with_truck[120:300, 330:520]  # straight ahead, between horizon and hood
+        assert 6.0 < np.median(centre) < 10.0 and np.median(without[120:300, 330:520]) > np.median(centre)
+        fences = plan.objects.box_style[:, 0] == synth_scene.FENCE_KIND
+        assert fences.sum() >= 2  # hoarding along both curbs
 
 
 def test_vio_drift_is_bounded_smooth_and_not_zero(scene_dir: Path, scene) -> None:
@@ -375,6 +411,9 @@ def test_vio_drift_is_bounded_smooth_and_not_zero(scene_dir: Path, scene) -> Non
         vio = _read_table(rec / "result.txt", None)
         ns = np.round(vio[:, 0] * 1e5).astype(np.int64) * 10_000
         truth = world_poses(scene, plan.name)
+        expected = vio_poses(scene, plan.name)
+        assert list(expected) == ns.tolist()
+        np.testing.assert_allclose(vio[:, 1:4] * plan.gnss_scale, [expected[int(k)][:3, 3] for k in ns], atol=1e-9)
         p_vio = vio[:, 1:4] * plan.gnss_scale
         p_true = np.stack([truth[int(k)][:3, 3] for k in ns])
         err = np.linalg.norm(p_vio - p_true, axis=1)

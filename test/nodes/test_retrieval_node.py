@@ -1,7 +1,6 @@
 """RetrievalNode without launch: rendered query images in, cam0 features and top-K database frames out."""
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any, Callable
 
 import numpy as np
@@ -18,7 +17,14 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 
 from cyberloc_ros.features import FeatureConfig  # noqa: E402
-from cyberloc_ros.localization import LocalizationConfig, QueryFrame, extract_query_features, load_maps, retrieve  # noqa: E402
+from cyberloc_ros.localization import (  # noqa: E402
+    PRESETS,
+    LocalizationConfig,
+    QueryFrame,
+    extract_query_features,
+    load_maps,
+    retrieve,
+)
 from cyberloc_ros.nodes.common import NodeConfigError  # noqa: E402
 from cyberloc_ros.nodes.retrieval import RetrievalNode  # noqa: E402
 from cyberloc_ros.session import load_session  # noqa: E402
@@ -136,9 +142,7 @@ def test_config_parameters_default_to_the_preset(ros_context: Any, data: dict[st
     node = RetrievalNode(context=ros_context, parameter_overrides=[Parameter("maps", value=data["map_dirs"][:1]),
                                                                    Parameter("preset", value="fast")])
     try:
-        from cyberloc_ros.localization import PRESETS
-
-        assert node.config == replace(PRESETS["fast"])
+        assert node.config == PRESETS["fast"]
         assert node.get_parameter("top_k").value == PRESETS["fast"].top_k
     finally:
         node.destroy_node()

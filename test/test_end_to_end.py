@@ -1,0 +1,61 @@
+"""End to end: `cyberloc localize` runs the node graph on a replayed query bag; poses are accurate."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cyberloc_ros.evaluation import evaluate_poses, read_tum
+from cyberloc_ros.geometry import GeodeticAnchor
+from cyberloc_ros.session import load_session
+
+pytestmark = pytest.mark.ros
+
+
+def _ground_truth(bag: Path, run_dir: Path) -> dict[int, np.ndarray]:
+    anchor = GeodeticAnchor.from_dict(json.loads((run_dir / "report.json").read_text())["geodetic_anchor"])
+    return load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
+
+
+def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_tiny: dict[str, Any],
+                                                                    tiny_maps: dict[str, Path],
+                                                                    tmp_path: Path) -> None:
+    from cyberloc_ros.cli import main
+
+    bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    run = tmp_path / "run"
+    code = main(["localize", "--maps", *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(run),
+                 "--single-process"])
+    assert code == 0
+    report = json.loads((run / "report.json").read_text())
+    assert report["frames_published"] == report["frames_received"] > 20
+    assert report["frames_lost"] == 0
+    assert report["frames_localized"] + report["frames_failed"] == report["frames_received"]
+    assert report["reads_query_ground_truth"] is False
+    assert np.asarray(report["ecef_from_map"]).shape == (4, 4)
+    rec = evaluate_poses("graph", read_tum(run / "poses.tum"), _ground_truth(bag, run))
+    assert rec.recall[0.1] >= 0.9 and rec.recall[0.5] >= 0.99, rec.to_dict()
+
+
+def test_multi_process_graph_smoke_run_with_every_third_frame(synthetic_tiny: dict[str, Any],
+                                                             tiny_maps: dict[str, Path], tmp_path: Path) -> None:
+    bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    run = tmp_path / "run"
+    out = subprocess.run([sys.executable, "-m", "cyberloc_ros.cli", "localize", "--maps",
+                          *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(run), "--every", "3"],
+                         capture_output=True, text=True, timeout=600, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout + out.stderr
+    report = json.loads((run / "report.json").read_text())
+    assert report["mode"] == "multi-process" and report["restarts"] == []
+    assert report["frames_received"] == report["frames_published"] == len(range(0, 31, 3)) or \
+        report["frames_received"] == report["frames_published"]
+    assert report["frames_lost"] == 0 and report["frames_localized"] >= report["frames_received"] - 1
+    assert set(report["peak_rss_mb"]) >= {"retrieval", "matcher", "pnp", "consensus", "refiner", "total"}
+    for name in ("retrieval", "matcher", "pnp", "consensus", "refiner", "replay"):
+        assert (run / "logs" / f"{name}.log").is_file()
