@@ -23,9 +23,11 @@ from cyberloc_ros.localization import (
     QueryFrame,
     extract_query_features,
     load_maps,
-    localize_frame,
-    localize_merged,
     match_consecutive,
+    match_to_maps,
+    retrieve,
+    solve_candidates,
+    solve_merged,
 )
 from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
@@ -107,11 +109,14 @@ def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, con
         t0 = time.perf_counter()
         qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=session.images0.pop(ns),
                                                image1=session.images1.pop(ns)), maps, lcfg)
-        cands = localize_frame(qf, session.rig, maps, lcfg)
+        # The stages of localize_frame, so the merge baseline reuses this frame's correspondences.
+        ret = retrieve(qf, maps, lcfg)
+        corr = match_to_maps(qf, ret, maps, lcfg)
+        cands = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret)
         res.frames.append(FrameCandidates(stamp_ns=ns, candidates=tuple(cands)))
         res.tracks.append(match_consecutive(prev, qf, lcfg, camera=cam) if prev is not None else None)
         if config.merged_baseline:
-            res.merged[ns] = localize_merged(qf, session.rig, maps, lcfg)
+            res.merged[ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
         prev = qf
         t_loc += time.perf_counter() - t0
     res.timings_s["localization_per_frame"] = t_loc / max(len(stamps), 1)

@@ -15,7 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for data, maps, poses, report and plots (default runs/demo)")
     parser.add_argument("--preset", choices=("tiny", "demo", "benchmark"), default="demo",
                         help="size of the synthetic scene (default demo)")
-    parser.add_argument("--every", type=int, default=1, metavar="N", help="localize every N-th query frame")
+    parser.add_argument("--every", type=int, default=2, metavar="N",
+                        help="localize every N-th query frame (default 2: the demo fits in ~10 minutes here)")
     parser.add_argument("--seed", type=int, help="scene seed (default: the preset's)")
     parser.add_argument("--kinds", default="sfm,slam,dense,disparity", help="map kinds to build")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")

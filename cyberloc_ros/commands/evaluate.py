@@ -70,9 +70,14 @@ def evaluate_run(run_dir: Path, query_bag: Path) -> dict[str, Any]:
 
     report = json.loads((run_dir / "report.json").read_text())
     run_anchor = GeodeticAnchor.from_dict(report["geodetic_anchor"])
-    gt = load_session(query_bag, images=False, anchor=run_anchor).map_from_cam0_gt
-    if not gt:
+    gt_all = load_session(query_bag, images=False, anchor=run_anchor).map_from_cam0_gt
+    if not gt_all:
         raise ValueError(f"query bag {query_bag} has no /ground_truth/pose; it cannot be evaluated")
+    # Every frame the run was given counts (a frame without a pose is a miss); frames a run was
+    # never given (--every N) are outside it.
+    given = {int(f["stamp_ns"]) for f in report.get("frames", [])}
+    gt = {k: v for k, v in gt_all.items() if not given or k in given}
+    print(f"evaluated on {len(gt)} of {len(gt_all)} ground-truth frames (those the run was given)")
     methods: dict[str, dict[int, np.ndarray]] = {}
     mdir = run_dir / "methods"
     if mdir.is_dir():
@@ -100,7 +105,7 @@ def evaluate_run(run_dir: Path, query_bag: Path) -> dict[str, Any]:
                                                        "after refinement": after},
                       title="query trajectory (top view, map frame)")
     plot_errors(run_dir / "errors.png", [r for r in (res.get("consensus"), res["final"]) if r is not None], stamps)
-    out = {"ground_truth_frames": len(gt), "methods": {n: r.to_dict() for n, r in res.items()},
+    out = {"ground_truth_frames": len(gt_all), "evaluated_frames": len(gt), "methods": {n: r.to_dict() for n, r in res.items()},
            "reference_sessions": report.get("reference_sessions", {})}
     (run_dir / "evaluation.json").write_text(json.dumps(out, indent=1))
     return out

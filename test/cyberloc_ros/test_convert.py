@@ -175,3 +175,37 @@ def test_the_real_sample_without_images_converts_its_text_data(fourseasons_sampl
     assert report.counts["/slam/odometry"] == 10026
     assert report.counts["/ground_truth/pose"] == 2874
     assert report.counts["/gnss/fix"] > 3000
+
+
+def test_a_synthetic_recording_converts_and_reads_back_matching_its_inputs(synthetic_tiny: dict) -> None:
+    from cyberloc_ros.datasets.synth import true_poses
+
+    name = synthetic_tiny["query"]
+    rec = read_recording(synthetic_tiny["scene_dir"] / name, synthetic_tiny["scene_dir"] / "calibration")
+    msgs, types, custom = _read_rosbags(synthetic_tiny["bags"][name])
+    assert set(types) >= {"/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info",
+                          "/slam/odometry", "/ground_truth/pose", "/gnss/fix"}
+    # Counts and stamps: one image pair per frame, odometry per VIO pose, ground truth per keyframe.
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, m in msgs["/cam0/image_rect"]] == \
+        rec.frame_ns.tolist()
+    assert len(msgs["/slam/odometry"]) == len(rec.vio) and len(msgs["/ground_truth/pose"]) == len(rec.ground_truth)
+    # CameraInfo: K and the baseline term of the right camera's P.
+    info1 = msgs["/cam1/camera_info"][0][1]
+    np.testing.assert_allclose(info1.k.reshape(3, 3), rec.rig.cam1.K)
+    assert -info1.p[3] / info1.p[0] == pytest.approx(0.3004961618953472)
+    # Odometry is metric: the VIO step lengths equal the true ones within the simulated drift.
+    odo = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z]
+                    for _, m in msgs["/slam/odometry"]])
+    truth = true_poses(synthetic_tiny["scene"], name)
+    true_xyz = np.array([truth[int(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)][:3, 3]
+                         for _, m in msgs["/slam/odometry"]])
+    steps, true_steps = np.linalg.norm(np.diff(odo, axis=0), axis=1), np.linalg.norm(np.diff(true_xyz, axis=0), axis=1)
+    assert abs(steps.sum() / true_steps.sum() - 1.0) < 0.03
+    # Ground truth in the bag's ENU map frame equals the renderer's true pose (through the anchors).
+    anchor = GeodeticAnchor.from_dict(json.loads(custom[ANCHOR_KEY]))
+    map_from_scene = anchor.map_from_other(synthetic_tiny["scene"].anchor)
+    for _, msg in msgs["/ground_truth/pose"]:
+        ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        q, t = msg.pose.orientation, msg.pose.position
+        got = transform_from_tq([t.x, t.y, t.z], [q.x, q.y, q.z, q.w])
+        np.testing.assert_allclose(got, map_from_scene @ truth[ns], atol=1e-5)

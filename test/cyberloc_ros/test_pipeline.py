@@ -1,0 +1,27 @@
+"""The offline batch pipeline on the tiny scene: every stage runs and the final poses are accurate."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from cyberloc_ros.evaluation import evaluate_poses
+from cyberloc_ros.pipeline import BatchConfig, run_batch
+from cyberloc_ros.session import load_session
+
+
+def test_batch_pipeline_gives_candidates_baselines_consensus_and_refined_poses(synthetic_tiny: dict[str, Any],
+                                                                               tiny_maps: dict[str, Path]) -> None:
+    bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    res = run_batch(list(tiny_maps.values()), bag, BatchConfig(every=2, progress=False, variants=("PGO", "PGBA")))
+    assert len(res.frames) == len(res.stamps) == len(res.tracks) >= 10
+    assert all(len(f.candidates) == len(tiny_maps) for f in res.frames)
+    assert res.tracks[0] is None and all(t is not None and len(t) > 0 for t in res.tracks[1:])
+    given = set(res.stamps)
+    gt = {k: v for k, v in load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt.items() if k in given}
+    assert len(gt) >= 4
+    single = max(evaluate_poses(m, res.poses_of(m), gt).recall[0.1] for m in res.map_ids)
+    consensus = evaluate_poses("consensus", res.poses_of("consensus"), gt)
+    pgba = evaluate_poses("PGBA", res.poses_of("PGBA"), gt)
+    assert consensus.recall[0.1] >= single
+    assert pgba.recall[0.1] >= 0.9 and pgba.recall[0.5] == 1.0
+    assert set(res.refined) == {"PGO", "PGBA"} and res.merged
