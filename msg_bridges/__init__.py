@@ -73,4 +73,5 @@ __all__ = [
     "stereo_rig_to_camera_infos",
     "structured_to_pointcloud2",
     "time_to_ns",
+    "transform_to_pose",
 ]

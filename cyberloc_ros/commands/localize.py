@@ -76,7 +76,6 @@ def _wait_ready(node: Any, graph: Any, timeout_s: float) -> dict[str, int]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the graph; exit 0 when every frame is accounted for, 1 when some were lost, 2 on bad input."""
-    import psutil
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor

@@ -631,7 +631,7 @@ def _car_atlas(scene: Scene, plan: SessionPlan, light: Lighting) -> tuple[Textur
             faces.append(_car_faces(rng, int(kind), float(albedo), a2, b2, hgt, light, objs.box_heading[i], plan))
     widths = [sum(f.shape[1] + pad for f in fs) for fs in faces]
     row_w = max(max(widths), 2048)
-    rows, x, y, row_h, placed = [], 0, 0, 0, []
+    x, y, row_h, placed = 0, 0, 0, []
     for fs, wsum in zip(faces, widths):
         if x + wsum > row_w:
             x, y, row_h = 0, y + row_h + pad, 0

@@ -58,6 +58,7 @@ __all__ = [
     "InputQoS",
     "NodeConfigError",
     "NodeInputError",
+    "PipelineNode",
     "StampSync",
     "correspondences_from_table",
     "correspondences_to_table",
@@ -276,6 +277,29 @@ class Diagnostics:
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self._node.get_clock().now().to_msg()
         self._pub.publish(msg)
+
+
+# ---------------------------------------------------------------------------- base class
+
+
+class PipelineNode(Node):
+    """A pipeline node built by ``_setup``; a node whose set-up fails is destroyed, never left half-built."""
+
+    def __init__(self, node_name: str, **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        try:
+            self._setup()
+        except BaseException:
+            super().destroy_node()  # a half-built node must not linger in the context
+            raise
+
+    def _setup(self) -> None:
+        raise NotImplementedError
+
+    def declare_diagnostics(self) -> Diagnostics:
+        """Declare ``diagnostics_period_s`` and create the node's Diagnostics."""
+        return Diagnostics(self, period_s=declare_parameter(self, "diagnostics_period_s", 1.0,
+                                                            "seconds between /diagnostics"))
 
 
 # ---------------------------------------------------------------------------- synchronisation

@@ -27,8 +27,8 @@ from std_msgs.msg import Header
 from cyberloc_ros.consensus import PRESETS, ConsensusConfig, ConsensusError, ConsensusWindow, Decision, score_matrix
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.nodes.common import (
+    PipelineNode,
     PIPELINE_ERRORS,
-    Diagnostics,
     NodeConfigError,
     NodeInputError,
     StampSync,
@@ -61,16 +61,11 @@ from msg_bridges import BridgeError, camera_info_to_pinhole, header_stamp_ns, ma
 __all__ = ["ConsensusNode", "main"]
 
 
-class ConsensusNode(Node):
+class ConsensusNode(PipelineNode):
     """Keeps a ConsensusWindow over the frames' candidates and publishes each frame's decision."""
 
     def __init__(self, *, node_name: str = "cyberloc_consensus", **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
-        try:
-            self._setup()
-        except BaseException:
-            super().destroy_node()  # a half-built node must not linger in the context
-            raise
 
     def _setup(self) -> None:
         self.map_ids = [m.map_id for m in declare_maps(self)]
@@ -80,8 +75,7 @@ class ConsensusNode(Node):
         except ConsensusError as err:
             raise NodeConfigError(f"consensus preset or parameters unusable online: {err}") from err
         qos = declare_input_qos(self)
-        self.diagnostics = Diagnostics(
-            self, period_s=declare_parameter(self, "diagnostics_period_s", 1.0, "seconds between /diagnostics"))
+        self.diagnostics = self.declare_diagnostics()
         self._idle_flush_s = declare_parameter(self, "idle_flush_s", 5.0,
                                                "decide pending frames after this long without input; <= 0 never")
         frame_done = declare_parameter(self, "frame_done", False, f"publish a std_msgs/Header on {FRAME_DONE} "

@@ -14,7 +14,6 @@ import time
 from typing import Any, Sequence
 
 import numpy as np
-from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from cyberloc_ros.camera import PinholeCamera
@@ -22,15 +21,14 @@ from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.features import make_extractor, preprocess
 from cyberloc_ros.localization import QueryFeatures, make_query_features, match_consecutive, match_to_maps
 from cyberloc_ros.nodes.common import (
+    PipelineNode,
     PIPELINE_ERRORS,
-    Diagnostics,
     NodeInputError,
     StampSync,
     correspondences_to_table,
     declare_input_qos,
     declare_localization_config,
     declare_maps,
-    declare_parameter,
     decode_table,
     features_from_table,
     publish_table,
@@ -55,16 +53,11 @@ from msg_bridges import BridgeError, camera_info_to_pinhole, header_stamp_ns, im
 __all__ = ["MatcherNode", "main"]
 
 
-class MatcherNode(Node):
+class MatcherNode(PipelineNode):
     """Matches each frame's features with its retrieved database frames and with the previous frame."""
 
     def __init__(self, *, node_name: str = "cyberloc_matcher", **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
-        try:
-            self._setup()
-        except BaseException:
-            super().destroy_node()  # a half-built node must not linger in the context
-            raise
 
     def _setup(self) -> None:
         self.maps = declare_maps(self)
@@ -72,8 +65,7 @@ class MatcherNode(Node):
             self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "consecutive_ratio",
                    "consecutive_epipolar_px"))
         qos = declare_input_qos(self)
-        self.diagnostics = Diagnostics(
-            self, period_s=declare_parameter(self, "diagnostics_period_s", 1.0, "seconds between /diagnostics"))
+        self.diagnostics = self.declare_diagnostics()
         self._stereo = self.config.use_stereo_generalized
         keys = ("features", "retrieval", *(("image1",) if self._stereo else ()))
         self.sync = StampSync(self, keys, self._on_frame, self.diagnostics)

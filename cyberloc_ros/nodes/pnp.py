@@ -13,22 +13,20 @@ import time
 from typing import Any, Sequence
 
 import numpy as np
-from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from cyberloc_ros.camera import StereoRig
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.localization import solve_candidates
 from cyberloc_ros.nodes.common import (
+    PipelineNode,
     PIPELINE_ERRORS,
-    Diagnostics,
     NodeInputError,
     StampSync,
     correspondences_from_table,
     declare_input_qos,
     declare_localization_config,
     declare_maps,
-    declare_parameter,
     decode_table,
     publish_table,
     retrieval_from_table,
@@ -52,16 +50,11 @@ from msg_bridges import BridgeError, camera_info_to_pinhole, camera_infos_to_ste
 __all__ = ["PnPNode", "main"]
 
 
-class PnPNode(Node):
+class PnPNode(PipelineNode):
     """Solves every map's pose candidate (RANSAC-PnP per kind, merged) for each frame."""
 
     def __init__(self, *, node_name: str = "cyberloc_pnp", **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
-        try:
-            self._setup()
-        except BaseException:
-            super().destroy_node()  # a half-built node must not linger in the context
-            raise
 
     def _setup(self) -> None:
         self.maps = declare_maps(self)
@@ -69,8 +62,7 @@ class PnPNode(Node):
         self.config = declare_localization_config(
             self, ("use_stereo_generalized", "min_inliers", "pnp_max_reprojection_error_px"))
         qos = declare_input_qos(self)
-        self.diagnostics = Diagnostics(
-            self, period_s=declare_parameter(self, "diagnostics_period_s", 1.0, "seconds between /diagnostics"))
+        self.diagnostics = self.declare_diagnostics()
         self.sync = StampSync(self, ("correspondences", "retrieval"), self._on_frame, self.diagnostics)
         self._infos: dict[int, CameraInfo] = {}
         self._info_keys: dict[int, tuple] = {}

@@ -11,19 +11,17 @@ import time
 from typing import Any, Sequence
 
 import numpy as np
-from rclpy.node import Node
 from sensor_msgs.msg import Image, PointCloud2
 
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.features import make_extractor
 from cyberloc_ros.localization import QueryFrame, extract_query_features, retrieve
 from cyberloc_ros.nodes.common import (
+    PipelineNode,
     PIPELINE_ERRORS,
-    Diagnostics,
     declare_input_qos,
     declare_localization_config,
     declare_maps,
-    declare_parameter,
     features_to_table,
     publish_table,
     retrieval_to_table,
@@ -35,23 +33,17 @@ from msg_bridges import BridgeError, header_stamp_ns, image_to_numpy
 __all__ = ["RetrievalNode", "main"]
 
 
-class RetrievalNode(Node):
+class RetrievalNode(PipelineNode):
     """Extracts the query's cam0 features and retrieves each map's most similar database frames."""
 
     def __init__(self, *, node_name: str = "cyberloc_retrieval", **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
-        try:
-            self._setup()
-        except BaseException:
-            super().destroy_node()  # a half-built node must not linger in the context
-            raise
 
     def _setup(self) -> None:
         self.maps = declare_maps(self)
         self.config = declare_localization_config(self, ("top_k", "min_retrieval_similarity", "max_keypoints"))
         qos = declare_input_qos(self)
-        self.diagnostics = Diagnostics(
-            self, period_s=declare_parameter(self, "diagnostics_period_s", 1.0, "seconds between /diagnostics"))
+        self.diagnostics = self.declare_diagnostics()
         self._extractor = make_extractor(self.config.features)
         self._descriptor_size = int(self.maps[0].vocabulary.centroids.shape[1])
         self._quantize = self.config.features.extractor == "rootsift"

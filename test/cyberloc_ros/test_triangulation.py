@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from cyberloc_ros.geometry import invert_transform, make_transform
 from cyberloc_ros.triangulation import (
