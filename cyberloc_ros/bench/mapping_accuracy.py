@@ -41,7 +41,7 @@ def point_errors(store: MapStore, scene: Any, session: int | str, max_range_m: f
             pose_enu = enu_from_map @ poses_map[f]
             rays = (np.c_[uv[kp_idx[sel]], np.ones(int(sel.sum()))] @ kinv.T) @ pose_enu[:3, :3].T
             rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-            t = cast_rays(scene, pose_enu[:3, 3], rays)
+            t = cast_rays(scene, pose_enu[:3, 3], rays, session=session)
             truth = pose_enu[:3, 3] + t[:, None] * rays
             x = pts[pid[sel]] @ enu_from_map[:3, :3].T + enu_from_map[:3, 3]
             ok = np.isfinite(t) & (t <= max_range_m)
