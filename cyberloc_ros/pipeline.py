@@ -31,7 +31,7 @@ from cyberloc_ros.localization import (
 )
 from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
-from cyberloc_ros.refinement import RefineConfig, RefineFrame, refine_batch
+from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, refine_batch
 from cyberloc_ros.session import load_session
 
 __all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_sequence", "run_batch"]
@@ -48,6 +48,8 @@ class BatchConfig:
     max_frames: int | None = None
     merged_baseline: bool = True
     variants: tuple[str, ...] = ("PGO", "PGO_2D2D", "PGO_2D3D", "PGBA")
+    skip_matches: bool = False  # also match k-2 -> k (for consensus skip edges)
+    polish: bool = False  # one round of pose polishing (prune, re-solve, consensus, PGBA) after PGBA
     progress: bool = True
 
 
@@ -60,12 +62,14 @@ class BatchResult:
     frames: list[FrameCandidates]
     tracks: list[TwoViewMatches | None]
     odom_from_cam0: dict[int, np.ndarray]
+    skip_tracks: list[TwoViewMatches] = field(default_factory=list)
     merged: dict[int, Candidate] = field(default_factory=dict)
     consensus: dict[int, Candidate | None] = field(default_factory=dict)
     greedy: dict[int, Candidate | None] = field(default_factory=dict)
     refined: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
     refined_weights: dict[str, dict[int, float]] = field(default_factory=dict)
     refined_covariances: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
+    polished_consensus: dict[int, Candidate | None] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     anchor: Any = None
     camera: Any = None
@@ -103,7 +107,7 @@ def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, con
     cam = session.rig.cam0
     res = BatchResult(stamps=stamps, map_ids=[m.map_id for m in maps], frames=[], tracks=[],
                       odom_from_cam0=session.odom_from_cam0, anchor=anchor, camera=cam)
-    prev = None
+    prev = prev2 = None
     t_loc = 0.0
     for ns in _progress(stamps, "localize", config.progress, len(stamps)):
         t0 = time.perf_counter()
@@ -117,7 +121,9 @@ def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, con
         res.tracks.append(match_consecutive(prev, qf, lcfg, camera=cam) if prev is not None else None)
         if config.merged_baseline:
             res.merged[ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
-        prev = qf
+        if config.skip_matches and prev2 is not None:
+            res.skip_tracks.append(match_consecutive(prev2, qf, lcfg, camera=cam))
+        prev2, prev = prev, qf
         t_loc += time.perf_counter() - t0
     res.timings_s["localization_per_frame"] = t_loc / max(len(stamps), 1)
     return res
@@ -131,25 +137,42 @@ def refine_sequence(res: BatchResult, config: BatchConfig) -> None:
     res.timings_s["consensus_total"] = time.perf_counter() - t0
     res.consensus = {d.stamp_ns: d.candidate for d in sel.decisions}
     res.greedy = {d.stamp_ns: d.candidate for d in select_greedy(res.frames)}
-    odo = res.odom_from_cam0
     for variant in config.variants:
-        frames = []
-        prev_ns = None
-        for ns, tr in zip(res.stamps, res.tracks):
-            rel = None
-            if prev_ns is not None and prev_ns in odo and ns in odo:
-                rel = invert_transform(odo[prev_ns]) @ odo[ns]
-            frames.append(RefineFrame.from_candidate(ns, res.consensus.get(ns), camera, cam_prev_from_cam=rel,
-                                                     matches_prev=tr if prev_ns is not None else None))
-            prev_ns = ns
         t0 = time.perf_counter()
-        out = refine_batch(frames, replace(config.refinement, variant=variant))
+        out = refine_batch(_refine_frames(res, res.consensus), replace(config.refinement, variant=variant))
         res.timings_s[f"refine_{variant}"] = time.perf_counter() - t0
-        res.refined[variant] = {int(s): out.world_from_cam0[i] for i, s in enumerate(out.stamps_ns) if out.valid[i]}
-        res.refined_weights[variant] = {int(s): float(out.weights[i]) for i, s in enumerate(out.stamps_ns)}
-        if out.covariances_ros is not None:
-            res.refined_covariances[variant] = {int(s): out.covariances_ros[i] for i, s in enumerate(out.stamps_ns)
-                                                if out.valid[i]}
+        _store(res, variant, out)
+        if variant == "PGBA" and config.polish:
+            t0 = time.perf_counter()
+            polished = polish_frames(out, res.frames, camera)
+            sel2 = select_consensus(polished, res.tracks, camera, config.consensus)
+            res.polished_consensus = {d.stamp_ns: d.candidate for d in sel2.decisions}
+            out2 = refine_batch(_refine_frames(res, res.polished_consensus), replace(config.refinement, variant=variant))
+            res.timings_s["polish"] = time.perf_counter() - t0
+            _store(res, "polished", out2)
+
+
+def _refine_frames(res: BatchResult, selection: dict[int, Candidate | None]) -> list[RefineFrame]:
+    """Refinement inputs: the selected candidate, SLAM relative pose and 2D-2D tracks of every frame."""
+    odo = res.odom_from_cam0
+    frames = []
+    prev_ns = None
+    for ns, tr in zip(res.stamps, res.tracks):
+        rel = None
+        if prev_ns is not None and prev_ns in odo and ns in odo:
+            rel = invert_transform(odo[prev_ns]) @ odo[ns]
+        frames.append(RefineFrame.from_candidate(ns, selection.get(ns), res.camera, cam_prev_from_cam=rel,
+                                                 matches_prev=tr if prev_ns is not None else None))
+        prev_ns = ns
+    return frames
+
+
+def _store(res: BatchResult, name: str, out: Any) -> None:
+    res.refined[name] = {int(s): out.world_from_cam0[i] for i, s in enumerate(out.stamps_ns) if out.valid[i]}
+    res.refined_weights[name] = {int(s): float(out.weights[i]) for i, s in enumerate(out.stamps_ns)}
+    if out.covariances_ros is not None:
+        res.refined_covariances[name] = {int(s): out.covariances_ros[i] for i, s in enumerate(out.stamps_ns)
+                                         if out.valid[i]}
 
 
 def run_batch(map_dirs: Sequence[Path | str], query_bag: Path | str, config: BatchConfig | None = None

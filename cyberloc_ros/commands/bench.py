@@ -7,7 +7,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "localization", "consensus", "refinement")
+BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,27 +23,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run one benchmark."""
     args.out.mkdir(parents=True, exist_ok=True)
+    data_dir = args.data or args.out / "data"
+    preset = "tiny" if args.quick else "demo"
+    if args.bench in ("consensus", "refinement", "ablation"):
+        # The recall tables on the synthetic benchmark (one pipeline run), then the solver timings.
+        from cyberloc_ros.bench.ablation import run_ablation
+
+        run_ablation(args.out / f"{args.bench}_tables.json", data_dir=data_dir, preset=preset)
     if args.bench == "consensus":
         from cyberloc_ros.bench.consensus_solvers import run_solver_benchmark
 
         run_solver_benchmark(args.out / "consensus.json", quick=args.quick)
-        return 0
     if args.bench == "refinement":
         from cyberloc_ros.bench.refinement_timing import run_timing_benchmark
 
         run_timing_benchmark(args.out / "refinement_timing.json", quick=args.quick)
+    if args.bench in ("consensus", "refinement", "ablation"):
         return 0
     if args.bench == "localization":
         from cyberloc_ros.bench.data import prepare_synthetic
         from cyberloc_ros.bench.localization import run_localization_benchmark
 
-        data = prepare_synthetic(args.data or args.out / "data", "tiny" if args.quick else "demo")
+        data = prepare_synthetic(data_dir, preset)
         run_localization_benchmark(data.maps, data.bags[data.query], out_json=args.out / "localization.json")
         return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
 
-        run_mapping_benchmark(args.out / "mapping.json", data_dir=args.data or args.out / "data", quick=args.quick)
+        run_mapping_benchmark(args.out / "mapping.json", data_dir=data_dir, quick=args.quick)
         return 0
     print(f"cyberloc bench: unknown benchmark {args.bench}", file=sys.stderr)
     return 2

@@ -12,7 +12,8 @@ from cyberloc_ros.session import load_session
 def test_batch_pipeline_gives_candidates_baselines_consensus_and_refined_poses(synthetic_tiny: dict[str, Any],
                                                                                tiny_maps: dict[str, Path]) -> None:
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
-    res = run_batch(list(tiny_maps.values()), bag, BatchConfig(every=2, progress=False, variants=("PGO", "PGBA")))
+    res = run_batch(list(tiny_maps.values()), bag, BatchConfig(every=2, progress=False, variants=("PGO", "PGBA"),
+                                                                skip_matches=True, polish=True))
     assert len(res.frames) == len(res.stamps) == len(res.tracks) >= 10
     assert all(len(f.candidates) == len(tiny_maps) for f in res.frames)
     assert res.tracks[0] is None and all(t is not None and len(t) > 0 for t in res.tracks[1:])
@@ -24,4 +25,13 @@ def test_batch_pipeline_gives_candidates_baselines_consensus_and_refined_poses(s
     pgba = evaluate_poses("PGBA", res.poses_of("PGBA"), gt)
     assert consensus.recall[0.1] >= single
     assert pgba.recall[0.1] >= 0.9 and pgba.recall[0.5] == 1.0
-    assert set(res.refined) == {"PGO", "PGBA"} and res.merged
+    assert set(res.refined) == {"PGO", "PGBA", "polished"} and res.merged
+    assert len(res.skip_tracks) == len(res.stamps) - 2
+
+    from cyberloc_ros.bench.ablation import ablation_tables
+
+    tables = ablation_tables(res, load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt)
+    assert tables["checks"]["consensus_at_least_best_single_map"]
+    assert set(tables["consensus_table"]) == {"Ref_0", "Ref_1", "Ref_2", "merged", "greedy", "consensus"}
+    assert set(tables["refinement_table"]) == {"Baseline", "PGO", "PGBA"} and "polish_table" in tables
+    assert 0.0 <= tables["pgba_1sigma_coverage"] <= 1.0 and set(tables["skip_edges"]) == {"1", "2"}
