@@ -285,8 +285,10 @@ class Diagnostics:
 class PipelineNode(Node):
     """A pipeline node built by ``_setup``; a node whose set-up fails is destroyed, never left half-built."""
 
-    def __init__(self, node_name: str, **node_kwargs: Any) -> None:
-        super().__init__(node_name, **node_kwargs)
+    NODE_NAME = "cyberloc_node"
+
+    def __init__(self, *, node_name: str | None = None, **node_kwargs: Any) -> None:
+        super().__init__(node_name or self.NODE_NAME, **node_kwargs)
         try:
             self._setup()
         except BaseException:

@@ -64,8 +64,7 @@ __all__ = ["ConsensusNode", "main"]
 class ConsensusNode(PipelineNode):
     """Keeps a ConsensusWindow over the frames' candidates and publishes each frame's decision."""
 
-    def __init__(self, *, node_name: str = "cyberloc_consensus", **node_kwargs: Any) -> None:
-        super().__init__(node_name, **node_kwargs)
+    NODE_NAME = "cyberloc_consensus"
 
     def _setup(self) -> None:
         self.map_ids = [m.map_id for m in declare_maps(self)]

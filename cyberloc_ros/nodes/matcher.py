@@ -56,8 +56,7 @@ __all__ = ["MatcherNode", "main"]
 class MatcherNode(PipelineNode):
     """Matches each frame's features with its retrieved database frames and with the previous frame."""
 
-    def __init__(self, *, node_name: str = "cyberloc_matcher", **node_kwargs: Any) -> None:
-        super().__init__(node_name, **node_kwargs)
+    NODE_NAME = "cyberloc_matcher"
 
     def _setup(self) -> None:
         self.maps = declare_maps(self)

@@ -53,8 +53,7 @@ __all__ = ["PnPNode", "main"]
 class PnPNode(PipelineNode):
     """Solves every map's pose candidate (RANSAC-PnP per kind, merged) for each frame."""
 
-    def __init__(self, *, node_name: str = "cyberloc_pnp", **node_kwargs: Any) -> None:
-        super().__init__(node_name, **node_kwargs)
+    NODE_NAME = "cyberloc_pnp"
 
     def _setup(self) -> None:
         self.maps = declare_maps(self)

@@ -8,7 +8,7 @@ messages; an image that cannot be processed gives empty tables and a diagnostic.
 from __future__ import annotations
 
 import time
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 from sensor_msgs.msg import Image, PointCloud2
@@ -36,8 +36,7 @@ __all__ = ["RetrievalNode", "main"]
 class RetrievalNode(PipelineNode):
     """Extracts the query's cam0 features and retrieves each map's most similar database frames."""
 
-    def __init__(self, *, node_name: str = "cyberloc_retrieval", **node_kwargs: Any) -> None:
-        super().__init__(node_name, **node_kwargs)
+    NODE_NAME = "cyberloc_retrieval"
 
     def _setup(self) -> None:
         self.maps = declare_maps(self)
