@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import threading
 import time
@@ -111,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     graph = None
     replay_proc = None
     t_start = time.monotonic()
-    executor: Any
+    executor: Any = None
     try:
         if args.single_process:
             from rclpy.parameter import Parameter
@@ -159,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         if args.rate == 0:
             replay_cmd += ["--ack-topic", "/cyberloc/frame_done", "--max-in-flight", "2"]
         with (out / "logs" / "replay.log").open("w") as log:
-            replay_proc = __import__("subprocess").Popen(replay_cmd, env=env, stdout=log, stderr=log)
+            replay_proc = subprocess.Popen(replay_cmd, env=env, stdout=log, stderr=log)
             rss_peak: dict[str, float] = {}
             while replay_proc.poll() is None:
                 if graph is not None:
@@ -190,7 +191,8 @@ def run(args: argparse.Namespace) -> int:
             graph.stop()
         for n in nodes_inproc:
             n.destroy_node()
-        executor.shutdown(timeout_sec=2.0)
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)
         collector.destroy_node()
         rclpy.try_shutdown(context=ctx)
 
