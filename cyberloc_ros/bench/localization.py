@@ -146,6 +146,8 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
         "timing_ms": {s: {"mean": 1e3 * statistics.fmean(v), "median": 1e3 * statistics.median(v)}
                       for s, v in times.items() if v},
         "config": asdict(cfg),
+        "per_frame": {"stamps_ns": stamps,
+                      "position_error_m": {n: [None if e is None else e[0] for e in errors[n]] for n in errors}},
     }
     if echo is not None:
         echo(format_markdown(result))
@@ -153,3 +155,46 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
         Path(out_json).parent.mkdir(parents=True, exist_ok=True)
         Path(out_json).write_text(json.dumps(result, indent=1, default=str))
     return result
+
+
+def stretch_breakdown(result: dict[str, Any], scene: Any, threshold_m: float = 0.5) -> dict[str, Any]:
+    """Synthetic scenes: each reference map's recall inside its own hard stretch, elsewhere, and the best
+    other map's recall inside that stretch (the stretch is where that map is meant to fail)."""
+    query = next(p for p in scene.sessions if p.role == "query")
+    s_of = dict(zip((int(n) for n in query.frame_ns), (float(v) for v in query.s_m)))
+    stamps = result["per_frame"]["stamps_ns"]
+    err = result["per_frame"]["position_error_m"]
+    ok = {n: np.array([e is not None and e <= threshold_m for e in v]) for n, v in err.items()}
+    s = np.array([s_of.get(int(ns), np.nan) for ns in stamps])
+    out = {}
+    for plan in scene.sessions:
+        if plan.role != "reference" or not plan.hard_stretch_s_m or plan.name not in ok:
+            continue
+        lo, hi = plan.hard_stretch_s_m
+        inside = (s >= lo) & (s <= hi)
+        covered = (s >= plan.coverage_s_m[0]) & (s <= plan.coverage_s_m[1])
+        others = [n for n in result["map_ids"] if n != plan.name]
+        best_other = max(others, key=lambda n: ok[n][inside].mean() if inside.any() else 0.0) if others else None
+        out[plan.name] = {
+            "condition": plan.condition, "stretch_s_m": [lo, hi], "frames_in_stretch": int(inside.sum()),
+            "own_recall_in_stretch": float(ok[plan.name][inside].mean()) if inside.any() else None,
+            "own_recall_elsewhere_in_coverage": (float(ok[plan.name][covered & ~inside].mean())
+                                                 if (covered & ~inside).any() else None),
+            "best_other_map": best_other,
+            "best_other_recall_in_stretch": (float(ok[best_other][inside].mean())
+                                             if best_other and inside.any() else None),
+        }
+    return out
+
+
+def format_breakdown(b: dict[str, Any], threshold_m: float = 0.5) -> str:
+    """Markdown table of :func:`stretch_breakdown`."""
+    lines = [f"### Hard stretches (recall at {threshold_m:g} m)", "",
+             "| map | condition | stretch s (m) | frames | own map inside | own map elsewhere | best other map inside |",
+             "|---|---|---|---|---|---|---|"]
+    pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"  # noqa: E731
+    for name, r in b.items():
+        lines.append(f"| {name} | {r['condition']} | {r['stretch_s_m'][0]:.0f}-{r['stretch_s_m'][1]:.0f} | "
+                     f"{r['frames_in_stretch']} | {pct(r['own_recall_in_stretch'])} | "
+                     f"{pct(r['own_recall_elsewhere_in_coverage'])} | {pct(r['best_other_recall_in_stretch'])} |")
+    return "\n".join(lines)

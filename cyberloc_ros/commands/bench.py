@@ -44,8 +44,16 @@ def run(args: argparse.Namespace) -> int:
         from cyberloc_ros.bench.data import prepare_synthetic
         from cyberloc_ros.bench.localization import run_localization_benchmark
 
+        import json
+
+        from cyberloc_ros.bench.localization import format_breakdown, stretch_breakdown
+
         data = prepare_synthetic(data_dir, preset)
-        run_localization_benchmark(data.maps, data.bags[data.query], out_json=args.out / "localization.json")
+        result = run_localization_benchmark(data.maps, data.bags[data.query], out_json=None)
+        result["hard_stretches"] = stretch_breakdown(result, data.scene)
+        print("\n" + format_breakdown(result["hard_stretches"]))
+        (args.out / "localization.json").write_text(json.dumps(result, indent=1, default=str))
+        print(f"\nwrote {args.out / 'localization.json'}")
         return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
