@@ -53,8 +53,10 @@ def test_multi_process_graph_smoke_run_with_every_third_frame(synthetic_tiny: di
     assert out.returncode == 0, out.stdout + out.stderr
     report = json.loads((run / "report.json").read_text())
     assert report["mode"] == "multi-process" and report["restarts"] == []
-    assert report["frames_received"] == report["frames_published"] == len(range(0, 31, 3)) or \
-        report["frames_received"] == report["frames_published"]
+    from cyberloc_ros.bagio import bag_summary
+
+    images = next(t.count for t in bag_summary(bag).topics if t.name == "/cam0/image_rect")
+    assert report["frames_received"] == report["frames_published"] == len(range(0, images, 3))
     assert report["frames_lost"] == 0 and report["frames_localized"] >= report["frames_received"] - 1
     assert set(report["peak_rss_mb"]) >= {"retrieval", "matcher", "pnp", "consensus", "refiner", "total"}
     for name in ("retrieval", "matcher", "pnp", "consensus", "refiner", "replay"):

@@ -56,7 +56,7 @@ def test_unknown_kinds_are_refused() -> None:
         MappingConfig(kinds=("sfm", "lidar"))
 
 
-def test_map_points_lie_in_front_of_their_cameras(built_map: tuple[MapStore, Any]) -> None:
+def test_map_points_lie_within_the_depth_limit_of_a_database_camera(built_map: tuple[MapStore, Any]) -> None:
     store, _ = built_map
     poses = np.asarray(store.array("frames/map_from_cam0"))
     pts = np.asarray(store.array("sfm/points"))
