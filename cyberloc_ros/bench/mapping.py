@@ -2,7 +2,7 @@
 
 Renders a synthetic scene (benchmark preset: 1,000-frame sessions; ``--quick``: demo preset),
 converts it with the real converter, builds every reference session's maps in a child process
-(`cyberloc map`) whose peak RSS is read from the kernel, scores each kind's 3D points against the
+(`cyberloc map`) whose peak RSS (with its worker processes) is sampled, scores each kind's 3D points against the
 scene's exact geometry, and measures the RSS of a process that loads the whole map set for
 localization. Writes JSON and prints a markdown table.
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -36,17 +35,26 @@ print(json.dumps({"maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrs
 """
 
 
-def _child_peak_rss_mb(cmd: list[str]) -> tuple[float, float, str]:
-    """Run `cmd` to completion; (wall s, peak RSS MB of the largest waited-for descendant, stdout)."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+def _child_peak_rss_mb(cmd: list[str], interval_s: float = 0.2) -> tuple[float, float, str]:
+    """Run `cmd` to completion; (wall s, peak RSS MB of it plus its children, sampled, stdout)."""
+    import psutil
+
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak = 0.0
+    ps = psutil.Process(proc.pid)
+    while proc.poll() is None:
+        try:
+            rss = ps.memory_info().rss + sum(c.memory_info().rss for c in ps.children(recursive=True))
+            peak = max(peak, rss / 2**20)
+        except psutil.Error:
+            pass
+        time.sleep(interval_s)
+    out, err = proc.communicate()
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr[-2000:]}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    # RUSAGE_CHILDREN keeps the maximum over all children so far: only a new maximum is attributable.
-    return wall, max(after, before) / 1024.0 if after > before else float("nan"), proc.stdout
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err[-2000:]}")
+    return wall, peak, out
 
 
 def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False) -> dict[str, Any]:
