@@ -1,7 +1,6 @@
 """Evaluation: recall at translation thresholds, rotation errors, TUM trajectory files, plots."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -172,17 +171,6 @@ def plot_errors(path: Path | str, results: list[Recall], stamps: list[int]) -> N
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-
-
-def save_json(path: Path | str, obj: Any) -> None:
-    """Write JSON with numpy scalars converted."""
-    def conv(o: Any) -> Any:
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        raise TypeError(type(o))
-    Path(path).write_text(json.dumps(obj, indent=1, default=conv))
 
 
 def read_pairs(path: Path | str) -> list[tuple[int, int]]:

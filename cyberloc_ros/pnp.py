@@ -21,6 +21,7 @@ import numpy as np
 
 from cyberloc_ros.camera import PinholeCamera, StereoRig
 from cyberloc_ros.geometry import invert_transform, make_transform
+from cyberloc_ros.records import check_uv_points
 
 __all__ = [
     "BACKENDS",
@@ -101,17 +102,7 @@ class PnPResult:
 
 
 def _check_pair(uv: np.ndarray, points: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
-    u = np.asarray(uv, dtype=np.float64)
-    p = np.asarray(points, dtype=np.float64)
-    if u.ndim != 2 or u.shape[1] != 2:
-        raise SolverError(f"{what}: uv.shape={u.shape} but expected (N, 2) pixels")
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise SolverError(f"{what}: points.shape={p.shape} but expected (N, 3) points")
-    if len(u) != len(p):
-        raise SolverError(f"{what}: {len(u)} pixels but {len(p)} points")
-    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(p))):
-        raise SolverError(f"{what}: non-finite pixels or points; drop them before solving")
-    return u, p
+    return check_uv_points(uv, points, what, SolverError)
 
 
 def _check_well_posed(uv: np.ndarray, points: np.ndarray, what: str) -> None:

@@ -7,11 +7,27 @@ import numpy as np
 
 from cyberloc_ros.geometry import check_transform
 
-__all__ = ["Candidate", "FrameCandidates", "RecordError", "TwoViewMatches"]
+__all__ = ["Candidate", "FrameCandidates", "RecordError", "TwoViewMatches", "check_uv_points"]
 
 
 class RecordError(ValueError):
     """A stage record with inconsistent shapes or values."""
+
+
+def check_uv_points(uv: np.ndarray, points: np.ndarray, what: str,
+                    error: type[ValueError] = ValueError) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixels and (N, 3) points as contiguous float64, or `error` naming `what` and the problem."""
+    u = np.ascontiguousarray(uv, dtype=np.float64)
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    if u.ndim != 2 or u.shape[1] != 2:
+        raise error(f"{what}: uv.shape={u.shape} but expected (N, 2) pixels")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise error(f"{what}: points.shape={p.shape} but expected (N, 3) points")
+    if len(u) != len(p):
+        raise error(f"{what}: {len(u)} pixels but {len(p)} points")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(p))):
+        raise error(f"{what}: non-finite pixels or points; drop them first")
+    return u, p
 
 
 def _check_table(name: str, arr: np.ndarray, cols: int) -> np.ndarray:

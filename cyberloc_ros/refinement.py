@@ -40,7 +40,7 @@ from gtsam.symbol_shorthand import X
 
 from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.geometry import check_transform, invert_transform
-from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
+from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches, check_uv_points
 from cyberloc_ros.refinement_factors import (
     ROBUST_KERNELS,
     make_sampson_factor,
@@ -172,17 +172,7 @@ PRESETS: dict[str, RefineConfig] = {
 
 
 def _check_uv_points(name: str, uv: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    u = np.asarray(uv, dtype=np.float64)
-    p = np.asarray(pts, dtype=np.float64)
-    if u.ndim != 2 or u.shape[1] != 2:
-        raise RefineError(f"{name}: {u.shape=} but expected (N, 2) pixels")
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise RefineError(f"{name}: {p.shape=} but expected (N, 3) points")
-    if len(u) != len(p):
-        raise RefineError(f"{name}: {len(u)} pixels but {len(p)} points")
-    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(p))):
-        raise RefineError(f"{name}: non-finite pixels or points")
-    return np.ascontiguousarray(u), np.ascontiguousarray(p)
+    return check_uv_points(uv, pts, name, RefineError)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -6,9 +6,14 @@ other than the header's are split into (sec, nanosec) uint32 columns: PointCloud
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
+from cyberloc_ros.consensus import Decision
+from cyberloc_ros.features import Features
 from cyberloc_ros.geometry import quat_xyzw_from_rotmat, transform_from_tq
+from cyberloc_ros.localization import Correspondences, LoadedMap, MapRetrieval
 from cyberloc_ros.records import Candidate, TwoViewMatches
 
 __all__ = [
@@ -30,7 +35,16 @@ __all__ = [
     "SELECTED_INLIERS",
     "TRACKS",
     "TRACK_DTYPE",
+    "TableError",
     "candidates_from_tables",
+    "correspondences_from_table",
+    "correspondences_to_table",
+    "decision_to_tables",
+    "features_from_table",
+    "features_to_table",
+    "retrieval_from_table",
+    "retrieval_to_table",
+    "selected_from_tables",
     "candidates_to_tables",
     "tracks_from_table",
     "tracks_to_table",
@@ -41,6 +55,7 @@ IMAGE0, IMAGE1 = "/cam0/image_rect", "/cam1/image_rect"
 INFO0, INFO1 = "/cam0/camera_info", "/cam1/camera_info"
 ODOMETRY = "/slam/odometry"
 RETRIEVAL = "/cyberloc/retrieval"
+FEATURES = "/cyberloc/features"  # the query's cam0 local features, extracted once by the retrieval node
 CORRESPONDENCES = "/cyberloc/correspondences"
 TRACKS = "/cyberloc/tracks"
 CANDIDATES = "/cyberloc/candidates"
@@ -71,6 +86,28 @@ SELECTED_DTYPE = np.dtype([
 ])
 
 
+class TableError(ValueError):
+    """A table whose columns or values do not fit the receiving stage (the message names the topic)."""
+
+
+def _set_pose(row: np.void, world_from_cam0: np.ndarray) -> None:
+    row["tx"], row["ty"], row["tz"] = world_from_cam0[:3, 3]
+    row["qx"], row["qy"], row["qz"], row["qw"] = quat_xyzw_from_rotmat(world_from_cam0[:3, :3])
+
+
+def _pose_of(row: np.void) -> np.ndarray:
+    return transform_from_tq([row["tx"], row["ty"], row["tz"]], [row["qx"], row["qy"], row["qz"], row["qw"]],
+                             normalize=True)
+
+
+def _inlier_table(c: Candidate, map_index: int) -> np.ndarray:
+    tab = np.zeros(len(c.uv_inliers), INLIER_DTYPE)
+    tab["map"] = map_index
+    tab["u"], tab["v"] = c.uv_inliers[:, 0], c.uv_inliers[:, 1]
+    tab["x"], tab["y"], tab["z"] = c.points_in_world.T
+    return tab
+
+
 def _failure_code(reason: str | None) -> int:
     if reason is None:
         return 0
@@ -91,15 +128,8 @@ def candidates_to_tables(candidates: list[Candidate], map_ids: list[str]) -> tup
         rows[i]["failure"] = _failure_code(c.failure)
         rows[i]["num_inliers"] = c.num_inliers
         if c.ok:
-            t = c.world_from_cam0
-            q = quat_xyzw_from_rotmat(t[:3, :3])
-            rows[i]["tx"], rows[i]["ty"], rows[i]["tz"] = t[:3, 3]
-            rows[i]["qx"], rows[i]["qy"], rows[i]["qz"], rows[i]["qw"] = q
-            tab = np.zeros(len(c.uv_inliers), INLIER_DTYPE)
-            tab["map"] = m
-            tab["u"], tab["v"] = c.uv_inliers[:, 0], c.uv_inliers[:, 1]
-            tab["x"], tab["y"], tab["z"] = c.points_in_world.T
-            inliers.append(tab)
+            _set_pose(rows[i], c.world_from_cam0)
+            inliers.append(_inlier_table(c, m))
     return rows, (np.concatenate(inliers) if inliers else np.zeros(0, INLIER_DTYPE))
 
 
@@ -111,8 +141,7 @@ def candidates_from_tables(rows: np.ndarray, inliers: np.ndarray, map_ids: list[
         m = int(r["map"])
         if r["ok"]:
             sel = inliers[inliers["map"] == m]
-            pose = transform_from_tq([r["tx"], r["ty"], r["tz"]], [r["qx"], r["qy"], r["qz"], r["qw"]], normalize=True)
-            out.append(Candidate(map_id=map_ids[m], world_from_cam0=pose, num_inliers=int(r["num_inliers"]),
+            out.append(Candidate(map_id=map_ids[m], world_from_cam0=_pose_of(r), num_inliers=int(r["num_inliers"]),
                                  uv_inliers=np.stack([sel["u"], sel["v"]], axis=1).astype(np.float64),
                                  points_in_world=np.stack([sel["x"], sel["y"], sel["z"]], axis=1)))
         else:
@@ -143,9 +172,115 @@ def tracks_from_table(table: np.ndarray, stamp_ns: int, prev_stamp_ns: int | Non
                           uv_b=np.stack([table["u"], table["v"]], axis=1).astype(np.float64))
 
 
-FEATURES = "/cyberloc/features"  # the query's cam0 local features, extracted once by the retrieval node
-
 
 def features_dtype(descriptor_size: int, descriptor_type: str = "u1") -> np.dtype:
     """Table of keypoints (u, v, score) with a fixed-size descriptor column."""
     return np.dtype([("u", "<f4"), ("v", "<f4"), ("score", "<f4"), ("desc", descriptor_type, (descriptor_size,))])
+
+
+def _check_maps(table: np.ndarray, num_maps: int, topic: str) -> None:
+    if len(table) and int(table["map"].max()) >= num_maps:
+        raise TableError(f"{topic}: map index {int(table['map'].max())} but only {num_maps} maps are loaded; "
+                             "give every node the same 'maps' list")
+
+
+def features_to_table(features: Features, descriptor_size: int, quantize: bool) -> np.ndarray:
+    """Keypoints (u, v, score, desc) of one image; RootSIFT descriptors quantised to uint8 (x 255) like the maps."""
+    n = len(features)
+    table = np.zeros(n, features_dtype(descriptor_size, "u1" if quantize else "<f4"))
+    if n:
+        d = np.asarray(features.descriptors, np.float32)
+        if d.shape[1] != descriptor_size:
+            raise TableError(f"descriptors have {d.shape[1]} values, the maps' vocabulary {descriptor_size}")
+        table["u"], table["v"] = features.keypoints[:, 0], features.keypoints[:, 1]
+        table["score"] = features.scores
+        table["desc"] = np.clip(np.rint(d * 255.0), 0, 255).astype(np.uint8) if quantize else d
+    return table
+
+
+def features_from_table(raw: np.ndarray, topic: str) -> Features:
+    """Features of a decoded features table (uint8 descriptors become float32 / 255, as the maps' are read)."""
+    names = raw.dtype.names or ()
+    if not {"u", "v", "score", "desc"} <= set(names) or len(raw.dtype["desc"].shape) != 1:
+        raise TableError(f"{topic}: table has columns {list(names)}; expected u, v, score and a desc vector")
+    desc = raw["desc"]
+    d = desc.astype(np.float32) / 255.0 if desc.dtype == np.uint8 else desc.astype(np.float32)
+    uv = np.stack([raw["u"], raw["v"]], axis=1).astype(np.float32)
+    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(d))):
+        raise TableError(f"{topic}: non-finite keypoints or descriptors")
+    return Features(uv, np.ascontiguousarray(d), raw["score"].astype(np.float32))
+
+
+def retrieval_to_table(retrieval: Sequence[MapRetrieval]) -> np.ndarray:
+    """(map, db_row, score) rows of every map's retrieved frames, best first within a map."""
+    parts = []
+    for i, r in enumerate(retrieval):
+        t = np.zeros(len(r.rows), RETRIEVAL_DTYPE)
+        t["map"], t["db_row"], t["score"] = i, r.rows, r.similarity
+        parts.append(t)
+    return np.concatenate(parts) if parts else np.zeros(0, RETRIEVAL_DTYPE)
+
+
+def retrieval_from_table(table: np.ndarray, maps: Sequence[LoadedMap], topic: str) -> list[MapRetrieval]:
+    """One MapRetrieval per map (table order kept) from a retrieval table."""
+    _check_maps(table, len(maps), topic)
+    out = []
+    for i, m in enumerate(maps):
+        sel = table[table["map"] == i]
+        rows = sel["db_row"].astype(np.int64)
+        if len(rows) and int(rows.max()) >= m.num_frames:
+            raise TableError(f"{topic}: map {m.map_id} has {m.num_frames} frames, row {int(rows.max())} "
+                                 "was retrieved; give every node the same 'maps' list")
+        frame_ns = np.asarray(m.store.array("frames/frame_ns")[rows], np.int64)
+        out.append(MapRetrieval(map_id=m.map_id, rows=rows, frame_ns=frame_ns,
+                                similarity=sel["score"].astype(np.float32)))
+    return out
+
+
+def correspondences_to_table(corr: Correspondences) -> np.ndarray:
+    """A correspondence table of the core's Correspondences."""
+    t = np.zeros(len(corr), CORRESPONDENCE_DTYPE)
+    t["map"], t["kind"], t["camera"] = corr.map_index, corr.kind, corr.camera
+    t["u"], t["v"] = corr.uv[:, 0], corr.uv[:, 1]
+    t["x"], t["y"], t["z"] = corr.points_in_world.T
+    t["point_id"], t["db_row"] = corr.point_id, corr.db_frame
+    t["score"], t["query_kp"] = corr.score, corr.query_kp
+    return t
+
+
+def correspondences_from_table(table: np.ndarray, map_ids: Sequence[str], topic: str) -> Correspondences:
+    """The core's Correspondences of a correspondence table."""
+    _check_maps(table, len(map_ids), topic)
+    i64 = np.int64
+    return Correspondences(
+        map_ids=tuple(map_ids), map_index=table["map"].astype(i64), kind=table["kind"].astype(i64),
+        camera=table["camera"].astype(i64), query_kp=table["query_kp"].astype(i64),
+        uv=np.stack([table["u"], table["v"]], axis=1).astype(np.float64),
+        points_in_world=np.stack([table["x"], table["y"], table["z"]], axis=1),
+        point_id=table["point_id"].astype(i64), db_frame=table["db_row"].astype(i64),
+        score=table["score"].astype(np.float32))
+
+
+def decision_to_tables(decision: Decision, map_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(selected (1,), inliers) of a consensus decision; "no global pose" is map -1 with a NaN pose."""
+    row = np.zeros(1, SELECTED_DTYPE)
+    c = decision.candidate
+    if c is None:
+        row["map"] = -1
+        for f in ("score", "tx", "ty", "tz", "qx", "qy", "qz", "qw"):
+            row[f] = np.nan
+        return row, np.zeros(0, INLIER_DTYPE)
+    m = list(map_ids).index(c.map_id)
+    row["map"], row["score"], row["num_inliers"] = m, decision.score, c.num_inliers
+    _set_pose(row[0], c.world_from_cam0)
+    return row, _inlier_table(c, m)
+
+
+def selected_from_tables(row: np.ndarray, inliers: np.ndarray) -> Candidate | None:
+    """Inverse of :func:`decision_to_tables`: the selected candidate (map id "map<i>"), None for no pose."""
+    if len(row) != 1 or int(row["map"][0]) < 0:
+        return None
+    r = row[0]
+    return Candidate(map_id=f"map{int(r['map'])}", world_from_cam0=_pose_of(r), num_inliers=int(r["num_inliers"]),
+                     uv_inliers=np.stack([inliers["u"], inliers["v"]], axis=1).astype(np.float64),
+                     points_in_world=np.stack([inliers["x"], inliers["y"], inliers["z"]], axis=1))

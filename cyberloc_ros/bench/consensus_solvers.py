@@ -186,9 +186,9 @@ def run_solver_benchmark(out_json: Path, *, quick: bool = False, seed: int = 0) 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command line: python -m benchmarks.bench_consensus [--out FILE] [--quick]."""
+    """Command line: python -m cyberloc_ros.bench.consensus_solvers [--out FILE] [--quick]."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("bench_results/consensus.json"), help="JSON output file")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench/consensus.json"), help="JSON output file")
     parser.add_argument("--quick", action="store_true", help="fewer DP repeats and online frames")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

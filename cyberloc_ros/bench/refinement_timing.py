@@ -149,9 +149,9 @@ def run_timing_benchmark(out_json: Path, quick: bool = False, *, seed: int = 0, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command line: python -m benchmarks.bench_refinement [--out FILE] [--quick]."""
+    """Command line: python -m cyberloc_ros.bench.refinement_timing [--out FILE] [--quick]."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("bench_results/refinement.json"), help="JSON output file")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench/refinement.json"), help="JSON output file")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_FRAMES} frames instead of {PAPER_FRAMES}")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--window", type=int, default=30, help="online fixed-lag window (frames)")

@@ -28,19 +28,24 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
 
+from cyberloc_ros import tables
 from cyberloc_ros.camera import CameraError
-from cyberloc_ros.consensus import ConsensusError, Decision
+from cyberloc_ros.consensus import ConsensusError
 from cyberloc_ros.features import FeatureError, Features
-from cyberloc_ros.geometry import GeometryError, quat_xyzw_from_rotmat
+from cyberloc_ros.geometry import GeometryError
+from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
 from cyberloc_ros.localization import (
-    PRESETS as LOCALIZATION_PRESETS,
-    Correspondences,
     LoadedMap,
     LocalizationConfig,
     LocalizationError,
-    MapRetrieval,
     load_maps,
 )
 from cyberloc_ros.mapstore import MapError
@@ -48,9 +53,21 @@ from cyberloc_ros.pnp import SolverError
 from cyberloc_ros.records import RecordError
 from cyberloc_ros.retrieval import RetrievalError
 from cyberloc_ros.sync import StampSynchronizer, SyncConfig, SyncError, SyncGroup
-from cyberloc_ros.tables import CORRESPONDENCE_DTYPE, INLIER_DTYPE, RETRIEVAL_DTYPE, SELECTED_DTYPE, features_dtype
+from cyberloc_ros.tables import (
+    TableError,
+    correspondences_from_table,
+    correspondences_to_table,
+    decision_to_tables,
+    features_to_table,
+    retrieval_from_table,
+    retrieval_to_table,
+)
 from cyberloc_ros.twoview import TwoViewError
-from msg_bridges import BridgeError, pointcloud2_to_structured, structured_to_pointcloud2
+from msg_bridges import (
+    BridgeError,
+    pointcloud2_to_structured,
+    structured_to_pointcloud2,
+)
 
 __all__ = [
     "PIPELINE_ERRORS",
@@ -88,7 +105,7 @@ class NodeInputError(ValueError):
 # Subsystem errors a node counts, reports and survives (one frame's output becomes empty / failed).
 PIPELINE_ERRORS: tuple[type[Exception], ...] = (
     BridgeError, NodeInputError, LocalizationError, FeatureError, RetrievalError, SolverError, RecordError,
-    ConsensusError, TwoViewError, CameraError, GeometryError, MapError, SyncError)
+    ConsensusError, TwoViewError, CameraError, GeometryError, MapError, SyncError, TableError)
 
 _NS = 1_000_000_000
 
@@ -371,109 +388,9 @@ def publish_table(publisher: Any, table: np.ndarray, stamp_ns: int, frame_id: st
     publisher.publish(structured_to_pointcloud2(table, stamp_ns, frame_id))
 
 
-def _check_maps(table: np.ndarray, num_maps: int, topic: str) -> None:
-    if len(table) and int(table["map"].max()) >= num_maps:
-        raise NodeInputError(f"{topic}: map index {int(table['map'].max())} but only {num_maps} maps are loaded; "
-                             "give every node the same 'maps' list")
-
-
-def features_to_table(features: Features, descriptor_size: int, quantize: bool) -> np.ndarray:
-    """Keypoints (u, v, score, desc) of one image; RootSIFT descriptors quantised to uint8 (x 255) like the maps."""
-    n = len(features)
-    table = np.zeros(n, features_dtype(descriptor_size, "u1" if quantize else "<f4"))
-    if n:
-        d = np.asarray(features.descriptors, np.float32)
-        if d.shape[1] != descriptor_size:
-            raise NodeInputError(f"descriptors have {d.shape[1]} values, the maps' vocabulary {descriptor_size}")
-        table["u"], table["v"] = features.keypoints[:, 0], features.keypoints[:, 1]
-        table["score"] = features.scores
-        table["desc"] = np.clip(np.rint(d * 255.0), 0, 255).astype(np.uint8) if quantize else d
-    return table
-
-
 def features_from_table(msg: Any, topic: str) -> Features:
-    """Features of a features table (uint8 descriptors become float32 / 255, as the maps' are read)."""
-    raw = pointcloud2_to_structured(msg)
-    names = raw.dtype.names or ()
-    if not {"u", "v", "score", "desc"} <= set(names) or len(raw.dtype["desc"].shape) != 1:
-        raise NodeInputError(f"{topic}: table has columns {list(names)}; expected u, v, score and a desc vector")
-    desc = raw["desc"]
-    d = desc.astype(np.float32) / 255.0 if desc.dtype == np.uint8 else desc.astype(np.float32)
-    uv = np.stack([raw["u"], raw["v"]], axis=1).astype(np.float32)
-    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(d))):
-        raise NodeInputError(f"{topic}: non-finite keypoints or descriptors")
-    return Features(uv, np.ascontiguousarray(d), raw["score"].astype(np.float32))
-
-
-def retrieval_to_table(retrieval: Sequence[MapRetrieval]) -> np.ndarray:
-    """(map, db_row, score) rows of every map's retrieved frames, best first within a map."""
-    parts = []
-    for i, r in enumerate(retrieval):
-        t = np.zeros(len(r.rows), RETRIEVAL_DTYPE)
-        t["map"], t["db_row"], t["score"] = i, r.rows, r.similarity
-        parts.append(t)
-    return np.concatenate(parts) if parts else np.zeros(0, RETRIEVAL_DTYPE)
-
-
-def retrieval_from_table(table: np.ndarray, maps: Sequence[LoadedMap], topic: str) -> list[MapRetrieval]:
-    """One MapRetrieval per map (table order kept) from a retrieval table."""
-    _check_maps(table, len(maps), topic)
-    out = []
-    for i, m in enumerate(maps):
-        sel = table[table["map"] == i]
-        rows = sel["db_row"].astype(np.int64)
-        if len(rows) and int(rows.max()) >= m.num_frames:
-            raise NodeInputError(f"{topic}: map {m.map_id} has {m.num_frames} frames, row {int(rows.max())} "
-                                 "was retrieved; give every node the same 'maps' list")
-        frame_ns = np.asarray(m.store.array("frames/frame_ns")[rows], np.int64)
-        out.append(MapRetrieval(map_id=m.map_id, rows=rows, frame_ns=frame_ns,
-                                similarity=sel["score"].astype(np.float32)))
-    return out
-
-
-def correspondences_to_table(corr: Correspondences) -> np.ndarray:
-    """A correspondence table of the core's Correspondences."""
-    t = np.zeros(len(corr), CORRESPONDENCE_DTYPE)
-    t["map"], t["kind"], t["camera"] = corr.map_index, corr.kind, corr.camera
-    t["u"], t["v"] = corr.uv[:, 0], corr.uv[:, 1]
-    t["x"], t["y"], t["z"] = corr.points_in_world.T
-    t["point_id"], t["db_row"] = corr.point_id, corr.db_frame
-    t["score"], t["query_kp"] = corr.score, corr.query_kp
-    return t
-
-
-def correspondences_from_table(table: np.ndarray, map_ids: Sequence[str], topic: str) -> Correspondences:
-    """The core's Correspondences of a correspondence table."""
-    _check_maps(table, len(map_ids), topic)
-    i64 = np.int64
-    return Correspondences(
-        map_ids=tuple(map_ids), map_index=table["map"].astype(i64), kind=table["kind"].astype(i64),
-        camera=table["camera"].astype(i64), query_kp=table["query_kp"].astype(i64),
-        uv=np.stack([table["u"], table["v"]], axis=1).astype(np.float64),
-        points_in_world=np.stack([table["x"], table["y"], table["z"]], axis=1),
-        point_id=table["point_id"].astype(i64), db_frame=table["db_row"].astype(i64),
-        score=table["score"].astype(np.float32))
-
-
-def decision_to_tables(decision: Decision, map_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(selected (1,), inliers) of a consensus decision; "no global pose" is map -1 with a NaN pose."""
-    row = np.zeros(1, SELECTED_DTYPE)
-    c = decision.candidate
-    if c is None:
-        row["map"] = -1
-        for f in ("score", "tx", "ty", "tz", "qx", "qy", "qz", "qw"):
-            row[f] = np.nan
-        return row, np.zeros(0, INLIER_DTYPE)
-    m = list(map_ids).index(c.map_id)
-    t = c.world_from_cam0
-    row["map"], row["score"], row["num_inliers"] = m, decision.score, c.num_inliers
-    row["tx"], row["ty"], row["tz"] = t[:3, 3]
-    row["qx"], row["qy"], row["qz"], row["qw"] = quat_xyzw_from_rotmat(t[:3, :3])
-    inliers = np.zeros(len(c.uv_inliers), INLIER_DTYPE)
-    inliers["map"] = m
-    inliers["u"], inliers["v"] = c.uv_inliers[:, 0], c.uv_inliers[:, 1]
-    inliers["x"], inliers["y"], inliers["z"] = c.points_in_world.T
-    return row, inliers
+    """Features of a features table message (see :func:`cyberloc_ros.tables.features_from_table`)."""
+    return tables.features_from_table(pointcloud2_to_structured(msg), topic)
 
 
 # ---------------------------------------------------------------------------- main

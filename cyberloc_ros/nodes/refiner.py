@@ -16,7 +16,7 @@ import numpy as np
 from rclpy.node import Node
 
 from cyberloc_ros.dds import ensure_host_local_dds
-from cyberloc_ros.geometry import check_transform, invert_transform, transform_from_tq
+from cyberloc_ros.geometry import check_transform, invert_transform
 from cyberloc_ros.nodes.common import (
     PIPELINE_ERRORS,
     Diagnostics,
@@ -42,6 +42,7 @@ from cyberloc_ros.tables import (
     SELECTED_INLIERS,
     TRACK_DTYPE,
     TRACKS,
+    selected_from_tables,
     tracks_from_table,
 )
 
@@ -155,15 +156,9 @@ class RefinerNode(Node):
         if "selected" not in group.items:
             raise ValueError("selection never arrived")
         row = decode_table(group.items["selected"], SELECTED_DTYPE, SELECTED)
-        if len(row) != 1 or int(row["map"][0]) < 0:
-            return None
-        r = row[0]
         inl = (decode_table(group.items["inliers"], INLIER_DTYPE, SELECTED_INLIERS) if "inliers" in group.items
                else np.zeros(0, INLIER_DTYPE))
-        pose = transform_from_tq([r["tx"], r["ty"], r["tz"]], [r["qx"], r["qy"], r["qz"], r["qw"]], normalize=True)
-        return Candidate(map_id=f"map{int(r['map'])}", world_from_cam0=pose, num_inliers=int(r["num_inliers"]),
-                         uv_inliers=np.stack([inl["u"], inl["v"]], axis=1).astype(np.float64),
-                         points_in_world=np.stack([inl["x"], inl["y"], inl["z"]], axis=1))
+        return selected_from_tables(row, inl)
 
     def _on_group(self, group: SyncGroup) -> None:
         stamp = group.stamp_ns
