@@ -72,6 +72,11 @@ class OnlineRefiner:
         return self._odom[int(keys[j])] if abs(int(keys[j]) - stamp_ns) <= self.config.odometry_match_tolerance_ns \
             else None
 
+    @property
+    def variance_factors(self) -> dict[str, float]:
+        """Noise level per term group behind the newest covariance (1 = the configured sigmas were right)."""
+        return dict(self._refiner.last_variance_factors)
+
     def reset(self) -> None:
         """Forget the window (a time jump or a restart of the stream)."""
         self._refiner = self._new_refiner()

@@ -41,6 +41,8 @@ from gtsam.symbol_shorthand import X
 from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.geometry import check_transform, invert_transform
 from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches, check_uv_points
+from cyberloc_ros.refinement_covariance import GROUPS as COVARIANCE_GROUPS
+from cyberloc_ros.refinement_covariance import CovarianceError, calibrated_covariances
 from cyberloc_ros.refinement_factors import (
     ROBUST_KERNELS,
     make_sampson_factor,
@@ -62,6 +64,7 @@ __all__ = [
     "RefinedPoses",
     "SyntheticProblem",
     "build_graph",
+    "pose_covariances",
     "e_step",
     "initial_poses",
     "make_synthetic_problem",
@@ -73,6 +76,7 @@ __all__ = [
 ]
 
 VARIANTS = ("PGO", "PGO_2D2D", "PGO_2D3D", "PGBA")
+COVARIANCE_METHODS = ("calibrated", "design")
 
 
 class RefineError(ValueError):
@@ -114,6 +118,8 @@ class RefineConfig:
     warm_start_pgo: bool = True           # batch: run the PGO EM first, then the variant's EM from its poses
     online_em_iterations: int = 1         # EM iterations per FixedLagRefiner.push
     online_lm_iterations: int = 1         # one warm-started LM step per push; each frame gets `window` of them
+    covariance: str = "calibrated"        # "calibrated": noise levels estimated per term group (refinement_covariance);
+                                          # "design": raw marginals of the M-step graph
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -126,6 +132,8 @@ class RefineConfig:
         if bad or self.lambda_1 < 0 or self.lambda_2 < 0 or self.em_max_iterations < 1 or self.lm_max_iterations < 1:
             raise RefineError(f"invalid RefineConfig ({bad or 'lambda/iterations'}): sigmas, U and tolerances "
                               "must be positive, lambdas >= 0, iteration counts >= 1")
+        if self.covariance not in COVARIANCE_METHODS:
+            raise RefineError(f"covariance={self.covariance!r}; use one of {COVARIANCE_METHODS}")
         for kernel in (self.robust_kernel_2d3d, self.robust_kernel_2d2d):
             if kernel not in ROBUST_KERNELS:
                 raise RefineError(f"unknown robust kernel {kernel!r}; use one of {ROBUST_KERNELS}")
@@ -496,23 +504,57 @@ def _frame_factors(fr: RefineFrame, k: int, weight: float | None, config: Refine
     return out
 
 
-def build_graph(problem: RefineProblem, weights: dict[int, float], poses: dict[int, np.ndarray],
-                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-    """The M-step graph of Eq. (4) at fixed weights, over the frames that have an estimate (initial values)."""
+def _grouped_graph(problem: RefineProblem, weights: dict[int, float], poses: dict[int, np.ndarray],
+                   ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, dict[str, list]]:
+    """The M-step graph, its initial values and its factors by covariance group (refinement_covariance)."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
+    groups: dict[str, list] = {g: [] for g in COVARIANCE_GROUPS}
     cfg = problem.config
     for k, pose in poses.items():
         values.insert(X(k), gtsam.Pose3(pose))
-        for f in _frame_factors(problem.frames[k], k, weights.get(k), cfg, problem.reprojection[k]):
-            graph.add(f)
+        _add_frame_factors(graph, groups, _frame_factors(problem.frames[k], k, weights.get(k), cfg,
+                                                         problem.reprojection[k]))
     for e in problem.edges:
         if e.a in poses and e.b in poses:
-            if e.between is not None:
-                graph.add(e.between)
-            if e.sampson is not None:
-                graph.add(e.sampson)
+            _add_edge_factors(graph, groups, e)
+    return graph, values, groups
+
+
+def _add_frame_factors(graph: gtsam.NonlinearFactorGraph, groups: dict[str, list], factors: list) -> None:
+    for i, f in enumerate(factors):        # _frame_factors: [prior, 2D-3D term?]
+        graph.add(f)
+        groups["global_pose" if i == 0 else "reprojection_2d3d"].append(f)
+
+
+def _add_edge_factors(graph: gtsam.NonlinearFactorGraph, groups: dict[str, list], e: _Edge) -> None:
+    if e.between is not None:
+        graph.add(e.between)
+        groups["odometry"].append(e.between)
+    if e.sampson is not None:
+        graph.add(e.sampson)
+        groups["sampson_2d2d"].append(e.sampson)
+
+
+def build_graph(problem: RefineProblem, weights: dict[int, float], poses: dict[int, np.ndarray],
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The M-step graph of Eq. (4) at fixed weights, over the frames that have an estimate (initial values)."""
+    graph, values, _ = _grouped_graph(problem, weights, poses)
     return graph, values
+
+
+def pose_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, groups: dict[str, list],
+                     frames: Sequence[int], wanted: Sequence[int], method: str,
+                     ) -> tuple[dict[int, np.ndarray], dict[str, float]]:
+    """gtsam-order marginal covariances of `wanted` frames: raw design marginals or calibrated (module doc)."""
+    if method == "design":
+        marg = _marginals(graph, values)
+        return {k: marg.marginalCovariance(X(k)) for k in wanted}, {}
+    try:
+        cov, comps = calibrated_covariances(groups, values, {k: X(k) for k in frames}, wanted)
+    except CovarianceError as err:
+        raise RefineError(f"marginal covariances failed: {err}") from err
+    return cov, comps.as_stats()
 
 
 def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
@@ -633,10 +675,11 @@ def refine_batch(frames: Sequence[RefineFrame], config: RefineConfig, *,
         t1 = time.perf_counter()
         cov = np.full((n, 6, 6), np.nan)
         if poses:
-            graph, values = build_graph(problem, weights, poses)
-            marg = _marginals(graph, values)
+            graph, values, groups = _grouped_graph(problem, weights, poses)
+            covs, cstats = pose_covariances(graph, values, groups, sorted(poses), sorted(poses), config.covariance)
+            stats.update(cstats)
             for k, p in poses.items():
-                cov[k] = ros_covariance_from_gtsam(p, marg.marginalCovariance(X(k)))
+                cov[k] = ros_covariance_from_gtsam(p, covs[k])
         t_cov = time.perf_counter() - t1
     stats.update(lm_iterations=float(lm_iters), prepare_s=t_prep, em_s=t_em, covariance_s=t_cov,
                  total_s=time.perf_counter() - t0, frames_estimated=float(valid.sum()))
@@ -683,25 +726,30 @@ class FixedLagRefiner:
         self._start = 0
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(config.odom_sigmas)
         self.stats = {"pushes": 0.0, "dropped_skips": 0.0, "lm_iterations": 0.0, "marginalised": 0.0}
+        self.last_variance_factors: dict[str, float] = {}   # of the newest covariance (calibrated method)
 
     def _window_graph(self, active: Sequence[int]) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        graph, values, _ = self._grouped_window_graph(active)
+        return graph, values
+
+    def _grouped_window_graph(self, active: Sequence[int],
+                              ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, dict[str, list]]:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
+        groups: dict[str, list] = {g: [] for g in (*COVARIANCE_GROUPS, "marginalised")}
         act = set(active)
         for k in active:
             values.insert(X(k), gtsam.Pose3(self._poses[k]))
-            for f in _frame_factors(self._frames[k], k, self._weights.get(k), self.config, self._reproj.get(k)):
-                graph.add(f)
+            _add_frame_factors(graph, groups, _frame_factors(self._frames[k], k, self._weights.get(k), self.config,
+                                                             self._reproj.get(k)))
             for e in self._edges.get(k, ()):
                 if e.a in act:
-                    if e.between is not None:
-                        graph.add(e.between)
-                    if e.sampson is not None:
-                        graph.add(e.sampson)
+                    _add_edge_factors(graph, groups, e)
         for keys, f in self._marginals:
             if keys <= act:
                 graph.add(f)
-        return graph, values
+                groups["marginalised"].append(f)
+        return graph, values, groups
 
     def _marginalise(self, o: int) -> None:
         """Eliminate frame o from the window into a linear factor on its estimated neighbours."""
@@ -800,8 +848,10 @@ class FixedLagRefiner:
                                failure="not connected by odometry to any global pose yet")
         cov = None
         if self.compute_covariance:
-            graph, values = self._window_graph(active)
-            cov = ros_covariance_from_gtsam(self._poses[b], _marginals(graph, values).marginalCovariance(X(b)))
+            graph, values, groups = self._grouped_window_graph(active)
+            covs, cstats = pose_covariances(graph, values, groups, active, [b], self.config.covariance)
+            self.last_variance_factors = cstats
+            cov = ros_covariance_from_gtsam(self._poses[b], covs[b])
         return RefinedPose(stamp_ns=frame.stamp_ns, world_from_cam0=self._poses[b].copy(),
                            weight=self._weights.get(b, float("nan")), covariance_ros=cov)
 

@@ -102,7 +102,7 @@ class RefinerNode(Node):
         self._pending_odom: list = []
         self._last_weight = float("nan")
         self._header_cls = Header
-        self.diag.add_source(lambda: {"last_weight": f"{self._last_weight:.3f}"})
+        self.diag.add_source(self._diag_values)
         self.sync = StampSync(self, ("selected", "inliers", "tracks"), self._on_group, self.diag, timeout_s=5.0,
                               capacity=50)
         self.create_subscription(CameraInfo, INFO0, self._on_info, qos.table)
@@ -117,6 +117,12 @@ class RefinerNode(Node):
             self.get_logger().warning("publish_tf: tf2_msgs is not importable here; /tf is not published")
             return None
         return self.create_publisher(TFMessage, "/tf", 50)
+
+    def _diag_values(self) -> dict[str, str]:
+        out = {"last_weight": f"{self._last_weight:.3f}"}
+        if self.refiner is not None:
+            out.update({k: f"{v:.4g}" for k, v in self.refiner.variance_factors.items()})
+        return out
 
     def _on_info(self, msg: object) -> None:
         from msg_bridges import camera_info_to_pinhole
