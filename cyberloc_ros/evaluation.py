@@ -10,6 +10,8 @@ import numpy as np
 from cyberloc_ros.geometry import invert_transform, quat_xyzw_from_rotmat, transform_from_tq
 
 __all__ = [
+    "RETRIEVAL_DISTANCES_M",
+    "RETRIEVAL_TOP_N",
     "THRESHOLDS_M",
     "EvaluationError",
     "Recall",
@@ -18,6 +20,7 @@ __all__ = [
     "plot_errors",
     "plot_trajectories",
     "read_tum",
+    "retrieval_recall",
     "write_tum",
 ]
 
@@ -26,6 +29,55 @@ THRESHOLDS_M = (0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
 
 class EvaluationError(ValueError):
     """Unreadable trajectory files or inconsistent inputs to the evaluation."""
+
+
+RETRIEVAL_DISTANCES_M = (25.0, 5.0)  # NetVLAD's 25 m, and a tighter 5 m
+RETRIEVAL_TOP_N = (1, 5)
+
+
+def retrieval_recall(query_xyz: np.ndarray, retrieved_xyz: list[np.ndarray], database_xyz: np.ndarray, *,
+                     top_n: tuple[int, ...] = RETRIEVAL_TOP_N,
+                     distances_m: tuple[float, ...] = RETRIEVAL_DISTANCES_M) -> dict[str, dict[str, Any]]:
+    """Image-retrieval recall@N within each distance, NetVLAD's convention, from true camera positions.
+
+    `query_xyz` (Q, 3) are the queries' true positions, `retrieved_xyz[q]` (k_q, 3) the true
+    positions of query q's retrieved database frames, best first, and `database_xyz` (D, 3) those
+    of every database frame (NaN rows: frames without ground truth, never a match). Query q is a
+    hit at (N, d) when one of its first N retrieved frames lies within d metres (3D distance
+    between camera centres) of it. Only queries with at least one database frame within d are
+    counted (NetVLAD's "queries with a positive"); returns, per distance key "25m", the count of
+    such queries and "recall@N" (None when no query has a positive).
+    """
+    q = np.asarray(query_xyz, np.float64)
+    db = np.asarray(database_xyz, np.float64)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise EvaluationError(f"{q.shape=} but expected (Q, 3) query positions")
+    if db.ndim != 2 or db.shape[1] != 3:
+        raise EvaluationError(f"{db.shape=} but expected (D, 3) database positions")
+    if len(retrieved_xyz) != len(q):
+        raise EvaluationError(f"{len(retrieved_xyz)} retrieval lists for {len(q)} queries; give one per query")
+    if not top_n or min(top_n) < 1:
+        raise EvaluationError(f"top_n={top_n}: give positive list lengths")
+    n_max = max(top_n)
+    # (Q, n_max) distance of each query to its i-th retrieved frame (inf past the end of its list).
+    ranked = np.full((len(q), n_max), np.inf)
+    for i, r in enumerate(retrieved_xyz):
+        r = np.asarray(r, np.float64).reshape(-1, 3)[:n_max]
+        if len(r):
+            ranked[i, :len(r)] = np.nan_to_num(np.linalg.norm(r - q[i], axis=1), nan=np.inf)
+    nearest = np.full(len(q), np.inf)
+    if len(db) and len(q):
+        nearest = np.min(np.nan_to_num(np.linalg.norm(db[None, :, :] - q[:, None, :], axis=2), nan=np.inf), axis=1)
+    out: dict[str, dict[str, Any]] = {}
+    for d in distances_m:
+        has_positive = nearest <= d
+        n = int(has_positive.sum())
+        row: dict[str, Any] = {"queries": n}
+        for k in top_n:
+            hit = np.any(ranked[:, :k] <= d, axis=1) & has_positive
+            row[f"recall@{k}"] = float(hit.sum()) / n if n else None
+        out[f"{d:g}m"] = row
+    return out
 
 
 def write_tum(path: Path | str, poses: Mapping[int, np.ndarray]) -> None:

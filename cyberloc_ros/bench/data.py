@@ -26,7 +26,7 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
     """Render (or reuse) the scene, convert every session, map every reference; idempotent."""
     from cyberloc_ros.datasets.convert import ConvertConfig, convert_recording
     from cyberloc_ros.datasets.synth import PRESETS as SYNTH_PRESETS
-    from cyberloc_ros.datasets.synth import generate, load_scene
+    from cyberloc_ros.datasets.synth import SynthError, generate, load_scene
     from cyberloc_ros.mapping import PRESETS as MAP_PRESETS
     from cyberloc_ros.mapping import build_map
     from cyberloc_ros.mapstore import MapError, MapStore
@@ -38,10 +38,14 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
         cfg = replace(cfg, seed=seed)
     scene = None
     if (scene_dir / "scene.json").is_file():
-        scene = load_scene(scene_dir)
-        if scene.config.seed != cfg.seed or scene.config.frames != cfg.frames:
+        try:
+            scene = load_scene(scene_dir)
+        except SynthError as exc:  # written by another generator version: render it again
+            log(f"synthetic scene: {exc}")
+        if scene is not None and (scene.config.seed != cfg.seed or scene.config.frames != cfg.frames):
             scene = None
-    if scene is None:
+    fresh = scene is None  # a new rendering: the bags and maps of an old one are stale
+    if fresh:
         scene = generate(cfg, scene_dir, overwrite=True)
         log(f"synthetic scene: {len(scene.sessions)} sessions rendered into {scene_dir}")
     else:
@@ -49,7 +53,7 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
     bags = {}
     for plan in scene.sessions:
         bag = data_dir / "bags" / preset / plan.name
-        if not (bag / "metadata.yaml").is_file():
+        if fresh or not (bag / "metadata.yaml").is_file():
             convert_recording(scene_dir / plan.name, scene_dir / "calibration", bag,
                               ConvertConfig(progress=progress, overwrite=True))
         bags[plan.name] = bag
@@ -59,7 +63,7 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
     for name in refs:
         mdir = data_dir / "maps" / preset / name
         try:
-            reuse = MapStore.open(mdir, verify_checksums=False).kinds == list(kinds)
+            reuse = not fresh and MapStore.open(mdir, verify_checksums=False).kinds == list(kinds)
         except MapError:
             reuse = False
         if not reuse:

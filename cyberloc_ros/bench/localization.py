@@ -4,6 +4,13 @@ The localizer only ever sees the query's images (a :class:`~cyberloc_ros.localiz
 the ground truth of the query bag, re-expressed in the common frame, is used for scoring only.
 Recall at a threshold is the fraction of evaluated frames whose candidate lies within that
 distance of the ground truth (failures count as misses), as in the report's Ref_i rows.
+
+With the reference sessions' bags, the benchmark also scores the VLAD retrieval itself, per map:
+recall@1 and recall@5 within 25 m (NetVLAD's metric) and 5 m. A query is a hit at N when one of
+its N best retrieved database frames has its true camera centre within the distance of the
+query's true camera centre; only queries with some database frame within that distance are
+counted (:func:`cyberloc_ros.evaluation.retrieval_recall`). The truth of the database frames is
+read from the reference bags for scoring only.
 """
 from __future__ import annotations
 
@@ -17,6 +24,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from cyberloc_ros.evaluation import RETRIEVAL_DISTANCES_M, RETRIEVAL_TOP_N, retrieval_recall
 from cyberloc_ros.geometry import GeodeticAnchor, invert_transform
 from cyberloc_ros.localization import (
     LocalizationConfig,
@@ -30,7 +38,8 @@ from cyberloc_ros.localization import (
 )
 from cyberloc_ros.records import Candidate
 
-__all__ = ["THRESHOLDS_M", "format_markdown", "pose_errors", "run_localization_benchmark"]
+__all__ = ["THRESHOLDS_M", "format_breakdown", "format_markdown", "format_retrieval", "pose_errors",
+           "run_localization_benchmark", "run_synthetic_localization_benchmark", "stretch_breakdown"]
 
 THRESHOLDS_M = (0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
 STAGES = ("features", "retrieval", "matching", "pnp")
@@ -71,6 +80,8 @@ def format_markdown(result: dict[str, Any]) -> str:
                else f"{s['median_position_error_m']:.3f} / {s['median_rotation_error_deg']:.2f}")
         lines.append(f"| {name} | {s['frames']} | {s['candidates']} | "
                      + " | ".join(f"{100 * s['recall'][f'{th:g}']:.1f}" for th in THRESHOLDS_M) + f" | {med} |")
+    if result.get("retrieval"):
+        lines += ["", format_retrieval(result["retrieval"])]
     lines += ["", "| stage (ms per frame, all maps; merge baseline reuses the matches) | mean | median |",
               "|---|---|---|"]
     for stage, s in result["timing_ms"].items():
@@ -78,12 +89,31 @@ def format_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def format_retrieval(retrieval: dict[str, Any]) -> str:
+    """Markdown table of the per-map retrieval recall (rows: maps, columns: recall@N within d)."""
+    per_map = retrieval["maps"]
+    keys = [(d, k) for d in retrieval["distances_m"] for k in retrieval["top_n"]]
+    head = ("| VLAD retrieval of | " + " | ".join(f"R@{k} {d:g} m" for d, k in keys)
+            + " | queries with a positive (" + " / ".join(f"{d:g} m" for d in retrieval["distances_m"]) + ") |")
+    lines = [head, "|---|" + "---|" * (len(keys) + 1)]
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+    for name, r in per_map.items():
+        cells = [pct(r[f"{d:g}m"][f"recall@{k}"]) for d, k in keys]
+        counts = " / ".join(str(r[f"{d:g}m"]["queries"]) for d in retrieval["distances_m"])
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {counts} |")
+    return "\n".join(lines)
+
+
 def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path | str, *,
                                config: LocalizationConfig | None = None, max_frames: int | None = None,
                                stride: int = 1, common_anchor: GeodeticAnchor | None = None,
                                merged: bool = True, out_json: Path | str | None = None,
+                               reference_bags: Sequence[Path | str] | None = None,
                                echo: Callable[[str], None] | None = print) -> dict[str, Any]:
-    """Localize the query bag's ground-truth frames against every map; recall, merge baseline, stage times."""
+    """Localize the query bag's ground-truth frames against every map; recall, merge baseline, stage times.
+
+    `reference_bags` (one per map, in `map_dirs` order) adds the retrieval recall of every map.
+    """
     # The stages of localize_frame are called one by one (the same calls) to time each and to give
     # the merge baseline the very same correspondences.
     from cyberloc_ros.features import make_extractor
@@ -94,6 +124,8 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
     anchor = common_anchor or maps[0].store.anchor
     session = load_session(query_bag, anchor=anchor)  # ground truth in the common frame, scoring only
     truth = session.map_from_cam0_gt
+    if reference_bags is not None and len(reference_bags) != len(maps):
+        raise ValueError(f"{len(reference_bags)} reference bags for {len(maps)} maps; give one per map, in order")
     stamps = [int(ns) for ns in session.keyframes][:: max(1, stride)]
     if max_frames is not None:
         stamps = stamps[:max_frames]
@@ -103,6 +135,7 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
     errors: dict[str, list[tuple[float, float] | None]] = {n: [] for n in names + ["any map"]}
     failures: dict[str, list[str]] = {n: [] for n in names + ["any map"]}
     times: dict[str, list[float]] = {s: [] for s in (*STAGES, "total", "merged pnp")}
+    retrieved_ns: dict[str, list[np.ndarray]] = {m.map_id: [] for m in maps}
     t_start = time.perf_counter()
     for k, ns in enumerate(stamps):
         # The localizer gets the images and nothing else; truth[ns] is only read below, for scoring.
@@ -112,6 +145,8 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
         t1 = time.perf_counter()
         ret = retrieve(qf, maps, cfg)
         t2 = time.perf_counter()
+        for m, r in zip(maps, ret):
+            retrieved_ns[m.map_id].append(np.asarray(r.frame_ns, np.int64))
         corr = match_to_maps(qf, ret, maps, cfg)
         t3 = time.perf_counter()
         cands: list[Candidate] = solve_candidates(corr, rig, maps, cfg, retrieval=ret)
@@ -149,6 +184,10 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
         "per_frame": {"stamps_ns": stamps,
                       "position_error_m": {n: [None if e is None else e[0] for e in errors[n]] for n in errors}},
     }
+    if reference_bags is not None:
+        result["retrieval"] = _retrieval_scores(maps, reference_bags, anchor,
+                                                np.stack([truth[ns][:3, 3] for ns in stamps]), retrieved_ns)
+        result["per_frame"]["retrieved_frame_ns"] = {k: [v.tolist() for v in vs] for k, vs in retrieved_ns.items()}
     if echo is not None:
         echo(format_markdown(result))
     if out_json is not None:
@@ -157,9 +196,38 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
     return result
 
 
+def _retrieval_scores(maps: Sequence[Any], reference_bags: Sequence[Path | str], anchor: GeodeticAnchor,
+                      query_xyz: np.ndarray, retrieved_ns: dict[str, list[np.ndarray]]) -> dict[str, Any]:
+    """Retrieval recall of every map, from the reference bags' ground truth (scoring only)."""
+    from cyberloc_ros.session import load_session
+
+    nan3 = np.full(3, np.nan)
+    per_map = {}
+    for m, bag in zip(maps, reference_bags):
+        gt = load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
+        pos = {int(ns): t[:3, 3] for ns, t in gt.items()}
+        db_ns = np.asarray(m.store.array("frames/frame_ns"), np.int64)
+        db_xyz = np.stack([pos.get(int(ns), nan3) for ns in db_ns]) if len(db_ns) else np.zeros((0, 3))
+        ret_xyz = [np.stack([pos.get(int(ns), nan3) for ns in r]) if len(r) else np.zeros((0, 3))
+                   for r in retrieved_ns[m.map_id]]
+        per_map[m.map_id] = {**retrieval_recall(query_xyz, ret_xyz, db_xyz),
+                             "database_frames": int(len(db_ns)),
+                             "database_frames_without_truth": int(np.isnan(db_xyz[:, 0]).sum()) if len(db_ns) else 0}
+    return {"top_n": list(RETRIEVAL_TOP_N), "distances_m": list(RETRIEVAL_DISTANCES_M),
+            "convention": ("hit at N within d: one of the N best VLAD-retrieved database frames has its true camera "
+                           "centre within d m (3D) of the query's; denominator: queries with some database frame "
+                           "within d m"),
+            "maps": per_map}
+
+
 def stretch_breakdown(result: dict[str, Any], scene: Any, threshold_m: float = 0.5) -> dict[str, Any]:
     """Synthetic scenes: each reference map's recall inside its own hard stretch, elsewhere, and the best
-    other map's recall inside that stretch (the stretch is where that map is meant to fail)."""
+    other map's recall inside that stretch (the stretch is where that map is meant to fail).
+
+    "Inside" are the query frames of ``scene.json``'s hard_stretches: in the stretch but not in its
+    last min(15 m, 30 %), from where the camera sees mostly the unchanged street ahead; "elsewhere"
+    is the rest of the map's coverage outside the whole stretch.
+    """
     query = next(p for p in scene.sessions if p.role == "query")
     s_of = dict(zip((int(n) for n in query.frame_ns), (float(v) for v in query.s_m)))
     stamps = result["per_frame"]["stamps_ns"]
@@ -171,15 +239,18 @@ def stretch_breakdown(result: dict[str, Any], scene: Any, threshold_m: float = 0
         if plan.role != "reference" or not plan.hard_stretch_s_m or plan.name not in ok:
             continue
         lo, hi = plan.hard_stretch_s_m
-        inside = (s >= lo) & (s <= hi)
-        covered = (s >= plan.coverage_s_m[0]) & (s <= plan.coverage_s_m[1])
+        hi_eval = hi - min(15.0, 0.3 * (hi - lo))
+        inside = (s >= lo) & (s <= hi_eval)
+        covered = (s >= plan.coverage_s_m[0]) & (s <= plan.coverage_s_m[1]) & ~((s >= lo) & (s <= hi))
         others = [n for n in result["map_ids"] if n != plan.name]
         best_other = max(others, key=lambda n: ok[n][inside].mean() if inside.any() else 0.0) if others else None
         out[plan.name] = {
-            "condition": plan.condition, "stretch_s_m": [lo, hi], "frames_in_stretch": int(inside.sum()),
+            "condition": plan.condition, "stretch_s_m": [lo, hi], "evaluated_s_m": [lo, hi_eval],
+            "glare": plan.glare_active is not None,
+            "frames_in_stretch": int(inside.sum()),
             "own_recall_in_stretch": float(ok[plan.name][inside].mean()) if inside.any() else None,
-            "own_recall_elsewhere_in_coverage": (float(ok[plan.name][covered & ~inside].mean())
-                                                 if (covered & ~inside).any() else None),
+            "frames_elsewhere": int(covered.sum()),
+            "own_recall_elsewhere_in_coverage": float(ok[plan.name][covered].mean()) if covered.any() else None,
             "best_other_map": best_other,
             "best_other_recall_in_stretch": (float(ok[best_other][inside].mean())
                                              if best_other and inside.any() else None),
@@ -190,11 +261,33 @@ def stretch_breakdown(result: dict[str, Any], scene: Any, threshold_m: float = 0
 def format_breakdown(b: dict[str, Any], threshold_m: float = 0.5) -> str:
     """Markdown table of :func:`stretch_breakdown`."""
     lines = [f"### Hard stretches (recall at {threshold_m:g} m)", "",
-             "| map | condition | stretch s (m) | frames | own map inside | own map elsewhere | best other map inside |",
-             "|---|---|---|---|---|---|---|"]
+             "| map | condition | stretch s (m) | evaluated s (m) | frames | own map inside | own map elsewhere "
+             "(frames) | best other map inside |",
+             "|---|---|---|---|---|---|---|---|"]
     pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"  # noqa: E731
     for name, r in b.items():
-        lines.append(f"| {name} | {r['condition']} | {r['stretch_s_m'][0]:.0f}-{r['stretch_s_m'][1]:.0f} | "
+        cond = r["condition"] + (" + glare" if r.get("glare") else "")
+        lines.append(f"| {name} | {cond} | {r['stretch_s_m'][0]:.0f}-{r['stretch_s_m'][1]:.0f} | "
+                     f"{r['evaluated_s_m'][0]:.0f}-{r['evaluated_s_m'][1]:.0f} | "
                      f"{r['frames_in_stretch']} | {pct(r['own_recall_in_stretch'])} | "
-                     f"{pct(r['own_recall_elsewhere_in_coverage'])} | {pct(r['best_other_recall_in_stretch'])} |")
+                     f"{pct(r['own_recall_elsewhere_in_coverage'])} ({r['frames_elsewhere']}) | "
+                     f"{pct(r['best_other_recall_in_stretch'])} ({r['best_other_map']}) |")
     return "\n".join(lines)
+
+
+def run_synthetic_localization_benchmark(out_json: Path | str, *, data_dir: Path | str, preset: str = "demo",
+                                         echo: Callable[[str], None] = print) -> dict[str, Any]:
+    """`cyberloc bench localization`: the synthetic scene's query against every reference map, with the
+    retrieval recall and the hard-stretch breakdown; markdown on `echo`, JSON to `out_json`."""
+    from cyberloc_ros.bench.data import prepare_synthetic
+
+    data = prepare_synthetic(Path(data_dir), preset)
+    result = run_localization_benchmark(data.maps, data.bags[data.query], echo=echo,
+                                        reference_bags=[data.bags[n] for n in data.references])
+    result["hard_stretches"] = stretch_breakdown(result, data.scene)
+    echo("\n" + format_breakdown(result["hard_stretches"]))
+    out = Path(out_json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1, default=str))
+    echo(f"\nwrote {out}")
+    return result

@@ -41,19 +41,9 @@ def run(args: argparse.Namespace) -> int:
     if args.bench in ("consensus", "refinement", "ablation"):
         return 0
     if args.bench == "localization":
-        from cyberloc_ros.bench.data import prepare_synthetic
-        from cyberloc_ros.bench.localization import run_localization_benchmark
+        from cyberloc_ros.bench.localization import run_synthetic_localization_benchmark
 
-        import json
-
-        from cyberloc_ros.bench.localization import format_breakdown, stretch_breakdown
-
-        data = prepare_synthetic(data_dir, preset)
-        result = run_localization_benchmark(data.maps, data.bags[data.query], out_json=None)
-        result["hard_stretches"] = stretch_breakdown(result, data.scene)
-        print("\n" + format_breakdown(result["hard_stretches"]))
-        (args.out / "localization.json").write_text(json.dumps(result, indent=1, default=str))
-        print(f"\nwrote {args.out / 'localization.json'}")
+        run_synthetic_localization_benchmark(args.out / "localization.json", data_dir=data_dir, preset=preset)
         return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark

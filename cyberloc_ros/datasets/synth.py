@@ -15,8 +15,9 @@
 Session ``config.query`` (default 0) is the query (overcast, full coverage, no changed
 stretch); the others are references (the first full, the next two 70 % of the route), each
 with one construction stretch of its own (scaffolding, hoarding, fresh asphalt, no parked
-cars, a truck ahead) where its map is expected to fail while another reference's map does
-not; ``scene.json`` lists those frames per session.
+cars, a truck ahead; in a sunlit "day" session also sun glare mirrored down the street by the
+site's new glass facade, which burns out the view ahead) where its map is expected to fail
+while another reference's map does not; ``scene.json`` lists those frames per session.
 
 The GNSS antenna is ``ANTENNA_IN_CAM0_M`` = (-0.18, -0.15, -0.02) m in cam0 (0.24 m, as
 measured on the real sample). Poses are exact to the files' decimals: GNSS-scaled keyframes
@@ -318,6 +319,10 @@ def hard_stretches(scene: Scene) -> list[dict[str, Any]]:
             "frames": frames,
             "frame_ns": frame_ns,
         })
+        if plan.glare_active is not None:
+            out[-1]["reason"] += ("; and sun glare: the new glass facade at the end of the site mirrors the sun "
+                                  "straight down the street, burning out everything within ~20 degrees of the "
+                                  "view ahead (the unchanged street beyond the site) in this session's images")
     return out
 
 
@@ -345,6 +350,8 @@ def _scene_dict(scene: Scene) -> dict[str, Any]:
             "frame_period_ns": int(plan.frame_ns[1] - plan.frame_ns[0]),
             "world": {"enu_from_world": plan.enu_from_world.tolist(), "gnss_scale": plan.gnss_scale},
             "hard_stretch_s_m": None if plan.hard_stretch_s_m is None else list(plan.hard_stretch_s_m),
+            "glare": None if plan.glare_active is None else {
+                "frames": _ranges(plan.glare_active), "direction_enu": plan.glare_dir_enu.tolist()},
             "vio_drift": {"distance_m": dist, "final_position_error_m": float(err)},
             "check_enu_from_cam0_first": plan.enu_from_cam0[0].tolist(),
         })

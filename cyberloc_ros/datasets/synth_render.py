@@ -4,7 +4,8 @@ Textures are procedural (numpy + OpenCV drawing, seeded): facades with windows, 
 signs and posters; asphalt with markings, curbs and pavers; parked cars; a sky panorama. Per
 session they change the way seasons do: lighting (day sun and shadows, overcast, dusk, night
 with lit windows, street lamps and headlights), snow, re-textured shop fronts and one long
-construction stretch per reference session (scaffolding, hoarding, a truck ahead). Light
+construction stretch per reference session (scaffolding, hoarding, a truck ahead; in a sunlit
+session also the sun glare of :func:`glare`, which burns out the view down the street). Light
 that does not move with the vehicle is baked into the session's textures; an image is the
 traced surface's texture value, times the headlights, through a camera response (gain,
 gamma, vignetting, noise).
@@ -21,7 +22,7 @@ from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.datasets import synth_scene as sc
 from cyberloc_ros.datasets.synth_scene import Scene, SessionPlan, rng_stream
 
-__all__ = ["LIGHTING", "Lighting", "SessionLook", "Texture", "build_look", "render_image"]
+__all__ = ["LIGHTING", "Lighting", "SessionLook", "Texture", "build_look", "glare", "render_image"]
 
 TEXEL_M = 0.03
 CAR_TEXEL_M = 0.02
@@ -941,6 +942,36 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
     return out, t
 
 
+GLARE_PEAK = 2100.0      # veiling glare at the source (grey levels before clipping)
+GLARE_CORE_DEG = 10.0    # half-width of its 1 / (1 + (angle / core)^2) fall-off: saturated out to ~22 deg
+GLARE_EXPOSURE = 0.7     # auto exposure closes down when the camera looks into the glare
+
+
+def glare(plan: SessionPlan, frame_index: int, enu_from_cam: np.ndarray, camera: PinholeCamera) -> np.ndarray | None:
+    """(H, W) float32 veiling glare (grey levels, added after the camera gain) of a frame, or None.
+
+    A bright source at infinity in direction ``plan.glare_dir_enu`` (see synth_scene._glare):
+    a Lorentzian halo of the angle to it, saturated within about 20 degrees, plus a faint
+    horizontal flare streak through it, as a windscreen and lens scatter a low sun.
+    """
+    if plan.glare_active is None or not plan.glare_active[frame_index]:
+        return None
+    g_cam = enu_from_cam[:3, :3].T @ np.asarray(plan.glare_dir_enu, np.float64)
+    u = ((np.arange(camera.width) - camera.cx) / camera.fx)[None, :]
+    v = ((np.arange(camera.height) - camera.cy) / camera.fy)[:, None]
+    cos_a = (u * g_cam[0] + v * g_cam[1] + g_cam[2]) / np.sqrt(u * u + v * v + 1.0)
+    ang = np.degrees(np.arccos(np.clip(cos_a, -1.0, 1.0)))
+    halo = GLARE_PEAK / (1.0 + (ang / GLARE_CORE_DEG) ** 2)
+    out = halo
+    if g_cam[2] > 1e-6:  # the streak runs through the source's image row
+        row = camera.cy + camera.fy * g_cam[1] / g_cam[2]
+        col = camera.cx + camera.fx * g_cam[0] / g_cam[2]
+        dv = np.arange(camera.height)[:, None] - row
+        du = np.arange(camera.width)[None, :] - col
+        out = halo + 220.0 * np.exp(-(dv / 4.0) ** 2) * np.exp(-np.abs(du) / 260.0)
+    return out.astype(np.float32)
+
+
 def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index: int,
                  camera_name: str = "cam0", noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The mono8 image (H, W) of one frame of a session and the z-depth (H, W) float32 behind it."""
@@ -966,6 +997,9 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
     frame_rng = rng_stream(scene.config.seed, _R_NOISE, plan.index, frame_index, 0 if camera_name == "cam0" else 1)
     exposure = exposure_drift(scene, plan, frame_index)
     img = rad * (light.gain * exposure) * look.vignette
+    veil = glare(plan, frame_index, pose, camera)
+    if veil is not None:
+        img = img + veil
     if light.flakes:
         n = light.flakes
         ys, xs = frame_rng.integers(0, camera.height, n), frame_rng.integers(0, camera.width, n)
@@ -985,7 +1019,10 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
 
 
 def exposure_drift(scene: Scene, plan: SessionPlan, frame_index: int) -> float:
-    """Relative exposure of a frame (auto exposure adapting slowly, +-6 %)."""
+    """Relative exposure of a frame (auto exposure adapting slowly, +-6 %; GLARE_EXPOSURE in glare)."""
     ph = rng_stream(scene.config.seed, _R_NOISE, plan.index, 77).uniform(0, 2 * np.pi, 2)
     t = frame_index / scene.config.frame_rate_hz
-    return float(1.0 + 0.04 * math.sin(2 * np.pi * t / 9.0 + ph[0]) + 0.02 * math.sin(2 * np.pi * t / 3.1 + ph[1]))
+    e = 1.0 + 0.04 * math.sin(2 * np.pi * t / 9.0 + ph[0]) + 0.02 * math.sin(2 * np.pi * t / 3.1 + ph[1])
+    if plan.glare_active is not None and plan.glare_active[frame_index]:
+        e *= GLARE_EXPOSURE
+    return float(e)

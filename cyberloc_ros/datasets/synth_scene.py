@@ -39,6 +39,7 @@ from cyberloc_ros.geometry import (
 
 __all__ = [
     "CONDITIONS",
+    "GLARE_CONDITIONS",
     "PRESETS",
     "HorizontalHits",
     "ObjectSet",
@@ -71,9 +72,12 @@ CAMERA_HEIGHT_M = 1.55
 # back, |lever| = 0.24 m; measured on the real sample (NMEA fixes vs. the Transformations chain).
 ANTENNA_IN_CAM0_M = (-0.18, -0.15, -0.02)
 GEOID_SEPARATION_M = 47.5367  # EGM96 near Munich, as in the real septentrio.nmea
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: sun-glare stretch of day references
 
 CONDITIONS = ("day", "overcast", "dusk", "night", "snow")
+# Conditions whose construction stretch is also a glare stretch (sunlit sessions only; see _glare).
+GLARE_CONDITIONS = ("day",)
+GLARE_ELEVATION_DEG = 15.0  # the glare source: above the truck ahead, inside the 18.5 deg upper field of view
 _REFERENCE_CYCLE = ("day", "snow", "night", "dusk", "overcast")
 _QUERY_CONDITION = "overcast"
 
@@ -559,6 +563,27 @@ def _construction_fences(cfg: SynthConfig, route: Route, stretch: tuple[float, f
                      box_half_width=np.full(2 * n, 0.06), box_height=np.full(2 * n, 2.3), box_style=style)
 
 
+def _glare(route: Route, stretch: tuple[float, float], s: np.ndarray) -> dict[str, np.ndarray]:
+    """Where a sunlit session's camera is blinded: its whole construction stretch, and from where.
+
+    The new glass curtain wall of the site's finished wing mirrors the afternoon sun straight
+    down this stretch of street. A mirrored sun is at infinity: a fixed ENU direction, halfway
+    between the extreme street headings in the stretch (so the view down the street stays close
+    to it on a curve), GLARE_ELEVATION_DEG up (above the truck ahead). It is
+    seen only from inside the stretch (before and after it the mirror faces away). In the images
+    it saturates everything within about 20 degrees of that direction, which is exactly where the
+    camera sees the unchanged street beyond the site; so the session's map keeps nothing a query
+    inside the stretch could match, neither the site (re-textured) nor the view down the street
+    (burnt out). The map of a session without the glare sees that far view, which is how it
+    localizes queries deep inside a construction stretch.
+    """
+    _, th, _ = route.frame_at(np.linspace(stretch[0], stretch[1], 50), np.zeros(50))
+    th = np.unwrap(th)
+    az, el = 0.5 * (th.min() + th.max()), math.radians(GLARE_ELEVATION_DEG)
+    direction = np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
+    return dict(glare_active=(s >= stretch[0]) & (s <= stretch[1]), glare_dir_enu=direction)
+
+
 def _merge(a: ObjectSet, b: ObjectSet) -> ObjectSet:
     """Union of two object sets (boxes of `b` after those of `a`, same for cylinders)."""
     return ObjectSet(**{f.name: np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(ObjectSet)})
@@ -594,6 +619,8 @@ class SessionPlan:
     truck_active: np.ndarray | None = field(default=None, repr=False)  # (F,) bool: a truck drives ahead
     truck_xy: np.ndarray | None = field(default=None, repr=False)      # (F, 2) its centre
     truck_heading: np.ndarray | None = field(default=None, repr=False)  # (F,)
+    glare_active: np.ndarray | None = field(default=None, repr=False)  # (F,) bool: sun glare in the image
+    glare_dir_enu: np.ndarray | None = field(default=None, repr=False)  # (3,) unit direction to the glare source
 
     @property
     def num_frames(self) -> int:
@@ -888,6 +915,8 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
             gap = 8.0 + np.sin(2 * np.pi * t / rng.uniform(6.0, 10.0))
             txy, tth, _ = route.frame_at(s + gap + TRUCK_HALF_LENGTH_M, l)
             truck = dict(truck_active=active, truck_xy=txy, truck_heading=tth)
+            if conditions[i] in GLARE_CONDITIONS:
+                truck.update(_glare(route, stretch, s))
         sun_az, sun_el = rng.uniform(-np.pi, np.pi), math.radians(rng.uniform(38.0, 58.0))
         sessions.append(SessionPlan(
             index=i, name=name, role="query" if is_query else "reference", condition=conditions[i],

@@ -105,3 +105,39 @@ def test_mlad_export_gives_query_from_reference_and_scores_with_the_public_metri
     with pytest.raises(EvaluationError, match=r"pairs\.txt:1"):
         (tmp_path / "pairs.txt").write_text("12 abc\n")
         read_pairs(tmp_path / "pairs.txt")
+
+
+def test_retrieval_recall_counts_a_hit_in_the_first_n_and_only_queries_with_a_positive() -> None:
+    from cyberloc_ros.evaluation import retrieval_recall
+
+    # Database frames every 10 m along x; one frame without ground truth (NaN) at the far end.
+    db = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0], [np.nan, np.nan, np.nan]])
+    queries = np.array([[1.0, 0, 0],     # nearest frame 1 m away
+                        [14.0, 0, 0],    # nearest 4 m away
+                        [200.0, 0, 0]])  # nothing within 25 m: not counted at all
+    retrieved = [np.array([[30.0, 0, 0], [0, 0, 0]]),          # right frame second: a hit @5, not @1
+                 np.array([[10.0, 0, 0]]),                     # 4 m: a hit @1 at 5 m and 25 m
+                 np.array([[30.0, 0, 0], [np.nan, np.nan, np.nan]])]
+    r = retrieval_recall(queries, retrieved, db, top_n=(1, 5), distances_m=(25.0, 5.0))
+    assert r["25m"]["queries"] == 2 and r["5m"]["queries"] == 2
+    # 25 m: query 0's first frame (29 m) misses, its second (1 m) hits; query 1 hits at once.
+    assert r["25m"]["recall@1"] == pytest.approx(0.5) and r["25m"]["recall@5"] == pytest.approx(1.0)
+    assert r["5m"]["recall@1"] == pytest.approx(0.5) and r["5m"]["recall@5"] == pytest.approx(1.0)
+    tight = retrieval_recall(queries, retrieved, db, top_n=(1,), distances_m=(3.0,))
+    assert tight["3m"] == {"queries": 1, "recall@1": 0.0}  # only query 0 has a frame within 3 m
+
+
+def test_retrieval_recall_without_any_positive_is_none_not_zero() -> None:
+    from cyberloc_ros.evaluation import retrieval_recall
+
+    r = retrieval_recall(np.array([[0.0, 0, 0]]), [np.zeros((0, 3))], np.array([[100.0, 0, 0]]))
+    assert r["25m"] == {"queries": 0, "recall@1": None, "recall@5": None}
+
+
+def test_retrieval_recall_rejects_mismatched_inputs_naming_the_shape() -> None:
+    from cyberloc_ros.evaluation import EvaluationError, retrieval_recall
+
+    with pytest.raises(EvaluationError, match="one per query"):
+        retrieval_recall(np.zeros((2, 3)), [np.zeros((1, 3))], np.zeros((1, 3)))
+    with pytest.raises(EvaluationError, match=r"\(Q, 3\)"):
+        retrieval_recall(np.zeros((2, 2)), [np.zeros((1, 3))] * 2, np.zeros((1, 3)))

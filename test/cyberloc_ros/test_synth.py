@@ -333,8 +333,9 @@ def test_level_camera_depth_equals_per_ray_casting(scene) -> None:
 def test_stereo_pair_shows_a_textured_point_shifted_by_fx_b_over_z(scene_dir: Path, scene) -> None:
     r = rig()
     cam = r.cam0
-    plan = scene.sessions[1]  # day: low noise
-    i = plan.num_frames // 2
+    plan = scene.sessions[1]  # day: low noise; a frame outside its glare stretch (burnt-out pixels have no NCC)
+    clear = np.flatnonzero(~plan.glare_active)
+    i = int(clear[np.argmin(np.abs(clear - plan.num_frames // 2))])
     ns = int(plan.frame_ns[i])
     img0 = cv2.imread(str(_rec(scene_dir, plan) / "undistorted_images" / "cam0" / f"{ns}.png"), 0).astype(np.float32)
     img1 = cv2.imread(str(_rec(scene_dir, plan) / "undistorted_images" / "cam1" / f"{ns}.png"), 0).astype(np.float32)
@@ -371,7 +372,9 @@ def test_sessions_differ_like_seasons(scene_dir: Path, scene) -> None:
     for plan in scene.sessions:
         rec = _rec(scene_dir, plan) / "undistorted_images"
         m, g = [], []
-        for ns in plan.frame_ns[::3]:
+        # The condition's look, without the day session's glare stretch (tested on its own below).
+        clear = np.ones(plan.num_frames, bool) if plan.glare_active is None else ~plan.glare_active
+        for ns in plan.frame_ns[clear][::3]:
             img = cv2.imread(str(rec / "cam0" / f"{int(ns)}.png"), cv2.IMREAD_UNCHANGED)
             depth = np.load(rec / "depth_cam0" / f"{int(ns)}.npy")
             road = np.nan_to_num(depth, nan=np.inf) < 12.0  # the street just ahead
@@ -403,6 +406,50 @@ def test_a_session_follows_a_truck_through_its_construction_stretch(scene) -> No
         assert 6.0 < np.median(centre) < 10.0 and np.median(without[120:300, 330:520]) > np.median(centre)
         fences = plan.objects.box_style[:, 0] == synth_scene.FENCE_KIND
         assert fences.sum() >= 2  # hoarding along both curbs
+
+
+def _angle_to_deg(pose: np.ndarray, direction_enu: np.ndarray) -> np.ndarray:
+    """(H, W) angle (deg) between each cam0 pixel's ray and a world direction."""
+    cam = rig().cam0
+    u, v = np.meshgrid((np.arange(cam.width) - cam.cx) / cam.fx, (np.arange(cam.height) - cam.cy) / cam.fy)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ pose[:3, :3].T
+    cos_a = rays @ direction_enu / np.linalg.norm(rays, axis=-1)
+    return np.degrees(np.arccos(np.clip(cos_a, -1.0, 1.0)))
+
+
+def test_the_day_stretch_burns_out_the_view_down_the_street_in_that_session_only(scene_dir: Path, scene) -> None:
+    day = next(p for p in scene.sessions if p.condition == "day")
+    a, b = day.hard_stretch_s_m
+    np.testing.assert_array_equal(day.glare_active, (day.s_m >= a) & (day.s_m <= b))
+    assert day.glare_active.sum() >= 5
+    assert all(p.glare_active is None for p in scene.sessions if p.condition != "day")
+    g = day.glare_dir_enu
+    assert abs(np.linalg.norm(g) - 1.0) < 1e-12 and np.degrees(np.arcsin(g[2])) == pytest.approx(
+        synth_scene.GLARE_ELEVATION_DEG)
+    cam0 = _rec(scene_dir, day) / "undistorted_images" / "cam0"
+    times = _read_table(_rec(scene_dir, day) / "times.txt", None)
+    for i in range(day.num_frames):
+        img = cv2.imread(str(cam0 / f"{int(day.frame_ns[i])}.png"), cv2.IMREAD_UNCHANGED)
+        pose = day.enu_from_cam0[i]
+        ahead = _angle_to_deg(pose, g) < 18.0  # where the camera looks down the street
+        # The view ahead is the far street (beyond the truck), not only the truck.
+        depth = np.load(_rec(scene_dir, day) / "undistorted_images" / "depth_cam0" / f"{int(day.frame_ns[i])}.npy")
+        saturated = np.mean(img[ahead] >= 250)
+        if day.glare_active[i]:
+            assert np.mean(np.nan_to_num(depth[ahead], nan=0.0) > 15.0) > 0.2
+            assert saturated > 0.97, (i, saturated)  # burnt out: no texture left to map
+        else:
+            assert saturated < 0.05, (i, saturated)
+    # Auto exposure closes down in the glare (times.txt third column).
+    e = times[:, 2]
+    assert np.median(e[day.glare_active]) < 0.8 * np.median(e[~day.glare_active])
+    # Without the glare the same frame shows the scene there: the glare is what burns it out.
+    k = int(np.nonzero(day.glare_active)[0][len(np.nonzero(day.glare_active)[0]) // 2])
+    look = synth_render.build_look(scene, day)
+    plain = replace(day, glare_active=None)
+    img_plain, _ = synth_render.render_image(scene, plain, look, k, "cam0")
+    ahead = _angle_to_deg(day.enu_from_cam0[k], g) < 18.0
+    assert np.mean(img_plain[ahead] >= 250) < 0.05 and np.std(img_plain[ahead].astype(float)) > 10.0
 
 
 def test_vio_drift_is_bounded_smooth_and_not_zero(scene_dir: Path, scene) -> None:
