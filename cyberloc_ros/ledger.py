@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from cyberloc_ros.sync import StampGate
+
 __all__ = ["FrameEntry", "FrameLedger"]
 
 
@@ -32,6 +34,12 @@ class FrameLedger:
 
     entries: dict[int, FrameEntry] = field(default_factory=dict)
     stage_times_s: dict[str, list[float]] = field(default_factory=dict)
+    # node name -> the latest counters of its /diagnostics (errors_*, sync_*, frames_*, ...); a restarted
+    # node starts from zero, so `node_counters_before_restart` keeps what the earlier instances counted.
+    node_counters: dict[str, dict[str, str]] = field(default_factory=dict)
+    # images the graph's entry rejects by stamp (the retrieval node applies the same StampGate)
+    rejected: list[dict[str, Any]] = field(default_factory=list)
+    gate: StampGate = field(default_factory=StampGate)
 
     def _entry(self, stamp_ns: int) -> FrameEntry:
         e = self.entries.get(stamp_ns)
@@ -40,7 +48,11 @@ class FrameLedger:
         return e
 
     def image(self, stamp_ns: int, wall_s: float) -> None:
-        """The query image of `stamp_ns` entered the graph."""
+        """The query image of `stamp_ns` entered the graph (or was rejected by its stamp)."""
+        reason = self.gate.admit(stamp_ns)
+        if reason is not None:
+            self.rejected.append({"stamp_ns": int(stamp_ns), "status": "rejected", "failure": reason})
+            return
         e = self._entry(stamp_ns)
         if e.image_wall_s is None:
             e.image_wall_s = wall_s
@@ -63,6 +75,33 @@ class FrameLedger:
     def stage_time(self, stage: str, seconds: float) -> None:
         """A per-stage processing time reported by a node."""
         self.stage_times_s.setdefault(stage, []).append(float(seconds))
+
+    def counters(self, node: str, values: dict[str, str]) -> None:
+        """The latest diagnostic counters of `node` (summed over its restarts in `summary`)."""
+        old = self.node_counters.get(node)
+        if old is not None and _restarted(old, values):
+            base = self._restart_base.setdefault(node, {})
+            for k, v in old.items():
+                if _is_int(v) and k != "pid":
+                    base[k] = str(int(base.get(k, "0")) + int(v))
+        self.node_counters[node] = dict(values)
+
+    def counters_total(self) -> dict[str, dict[str, Any]]:
+        """Every node's counters, summed over its process restarts (integers), other values as last seen."""
+        out: dict[str, dict[str, Any]] = {}
+        for node, values in sorted(self.node_counters.items()):
+            base = self._restart_base.get(node, {})
+            merged = {k: (int(v) + int(base.get(k, "0")) if _is_int(v) and k != "pid" else v)
+                      for k, v in sorted(values.items())}
+            out[node] = merged
+        return out
+
+    @property
+    def _restart_base(self) -> dict[str, dict[str, str]]:
+        base = self.__dict__.get("_base")
+        if base is None:
+            base = self.__dict__["_base"] = {}
+        return base
 
     @property
     def received(self) -> int:
@@ -103,9 +142,22 @@ class FrameLedger:
             "frames_received": self.received,
             "frames_localized": counts["localized"],
             "frames_failed": counts["failed"],
-            "frames_lost": counts["lost"] + max(0, (frames_published or 0) - self.received),
+            # frames published but never seen at all (neither image, nor pose, nor completion) are lost too
+            "frames_rejected": len(self.rejected),
+            "frames_lost": counts["lost"] + max(0, (frames_published or 0) - len(self.entries) - len(self.rejected)),
             "latency_s": {"p50": pct(lat, 50), "p95": pct(lat, 95), "max": float(lat.max()) if len(lat) else None},
             "throughput_fps": (self.finished / span) if span > 0 else None,
             "stage_time_s": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_times_s.items()},
+            "diagnostics": self.counters_total(),
             "frames": frames,
+            "rejected": list(self.rejected),
         }
+
+
+def _is_int(v: str) -> bool:
+    return v.lstrip("-").isdigit()
+
+
+def _restarted(old: dict[str, str], new: dict[str, str]) -> bool:
+    """Whether the counters come from a new process of the node (Diagnostics reports its pid)."""
+    return "pid" in old and "pid" in new and old["pid"] != new["pid"]

@@ -25,15 +25,20 @@ from cyberloc_ros.geometry import GeodeticAnchor, GeometryError
 
 __all__ = [
     "MANIFEST",
+    "MAX_ANCHOR_DISTANCE_M",
     "SCHEMA_VERSION",
     "MapError",
     "MapStore",
     "MapWriter",
+    "check_same_area",
     "rig_from_dict",
     "rig_to_dict",
 ]
 
 SCHEMA_VERSION = 1
+# Maps localized against together must cover one area: anchors further apart than this are a
+# mistake (a map of another city), not a long drive.
+MAX_ANCHOR_DISTANCE_M = 50_000.0
 MANIFEST = "manifest.json"
 _NAME = re.compile(r"^[a-z0-9_]+(/[a-z0-9_]+)*$")
 _HASH_CHUNK = 1 << 22
@@ -238,3 +243,17 @@ class MapStore:
         total = sum(i["bytes"] for i in m.get("arrays", {}).values())
         lines.append(f"arrays:     {len(m.get('arrays', {}))} files, {total / 2**20:.1f} MiB")
         return "\n".join(lines)
+
+
+def check_same_area(stores: "list[MapStore]", max_distance_m: float = MAX_ANCHOR_DISTANCE_M) -> None:
+    """MapError when a map's geodetic anchor is more than `max_distance_m` from the first map's."""
+    if not stores:
+        return
+    first = stores[0]
+    origin = first.anchor.ecef_from_map[:3, 3]
+    for store in stores[1:]:
+        d = float(np.linalg.norm(store.anchor.ecef_from_map[:3, 3] - origin))
+        if not d <= max_distance_m:
+            raise MapError(f"{store.root}: anchored {d / 1000:.0f} km from {first.root} (more than "
+                           f"{max_distance_m / 1000:.0f} km); maps used together must cover one area: "
+                           "leave out the map of another place")

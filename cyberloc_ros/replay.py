@@ -77,6 +77,9 @@ class ReplayConfig:
     every: int = 1  # replay every N-th frame of the frame topics (images and camera infos) only
     frame_topics: tuple[str, ...] = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info",
                                      "/cam1/camera_info")
+    # (topic, n): with wait_for_subscribers, wait until `topic` has n subscribers, not just one (e.g. a
+    # recorder next to the consumer: starting when only one matched loses the other's first frames).
+    min_subscribers: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "bag", Path(self.bag))
@@ -124,6 +127,11 @@ class ReplayConfig:
             raise ReplayError(f"qos_depth={self.qos_depth!r} must be an integer >= 1")
         if not (isinstance(self.max_batch, int) and self.max_batch >= 1):
             raise ReplayError(f"max_batch={self.max_batch!r} must be an integer >= 1")
+        object.__setattr__(self, "min_subscribers", tuple((str(t), n) for t, n in self.min_subscribers))
+        for t, n in self.min_subscribers:
+            _check_topic_name(t, "min_subscribers topic")
+            if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+                raise ReplayError(f"min_subscribers {t}={n!r} must be an integer >= 1")
 
     @property
     def acks_enabled(self) -> bool:

@@ -17,7 +17,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-__all__ = ["RELEASE_REASONS", "StampSynchronizer", "SyncConfig", "SyncError", "SyncGroup"]
+__all__ = ["RELEASE_REASONS", "StampGate", "StampSynchronizer", "SyncConfig", "SyncError", "SyncGroup"]
 
 RELEASE_REASONS = ("complete", "overflow", "timeout", "flush", "jump")
 
@@ -149,3 +149,33 @@ class StampSynchronizer:
         self._last_released = stamp if self._last_released is None else max(self._last_released, stamp)
         self.counts[reason] += 1
         return SyncGroup(stamp_ns=stamp, items=dict(entry.items), reason=reason, keys=self.config.keys)
+
+
+class StampGate:
+    """Which frame stamps enter the graph: non-zero and strictly after the last admitted one.
+
+    A zero stamp, a repeat of an earlier stamp or a stamp up to ``jump_ns`` before the last
+    admitted one is rejected (the reason is returned); a stamp more than ``jump_ns`` before it is
+    a time jump (the stream restarted, e.g. a bag replayed again) and starts a new sequence. The
+    graph's entry node and the run's frame ledger apply the same gate, so every rejected frame is
+    counted once, as rejected, and never answered with a pose.
+    """
+
+    def __init__(self, jump_ns: int = 10_000_000_000) -> None:
+        if jump_ns <= 0:
+            raise SyncError(f"jump_ns={jump_ns}; use a positive time-jump threshold")
+        self.jump_ns = int(jump_ns)
+        self.last_ns: int | None = None
+
+    def admit(self, stamp_ns: int) -> str | None:
+        """None when `stamp_ns` is admitted (and becomes the last), else why it is rejected."""
+        stamp = int(stamp_ns)
+        if stamp <= 0:
+            return f"stamp {stamp} ns is not set (zero or negative)"
+        last = self.last_ns
+        if last is not None and stamp == last:
+            return f"stamp {stamp} ns repeats the previous frame's"
+        if last is not None and last - self.jump_ns <= stamp < last:
+            return f"stamp {stamp} ns is {(last - stamp) / 1e6:.1f} ms before the previous frame's (out of order)"
+        self.last_ns = stamp
+        return None

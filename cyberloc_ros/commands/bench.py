@@ -7,7 +7,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation")
+BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="smaller problem sizes")
     parser.add_argument("--data", type=Path, metavar="DIR",
                         help="work folder for generated scenes, bags and maps (default: OUT/data)")
+    parser.add_argument("--only", nargs="+", default=(), metavar="GROUP",
+                        choices=("files", "inputs", "kill", "determinism", "overload"),
+                        help="faults: run only these groups of the matrix")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
         (args.out / "localization.json").write_text(json.dumps(result, indent=1, default=str))
         print(f"\nwrote {args.out / 'localization.json'}")
         return 0
+    if args.bench == "faults":
+        from cyberloc_ros.bench.faults import run_faults_benchmark
+
+        rows = run_faults_benchmark(args.out, data_dir, quick=args.quick, only=args.only)
+        return 0 if all(r.ok for r in rows) else 1
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
 

@@ -84,14 +84,17 @@ def run(args: argparse.Namespace) -> int:
     from cyberloc_ros.bagio import BagError, bag_summary
     from cyberloc_ros.evaluation import write_tum
     from cyberloc_ros.ledger import FrameLedger
-    from cyberloc_ros.mapstore import MapError, MapStore
+    from cyberloc_ros.mapstore import MapError, MapStore, check_same_area
     from cyberloc_ros.nodes.collector import CollectorNode
     from cyberloc_ros.orchestrator import GRAPH_NODES, NodeProcess, ProcessGraph, RestartPolicy, write_params_file
 
     out: Path = args.out
     try:
         summary = bag_summary(args.bag)
-        stores = [MapStore.open(p, verify_checksums=False) for p in args.maps]
+        # full validation up front (checksums too): a truncated or corrupted map is an error here, with
+        # its name, rather than a node that cannot start
+        stores = [MapStore.open(p, verify_checksums=True) for p in args.maps]
+        check_same_area(stores)
     except (BagError, MapError) as exc:
         print(f"cyberloc localize: error: {exc}", file=sys.stderr)
         return 2
@@ -113,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     replay_proc = None
     t_start = time.monotonic()
     executor: Any = None
+    spin: threading.Thread | None = None
+    rss = RssMonitor()
     try:
         if args.single_process:
             from rclpy.parameter import Parameter
@@ -156,29 +161,31 @@ def run(args: argparse.Namespace) -> int:
         replay_cmd = [sys.executable, "-m", "cyberloc_ros.nodes.replay", "--bag", str(args.bag), "--rate",
                       str(args.rate), "--summary", str(out / "replay.json"), "--every", str(args.every),
                       "--topics", *[t for t in REPLAYED_TOPICS if t in bag_topics],
-                      "--wait-for-subscribers", "--wait-timeout", "30"]
+                      "--wait-for-subscribers", "--wait-timeout", "30",
+                      # every subscriber of a replayed topic, the collector's included, must have matched
+                      "--min-subscribers", *[f"{t}={READY_SUBSCRIPTIONS.get(t, 1)}" for t in REPLAYED_TOPICS
+                                             if t in bag_topics]]
         if args.rate == 0:
             replay_cmd += ["--ack-topic", "/cyberloc/frame_done", "--max-in-flight", "2"]
         with (out / "logs" / "replay.log").open("w") as log:
             replay_proc = subprocess.Popen(replay_cmd, env=env, stdout=log, stderr=log)
-            rss_peak: dict[str, float] = {}
             while replay_proc.poll() is None:
                 if graph is not None:
                     graph.supervise()
-                _sample_rss(rss_peak, graph, replay_proc.pid)
+                rss.sample(graph, replay_proc.pid)
                 time.sleep(0.25)
         replay = json.loads((out / "replay.json").read_text()) if (out / "replay.json").is_file() else {}
         published = int(replay.get("published", {}).get("/cam0/image_rect", 0))
         expected = published
         last_progress, last_finished = time.monotonic(), -1
-        while ledger.finished < expected:
+        while ledger.finished + len(ledger.rejected) < expected:
             if ledger.finished != last_finished:
                 last_finished, last_progress = ledger.finished, time.monotonic()
             if time.monotonic() - last_progress > args.stall_timeout:
                 break
             if graph is not None:
                 graph.supervise()
-            _sample_rss(rss_peak, graph, None)
+            rss.sample(graph, None)
             time.sleep(0.25)
         t_end = time.monotonic()
     except TimeoutError as exc:
@@ -189,10 +196,14 @@ def run(args: argparse.Namespace) -> int:
             replay_proc.terminate()
         if graph is not None:
             graph.stop()
+        # Stop spinning before destroying nodes: destroying a node that another thread still spins
+        # crashes the process (SIGSEGV at exit in single-process mode).
+        if executor is not None:
+            executor.shutdown(timeout_sec=5.0)
+        if spin is not None:
+            spin.join(timeout=5.0)
         for n in nodes_inproc:
             n.destroy_node()
-        if executor is not None:
-            executor.shutdown(timeout_sec=2.0)
         collector.destroy_node()
         rclpy.try_shutdown(context=ctx)
 
@@ -204,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
         "bag": str(args.bag), "maps": [str(p) for p in args.maps], "rate": args.rate, "every": args.every,
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
-        "replay": replay, "peak_rss_mb": rss_peak,
+        "replay": replay, "peak_rss_mb": rss.peak, "rss_total_mb_series": rss.series,
         "restarts": graph.events if graph is not None else [],
         "reads_query_ground_truth": False,
     })
@@ -215,20 +226,35 @@ def run(args: argparse.Namespace) -> int:
     return 0 if lost == 0 else 1
 
 
-def _sample_rss(peak: dict[str, float], graph: Any, replay_pid: int | None) -> None:
-    import psutil
+class RssMonitor:
+    """Peak RSS per process and the graph's total RSS once a second (flat over a long run = no leak)."""
 
-    pids = {"orchestrator": os.getpid()}
-    if graph is not None:
-        pids.update({n.name: n.proc.pid for n in graph.nodes if n.alive})
-    if replay_pid is not None:
-        pids["replay"] = replay_pid
-    total = 0.0
-    for name, pid in pids.items():
-        try:
-            mb = psutil.Process(pid).memory_info().rss / 2**20
-        except psutil.Error:
-            continue
-        total += mb
-        peak[name] = max(peak.get(name, 0.0), round(mb, 1))
-    peak["total"] = max(peak.get("total", 0.0), round(total, 1))
+    def __init__(self, period_s: float = 1.0) -> None:
+        self.peak: dict[str, float] = {}
+        self.series: list[tuple[float, float]] = []  # (seconds since the first sample, total MiB)
+        self._period_s = period_s
+        self._t0: float | None = None
+
+    def sample(self, graph: Any, replay_pid: int | None) -> None:
+        """Read every live process's RSS now."""
+        import psutil
+
+        pids = {"orchestrator": os.getpid()}
+        if graph is not None:
+            pids.update({n.name: n.proc.pid for n in graph.nodes if n.alive})
+        if replay_pid is not None:
+            pids["replay"] = replay_pid
+        total = 0.0
+        for name, pid in pids.items():
+            try:
+                mb = psutil.Process(pid).memory_info().rss / 2**20
+            except psutil.Error:
+                continue
+            total += mb
+            self.peak[name] = max(self.peak.get(name, 0.0), round(mb, 1))
+        self.peak["total"] = max(self.peak.get("total", 0.0), round(total, 1))
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
+        if not self.series or now - self._t0 - self.series[-1][0] >= self._period_s:
+            self.series.append((round(now - self._t0, 2), round(total, 1)))

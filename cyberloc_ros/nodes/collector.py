@@ -58,6 +58,8 @@ class CollectorNode(Node):
 
     def _on_diag(self, msg: object) -> None:
         for st in getattr(msg, "status", []):
+            self.ledger.counters(str(st.hardware_id), {kv.key: kv.value for kv in st.values
+                                                       if not kv.key.startswith("time_")})
             for kv in st.values:
                 # Nodes report `time_<stage>_ms_last` (see nodes.common.Diagnostics).
                 if kv.key.startswith("time_") and kv.key.endswith("_ms_last"):

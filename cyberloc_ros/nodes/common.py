@@ -13,6 +13,7 @@ Conventions every pipeline node follows:
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections import Counter
@@ -48,7 +49,7 @@ from cyberloc_ros.localization import (
     LocalizationError,
     load_maps,
 )
-from cyberloc_ros.mapstore import MapError
+from cyberloc_ros.mapstore import MapError, check_same_area
 from cyberloc_ros.pnp import SolverError
 from cyberloc_ros.records import RecordError
 from cyberloc_ros.retrieval import RetrievalError
@@ -134,7 +135,9 @@ def declare_maps(node: Node) -> list[LoadedMap]:
     verify = declare_parameter(node, "verify_map_checksums", True, "check every map array's SHA-256 at start-up")
     if not dirs:
         raise NodeConfigError("parameter 'maps' is empty; give the map directories (-p maps:=\"['/path/a', ...]\")")
-    return load_maps(list(dirs), verify_checksums=bool(verify))
+    maps = load_maps(list(dirs), verify_checksums=bool(verify))
+    check_same_area([m.store for m in maps])
+    return maps
 
 
 def _set_features(c: LocalizationConfig, **kw: Any) -> LocalizationConfig:
@@ -274,6 +277,7 @@ class Diagnostics:
     def status(self) -> DiagnosticStatus:
         """The current status: WARN when errors happened since the last publish, else OK."""
         values = {k: str(v) for k, v in sorted(self.counts.items())}
+        values["pid"] = str(os.getpid())  # tells a restarted process's counters from the earlier one's
         for source in self._sources:
             values.update({k: str(v) for k, v in source().items()})
         for name, t in sorted(self.timings.items()):

@@ -36,6 +36,7 @@ from cyberloc_ros.nodes.common import (
     run_node,
 )
 from cyberloc_ros.sync import SyncGroup
+from cyberloc_ros.sync import StampGate
 from cyberloc_ros.tables import (
     CORRESPONDENCE_DTYPE,
     CORRESPONDENCES,
@@ -68,6 +69,7 @@ class MatcherNode(PipelineNode):
         self._stereo = self.config.use_stereo_generalized
         keys = ("features", "retrieval", *(("image1",) if self._stereo else ()))
         self.sync = StampSync(self, keys, self._on_frame, self.diagnostics)
+        self._gate1 = StampGate()
         self._extractor = make_extractor(self.config.features) if self._stereo else None
         self._camera0: PinholeCamera | None = None
         self._previous: QueryFeatures | None = None
@@ -84,6 +86,10 @@ class MatcherNode(PipelineNode):
             stamp = header_stamp_ns(msg.header)
         except BridgeError as err:
             self.diagnostics.error(f"stamp_{key}", err)
+            return
+        if key == "image1" and (reason := self._gate1.admit(stamp)) is not None:
+            self.diagnostics.count("rejected_stamp")  # as the retrieval node does for cam0 (StampGate)
+            self.diagnostics.error("stamp_image1", reason)
             return
         self.sync.add(key, stamp, msg)
 

@@ -47,7 +47,7 @@ from cyberloc_ros.replay import (
     write_report,
 )
 
-__all__ = ["ReplayNode", "build_arg_parser", "config_from_args", "main", "message_class"]
+__all__ = ["ReplayNode", "build_arg_parser", "config_from_args", "main", "message_class", "parse_min_subscribers"]
 
 _WAIT_POLL_NS = 20_000_000
 _NS = 1_000_000_000
@@ -74,6 +74,7 @@ _PARAMS: dict[str, tuple[Any, str]] = {
     "summary_path": ("", "write the per-topic counts as JSON here; empty disables"),
     "every": (1, "replay every N-th frame of the frame topics only"),
     "frame_topics": (None, "topics decimated by `every` (images and camera infos by default)"),
+    "min_subscribers": (None, "'TOPIC=N' entries: with wait_for_subscribers, wait for N subscribers on TOPIC"),
 }
 
 
@@ -98,6 +99,8 @@ _NONE_SENTINELS: dict[str, Any] = {"duration_s": -1.0, "start_ns": -1, "stop_ns"
 
 
 def _to_param(name: str, value: Any) -> Any:
+    if name == "min_subscribers":
+        return [f"{t}={n}" for t, n in value]
     if value is None:
         return _NONE_SENTINELS[name]
     if isinstance(value, Path):
@@ -123,7 +126,19 @@ def _from_params(values: dict[str, Any]) -> ReplayConfig:
         wait_for_subscribers=bool(values["wait_for_subscribers"]), wait_timeout_s=float(values["wait_timeout_s"]),
         qos_depth=int(values["qos_depth"]), max_batch=int(values["max_batch"]),
         summary_path=values["summary_path"] or None, every=int(values["every"]),
-        frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default))
+        frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default),
+        min_subscribers=parse_min_subscribers(values["min_subscribers"] or ()))
+
+
+def parse_min_subscribers(entries: Sequence[str]) -> tuple[tuple[str, int], ...]:
+    """('TOPIC=N', ...) -> ((TOPIC, N), ...); ReplayError naming a malformed entry."""
+    out = []
+    for e in entries:
+        topic, sep, n = str(e).rpartition("=")
+        if not sep or not topic or not n.isdigit():
+            raise ReplayError(f"min_subscribers entry {e!r} is not TOPIC=N, e.g. /cam0/image_rect=2")
+        out.append((topic, int(n)))
+    return tuple(out)
 
 
 class ReplayNode(Node):
@@ -149,7 +164,7 @@ class ReplayNode(Node):
         for name, (sentinel, description) in _PARAMS.items():
             default = _to_param(name, getattr(base, name)) if base is not None else sentinel
             desc = ParameterDescriptor(description=description, dynamic_typing=name in _FLOAT_PARAMS)
-            if name in ("topics", "frame_topics") and not default:
+            if name in ("topics", "frame_topics", "min_subscribers") and not default:
                 default = Parameter.Type.STRING_ARRAY
             values[name] = self.declare_parameter(name, default, desc).value
         if not values["bag"]:
@@ -195,7 +210,8 @@ class ReplayNode(Node):
 
     def _pending_topics(self) -> list[str]:
         """Played topics without a subscriber, and the ack topic without a publisher."""
-        pending = [t for t, p in self._publishers_by_topic.items() if p.get_subscription_count() == 0]
+        need = dict(self.config.min_subscribers)
+        pending = [t for t, p in self._publishers_by_topic.items() if p.get_subscription_count() < need.get(t, 1)]
         if self.config.ack_topic is not None and self.count_publishers(self.config.ack_topic) == 0:
             pending.append(self.config.ack_topic)
         return pending
@@ -336,6 +352,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", type=Path, default=None, help="write per-topic counts as JSON here")
     p.add_argument("--every", type=int, default=1, metavar="N",
                    help="replay every N-th frame of the image/camera_info topics only (others unchanged)")
+    p.add_argument("--min-subscribers", nargs="+", default=(), metavar="TOPIC=N",
+                   help="with --wait-for-subscribers, wait for N subscribers on TOPIC (default 1 per topic)")
     return p
 
 
@@ -347,7 +365,8 @@ def config_from_args(ns: argparse.Namespace) -> ReplayConfig:
                         ack_topic=ns.ack_topic, max_in_flight=ns.max_in_flight,
                         ack_timeout_s=ns.ack_timeout if ns.ack_timeout > 0 else None,
                         wait_for_subscribers=ns.wait_for_subscribers, wait_timeout_s=ns.wait_timeout,
-                        qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every)
+                        qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every,
+                        min_subscribers=parse_min_subscribers(ns.min_subscribers))
 
 
 def main(args: Sequence[str] | None = None) -> int:

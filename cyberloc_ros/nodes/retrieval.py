@@ -3,7 +3,11 @@
 Subscribes ``/cam0/image_rect``; publishes, with the image's header, ``/cyberloc/features``
 (u, v, score, desc: RootSIFT x 255 as uint8, or float32 for ONNX extractors) and
 ``/cyberloc/retrieval`` (map, db_row, score; best first per map). Every image yields both
-messages; an image that cannot be processed gives empty tables and a diagnostic.
+messages; an image that cannot be processed (undecodable CDR, bad encoding or size, a size
+other than /cam0/camera_info's) gives empty tables and a diagnostic. The node is the graph's
+entry: an image whose stamp the :class:`~cyberloc_ros.sync.StampGate` rejects (zero, repeated,
+out of order) yields nothing and is counted as ``rejected_stamp`` (the run's ledger applies the
+same gate).
 """
 from __future__ import annotations
 
@@ -11,7 +15,11 @@ import time
 from typing import Sequence
 
 import numpy as np
-from sensor_msgs.msg import Image, PointCloud2
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from cyberloc_ros.bagio import BagError
+from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
 
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.features import make_extractor
@@ -25,10 +33,12 @@ from cyberloc_ros.nodes.common import (
     features_to_table,
     publish_table,
     retrieval_to_table,
+    NodeInputError,
     run_node,
 )
-from cyberloc_ros.tables import FEATURES, IMAGE0, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
-from msg_bridges import BridgeError, header_stamp_ns, image_to_numpy
+from cyberloc_ros.sync import StampGate
+from cyberloc_ros.tables import FEATURES, IMAGE0, INFO0, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
+from msg_bridges import image_to_numpy
 
 __all__ = ["RetrievalNode", "main"]
 
@@ -49,19 +59,49 @@ class RetrievalNode(PipelineNode):
         self._no_features = np.zeros(0, features_dtype(self._descriptor_size, "u1" if self._quantize else "<f4"))
         self._features_pub = self.create_publisher(PointCloud2, FEATURES, qos.table)
         self._retrieval_pub = self.create_publisher(PointCloud2, RETRIEVAL, qos.table)
-        self.create_subscription(Image, IMAGE0, self._on_image, qos.image)
+        self._gate = StampGate()
+        self._image_size: tuple[int, int] | None = None  # (width, height) of the latest /cam0/camera_info
+        # raw: an undecodable image still has a header stamp to answer with, so the stream goes on
+        self.create_subscription(Image, IMAGE0, self._on_raw_image, qos.image, raw=True)
+        self.create_subscription(CameraInfo, INFO0, self._on_info, qos.image)
         self.get_logger().info(f"retrieval over {len(self.maps)} maps ({', '.join(m.map_id for m in self.maps)}), "
                                f"top_k={self.config.top_k}")
 
-    def _on_image(self, msg: Image) -> None:
-        t0 = time.perf_counter()
+    def _on_info(self, msg: CameraInfo) -> None:
+        self._image_size = (int(msg.width), int(msg.height))
+
+    def _on_raw_image(self, raw: bytes) -> None:
         self.diagnostics.count("frames_in")
         try:
-            stamp = header_stamp_ns(msg.header)
-        except BridgeError as err:  # no stamp to answer with: nothing downstream can wait for this frame
+            stamp = raw_header_stamp_ns(raw)
+        except BagError as err:  # no stamp to answer with: nothing downstream can wait for this frame
             self.diagnostics.error("stamp", err)
+            self.diagnostics.count("rejected_stamp")
+            return
+        reason = self._gate.admit(stamp)
+        if reason is not None:
+            self.diagnostics.count("rejected_stamp")
+            self.diagnostics.error("stamp", reason)
             return
         try:
+            msg = deserialize_message(raw, Image)
+        except (RuntimeError, ValueError, TypeError) as err:  # rclpy raises untyped errors for bad CDR
+            self.diagnostics.error("undecodable", f"/cam0/image_rect at {stamp} ns: {len(raw)}-byte CDR: {err}")
+            self._publish_empty(stamp, "")
+            return
+        self._on_image(msg, stamp)
+
+    def _publish_empty(self, stamp: int, frame_id: str) -> None:
+        publish_table(self._features_pub, self._no_features, stamp, frame_id)
+        publish_table(self._retrieval_pub, np.zeros(0, RETRIEVAL_DTYPE), stamp, frame_id)
+        self.diagnostics.count("frames_out")
+
+    def _on_image(self, msg: Image, stamp: int) -> None:
+        t0 = time.perf_counter()
+        try:
+            if self._image_size is not None and (int(msg.width), int(msg.height)) != self._image_size:
+                raise NodeInputError(f"/cam0/image_rect at {stamp} ns is {msg.width}x{msg.height} but "
+                                     f"/cam0/camera_info says {self._image_size[0]}x{self._image_size[1]}")
             image = np.ascontiguousarray(image_to_numpy(msg))
             qf = extract_query_features(QueryFrame(stamp_ns=stamp, image0=image), self.maps, self.config,
                                         extractor=self._extractor)

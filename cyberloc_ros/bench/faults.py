@@ -1,0 +1,734 @@
+"""``cyberloc bench faults``: the reliability matrix (bad inputs, killed nodes, overload, determinism).
+
+Every row is executed for real: a bad bag or map is written, ``cyberloc localize`` runs on it in
+a subprocess, and the observed behaviour is read back from the run's exit code, stderr,
+report.json and the nodes' logs, never assumed from the expectation. A row passes when nothing
+is lost silently (every frame that went in is localized, failed with a reason, or counted as
+lost/dropped) and nothing is fabricated (no pose for a frame whose input was bad, no pose for a
+stamp that never went in).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from cyberloc_ros.bagio import ANCHOR_KEY, BagMessage, bag_summary, iter_raw_messages
+
+__all__ = ["FaultRow", "rewrite_bag", "run_faults_benchmark", "format_table"]
+
+IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
+INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
+FRAME_TOPICS = (*IMAGE_TOPICS, *INFO_TOPICS)
+ODOMETRY = "/slam/odometry"
+_NS = 1_000_000_000
+
+# A message transform: (message, index of its frame among cam0 images) -> messages to write instead.
+Transform = Callable[[BagMessage, int], Iterable[BagMessage]]
+
+
+def _typestore() -> Any:
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def rewrite_bag(src: Path, dst: Path, *, frames: int | None = None, transform: Transform | None = None,
+                custom_data: dict[str, str] | None = None) -> dict[str, int]:
+    """Copy the first `frames` cam0 frames of bag `src` (all messages up to the next frame) into `dst`.
+
+    `transform` may drop, alter or add messages; returns the messages written per topic.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    ts = _typestore()
+    summary = bag_summary(src)
+    counts: dict[str, int] = {}
+    frame = -1
+    with Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        for key, value in (summary.custom_data if custom_data is None else custom_data).items():
+            writer.set_custom_data(key, value)
+        conns: dict[str, Any] = {}
+        with iter_raw_messages(src) as stream:
+            for msg in stream:
+                if msg.topic == "/cam0/image_rect":
+                    frame += 1
+                if frames is not None and frame >= frames:
+                    break
+                for out in (transform(msg, max(frame, 0)) if transform is not None else (msg,)):
+                    if out.topic not in conns:
+                        conns[out.topic] = writer.add_connection(out.topic, out.msgtype, typestore=ts)
+                    writer.write(conns[out.topic], out.log_time_ns, out.data)
+                    counts[out.topic] = counts.get(out.topic, 0) + 1
+    return counts
+
+
+def _edit(msg: BagMessage, change: Callable[[Any], None]) -> BagMessage:
+    """`msg` deserialised, changed in place by `change`, serialised again."""
+    ts = _typestore()
+    obj = ts.deserialize_cdr(msg.data, msg.msgtype)
+    change(obj)
+    return msg._replace(data=bytes(ts.serialize_cdr(obj, msg.msgtype)))
+
+
+def _set_stamp(obj: Any, stamp_ns: int) -> None:
+    obj.header.stamp.sec, obj.header.stamp.nanosec = divmod(int(stamp_ns), _NS)
+
+
+def _stamp_of(msg: BagMessage) -> int:
+    from cyberloc_ros.bagio import header_stamp_ns
+
+    return header_stamp_ns(msg.data)
+
+
+# ---------------------------------------------------------------------------- bad-input bags
+
+# Faults of one bag, applied to frames FAULT_FRAMES of a FRAMES-frame window (the stream must go on after).
+FRAMES = 8
+FAULT_FRAMES = (3, 4)
+
+
+def _image_fault(change: Callable[[Any], None], topics: Sequence[str] = ("/cam0/image_rect",)) -> Transform:
+    def t(msg: BagMessage, k: int) -> Iterable[BagMessage]:
+        yield _edit(msg, change) if (msg.topic in topics and k in FAULT_FRAMES) else msg
+    return t
+
+
+def _corrupt_cdr(msg: BagMessage, k: int) -> Iterable[BagMessage]:
+    if msg.topic == "/cam0/image_rect" and k in FAULT_FRAMES:
+        # the header survives, the image body is cut off mid-way: the CDR cannot be deserialised
+        yield msg._replace(data=msg.data[:64])
+    else:
+        yield msg
+
+
+def _short_data(obj: Any) -> None:
+    obj.data = obj.data[: len(obj.data) // 3]
+
+
+def _wrong_encoding(obj: Any) -> None:
+    obj.encoding = "yuv422"  # a real encoding the pipeline does not take
+
+
+def _half_size(obj: Any) -> None:
+    img = np.asarray(obj.data, np.uint8).reshape(obj.height, obj.step)[::2, : obj.width:2]
+    obj.height, obj.width = img.shape
+    obj.step = obj.width
+    obj.data = np.ascontiguousarray(img).ravel()
+
+
+def _stamps(kind: str) -> Transform:
+    """Header stamps of frames FAULT_FRAMES (all frame topics): zero, a copy of the previous, or before it."""
+    prev: dict[str, int] = {}
+    first: dict[str, int] = {}
+
+    def t(msg: BagMessage, k: int) -> Iterable[BagMessage]:
+        if msg.topic not in FRAME_TOPICS:
+            yield msg
+            return
+        stamp = _stamp_of(msg)
+        out = msg
+        if k in FAULT_FRAMES:
+            new = {"zero": 0, "duplicate": prev.get(msg.topic, stamp),
+                   "backwards": first.get(msg.topic, stamp) - 1_000_000}[kind]
+            out = _edit(msg, lambda o: _set_stamp(o, new))
+        else:
+            prev[msg.topic] = stamp
+        first.setdefault(msg.topic, stamp)
+        yield out
+    return t
+
+
+def _odometry_fault(change: Callable[[Any], None], frames: Sequence[int] = FAULT_FRAMES) -> Transform:
+    def t(msg: BagMessage, k: int) -> Iterable[BagMessage]:
+        yield _edit(msg, change) if (msg.topic == ODOMETRY and k in frames) else msg
+    return t
+
+
+def _nan_quat(obj: Any) -> None:
+    obj.pose.pose.orientation.x = float("nan")
+
+
+def _scaled_quat(obj: Any) -> None:
+    q = obj.pose.pose.orientation
+    q.x, q.y, q.z, q.w = 2 * q.x, 2 * q.y, 2 * q.z, 2 * q.w
+
+
+def _drop(topics: Sequence[str], frames: Sequence[int] | None = None) -> Transform:
+    def t(msg: BagMessage, k: int) -> Iterable[BagMessage]:
+        if msg.topic in topics and (frames is None or k in frames):
+            return
+        yield msg
+    return t
+
+
+def _change_info(obj: Any) -> None:
+    obj.k = np.asarray(obj.k, np.float64) * np.array([1.3, 1, 1, 1, 1.3, 1, 1, 1, 1])
+    obj.p = np.asarray(obj.p, np.float64) * np.array([1.3, 1, 1, 1, 1, 1.3, 1, 1, 1, 1, 1, 1])
+
+
+def _info_change_from(frame: int) -> Transform:
+    def t(msg: BagMessage, k: int) -> Iterable[BagMessage]:
+        yield _edit(msg, _change_info) if (msg.topic in INFO_TOPICS and k >= frame) else msg
+    return t
+
+
+@dataclass(frozen=True)
+class BagScenario:
+    """A bad query bag: how to make it from a good one, and what the graph must do with it."""
+
+    name: str
+    expected: str
+    transform: Transform | None
+    bad_frames: tuple[int, ...] = ()  # frames whose own input is bad (their pose, if any, is not from it)
+    must_not_pose: bool = False  # no pose at all may come out for bad_frames
+    extra: tuple[str, ...] = ()
+
+
+def bag_scenarios() -> list[BagScenario]:
+    """The bad-query-bag rows of the matrix (graph runs)."""
+    img = "clear diagnostic; frame fails with a reason or is bridged by odometry; later frames localize"
+    return [
+        BagScenario("baseline (clean 8-frame window)", "every frame localized", None),
+        BagScenario("image: undecodable CDR (truncated message)", img, _corrupt_cdr, FAULT_FRAMES),
+        BagScenario("image: data shorter than height*step", img, _image_fault(_short_data), FAULT_FRAMES),
+        BagScenario("image: wrong encoding (yuv422)", img, _image_fault(_wrong_encoding), FAULT_FRAMES),
+        BagScenario("image: wrong size (half of camera_info's)", img, _image_fault(_half_size), FAULT_FRAMES),
+        BagScenario("stamps: zero", "frames rejected and counted; stream goes on", _stamps("zero"),
+                    FAULT_FRAMES, must_not_pose=True),
+        BagScenario("stamps: duplicate of previous frame", "duplicates rejected and counted; stream goes on",
+                    _stamps("duplicate"), FAULT_FRAMES, must_not_pose=True),
+        BagScenario("stamps: backwards", "out-of-order frames rejected and counted; stream goes on",
+                    _stamps("backwards"), FAULT_FRAMES, must_not_pose=True),
+        BagScenario("odometry: NaN quaternion", "odometry rejected (diagnostic); frames still localize",
+                    _odometry_fault(_nan_quat)),
+        BagScenario("odometry: non-unit quaternion", "odometry rejected or normalised (diagnostic)",
+                    _odometry_fault(_scaled_quat)),
+        BagScenario("camera_info: missing", "every frame fails 'no camera_info'; no pose", _drop(INFO_TOPICS),
+                    tuple(range(FRAMES)), must_not_pose=True),
+        BagScenario("camera_info: changes mid-run (fx, fy x1.3)", "change detected (diagnostic); frames accounted",
+                    _info_change_from(FAULT_FRAMES[0]), tuple(range(FAULT_FRAMES[0], FRAMES))),
+        BagScenario("odometry: gap of 3 frames", "frames in the gap still localize (no odometry link)",
+                    _drop((ODOMETRY,), (2, 3, 4))),
+        BagScenario("odometry: none at all (images only)", "frames localize from images alone",
+                    _drop((ODOMETRY,))),
+        BagScenario("images missing for 3 frames (odometry only)", "no frame, no pose for the gap; rest localize",
+                    _drop(FRAME_TOPICS, (2, 3, 4))),
+    ]
+
+
+# ---------------------------------------------------------------------------- rows and runs
+
+
+@dataclass
+class FaultRow:
+    """One executed scenario: what should happen, what did, and the frame accounting."""
+
+    group: str
+    scenario: str
+    expected: str
+    observed: str = ""
+    frames_in: int | None = None
+    poses_out: int | None = None
+    accounted: int | None = None
+    silent_losses: int = 0
+    fabricated: int = 0
+    ok: bool = False
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return dict(self.__dict__)
+
+
+def _cli(args: Sequence[str], log: Path, *, timeout_s: float = 900.0,
+         during: Callable[[subprocess.Popen, Path], None] | None = None) -> tuple[int, str]:
+    """Run ``python -m cyberloc_ros.cli ARGS``; (exit code, its output). `during` runs while it does."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "cyberloc_ros.cli", *args], stdout=f, stderr=subprocess.STDOUT,
+                                env={**os.environ, "PYTHONFAULTHANDLER": "1"}, start_new_session=True)
+        try:
+            if during is not None:
+                during(proc, log)
+            code = proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGINT)
+            code = proc.wait(30)
+    return code, log.read_text()
+
+
+def _published_image_stamps(bag: Path) -> list[int]:
+    with iter_raw_messages(bag, topics=["/cam0/image_rect"]) as stream:
+        return [_stamp_of(m) for m in stream]
+
+
+def _cam0_stamps_by_frame(bag: Path) -> dict[int, int]:
+    with iter_raw_messages(bag, topics=["/cam0/image_rect"]) as stream:
+        return {k: _stamp_of(m) for k, m in enumerate(stream)}
+
+
+def _interesting_counters(report: dict[str, Any]) -> dict[str, int]:
+    """Non-zero error / drop / rejection counters of every node, summed over the graph."""
+    out: dict[str, int] = {}
+    keys = ("errors", "sync_late", "sync_duplicate", "sync_time_jumps", "sync_overflow", "sync_timeout",
+            "rejected", "no_pose", "resets", "dropped", "time_jumps", "camera_info")
+    for node, values in (report.get("diagnostics") or {}).items():
+        for k, v in values.items():
+            if isinstance(v, int) and v and k != "errors" and any(k.startswith(p) for p in keys):
+                short = node.rsplit("_", 1)[-1] if node.startswith("cyberloc_") else node
+                out[f"{short}.{k}"] = out.get(f"{short}.{k}", 0) + v
+    return out
+
+
+def _valid_pose(t: np.ndarray) -> bool:
+    r = t[:3, :3]
+    return bool(np.all(np.isfinite(t)) and np.allclose(r @ r.T, np.eye(3), atol=1e-6)
+                and abs(np.linalg.det(r) - 1) < 1e-6)
+
+
+def judge_run(row: FaultRow, run: Path, bag: Path, code: int, output: str, *,
+              bad_stamps: Iterable[int] = (), must_not_pose: bool = False) -> FaultRow:
+    """Fill `row` from a finished ``cyberloc localize`` run: accounting, fabricated poses, diagnostics."""
+    from cyberloc_ros.evaluation import read_tum
+
+    report_path = run / "report.json"
+    if not report_path.is_file():
+        row.observed = f"exit {code}, no report.json: {output.strip().splitlines()[-1:]}"
+        return row
+    report = json.loads(report_path.read_text())
+    poses = read_tum(run / "poses.tum") if (run / "poses.tum").is_file() else {}
+    published = set(_published_image_stamps(bag))
+    statuses: dict[str, int] = {}
+    reasons: dict[str, int] = {}
+    for f in report["frames"]:
+        statuses[f["status"]] = statuses.get(f["status"], 0) + 1
+        if f.get("failure"):
+            reason = str(f["failure"])[:60]
+            reasons[reason] = reasons.get(reason, 0) + 1
+    rejected = int(report.get("frames_rejected", 0))
+    row.frames_in = int(report["frames_published"] or 0)
+    row.poses_out = len(poses)
+    seen_lost = statuses.get("lost", 0)
+    row.accounted = statuses.get("localized", 0) + statuses.get("failed", 0) + seen_lost + rejected
+    row.silent_losses = max(0, row.frames_in - row.accounted)
+    bad = set(bad_stamps)
+    fabricated = [s for s, t in poses.items() if s not in published or not _valid_pose(t)
+                  or (must_not_pose and s in bad)]
+    row.fabricated = len(fabricated)
+    counters = _interesting_counters(report)
+    lost_reported = int(report["frames_lost"])
+    exit_ok = code == (0 if lost_reported == 0 else 1)
+    row.details = {"exit_code": code, "statuses": statuses, "rejected": rejected, "failure_reasons": reasons,
+                   "counters": counters, "frames_lost_reported": lost_reported, "fabricated_stamps": fabricated,
+                   "restarts": report.get("restarts", []), "peak_rss_mb": report.get("peak_rss_mb"),
+                   "latency_s": report.get("latency_s"), "replay": report.get("replay"),
+                   "poses_for_bad_frames": sorted(s for s in poses if s in bad), "run_dir": str(run)}
+    parts = [f"exit {code}", ", ".join(f"{k} {v}" for k, v in sorted(statuses.items()))]
+    if rejected:
+        parts.append(f"rejected {rejected}")
+    if reasons:
+        parts.append("reasons: " + "; ".join(f"{r} x{n}" for r, n in sorted(reasons.items())))
+    if counters:
+        parts.append("diagnostics: " + ", ".join(f"{k}={v}" for k, v in sorted(counters.items())))
+    if bad:
+        parts.append(f"poses for bad frames {len(row.details['poses_for_bad_frames'])}/{len(bad)}")
+    row.observed = "; ".join(p for p in parts if p)
+    row.ok = row.silent_losses == 0 and row.fabricated == 0 and exit_ok
+    return row
+
+
+def _localize_args(maps: Sequence[Path], bag: Path, run: Path, extra: Sequence[str] = ()) -> list[str]:
+    return ["localize", "--maps", *map(str, maps), "--bag", str(bag), "--out", str(run), "--stall-timeout", "20",
+            *extra]
+
+
+def run_bag_scenario(sc: BagScenario, src: Path, maps: Sequence[Path], work: Path, *,
+                     single_process: bool = True) -> FaultRow:
+    """Write the scenario's bag, localize it, judge the run."""
+    import shutil
+
+    slug = "".join(c if c.isalnum() else "_" for c in sc.name).strip("_")[:50]
+    bag, run = work / "bags" / slug, work / "runs" / slug
+    shutil.rmtree(bag, ignore_errors=True)
+    shutil.rmtree(run, ignore_errors=True)
+    bag.parent.mkdir(parents=True, exist_ok=True)
+    rewrite_bag(src, bag, frames=FRAMES, transform=sc.transform)
+    good = _cam0_stamps_by_frame(src)
+    bad_stamps = {good[k] for k in sc.bad_frames if k in good}
+    if sc.name.startswith("stamps"):  # the bad frames went in under other stamps
+        now = _cam0_stamps_by_frame(bag)
+        bad_stamps = {now[k] for k in sc.bad_frames if k in now} - {good[k] for k in range(FRAMES)
+                                                                      if k not in sc.bad_frames}
+    extra = (*(("--single-process",) if single_process else ()), *sc.extra)
+    t0 = time.monotonic()
+    code, out = _cli(_localize_args(maps, bag, run, extra), run.parent / f"{slug}.log")
+    row = judge_run(FaultRow(group="bad input", scenario=sc.name, expected=sc.expected), run, bag, code, out,
+                    bad_stamps=bad_stamps, must_not_pose=sc.must_not_pose)
+    row.details["wall_s"] = round(time.monotonic() - t0, 1)
+    return row
+
+
+# ---------------------------------------------------------------------------- bad files (refused up front)
+
+
+def _bad_bags(src: Path, work: Path) -> list[tuple[str, Path]]:
+    """(name, bag dir) of bags that must be refused before the graph starts."""
+    import shutil
+
+    root = work / "bad_bags"
+    shutil.rmtree(root, ignore_errors=True)
+    root.mkdir(parents=True)
+    out = []
+    empty = root / "empty"
+    rewrite_bag(src, empty, frames=0)
+    out.append(("bag: empty (no messages)", empty))
+    trunc = root / "truncated"
+    shutil.copytree(src, trunc)
+    for f in trunc.glob("*.mcap"):
+        data = f.read_bytes()
+        f.write_bytes(data[: len(data) // 2])
+    out.append(("bag: truncated storage file", trunc))
+    nometa = root / "no_metadata"
+    shutil.copytree(src, nometa)
+    (nometa / "metadata.yaml").unlink()
+    out.append(("bag: metadata.yaml missing", nometa))
+    odo_only = root / "odometry_only"
+    rewrite_bag(src, odo_only, transform=_drop(FRAME_TOPICS))
+    out.append(("bag: odometry only, no images", odo_only))
+    return out
+
+
+def _bad_maps(good: Path, work: Path) -> list[tuple[str, Path]]:
+    """(name, map dir) of maps that must be refused before the graph starts."""
+    import shutil
+
+    root = work / "bad_maps"
+    shutil.rmtree(root, ignore_errors=True)
+    root.mkdir(parents=True)
+    out = [("map: directory missing", root / "does_not_exist")]
+    trunc = root / "truncated"
+    shutil.copytree(good, trunc)
+    biggest = max((trunc / "arrays").rglob("*.npy"), key=lambda p: p.stat().st_size)
+    biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 2])
+    out.append(("map: array file truncated", trunc))
+    flipped = root / "corrupted"
+    shutil.copytree(good, flipped)
+    biggest = max((flipped / "arrays").rglob("*.npy"), key=lambda p: p.stat().st_size)
+    data = bytearray(biggest.read_bytes())
+    data[-100] ^= 0xFF
+    biggest.write_bytes(bytes(data))
+    out.append(("map: array bytes flipped (same size)", flipped))
+    for name, change in (("map: other schema version", lambda m: m.update(schema_version=m["schema_version"] + 1)),
+                         ("map: of another place (anchor 900 km away)",
+                          lambda m: m["geodetic_anchor"].update(lat_deg=m["geodetic_anchor"]["lat_deg"] + 8.0)),
+                         ("map: manifest not JSON", None)):
+        d = root / "".join(c if c.isalnum() else "_" for c in name)[:40]
+        shutil.copytree(good, d)
+        manifest = d / "manifest.json"
+        if change is None:
+            manifest.write_text(manifest.read_text()[:50])
+        else:
+            m = json.loads(manifest.read_text())
+            change(m)
+            manifest.write_text(json.dumps(m))
+        out.append((name, d))
+    return out
+
+
+def run_refusal_rows(src: Path, maps: Sequence[Path], work: Path) -> list[FaultRow]:
+    """Bad bags and maps: ``cyberloc localize`` must exit 2 with an error naming the file, start nothing."""
+    rows = []
+    cases = [(name, bag, list(maps)) for name, bag in _bad_bags(src, work)]
+    good_bag = work / "bags" / "good"
+    if not good_bag.is_dir():
+        rewrite_bag(src, good_bag, frames=FRAMES)
+    cases += [(name, good_bag, [*maps[:1], bad]) for name, bad in _bad_maps(maps[-1], work)]
+    for name, bag, map_dirs in cases:
+        run = work / "runs" / ("refuse_" + "".join(c if c.isalnum() else "_" for c in name)[:40])
+        t0 = time.monotonic()
+        code, out = _cli(_localize_args(map_dirs, bag, run), run.parent / f"{run.name}.log", timeout_s=300)
+        error = next((ln for ln in out.splitlines() if "error" in ln.lower()), out.strip()[-200:])
+        named = str(bag) in error or any(str(m) in error for m in map_dirs)
+        started = (run / "logs" / "retrieval.log").is_file()
+        poses = (run / "poses.tum").is_file() and bool((run / "poses.tum").read_text().strip())
+        row = FaultRow(group="bad file", scenario=name, expected="exit 2, error names the file and the fix; "
+                       "no node started, no pose", frames_in=0, poses_out=int(poses), accounted=0)
+        row.observed = f"exit {code}; {'graph started; ' if started else ''}{error.strip()[:220]}"
+        row.fabricated = int(poses)
+        row.ok = code == 2 and named and not started and not poses
+        row.details = {"exit_code": code, "error": error, "names_file": named, "graph_started": started,
+                       "wall_s": round(time.monotonic() - t0, 1)}
+        rows.append(row)
+    return rows
+
+
+def _wrong_shape_onnx(path: Path) -> Path:
+    """A tiny ONNX 'extractor' whose input is (1, 3, 32, 32) RGB, not the (1, 1, H, W) the pipeline feeds."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, 32, 32])
+    kp = helper.make_tensor_value_info("keypoints", TensorProto.FLOAT, None)
+    desc = helper.make_tensor_value_info("descriptors", TensorProto.FLOAT, None)
+    nodes = [helper.make_node("Identity", ["image"], ["keypoints"]), helper.make_node("Identity", ["image"],
+                                                                                      ["descriptors"])]
+    model = helper.make_model(helper.make_graph(nodes, "wrong_shape", [x], [kp, desc]),
+                              opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    onnx.save(model, str(path))
+    return path
+
+
+def run_onnx_row(src: Path, work: Path) -> FaultRow:
+    """An ONNX feature model with the wrong input shape: FeatureError naming the model and both shapes."""
+    from cyberloc_ros.features import FeatureConfig, FeatureError, make_extractor, preprocess
+    from msg_bridges import image_to_numpy
+
+    row = FaultRow(group="bad file", scenario="ONNX model: wrong input shape (1,3,32,32)",
+                   expected="FeatureError naming the model and the shapes; no features, no pose", frames_in=1)
+    model = _wrong_shape_onnx(work / "wrong_shape.onnx")
+    ts = _typestore()
+    with iter_raw_messages(src, topics=["/cam0/image_rect"]) as stream:
+        msg = next(iter(stream))
+    image = np.ascontiguousarray(image_to_numpy(ts.deserialize_cdr(msg.data, msg.msgtype)))
+    try:
+        cfg = FeatureConfig(extractor="onnx", onnx_path=str(model))
+        feats = make_extractor(cfg).extract(preprocess(image, cfg.preprocess))
+        row.observed = f"no error: {len(feats.keypoints) if hasattr(feats, 'keypoints') else '?'} features"
+        row.poses_out = 0
+    except FeatureError as err:
+        row.observed = f"FeatureError: {err}"[:240]
+        row.ok = str(model) in str(err)
+        row.poses_out, row.accounted = 0, 1
+    return row
+
+
+# ---------------------------------------------------------------------------- faults, overload, determinism
+
+
+def _wait_for_line(log: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.is_file() and text in log.read_text(errors="replace"):
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def _kill_node_during(module: str, after_s: float, record: dict[str, Any]) -> Callable[[subprocess.Popen, Path],
+                                                                                       None]:
+    """SIGKILL the graph's process running `module`, `after_s` seconds after the replay started."""
+    import psutil
+
+    def during(proc: subprocess.Popen, log: Path) -> None:
+        if not _wait_for_line(log, "graph ready", proc, 300):
+            record["error"] = "graph never became ready"
+            return
+        time.sleep(after_s)
+        for child in psutil.Process(proc.pid).children(recursive=True):
+            try:
+                cmd = child.cmdline()
+            except psutil.Error:
+                continue
+            if "-m" in cmd and module in cmd:
+                record.update(pid=child.pid, t=time.time())
+                os.kill(child.pid, signal.SIGKILL)
+                return
+        record["error"] = f"no process runs {module}"
+    return during
+
+
+def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, frames: int = 12,
+                 after_s: float = 10.0) -> FaultRow:
+    """Kill one node process mid-run: the orchestrator restarts it, the graph resumes, every frame accounted."""
+    import shutil
+
+    bag, run = work / "bags" / f"window{frames}", work / "runs" / f"kill_{node}"
+    if not bag.is_dir():
+        rewrite_bag(src, bag, frames=frames)
+    shutil.rmtree(run, ignore_errors=True)
+    record: dict[str, Any] = {}
+    code, out = _cli(_localize_args(maps, bag, run), run.parent / f"kill_{node}.log",
+                     during=_kill_node_during(f"cyberloc_ros.nodes.{node}", after_s, record))
+    row = judge_run(FaultRow(group="fault", scenario=f"SIGKILL the {node} node {after_s:.0f} s into the replay",
+                             expected="restarted (policy: up to 3 restarts, 0.5 s back-off); others keep running; "
+                                      "frames in the gap lost and counted; graph resumes"),
+                    run, bag, code, out)
+    restarts = row.details.get("restarts", [])
+    restarted = any(e.get("node") == node and e.get("event") == "restarted" for e in restarts)
+    others = [e for e in restarts if e.get("node") != node]
+    statuses = row.details.get("statuses", {})
+    resumed = _localized_after(run, record.get("t"))
+    row.details.update(kill=record, restarted=restarted, other_restarts=others, localized_after_restart=resumed)
+    row.observed = (f"killed pid {record.get('pid')}; {'restarted' if restarted else 'NOT restarted'}; "
+                    f"other restarts {len(others)}; {resumed} frames localized after the kill; " + row.observed)
+    row.ok = row.ok and restarted and not others and "error" not in record and resumed > 0
+    _ = statuses
+    return row
+
+
+def _localized_after(run: Path, t_kill: float | None) -> int:
+    """Frames localized after the kill: their pose's wall time is not stored, so count by ledger order."""
+    if t_kill is None or not (run / "report.json").is_file():
+        return 0
+    frames = json.loads((run / "report.json").read_text())["frames"]
+    # frames are in stamp order; the ones after the last lost/failed frame of the gap came after the restart
+    last_bad = max((i for i, f in enumerate(frames) if f["status"] != "localized"), default=-1)
+    return sum(1 for f in frames[last_bad + 1:] if f["status"] == "localized")
+
+
+def run_determinism_row(src: Path, maps: Sequence[Path], work: Path, *, frames: int = FRAMES,
+                        single_process: bool = False) -> FaultRow:
+    """Two ``--rate 0`` runs of one bag: byte-identical poses.tum."""
+    import hashlib
+    import shutil
+
+    bag = work / "bags" / f"window{frames}"
+    if not bag.is_dir():
+        rewrite_bag(src, bag, frames=frames)
+    mode = "single-process" if single_process else "multi-process"
+    digests, rows = [], []
+    for i in (1, 2):
+        run = work / "runs" / f"determinism_{mode}_{i}"
+        shutil.rmtree(run, ignore_errors=True)
+        code, out = _cli(_localize_args(maps, bag, run, ("--single-process",) if single_process else ()),
+                         run.parent / f"{run.name}.log")
+        rows.append(judge_run(FaultRow(group="determinism", scenario="", expected=""), run, bag, code, out))
+        tum = run / "poses.tum"
+        digests.append(hashlib.sha256(tum.read_bytes()).hexdigest() if tum.is_file() else None)
+    row = FaultRow(group="determinism", scenario=f"restart the whole graph on the same bag ({mode}, --rate 0, "
+                   "twice)", expected="byte-identical poses.tum", frames_in=rows[-1].frames_in,
+                   poses_out=rows[-1].poses_out, accounted=rows[-1].accounted,
+                   silent_losses=max(r.silent_losses for r in rows), fabricated=max(r.fabricated for r in rows))
+    same = digests[0] is not None and digests[0] == digests[1]
+    row.observed = (f"poses.tum sha256 {'identical' if same else 'DIFFERENT'} ({digests[0][:12] if digests[0] else None}"
+                    f" vs {digests[1][:12] if digests[1] else None}); runs: {rows[0].observed} | {rows[1].observed}")
+    row.ok = same and all(r.ok for r in rows)
+    row.details = {"sha256": digests, "runs": [r.to_dict() for r in rows]}
+    return row
+
+
+def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *, repeats: int = 3) -> FaultRow:
+    """Replay at `rate` x the recorded speed: bounded queues, every drop counted, RSS flat, latency bounded."""
+    import shutil
+
+    bag = work / "bags" / f"long_x{repeats}"
+    if not bag.is_dir():
+        _concatenate(src, bag, repeats)
+    run = work / "runs" / f"overload_{rate:g}x"
+    shutil.rmtree(run, ignore_errors=True)
+    code, out = _cli(_localize_args(maps, bag, run, ("--rate", f"{rate:g}")), run.parent / f"{run.name}.log")
+    row = judge_run(FaultRow(group="overload", scenario=f"replay at {rate:g}x the recorded 10 Hz "
+                             f"({repeats} laps of the bag)",
+                             expected="drops counted (as lost: never started), RSS flat, latency of what is "
+                                      "processed bounded"), run, bag, code, out)
+    report = json.loads((run / "report.json").read_text()) if (run / "report.json").is_file() else {}
+    series = [mb for _, mb in report.get("rss_total_mb_series", [])]
+    drift = None
+    if len(series) >= 8:
+        q = len(series) // 4
+        drift = float(np.median(series[-q:]) - np.median(series[q:2 * q]))  # last quarter vs second quarter
+    lat = report.get("latency_s", {})
+    row.details.update(rss_samples=len(series), rss_drift_mb=drift, rss_series=report.get("rss_total_mb_series"))
+    row.observed = (f"RSS {len(series)} samples, second-to-last-quarter drift {drift if drift is None else round(drift, 1)} MiB, "
+                    f"peak {report.get('peak_rss_mb', {}).get('total')} MiB; latency p95 {_r(lat.get('p95'))} s max "
+                    f"{_r(lat.get('max'))} s; " + row.observed)
+    bounded = lat.get("max") is not None and lat["max"] < 60.0
+    row.ok = row.ok and drift is not None and drift < 100.0 and bounded
+    return row
+
+
+def _r(v: Any) -> Any:
+    return None if v is None else round(float(v), 2)
+
+
+def _concatenate(src: Path, dst: Path, repeats: int) -> None:
+    """`src` played `repeats` times back to back with every stamp and log time shifted: one long drive."""
+    s = bag_summary(src)
+    span = (s.end_ns or 0) - (s.start_ns or 0) + 100_000_000
+    ts = _typestore()
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    with Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        for key, value in s.custom_data.items():
+            writer.set_custom_data(key, value)
+        conns: dict[str, Any] = {}
+        for lap in range(repeats):
+            with iter_raw_messages(src) as stream:
+                for msg in stream:
+                    if msg.topic not in conns:
+                        conns[msg.topic] = writer.add_connection(msg.topic, msg.msgtype, typestore=ts)
+                    shift = lap * span
+                    data = msg.data
+                    if shift:
+                        obj = ts.deserialize_cdr(msg.data, msg.msgtype)
+                        if hasattr(obj, "header"):
+                            _set_stamp(obj, obj.header.stamp.sec * _NS + obj.header.stamp.nanosec + shift)
+                        data = bytes(ts.serialize_cdr(obj, msg.msgtype))
+                    writer.write(conns[msg.topic], msg.log_time_ns + shift, data)
+
+
+# ---------------------------------------------------------------------------- the benchmark
+
+
+def format_table(rows: Sequence[FaultRow]) -> str:
+    """The markdown table: scenario, expected, observed, frames in, poses out, accounted, verdict."""
+    head = ("| group | scenario | expected | observed | frames in | poses out | accounted | silent losses "
+            "| fabricated | ok |\n|---|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for r in rows:
+        obs = r.observed.replace("|", "/").replace("\n", " ")
+        lines.append(f"| {r.group} | {r.scenario} | {r.expected} | {obs} | {r.frames_in} | {r.poses_out} | "
+                     f"{r.accounted} | {r.silent_losses} | {r.fabricated} | {'yes' if r.ok else 'NO'} |")
+    return "\n".join(lines)
+
+
+def run_faults_benchmark(out_dir: Path, data_dir: Path, *, quick: bool = False,
+                         only: Sequence[str] = ()) -> list[FaultRow]:
+    """Run the matrix on the tiny synthetic scene; write faults.md and faults.json into `out_dir`."""
+    from cyberloc_ros.bench.data import prepare_synthetic
+
+    data = prepare_synthetic(data_dir, "tiny", progress=False)
+    src, maps = data.bags[data.query], list(data.maps)
+    work = out_dir / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    rows: list[FaultRow] = []
+
+    def want(group: str) -> bool:
+        return not only or group in only
+
+    def emit(row: FaultRow) -> None:
+        rows.append(row)
+        print(f"[{'ok' if row.ok else 'NO'}] {row.group}: {row.scenario}: {row.observed[:160]}", flush=True)
+        (out_dir / "faults.json").write_text(json.dumps([r.to_dict() for r in rows], indent=1, default=str))
+
+    if want("files"):
+        for row in run_refusal_rows(src, maps, work):
+            emit(row)
+        emit(run_onnx_row(src, work))
+    if want("inputs"):
+        for sc in bag_scenarios():
+            emit(run_bag_scenario(sc, src, maps, work))
+    if want("kill"):
+        for node in (("pnp",) if quick else ("retrieval", "matcher", "pnp", "consensus", "refiner")):
+            emit(run_kill_row(node, src, maps, work))
+    if want("determinism"):
+        emit(run_determinism_row(src, maps, work))
+    if want("overload"):
+        for rate in (2.0, 4.0):
+            emit(run_overload_row(rate, src, maps, work, repeats=2 if quick else 4))
+    table = format_table(rows)
+    (out_dir / "faults.md").write_text("# cyberloc bench faults\n\n" + table + "\n")
+    print("\n" + table)
+    print(f"\nwrote {out_dir / 'faults.md'} and {out_dir / 'faults.json'}")
+    return rows
