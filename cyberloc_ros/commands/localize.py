@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
                         help="after the replay ends, stop when no frame finished for S seconds")
     parser.add_argument("--max-restarts", type=int, default=3, help="restarts per crashed node process")
+    parser.add_argument("--domain-id", type=int, default=None, metavar="N",
+                        help="ROS domain of the run's graph (default: $ROS_DOMAIN_ID if set, else a private one "
+                             "so that simultaneous runs on this host never see each other's frames)")
     parser.add_argument("--sync-timeout", type=float, default=60.0, metavar="S",
                         help="how long a node waits for a frame's other inputs before processing it without them")
 
@@ -105,10 +108,12 @@ def run(args: argparse.Namespace) -> int:
     anchor = stores[0].anchor
     (out / "logs").mkdir(parents=True, exist_ok=True)
     params = write_params_file(out / "params.yaml", _params(args))
+    domain = _domain_id(args.domain_id)
+    os.environ["ROS_DOMAIN_ID"] = str(domain)  # this process's context and every child use it
     env = dict(os.environ)
 
     ctx = Context()
-    rclpy.init(context=ctx)
+    rclpy.init(context=ctx, domain_id=domain)
     ledger = FrameLedger()
     collector = CollectorNode(ledger, context=ctx)
     nodes_inproc: list[Any] = []
@@ -216,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
         "replay": replay, "peak_rss_mb": rss.peak, "rss_total_mb_series": rss.series,
-        "restarts": graph.events if graph is not None else [],
+        "restarts": graph.events if graph is not None else [], "domain_id": domain,
         "reads_query_ground_truth": False,
     })
     (out / "report.json").write_text(json.dumps(rep, indent=1))
@@ -224,6 +229,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"{rep['frames_localized']}/{expected} frames localized, {rep['frames_failed']} failed, {lost} lost; "
           f"latency p50 {rep['latency_s']['p50']} s p95 {rep['latency_s']['p95']} s; wrote {out}")
     return 0 if lost == 0 else 1
+
+
+def _domain_id(requested: int | None) -> int:
+    """The run's ROS domain: `requested`, else $ROS_DOMAIN_ID, else a private one from this process id.
+
+    A run is a closed graph (replay, nodes, collector): on the default domain two runs on one host
+    would exchange frames, and each would count (and localize) the other's.
+    """
+    if requested is None and os.environ.get("ROS_DOMAIN_ID", "").strip().isdigit():
+        requested = int(os.environ["ROS_DOMAIN_ID"])
+    if requested is None:
+        requested = 1 + os.getpid() % 99  # the tests use 100..199 (test/conftest.py)
+    if not 0 <= requested <= 232:
+        raise SystemExit(f"cyberloc localize: error: --domain-id {requested} must be in 0..232")
+    return requested
 
 
 class RssMonitor:

@@ -118,3 +118,46 @@ def test_replay_min_subscribers_must_be_positive_counts(tmp_path: Path) -> None:
             parse_min_subscribers([bad])
     with pytest.raises(ReplayError):
         ReplayConfig(bag=tmp_path, min_subscribers=(("/a", 0),))
+
+
+PACKAGE = Path(__file__).resolve().parents[2]
+
+
+def test_no_package_code_unpickles_evaluates_or_loads_unsafe_yaml() -> None:
+    import re
+
+    banned = re.compile(r"\b(pickle|cPickle|dill|marshal)\b|\beval\(|\bexec\(|yaml\.load\(|yaml\.unsafe_load|"
+                        r"allow_pickle\s*=\s*True|torch\.load\(")
+    hits = []
+    for folder in ("cyberloc_ros", "msg_bridges"):
+        for path in sorted((PACKAGE / folder).rglob("*.py")):
+            for i, line in enumerate(path.read_text().splitlines(), 1):
+                code = line.split("#", 1)[0]
+                if banned.search(code) and "no pickle" not in line:
+                    hits.append(f"{path.relative_to(PACKAGE)}:{i}: {line.strip()}")
+    assert hits == []
+
+
+def test_map_array_names_that_leave_the_map_directory_are_refused(tmp_path: Path) -> None:
+    from cyberloc_ros.mapstore import _array_path
+
+    for name in ("../../etc/passwd", "/abs/path", "features/../../x", "a\\b"):
+        with pytest.raises(MapError, match="not a safe relative name"):
+            _array_path(tmp_path, name)
+
+
+def test_bag_storage_paths_from_metadata_never_leave_the_bag_directory(tmp_path: Path) -> None:
+    import yaml
+
+    from cyberloc_ros.bagio import BagError, open_bag
+
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    outside = tmp_path / "secret.mcap"
+    outside.write_bytes(b"\x89MCAP0\r\n" + b"x" * 100)
+    (bag / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": {
+        "version": 9, "storage_identifier": "mcap", "relative_file_paths": ["../secret.mcap"],
+        "duration": {"nanoseconds": 0}, "starting_time": {"nanoseconds_since_epoch": 0}, "message_count": 0,
+        "topics_with_message_count": [], "compression_format": "", "compression_mode": ""}}))
+    with pytest.raises(BagError, match="lists the storage file secret.mcap .* missing"):
+        open_bag(bag)  # looked for inside the bag only, never at ../secret.mcap

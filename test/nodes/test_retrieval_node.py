@@ -146,3 +146,69 @@ def test_config_parameters_default_to_the_preset(ros_context: Any, data: dict[st
         assert node.get_parameter("top_k").value == PRESETS["fast"].top_k
     finally:
         node.destroy_node()
+
+
+def _raw_harness(ctx: Any) -> tuple[Harness, Any]:
+    """The harness plus a raw-CDR publisher on the image topic (to send bytes rclpy cannot decode)."""
+    harness = Harness(ctx)
+    return harness, harness.node.create_publisher(Image, IMAGE0, RELIABLE)
+
+
+def test_undecodable_image_bytes_still_get_empty_tables_under_their_header_stamp(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], data: dict[str, Any]) -> None:
+    from rclpy.serialization import serialize_message
+
+    node = make_node(ros_context, data["map_dirs"][:1])
+    harness, _ = _raw_harness(ros_context)
+    executor.add_node(node)
+    executor.add_node(harness.node)
+    assert spin(executor, lambda: harness.image_pub.get_subscription_count() > 0, TIMEOUT_S)
+    good = Image(encoding="mono8", height=40, width=40, step=40, data=bytes(1600))
+    good.header.stamp.sec, good.header.frame_id = 43, "cam0"
+    raw = serialize_message(good)[:48]  # the header survives, the image body is cut off
+    harness.image_pub.publish(raw)  # rclpy publishers take serialized bytes as they are
+    stamp = 43 * 1_000_000_000
+    assert spin(executor, lambda: harness.both(stamp), TIMEOUT_S), "the undecodable frame got no answer"
+    assert len(pointcloud2_to_structured(harness.got[FEATURES][stamp])) == 0
+    assert node.diagnostics.counts["errors_undecodable"] == 1
+
+
+def test_zero_repeated_and_backwards_stamps_are_rejected_and_counted_without_output(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], data: dict[str, Any]) -> None:
+    node = make_node(ros_context, data["map_dirs"][:1])
+    harness = Harness(ros_context)
+    executor.add_node(node)
+    executor.add_node(harness.node)
+    assert spin(executor, lambda: harness.image_pub.get_subscription_count() > 0, TIMEOUT_S)
+    img = np.zeros((24, 32), np.uint8)
+    for sec in (50, 0, 50, 49, 51):
+        harness.image_pub.publish(numpy_to_image(img, "mono8", sec * 1_000_000_000, "cam0", rclpy_types()))
+    assert spin(executor, lambda: harness.both(51 * 1_000_000_000), TIMEOUT_S)
+    assert spin(executor, lambda: node.diagnostics.counts["rejected_stamp"] == 3, TIMEOUT_S)
+    assert sorted(harness.got[FEATURES]) == [50 * 1_000_000_000, 51 * 1_000_000_000]
+    assert node.diagnostics.counts["frames_out"] == 2
+
+
+def test_an_image_of_another_size_than_the_camera_info_gets_empty_tables(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], data: dict[str, Any]) -> None:
+    from cyberloc_ros.camera import PinholeCamera
+    from msg_bridges import pinhole_to_camera_info
+    from sensor_msgs.msg import CameraInfo
+
+    from cyberloc_ros.tables import INFO0
+
+    node = make_node(ros_context, data["map_dirs"][:1])
+    harness = Harness(ros_context)
+    info_pub = harness.node.create_publisher(CameraInfo, INFO0, RELIABLE)
+    executor.add_node(node)
+    executor.add_node(harness.node)
+    assert spin(executor, lambda: info_pub.get_subscription_count() > 0, TIMEOUT_S)
+    stamp, session = data["stamp"], data["session"]
+    image = session.images0[stamp]
+    cam = PinholeCamera(fx=100.0, fy=100.0, cx=10.0, cy=10.0, width=image.shape[1] * 2, height=image.shape[0] * 2)
+    info_pub.publish(pinhole_to_camera_info(cam, stamp, "cam0", rclpy_types()))
+    assert spin(executor, lambda: node._image_size is not None, TIMEOUT_S)
+    harness.image_pub.publish(numpy_to_image(image, "mono8", stamp, "cam0", rclpy_types()))
+    assert spin(executor, lambda: harness.both(stamp), TIMEOUT_S)
+    assert len(pointcloud2_to_structured(harness.got[FEATURES][stamp])) == 0
+    assert "camera_info says" in node.diagnostics.last_error
