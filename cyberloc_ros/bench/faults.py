@@ -639,8 +639,12 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
         q = len(series) // 4
         drift = float(np.median(series[-q:]) - np.median(series[q:2 * q]))  # last quarter vs second quarter
     lat = report.get("latency_s", {})
-    row.details.update(rss_samples=len(series), rss_drift_mb=drift, rss_series=report.get("rss_total_mb_series"))
-    row.observed = (f"RSS {len(series)} samples, second-to-last-quarter drift {drift if drift is None else round(drift, 1)} MiB, "
+    taken = int((report.get("diagnostics") or {}).get("cyberloc_retrieval", {}).get("frames_in", 0))
+    dropped = (row.frames_in or 0) - taken
+    row.details.update(rss_samples=len(series), rss_drift_mb=drift, rss_series=report.get("rss_total_mb_series"),
+                       taken_by_retrieval=taken, dropped_at_entry_queue=dropped)
+    row.observed = (f"retrieval took {taken} of {row.frames_in} frames ({dropped} dropped at its bounded queue, "
+                    f"reported lost); RSS {len(series)} samples, second-to-last-quarter drift {drift if drift is None else round(drift, 1)} MiB, "
                     f"peak {report.get('peak_rss_mb', {}).get('total')} MiB; latency p95 {_r(lat.get('p95'))} s max "
                     f"{_r(lat.get('max'))} s; " + row.observed)
     bounded = lat.get("max") is not None and lat["max"] < 60.0
@@ -726,7 +730,7 @@ def run_faults_benchmark(out_dir: Path, data_dir: Path, *, quick: bool = False,
         emit(run_determinism_row(src, maps, work))
     if want("overload"):
         for rate in (2.0, 4.0):
-            emit(run_overload_row(rate, src, maps, work, repeats=2 if quick else 4))
+            emit(run_overload_row(rate, src, maps, work, repeats=4 if quick else 12))
     table = format_table(rows)
     (out_dir / "faults.md").write_text("# cyberloc bench faults\n\n" + table + "\n")
     print("\n" + table)

@@ -222,6 +222,8 @@ def run(args: argparse.Namespace) -> int:
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
         "replay": replay, "peak_rss_mb": rss.peak, "rss_total_mb_series": rss.series,
         "restarts": graph.events if graph is not None else [], "domain_id": domain,
+        "restart_policy": ({"max_restarts": graph.policy.max_restarts, "backoff_s": graph.policy.backoff_s}
+                           if graph is not None else None),
         "reads_query_ground_truth": False,
     })
     (out / "report.json").write_text(json.dumps(rep, indent=1))
