@@ -25,6 +25,7 @@ __all__ = [
     "Preprocessed",
     "RootSiftExtractor",
     "make_extractor",
+    "match_descriptor_groups",
     "match_descriptors",
     "preprocess",
     "resize_keep_aspect",
@@ -311,25 +312,75 @@ def make_extractor(config: FeatureConfig) -> LocalFeatureExtractor:
 def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.85,
                       mutual: bool = True) -> np.ndarray:
     """Nearest-neighbour matches (M, 2) of row indices a -> b with Lowe's ratio test and mutual check."""
+    m = match_descriptor_groups(desc_a, desc_b, np.array([0, len(desc_b)]), ratio, mutual)
+    return np.ascontiguousarray(m[:, :2])
+
+
+# Largest (rows x padded columns) similarity block computed at once (float32: 64 MB).
+_MATCH_BLOCK = 1 << 24
+_PAD = np.float32(-1e30)
+
+
+def match_descriptor_groups(desc_a: np.ndarray, desc_b: np.ndarray, offsets: np.ndarray, ratio: float = 0.85,
+                            mutual: bool = True) -> np.ndarray:
+    """:func:`match_descriptors` of `desc_a` with each group ``desc_b[offsets[g]:offsets[g + 1]]`` separately,
+    in a few large matrix products: (M, 3) rows (index into a, index into b, group), by group then a's index.
+
+    Each group is matched as if alone (nearest and second-nearest neighbour and the mutual check
+    within the group); groups of fewer than two descriptors give no matches.
+    """
+    off = np.asarray(offsets, np.int64).reshape(-1)
+    if off.ndim != 1 or len(off) < 1 or off[0] != 0 or off[-1] != len(desc_b) or np.any(np.diff(off) < 0):
+        raise FeatureError(f"offsets {off[:5]}... must rise from 0 to len(desc_b)={len(desc_b)}")
+    empty = np.zeros((0, 3), np.int64)
     if len(desc_a) < 2 or len(desc_b) < 2:
-        return np.zeros((0, 2), np.int64)
+        return empty
     if desc_a.shape[1] != desc_b.shape[1]:
         raise FeatureError(f"descriptor sizes differ: {desc_a.shape=} {desc_b.shape=}")
-    a = np.ascontiguousarray(desc_a, np.float32)
-    b = np.ascontiguousarray(desc_b, np.float32)
-    # Squared L2 from dot products; the second neighbour by a second argmin pass (faster than argpartition).
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
-    np.maximum(d2, 0.0, out=d2)
-    rows = np.arange(len(a))
-    best = np.argmin(d2, axis=1)
-    d1 = d2[rows, best].copy()
-    back = np.argmin(d2, axis=0) if mutual else None
-    d2[rows, best] = np.inf
-    ok = d1 < (ratio**2) * d2.min(axis=1)
-    if back is not None:
-        ok &= back[best] == rows
-    idx = np.flatnonzero(ok)
-    return np.stack([idx, best[idx]], axis=1).astype(np.int64)
+    a = np.asarray(desc_a, np.float32)
+    b = np.asarray(desc_b, np.float32)
+    n_a, dim = a.shape
+    # -0.5 * squared L2 distance as ONE product: [a, -|a|^2/2, 1] . [b, 1, -|b|^2/2]; padding columns
+    # (groups are padded to a common length) get -1e30 and are never a nearest neighbour.
+    qa = np.empty((n_a, dim + 2), np.float32)
+    qa[:, :dim] = a
+    qa[:, dim] = -0.5 * np.einsum("ij,ij->i", a, a)
+    qa[:, dim + 1] = 1.0
+    sizes = np.diff(off)
+    groups = np.flatnonzero(sizes >= 2)
+    out = []
+    r2 = np.float32(ratio) ** 2
+    i = 0
+    while i < len(groups):
+        # As many groups as fit in one block (at least one).
+        j = i + 1
+        while j < len(groups) and n_a * (j + 1 - i) * int(sizes[groups[i:j + 1]].max()) <= _MATCH_BLOCK:
+            j += 1
+        chunk = groups[i:j]
+        width = int(sizes[chunk].max())
+        db = np.zeros((len(chunk), width, dim + 2), np.float32)
+        db[:, :, dim + 1] = _PAD
+        for k, g in enumerate(chunk):
+            bg = b[off[g]:off[g + 1]]
+            db[k, :len(bg), :dim] = bg
+            db[k, :len(bg), dim] = 1.0
+            db[k, :len(bg), dim + 1] = -0.5 * np.einsum("ij,ij->i", bg, bg)
+        sim = qa @ db.reshape(-1, dim + 2).T  # (n_a, chunk * width) = -d^2 / 2
+        col_best = sim.max(axis=0) if mutual else None
+        sim3 = sim.reshape(n_a, len(chunk), width)
+        best = sim3.argmax(axis=2)  # (n_a, chunk)
+        v1 = np.take_along_axis(sim3, best[:, :, None], axis=2)[:, :, 0]
+        np.put_along_axis(sim3, best[:, :, None], -np.inf, axis=2)
+        v2 = sim3.max(axis=2)
+        d1 = np.maximum(-2.0 * v1, 0.0)
+        d2 = np.maximum(-2.0 * v2, 0.0)
+        ok = d1 < r2 * d2
+        if col_best is not None:
+            ok &= v1 >= col_best[np.arange(len(chunk))[None, :] * width + best]
+        ki, qi = np.nonzero(ok.T)
+        out.append(np.stack([qi, off[chunk[ki]] + best[qi, ki], chunk[ki]], axis=1))
+        i = j
+    return np.concatenate(out).astype(np.int64) if out else empty
 
 
 @dataclass(frozen=True)

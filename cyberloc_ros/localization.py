@@ -32,6 +32,7 @@ from cyberloc_ros.features import (
     Features,
     LocalFeatureExtractor,
     make_extractor,
+    match_descriptor_groups,
     match_descriptors,
     preprocess,
 )
@@ -93,6 +94,7 @@ class LocalizationConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     match_ratio: float = 0.85  # Lowe's ratio test for query -> database matching
     mutual: bool = True
+    match_points_only: bool = True  # match only database keypoints with a 3D point in some used kind
     pnp: PnPConfig = field(default_factory=PnPConfig)  # its min_inliers applies to every per-kind solve
     min_inliers: int = 15  # a map's final pose needs this many inliers
     use_stereo_generalized: bool = True  # also match cam1 and solve the rig as a generalized camera
@@ -133,6 +135,7 @@ class LoadedMap:
     common_from_map: np.ndarray
     cache_frames: int = 64
     _cache: OrderedDict = field(default_factory=OrderedDict, init=False, repr=False)
+    _match_cache: OrderedDict = field(default_factory=OrderedDict, init=False, repr=False)
     _vocabulary: VladVocabulary | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -190,6 +193,28 @@ class LoadedMap:
         self._cache[key] = entry
         if len(self._cache) > self.cache_frames:
             self._cache.popitem(last=False)
+        return entry
+
+    def frame_match_set(self, keypoint_set: str, row: int, kinds: tuple[str, ...],
+                        points_only: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(float32 descriptors (n, D), keypoint indices (n,) into the set) of frame `row` worth matching:
+        every keypoint, or (`points_only`) those with a 3D point in one of `kinds`."""
+        key = (keypoint_set, int(row), kinds, bool(points_only))
+        hit = self._match_cache.get(key)
+        if hit is not None:
+            self._match_cache.move_to_end(key)
+            return hit
+        _, desc, start = self.frame_features(keypoint_set, row)
+        index = np.arange(start, start + len(desc), dtype=np.int64)
+        if points_only and len(index):
+            has = np.zeros(len(index), bool)
+            for kind in kinds:
+                has |= np.asarray(self.kp_point(kind)[start:start + len(desc)]) >= 0
+            desc, index = np.ascontiguousarray(desc[has]), index[has]
+        entry = (desc, index)
+        self._match_cache[key] = entry
+        if len(self._match_cache) > self.cache_frames:
+            self._match_cache.popitem(last=False)
         return entry
 
 
@@ -395,6 +420,7 @@ def match_to_maps(query_features: QueryFeatures, retrieval: Sequence[MapRetrieva
     map_ids = [m.map_id for m in maps]
     parts: list[Correspondences] = []
     times: list[float] = []
+    order_keys: list[np.ndarray] = []
     for mi, (m, r) in enumerate(zip(maps, retrieval)):
         t0 = time.perf_counter()
         if r.map_id != m.map_id:
@@ -404,37 +430,51 @@ def match_to_maps(query_features: QueryFeatures, retrieval: Sequence[MapRetrieva
             if kind in m.kinds:
                 by_set.setdefault(_KEYPOINT_SET[kind], []).append(kind)
         map_parts: list[Correspondences] = []
-        for row in r.rows:
-            for kp_set, kinds in by_set.items():
-                uv_db, desc_db, start = m.frame_features(kp_set, int(row))
-                if len(desc_db) < 2:
+        for set_index, (kp_set, kinds) in enumerate(by_set.items()):
+            # All retrieved frames in one grouped match (each frame still matched on its own).
+            per_frame = [m.frame_match_set(kp_set, int(row), tuple(kinds), config.match_points_only)
+                         for row in r.rows]
+            if not per_frame:
+                continue
+            desc_db = np.concatenate([d for d, _ in per_frame])
+            kp_db = np.concatenate([i for _, i in per_frame])
+            offsets = np.concatenate([[0], np.cumsum([len(i) for _, i in per_frame])])
+            for cam_index, feats in cams:
+                if len(feats) < 2 or not len(desc_db):
                     continue
-                for cam_index, feats in cams:
-                    if len(feats) < 2:
+                if feats.descriptors.shape[1] != desc_db.shape[1]:
+                    raise LocalizationError(
+                        f"query descriptors have {feats.descriptors.shape[1]} values, map {m.map_id}'s "
+                        f"{kp_set} descriptors {desc_db.shape[1]}; use the extractor the map was built with")
+                mt = match_descriptor_groups(feats.descriptors, desc_db, offsets, config.match_ratio, config.mutual)
+                if not len(mt):
+                    continue
+                q, d, g = mt[:, 0], mt[:, 1], mt[:, 2]
+                score = np.einsum("ij,ij->i", feats.descriptors[q], desc_db[d]).astype(np.float32)
+                for kind in kinds:
+                    pid = np.asarray(m.kp_point(kind)[kp_db[d]], np.int64)
+                    ok = pid >= 0
+                    if not ok.any():
                         continue
-                    if feats.descriptors.shape[1] != desc_db.shape[1]:
-                        raise LocalizationError(
-                            f"query descriptors have {feats.descriptors.shape[1]} values, map {m.map_id}'s "
-                            f"{kp_set} descriptors {desc_db.shape[1]}; use the extractor the map was built with")
-                    mt = match_descriptors(feats.descriptors, desc_db, config.match_ratio, config.mutual)
-                    if not len(mt):
-                        continue
-                    q, d = mt[:, 0], mt[:, 1]
-                    score = np.einsum("ij,ij->i", feats.descriptors[q], desc_db[d])
-                    for kind in kinds:
-                        pid = np.asarray(m.kp_point(kind)[start + d], np.int64)
-                        ok = pid >= 0
-                        if not ok.any():
-                            continue
-                        pts = np.asarray(m.points(kind)[pid[ok]], np.float64)
-                        pts = pts @ m.common_from_map[:3, :3].T + m.common_from_map[:3, 3]
-                        n = int(ok.sum())
-                        map_parts.append(Correspondences(
-                            map_ids=tuple(map_ids), map_index=np.full(n, mi, np.int64),
-                            kind=np.full(n, KINDS.index(kind), np.int64), camera=np.full(n, cam_index, np.int64),
-                            query_kp=q[ok].astype(np.int64), uv=np.asarray(feats.keypoints[q[ok]], np.float64),
-                            points_in_world=pts, point_id=pid[ok], db_frame=np.full(n, int(row), np.int64),
-                            score=score[ok].astype(np.float32)))
+                    pts = np.asarray(m.points(kind)[pid[ok]], np.float64)
+                    pts = pts @ m.common_from_map[:3, :3].T + m.common_from_map[:3, 3]
+                    n = int(ok.sum())
+                    map_parts.append(Correspondences(
+                        map_ids=tuple(map_ids), map_index=np.full(n, mi, np.int64),
+                        kind=np.full(n, KINDS.index(kind), np.int64), camera=np.full(n, cam_index, np.int64),
+                        query_kp=q[ok].astype(np.int64), uv=np.asarray(feats.keypoints[q[ok]], np.float64),
+                        points_in_world=pts, point_id=pid[ok], db_frame=np.asarray(r.rows, np.int64)[g[ok]],
+                        score=score[ok]))
+                    order_keys.append(np.stack([g[ok], np.full(n, set_index), np.full(n, cam_index),
+                                                np.full(n, len(order_keys))], axis=1))
+        if map_parts:
+            # Row order of frame-by-frame matching (frame, keypoint set, camera, kind, query keypoint), which
+            # RANSAC's sampling sees.
+            t = Correspondences.concatenate(map_ids, map_parts)
+            keys = np.concatenate(order_keys)
+            t = t.select(np.lexsort((t.query_kp, keys[:, 3], keys[:, 2], keys[:, 1], keys[:, 0])))
+            map_parts = [t]
+            order_keys.clear()
         if map_parts:
             parts.append(_collapse_repeats(Correspondences.concatenate(map_ids, map_parts)))
         times.append(time.perf_counter() - t0)

@@ -15,6 +15,7 @@ from cyberloc_ros.features import (
     PreprocessConfig,
     RootSiftExtractor,
     make_extractor,
+    match_descriptor_groups,
     match_descriptors,
     preprocess,
     resize_keep_aspect,
@@ -102,6 +103,28 @@ def test_match_descriptors_equals_a_brute_force_reference(rng: np.random.Generat
         got = match_descriptors(a, b, ratio, mutual)
         assert len(want) > 50
         np.testing.assert_array_equal(got, np.array(want))
+
+
+def test_grouped_matching_equals_matching_each_group_alone(rng: np.random.Generator, monkeypatch) -> None:
+    import cyberloc_ros.features as features
+
+    base = rng.normal(size=(400, 32)).astype(np.float32)
+    a = (base[:250] + rng.normal(scale=0.05, size=(250, 32))).astype(np.float32)
+    sizes = [120, 0, 1, 300, 77, 200]
+    groups = [(base[rng.integers(0, 400, n)] + rng.normal(scale=0.05, size=(n, 32))).astype(np.float32)
+              for n in sizes]
+    b = np.concatenate(groups)
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    want = [np.stack([m[:, 0], m[:, 1] + offsets[g], np.full(len(m), g)], axis=1)
+            for g, grp in enumerate(groups) for m in [match_descriptors(a, grp, 0.85, True)]]
+    want = np.concatenate(want)
+    assert len(want) > 100 and not np.any(np.isin(want[:, 2], [1, 2]))  # groups of < 2 give no matches
+    # Small blocks force several products: the result must not depend on the blocking.
+    for block in (1 << 24, 250 * 300):
+        monkeypatch.setattr(features, "_MATCH_BLOCK", block)
+        np.testing.assert_array_equal(match_descriptor_groups(a, b, offsets, 0.85, True), want)
+    with pytest.raises(FeatureError, match="offsets"):
+        match_descriptor_groups(a, b, offsets[:-1])
 
 
 def _tiny_extractor_onnx(path: Path, h: int, w: int) -> None:
