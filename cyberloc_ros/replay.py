@@ -77,6 +77,9 @@ class ReplayConfig:
     every: int = 1  # replay every N-th frame of the frame topics (images and camera infos) only
     frame_topics: tuple[str, ...] = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info",
                                      "/cam1/camera_info")
+    # Real time (rate > 0 with acks): a frame due while max_in_flight frames are unacknowledged is
+    # skipped on every frame topic (counted as dropped) instead of delaying playback.
+    drop_when_busy: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "bag", Path(self.bag))
@@ -124,6 +127,9 @@ class ReplayConfig:
             raise ReplayError(f"qos_depth={self.qos_depth!r} must be an integer >= 1")
         if not (isinstance(self.max_batch, int) and self.max_batch >= 1):
             raise ReplayError(f"max_batch={self.max_batch!r} must be an integer >= 1")
+        if self.drop_when_busy and (self.ack_topic is None or self.rate <= 0):
+            raise ReplayError("drop_when_busy needs rate > 0 and an ack_topic (frames are dropped while the "
+                              "graph has max_in_flight frames unacknowledged)")
 
     @property
     def acks_enabled(self) -> bool:
@@ -232,7 +238,8 @@ class ReplayScheduler:
     def __init__(self, messages: Iterable[BagMessage], *, rate: float = 1.0, pace_topic: str | None = None,
                  acks_enabled: bool = False, max_in_flight: int = 2, ack_timeout_ns: int | None = None,
                  publish_clock: bool = True,
-                 frame_stamp: Callable[[BagMessage], int] = lambda m: m.log_time_ns) -> None:
+                 frame_stamp: Callable[[BagMessage], int] = lambda m: m.log_time_ns,
+                 drop_when_busy: bool = False, frame_topics: Iterable[str] = ()) -> None:
         if not (math.isfinite(rate) and rate >= 0):
             raise ReplayError(f"rate={rate!r} must be finite and >= 0")
         if max_in_flight < 1:
@@ -257,6 +264,11 @@ class ReplayScheduler:
         self._last_clock_ns: int | None = None
         self.frames_dispatched = 0
         self.messages_dispatched = 0
+        self.drop_when_busy = bool(drop_when_busy and acks_enabled and rate > 0)
+        self._frame_topics = set(frame_topics) | ({pace_topic} if pace_topic else set())
+        self._kept: dict[int, bool] = {}
+        self.frames_dropped = 0
+        self.messages_dropped = 0
         self.ack_timeouts = 0
         self.stale_acks = 0
 
@@ -269,7 +281,8 @@ class ReplayScheduler:
         return cls(messages, rate=c.rate, pace_topic=plan.pace_topic, acks_enabled=c.acks_enabled,
                    max_in_flight=c.max_in_flight,
                    ack_timeout_ns=None if c.ack_timeout_s is None else round(c.ack_timeout_s * _NS),
-                   publish_clock=c.publish_clock, frame_stamp=plan.frame_stamp_ns)
+                   publish_clock=c.publish_clock, frame_stamp=plan.frame_stamp_ns,
+                   drop_when_busy=c.drop_when_busy, frame_topics=c.frame_topics)
 
     def _peek(self) -> BagMessage | None:
         if self._peeked is None and not self._exhausted:
@@ -319,7 +332,7 @@ class ReplayScheduler:
         return self._t0 + self._shift_ns + int((message.log_time_ns - self._base_ns) / self.rate)
 
     def _would_block(self, message: BagMessage) -> bool:
-        return (self.acks_enabled and message.topic == self.pace_topic
+        return (self.acks_enabled and not self.drop_when_busy and message.topic == self.pace_topic
                 and len(self._in_flight) >= self.max_in_flight)
 
     def _expire(self, now_ns: int) -> None:
@@ -346,6 +359,10 @@ class ReplayScheduler:
             due_at = self._due_at(msg)
             if due_at > now_ns:
                 break
+            if self.drop_when_busy and not self._keep_frame(msg):
+                self._peeked = None
+                self.messages_dropped += 1
+                continue
             if self._would_block(msg):
                 if self._blocked_due_ns is None:
                     self._blocked_due_ns = due_at
@@ -369,6 +386,20 @@ class ReplayScheduler:
             self.messages_dispatched += 1
             out.append(Dispatch(msg, clock_ns, frame_stamp))
         return out
+
+    def _keep_frame(self, msg: BagMessage) -> bool:
+        """Drop mode: a frame (header stamp on the frame topics) is kept when, at its first message,
+        fewer than max_in_flight frames are unacknowledged; every message of a dropped frame is skipped."""
+        if msg.topic not in self._frame_topics or not msgtype_has_header(msg.msgtype):
+            return True
+        stamp = header_stamp_ns(msg.data)
+        keep = self._kept.get(stamp)
+        if keep is None:
+            keep = self._kept[stamp] = len(self._in_flight) < self.max_in_flight
+            self.frames_dropped += 0 if keep else 1
+            if len(self._kept) > 64:  # frames are contiguous in log time: old stamps are never seen again
+                self._kept.pop(next(iter(self._kept)))
+        return keep
 
     def acknowledge(self, stamp_ns: int) -> int:
         """Release every in-flight frame stamped <= stamp_ns; return how many were released."""
@@ -428,6 +459,7 @@ class ReplayReport:
     wall_time_s: float
     unmatched_topics: tuple[str, ...] = ()
     error: str | None = None
+    frames_dropped: int = 0
 
     @property
     def total(self) -> int:
@@ -441,7 +473,7 @@ class ReplayReport:
                 "clock_published": self.clock_published, "last_clock_ns": self.last_clock_ns,
                 "frames": self.frames, "ack_timeouts": self.ack_timeouts, "stale_acks": self.stale_acks,
                 "wall_time_s": self.wall_time_s, "unmatched_topics": list(self.unmatched_topics),
-                "error": self.error}
+                "frames_dropped": self.frames_dropped, "error": self.error}
 
 
 def write_report(report: ReplayReport, path: str | Path) -> None:

@@ -38,8 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bag", type=Path, required=True, metavar="QUERY_BAG", help="query bag to replay")
     parser.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="run directory to write")
     parser.add_argument("--rate", type=float, default=0.0,
-                        help="replay rate: 1.0 = recorded speed (frames the graph cannot take are dropped and "
-                             "counted), 0 = as fast as the graph takes it with back-pressure (default)")
+                        help="replay rate: 1.0 = recorded speed (a frame due while two frames are in the graph is "
+                             "dropped at the replay and counted), 0 = as fast as the graph takes it with "
+                             "back-pressure (default)")
     parser.add_argument("--every", type=int, default=1, metavar="N", help="localize every N-th image only")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
     parser.add_argument("--variant", default="PGBA", help="refinement variant (PGO, PGO_2D2D, PGO_2D3D, PGBA)")
@@ -157,8 +158,10 @@ def run(args: argparse.Namespace) -> int:
                       str(args.rate), "--summary", str(out / "replay.json"), "--every", str(args.every),
                       "--topics", *[t for t in REPLAYED_TOPICS if t in bag_topics],
                       "--wait-for-subscribers", "--wait-timeout", "30"]
-        if args.rate == 0:
-            replay_cmd += ["--ack-topic", "/cyberloc/frame_done", "--max-in-flight", "2"]
+        replay_cmd += ["--ack-topic", "/cyberloc/frame_done", "--max-in-flight", "2"]
+        if args.rate > 0:
+            # Real time: a frame due while two are in the graph is dropped at the source (all its topics).
+            replay_cmd += ["--drop-when-busy"]
         with (out / "logs" / "replay.log").open("w") as log:
             replay_proc = subprocess.Popen(replay_cmd, env=env, stdout=log, stderr=log)
             rss_peak: dict[str, float] = {}
@@ -204,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         "bag": str(args.bag), "maps": [str(p) for p in args.maps], "rate": args.rate, "every": args.every,
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
-        "replay": replay, "peak_rss_mb": rss_peak,
+        "frames_dropped": int(replay.get("frames_dropped", 0)), "replay": replay, "peak_rss_mb": rss_peak,
         "restarts": graph.events if graph is not None else [],
         "reads_query_ground_truth": False,
     })

@@ -74,6 +74,7 @@ _PARAMS: dict[str, tuple[Any, str]] = {
     "summary_path": ("", "write the per-topic counts as JSON here; empty disables"),
     "every": (1, "replay every N-th frame of the frame topics only"),
     "frame_topics": (None, "topics decimated by `every` (images and camera infos by default)"),
+    "drop_when_busy": (False, "rate > 0 with acks: drop (and count) frames due while max_in_flight are unacked"),
 }
 
 
@@ -123,7 +124,8 @@ def _from_params(values: dict[str, Any]) -> ReplayConfig:
         wait_for_subscribers=bool(values["wait_for_subscribers"]), wait_timeout_s=float(values["wait_timeout_s"]),
         qos_depth=int(values["qos_depth"]), max_batch=int(values["max_batch"]),
         summary_path=values["summary_path"] or None, every=int(values["every"]),
-        frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default))
+        frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default),
+        drop_when_busy=bool(values["drop_when_busy"]))
 
 
 class ReplayNode(Node):
@@ -263,7 +265,8 @@ class ReplayNode(Node):
                             stop_ns=self.plan.stop_ns, published=dict(self.tally.counts),
                             clock_published=self.tally.clock, last_clock_ns=s.last_clock_ns,
                             frames=s.frames_dispatched, ack_timeouts=s.ack_timeouts, stale_acks=s.stale_acks,
-                            wall_time_s=wall, unmatched_topics=self._unmatched, error=error)
+                            wall_time_s=wall, unmatched_topics=self._unmatched, error=error,
+                            frames_dropped=s.frames_dropped)
 
     def stop(self, error: str | None = None) -> ReplayReport:
         """End playback now (e.g. on Ctrl-C): log and write the report, complete `done`."""
@@ -336,6 +339,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", type=Path, default=None, help="write per-topic counts as JSON here")
     p.add_argument("--every", type=int, default=1, metavar="N",
                    help="replay every N-th frame of the image/camera_info topics only (others unchanged)")
+    p.add_argument("--drop-when-busy", action="store_true",
+                   help="real time (rate > 0 with --ack-topic): drop frames due while --max-in-flight are unacked")
     return p
 
 
@@ -347,7 +352,8 @@ def config_from_args(ns: argparse.Namespace) -> ReplayConfig:
                         ack_topic=ns.ack_topic, max_in_flight=ns.max_in_flight,
                         ack_timeout_s=ns.ack_timeout if ns.ack_timeout > 0 else None,
                         wait_for_subscribers=ns.wait_for_subscribers, wait_timeout_s=ns.wait_timeout,
-                        qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every)
+                        qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every,
+                        drop_when_busy=ns.drop_when_busy)
 
 
 def main(args: Sequence[str] | None = None) -> int:

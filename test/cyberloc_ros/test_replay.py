@@ -303,3 +303,32 @@ def test_report_round_trips_through_json(tmp_path: Path) -> None:
     (tmp_path / "file").write_text("")
     with pytest.raises(ReplayError, match="cannot write the replay summary"):
         write_report(r, tmp_path / "file" / "summary.json")
+
+
+def test_drop_when_busy_skips_whole_frames_due_while_the_graph_is_busy_and_counts_them(tmp_path: Path) -> None:
+    bag = write_test_bag(tmp_path / "stereo", frames=6, stereo=True)
+    cfg = ReplayConfig(bag=bag.path, rate=1.0, ack_topic="/ack", max_in_flight=1, ack_timeout_s=None,
+                       drop_when_busy=True)
+    plan = plan_replay(cfg, bag_summary(bag.path))
+    with iter_raw_messages(bag.path, topics=plan.topic_names) as stream:
+        s = ReplayScheduler.from_plan(plan, stream)
+        s.start(0)
+        out = [d.message for d in s.due(0)]  # frame 0 goes out and stays unacknowledged
+        out += [d.message for d in s.due(2 * FRAME_PERIOD_NS)]  # frames 1 and 2 are due while busy: dropped
+        assert s.acknowledge(START_NS) == 1
+        for k in (3, 4, 5, 6):  # from frame 3 on, each frame is acknowledged before the next is due
+            batch = s.due(k * FRAME_PERIOD_NS)
+            out += [d.message for d in batch]
+            for d in batch:
+                if d.frame_stamp_ns is not None:
+                    s.acknowledge(d.frame_stamp_ns)
+    kept = {START_NS + k * FRAME_PERIOD_NS for k in (0, 3, 4, 5)}
+    frame_topics = set(cfg.frame_topics)
+    assert s.exhausted and s.frames_dropped == 2 and s.frames_dispatched == 4
+    # Every frame-topic message (both images, both camera infos) of a dropped frame is skipped ...
+    assert {m.log_time_ns for m in out if m.topic in frame_topics} == kept
+    assert s.messages_dropped == 2 * 4
+    # ... while the other topics play on untouched.
+    assert [m for m in out if m.topic not in frame_topics] == [m for m in bag.messages if m.topic not in frame_topics]
+    with pytest.raises(ReplayError, match="drop_when_busy"):
+        ReplayConfig(bag=bag.path, rate=0.0, ack_topic="/ack", drop_when_busy=True)
