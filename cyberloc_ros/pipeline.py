@@ -32,7 +32,7 @@ from cyberloc_ros.localization import (
 from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, refine_batch
-from cyberloc_ros.session import load_session
+from cyberloc_ros.session import SessionError, load_session
 
 __all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_sequence", "run_batch"]
 
@@ -46,6 +46,7 @@ class BatchConfig:
     refinement: RefineConfig = field(default_factory=lambda: REFINE_PRESETS["pgba"])
     every: int = 1  # localize every n-th frame
     max_frames: int | None = None
+    stamps: tuple[int, ...] | None = None  # localize exactly these frames of the query (then every/max_frames unused)
     merged_baseline: bool = True
     variants: tuple[str, ...] = ("PGO", "PGO_2D2D", "PGO_2D3D", "PGBA")
     skip_matches: bool = False  # also match k-2 -> k (for consensus skip edges)
@@ -101,7 +102,13 @@ def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, con
     anchor = maps[0].store.anchor
     session = load_session(query_bag, ground_truth=False, anchor=anchor)
     stamps = [int(s) for s in session.frame_ns[:: config.every]]
-    if config.max_frames is not None:
+    if config.stamps is not None:
+        wanted = {int(s) for s in config.stamps}
+        stamps = [int(s) for s in session.frame_ns if int(s) in wanted]
+        if len(stamps) != len(wanted):
+            raise SessionError(f"{len(wanted) - len(stamps)} of the {len(wanted)} requested stamps are not frames of "
+                             f"{query_bag}; pass image stamps of that bag")
+    elif config.max_frames is not None:
         stamps = stamps[: config.max_frames]
     lcfg = config.localization
     cam = session.rig.cam0

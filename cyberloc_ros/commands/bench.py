@@ -7,7 +7,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation")
+BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "graph")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,6 +54,13 @@ def run(args: argparse.Namespace) -> int:
         print("\n" + format_breakdown(result["hard_stretches"]))
         (args.out / "localization.json").write_text(json.dumps(result, indent=1, default=str))
         print(f"\nwrote {args.out / 'localization.json'}")
+        return 0
+    if args.bench == "graph":
+        from cyberloc_ros.bench.data import prepare_synthetic
+        from cyberloc_ros.bench.graph import run_graph_benchmark
+
+        data = prepare_synthetic(data_dir, preset)
+        run_graph_benchmark(data.maps, data.bags[data.query], args.out)
         return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark

@@ -35,3 +35,20 @@ def test_batch_pipeline_gives_candidates_baselines_consensus_and_refined_poses(s
     assert set(tables["consensus_table"]) == {"Ref_0", "Ref_1", "Ref_2", "merged", "greedy", "consensus"}
     assert set(tables["refinement_table"]) == {"Baseline", "PGO", "PGBA"} and "polish_table" in tables
     assert 0.0 <= tables["pgba_1sigma_coverage"] <= 1.0 and set(tables["skip_edges"]) == {"1", "2"}
+
+
+def test_batch_pipeline_localizes_exactly_the_requested_stamps(synthetic_tiny: dict[str, Any],
+                                                               tiny_maps: dict[str, Path]) -> None:
+    import pytest
+
+    from cyberloc_ros.pipeline import localize_sequence
+    from cyberloc_ros.session import SessionError
+
+    bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    frames = [int(s) for s in load_session(bag, images=False, ground_truth=False).frame_ns]
+    wanted = (frames[5], frames[1], frames[2])  # irregular gaps (as frames dropped at real time leave them)
+    res = localize_sequence(list(tiny_maps.values())[:1], bag, BatchConfig(stamps=wanted, progress=False,
+                                                                           merged_baseline=False))
+    assert res.stamps == sorted(wanted) and [f.stamp_ns for f in res.frames] == sorted(wanted)
+    with pytest.raises(SessionError, match="not frames of"):
+        localize_sequence(list(tiny_maps.values())[:1], bag, BatchConfig(stamps=(frames[0] + 1,), progress=False))

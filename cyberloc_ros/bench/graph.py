@@ -1,0 +1,170 @@
+"""``cyberloc bench graph``: the multi-process node graph at the recorded rate, against the issue's targets.
+
+One ``cyberloc localize`` run (five node processes + replay) on the synthetic benchmark query at
+``--rate 1.0``: frames due while two frames are in the graph are dropped at the replay and
+counted. Reported: sustained frames per second, image-to-pose latency p50/p95, drops, total and
+per-process peak RSS, and the recall of the streamed ``/cyberloc/pose`` (poses.tum) next to the
+offline batch pipeline (:func:`cyberloc_ros.pipeline.run_batch`, PGBA) on exactly the frames the
+graph was given. Timings depend on the machine's load: the JSON records the load average.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+__all__ = ["TARGETS", "format_markdown", "run_graph_benchmark"]
+
+# The issue's "done when" figures.
+TARGETS = {"fps_min": 5.0, "latency_p95_s_max": 0.5, "rss_total_mb_max": 3 * 1024.0,
+           "recall_min": {"0.1": 0.90, "0.5": 0.99}, "batch_gap_points_max": 2.0}
+
+
+def _run_localize(map_dirs: Sequence[Path], bag: Path, run_dir: Path, rate: float, every: int,
+                  stall_timeout_s: float) -> tuple[int, float]:
+    cmd = [sys.executable, "-m", "cyberloc_ros.cli", "localize", "--maps", *map(str, map_dirs), "--bag", str(bag),
+           "--out", str(run_dir), "--rate", str(rate), "--every", str(every),
+           "--stall-timeout", str(stall_timeout_s)]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    with (run_dir.parent / "localize.log").open("w") as log:
+        rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+    return rc, time.monotonic() - t0
+
+
+def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path, *, rate: float = 1.0,
+                        every: int = 1, batch: bool = True, stall_timeout_s: float = 20.0,
+                        echo: Callable[[str], None] | None = print) -> dict[str, Any]:
+    """Run the graph at `rate`, evaluate its streamed poses and the batch pipeline's; write graph.json/.md."""
+    from cyberloc_ros.bagio import bag_summary
+    from cyberloc_ros.evaluation import evaluate_poses, read_tum
+    from cyberloc_ros.geometry import GeodeticAnchor
+    from cyberloc_ros.pipeline import BatchConfig, run_batch
+    from cyberloc_ros.session import load_session
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = out_dir / "run"
+    load_before = os.getloadavg()
+    rc, wall_s = _run_localize(map_dirs, query_bag, run_dir, rate, every, stall_timeout_s)
+    load_after = os.getloadavg()
+    if not (run_dir / "report.json").is_file():
+        raise RuntimeError(f"cyberloc localize exited with {rc} and wrote no report; see {out_dir / 'localize.log'}")
+    rep = json.loads((run_dir / "report.json").read_text())
+    summary = bag_summary(query_bag)
+    images = next((t.count for t in summary.topics if t.name == "/cam0/image_rect"), 0)
+    duration_s = ((summary.end_ns - summary.start_ns) / 1e9 if summary.start_ns is not None
+                  and summary.end_ns is not None else None)
+
+    # Streamed poses against ground truth, over every frame the graph was given (no pose = a miss).
+    anchor = GeodeticAnchor.from_dict(rep["geodetic_anchor"])
+    gt_all = load_session(query_bag, images=False, anchor=anchor).map_from_cam0_gt
+    given = sorted(int(f["stamp_ns"]) for f in rep.get("frames", []) if int(f["stamp_ns"]) in gt_all)
+    gt = {k: gt_all[k] for k in given}
+    streamed = evaluate_poses("graph /cyberloc/pose", read_tum(run_dir / "poses.tum"), gt)
+    result: dict[str, Any] = {
+        "query_bag": str(query_bag), "maps": [str(m) for m in map_dirs], "rate": rate, "every": every,
+        "exit_code": rc, "wall_s": wall_s,
+        "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
+        "images_in_bag": images, "bag_duration_s": duration_s,
+        "frames_published": rep.get("frames_published"), "frames_dropped": rep.get("frames_dropped"),
+        "frames_localized": rep.get("frames_localized"), "frames_failed": rep.get("frames_failed"),
+        "frames_lost": rep.get("frames_lost"),
+        "sustained_fps": rep.get("throughput_fps"),
+        "latency_s": rep.get("latency_s"), "stage_time_s": rep.get("stage_time_s"),
+        "peak_rss_mb": rep.get("peak_rss_mb"), "graph_ready_s": rep.get("graph_ready_s"), "run_s": rep.get("run_s"),
+        "rss_with_three_1000_frame_maps_mb": None,  # not measured: the 1,000-frame preset is not built here
+        "streamed": streamed.to_dict(), "evaluated_frames": len(gt),
+    }
+    if batch and gt:
+        t0 = time.perf_counter()
+        res = run_batch(map_dirs, query_bag, BatchConfig(stamps=tuple(given), progress=False, merged_baseline=False,
+                                                        variants=("PGBA",)))
+        offline = evaluate_poses("batch PGBA", res.poses_of("PGBA"), gt)
+        consensus = evaluate_poses("batch consensus", res.poses_of("consensus"), gt)
+        result["batch"] = offline.to_dict()
+        result["batch_consensus"] = consensus.to_dict()
+        result["batch_s"] = time.perf_counter() - t0
+        result["streamed_minus_batch_points"] = {f"{t:g}": 100 * (streamed.recall[t] - offline.recall[t])
+                                                 for t in streamed.recall}
+    result["targets"] = _check_targets(result)
+    (out_dir / "graph.json").write_text(json.dumps(result, indent=1, default=str))
+    text = format_markdown(result)
+    (out_dir / "graph.md").write_text(text + "\n")
+    if echo is not None:
+        echo(text)
+        echo(f"\nwrote {out_dir / 'graph.json'} and {out_dir / 'graph.md'}")
+    return result
+
+
+def _check_targets(r: dict[str, Any]) -> dict[str, Any]:
+    """Each target with its measured value and whether it is met (None: not measured)."""
+    rss = (r.get("peak_rss_mb") or {}).get("total")
+    p95 = (r.get("latency_s") or {}).get("p95")
+    rec = r["streamed"]["recall"]
+    out: dict[str, Any] = {
+        "sustained_fps >= 5": {"value": r.get("sustained_fps"),
+                               "met": None if r.get("sustained_fps") is None
+                               else r["sustained_fps"] >= TARGETS["fps_min"]},
+        "latency p95 <= 0.5 s": {"value": p95, "met": None if p95 is None else p95 <= TARGETS["latency_p95_s_max"]},
+        "total RSS <= 3 GB (these maps)": {"value": rss, "met": None if rss is None
+                                           else rss <= TARGETS["rss_total_mb_max"]},
+        "total RSS <= 3 GB (three 1,000-frame maps)": {"value": None, "met": None},
+    }
+    for th, want in TARGETS["recall_min"].items():
+        v = rec.get(f"{th}m")
+        out[f"streamed recall @ {th} m >= {100 * want:.0f}%"] = {"value": v, "met": None if v is None else v >= want}
+    gap = r.get("streamed_minus_batch_points")
+    if gap is not None:
+        worst = min(gap.values())
+        out["streamed no worse than batch by > 2 points"] = {"value": worst,
+                                                            "met": worst >= -TARGETS["batch_gap_points_max"]}
+    return out
+
+
+def format_markdown(r: dict[str, Any]) -> str:
+    """The run's figures, the recall comparison and the target check as markdown tables."""
+    fmt = lambda v, spec=".2f": "-" if v is None else format(v, spec)  # noqa: E731
+    lat = r.get("latency_s") or {}
+    rss = r.get("peak_rss_mb") or {}
+    lines = [f"### Node graph at rate {r['rate']:g} ({r['query_bag']})", "",
+             "| figure | value |", "|---|---|",
+             f"| images in the bag (recorded {fmt(r.get('bag_duration_s'), '.1f')} s) | {r['images_in_bag']} |",
+             f"| frames published / dropped at the replay | {r.get('frames_published')} / {r.get('frames_dropped')} |",
+             f"| frames localized / failed / lost in the graph | {r.get('frames_localized')} / "
+             f"{r.get('frames_failed')} / {r.get('frames_lost')} |",
+             f"| sustained fps (frames finished / time) | {fmt(r.get('sustained_fps'))} |",
+             f"| latency image-to-pose p50 / p95 / max (s) | {fmt(lat.get('p50'))} / {fmt(lat.get('p95'))} / "
+             f"{fmt(lat.get('max'))} |",
+             f"| peak RSS total (MB) | {fmt(rss.get('total'), '.0f')} |",
+             "| peak RSS per process (MB) | " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(rss.items())
+                                                       if k != "total") + " |",
+             f"| load average before / after (1 min) | {r['load_average_1_5_15']['before'][0]:.1f} / "
+             f"{r['load_average_1_5_15']['after'][0]:.1f} |", ""]
+    stages = r.get("stage_time_s") or {}
+    if stages:
+        lines += ["| node stage | p50 (s) | p95 (s) |", "|---|---|---|"]
+        lines += [f"| {k} | {fmt(v.get('p50'), '.3f')} | {fmt(v.get('p95'), '.3f')} |" for k, v in sorted(stages.items())]
+        lines.append("")
+    cols = [("streamed /cyberloc/pose", r["streamed"])]
+    if "batch" in r:
+        cols += [("batch PGBA (same frames)", r["batch"]), ("batch consensus", r["batch_consensus"])]
+    ths = list(r["streamed"]["recall"])
+    lines += [f"Recall over the {r['evaluated_frames']} frames the graph was given (a frame without a pose is a miss)",
+              "", "| threshold | " + " | ".join(c for c, _ in cols) + (" | streamed - batch (points) |"
+                                                                       if "batch" in r else " |"),
+              "|---|" + "---|" * (len(cols) + ("batch" in r))]
+    for th in ths:
+        row = f"| {th} | " + " | ".join(f"{100 * c['recall'][th]:.1f}%" for _, c in cols)
+        if "batch" in r:
+            row += f" | {r['streamed_minus_batch_points'][th.rstrip('m')]:+.1f}"
+        lines.append(row + " |")
+    lines += ["", "| target | measured | met |", "|---|---|---|"]
+    for name, t in r["targets"].items():
+        v = t["value"]
+        lines.append(f"| {name} | {'not measured' if v is None else fmt(v, '.3f')} | "
+                     f"{'-' if t['met'] is None else ('yes' if t['met'] else 'no')} |")
+    return "\n".join(lines)
