@@ -640,11 +640,14 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
         drift = float(np.median(series[-q:]) - np.median(series[q:2 * q]))  # last quarter vs second quarter
     lat = report.get("latency_s", {})
     taken = int((report.get("diagnostics") or {}).get("cyberloc_retrieval", {}).get("frames_in", 0))
-    dropped = (row.frames_in or 0) - taken
+    at_replay = int(report.get("frames_dropped", 0))
+    at_queue = (row.frames_in or 0) - taken
     row.details.update(rss_samples=len(series), rss_drift_mb=drift, rss_series=report.get("rss_total_mb_series"),
-                       taken_by_retrieval=taken, dropped_at_entry_queue=dropped)
-    row.observed = (f"retrieval took {taken} of {row.frames_in} frames ({dropped} dropped at its bounded queue, "
-                    f"reported lost); RSS {len(series)} samples, second-to-last-quarter drift {drift if drift is None else round(drift, 1)} MiB, "
+                       taken_by_retrieval=taken, dropped_at_replay=at_replay, dropped_at_entry_queue=at_queue)
+    row.observed = (f"replay dropped {at_replay} frames due while 2 were in the graph (counted); retrieval took "
+                    f"{taken} of the {row.frames_in} published ({at_queue} dropped at its bounded queue, reported "
+                    f"lost); RSS {len(series)} samples, second-to-last-quarter drift "
+                    f"{drift if drift is None else round(drift, 1)} MiB, "
                     f"peak {report.get('peak_rss_mb', {}).get('total')} MiB; latency p95 {_r(lat.get('p95'))} s max "
                     f"{_r(lat.get('max'))} s; " + row.observed)
     bounded = lat.get("max") is not None and lat["max"] < 60.0

@@ -7,7 +7,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults")
+BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +53,13 @@ def run(args: argparse.Namespace) -> int:
 
         rows = run_faults_benchmark(args.out, data_dir, quick=args.quick, only=args.only)
         return 0 if all(r.ok for r in rows) else 1
+    if args.bench == "graph":
+        from cyberloc_ros.bench.data import prepare_synthetic
+        from cyberloc_ros.bench.graph import run_graph_benchmark
+
+        data = prepare_synthetic(data_dir, preset)
+        run_graph_benchmark(data.maps, data.bags[data.query], args.out)
+        return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
 

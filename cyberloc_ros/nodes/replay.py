@@ -75,6 +75,7 @@ _PARAMS: dict[str, tuple[Any, str]] = {
     "every": (1, "replay every N-th frame of the frame topics only"),
     "frame_topics": (None, "topics decimated by `every` (images and camera infos by default)"),
     "min_subscribers": (None, "'TOPIC=N' entries: with wait_for_subscribers, wait for N subscribers on TOPIC"),
+    "drop_when_busy": (False, "rate > 0 with acks: drop (and count) frames due while max_in_flight are unacked"),
 }
 
 
@@ -127,7 +128,8 @@ def _from_params(values: dict[str, Any]) -> ReplayConfig:
         qos_depth=int(values["qos_depth"]), max_batch=int(values["max_batch"]),
         summary_path=values["summary_path"] or None, every=int(values["every"]),
         frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default),
-        min_subscribers=parse_min_subscribers(values["min_subscribers"] or ()))
+        min_subscribers=parse_min_subscribers(values["min_subscribers"] or ()),
+        drop_when_busy=bool(values["drop_when_busy"]))
 
 
 def parse_min_subscribers(entries: Sequence[str]) -> tuple[tuple[str, int], ...]:
@@ -279,7 +281,8 @@ class ReplayNode(Node):
                             stop_ns=self.plan.stop_ns, published=dict(self.tally.counts),
                             clock_published=self.tally.clock, last_clock_ns=s.last_clock_ns,
                             frames=s.frames_dispatched, ack_timeouts=s.ack_timeouts, stale_acks=s.stale_acks,
-                            wall_time_s=wall, unmatched_topics=self._unmatched, error=error)
+                            wall_time_s=wall, unmatched_topics=self._unmatched, error=error,
+                            frames_dropped=s.frames_dropped)
 
     def stop(self, error: str | None = None) -> ReplayReport:
         """End playback now (e.g. on Ctrl-C): log and write the report, complete `done`."""
@@ -354,6 +357,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
                    help="replay every N-th frame of the image/camera_info topics only (others unchanged)")
     p.add_argument("--min-subscribers", nargs="+", default=(), metavar="TOPIC=N",
                    help="with --wait-for-subscribers, wait for N subscribers on TOPIC (default 1 per topic)")
+    p.add_argument("--drop-when-busy", action="store_true",
+                   help="real time (rate > 0 with --ack-topic): drop frames due while --max-in-flight are unacked")
     return p
 
 
@@ -366,7 +371,8 @@ def config_from_args(ns: argparse.Namespace) -> ReplayConfig:
                         ack_timeout_s=ns.ack_timeout if ns.ack_timeout > 0 else None,
                         wait_for_subscribers=ns.wait_for_subscribers, wait_timeout_s=ns.wait_timeout,
                         qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every,
-                        min_subscribers=parse_min_subscribers(ns.min_subscribers))
+                        min_subscribers=parse_min_subscribers(ns.min_subscribers),
+                        drop_when_busy=ns.drop_when_busy)
 
 
 def main(args: Sequence[str] | None = None) -> int:
