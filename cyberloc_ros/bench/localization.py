@@ -220,19 +220,31 @@ def _retrieval_scores(maps: Sequence[Any], reference_bags: Sequence[Path | str],
             "maps": per_map}
 
 
-def stretch_breakdown(result: dict[str, Any], scene: Any, threshold_m: float = 0.5) -> dict[str, Any]:
+def stretch_breakdown(result: dict[str, Any], scene: Any, threshold_m: float = 0.5,
+                      thresholds_m: Sequence[float] = (0.1, 0.5)) -> dict[str, Any]:
     """Synthetic scenes: each reference map's recall inside its own hard stretch, elsewhere, and the best
     other map's recall inside that stretch (the stretch is where that map is meant to fail).
 
     "Inside" are the query frames of ``scene.json``'s hard_stretches: in the stretch but not in its
     last min(15 m, 30 %), from where the camera sees mostly the unchanged street ahead; "elsewhere"
-    is the rest of the map's coverage outside the whole stretch.
+    is the rest of the map's coverage outside the whole stretch. The ``*_recall_*`` keys are at
+    `threshold_m` (the best other map is chosen there); ``by_threshold_m`` repeats the three
+    recalls at each of `thresholds_m`: a map can still give coarse poses in its stretch (from
+    database frames past the site that see the same far street) while failing at 0.1 m.
     """
     query = next(p for p in scene.sessions if p.role == "query")
     s_of = dict(zip((int(n) for n in query.frame_ns), (float(v) for v in query.s_m)))
     stamps = result["per_frame"]["stamps_ns"]
     err = result["per_frame"]["position_error_m"]
-    ok = {n: np.array([e is not None and e <= threshold_m for e in v]) for n, v in err.items()}
+
+    def ok_at(th: float) -> dict[str, np.ndarray]:
+        return {n: np.array([e is not None and e <= th for e in v], bool) for n, v in err.items()}
+
+    def mean(x: np.ndarray) -> float | None:
+        return float(x.mean()) if len(x) else None
+
+    ok = ok_at(threshold_m)
+    ok_by = {th: ok_at(th) for th in thresholds_m}
     s = np.array([s_of.get(int(ns), np.nan) for ns in stamps])
     out = {}
     for plan in scene.sessions:
@@ -248,30 +260,42 @@ def stretch_breakdown(result: dict[str, Any], scene: Any, threshold_m: float = 0
             "condition": plan.condition, "stretch_s_m": [lo, hi], "evaluated_s_m": [lo, hi_eval],
             "glare": plan.glare_active is not None,
             "frames_in_stretch": int(inside.sum()),
-            "own_recall_in_stretch": float(ok[plan.name][inside].mean()) if inside.any() else None,
+            "own_recall_in_stretch": mean(ok[plan.name][inside]),
             "frames_elsewhere": int(covered.sum()),
-            "own_recall_elsewhere_in_coverage": float(ok[plan.name][covered].mean()) if covered.any() else None,
+            "own_recall_elsewhere_in_coverage": mean(ok[plan.name][covered]),
             "best_other_map": best_other,
-            "best_other_recall_in_stretch": (float(ok[best_other][inside].mean())
-                                             if best_other and inside.any() else None),
+            "best_other_recall_in_stretch": mean(ok[best_other][inside]) if best_other else None,
+            "threshold_m": threshold_m,
+            "by_threshold_m": {f"{th:g}": {
+                "own_recall_in_stretch": mean(o[plan.name][inside]),
+                "own_recall_elsewhere_in_coverage": mean(o[plan.name][covered]),
+                "best_other_recall_in_stretch": mean(o[best_other][inside]) if best_other else None,
+            } for th, o in ok_by.items()},
         }
     return out
 
 
 def format_breakdown(b: dict[str, Any], threshold_m: float = 0.5) -> str:
-    """Markdown table of :func:`stretch_breakdown`."""
-    lines = [f"### Hard stretches (recall at {threshold_m:g} m)", "",
+    """Markdown table of :func:`stretch_breakdown`: each recall at every threshold it was computed at."""
+    ths = next((list(r["by_threshold_m"]) for r in b.values() if r.get("by_threshold_m")), [f"{threshold_m:g}"])
+    at = " / ".join(f"{t} m" for t in ths)
+    lines = [f"### Hard stretches (recall at {at})", "",
              "| map | condition | stretch s (m) | evaluated s (m) | frames | own map inside | own map elsewhere "
              "(frames) | best other map inside |",
              "|---|---|---|---|---|---|---|---|"]
     pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"  # noqa: E731
+
+    def cells(r: dict[str, Any], key: str) -> str:
+        by = r.get("by_threshold_m") or {f"{threshold_m:g}": r}
+        return " / ".join(pct(by[t][key]) for t in ths)
+
     for name, r in b.items():
         cond = r["condition"] + (" + glare" if r.get("glare") else "")
         lines.append(f"| {name} | {cond} | {r['stretch_s_m'][0]:.0f}-{r['stretch_s_m'][1]:.0f} | "
                      f"{r['evaluated_s_m'][0]:.0f}-{r['evaluated_s_m'][1]:.0f} | "
-                     f"{r['frames_in_stretch']} | {pct(r['own_recall_in_stretch'])} | "
-                     f"{pct(r['own_recall_elsewhere_in_coverage'])} ({r['frames_elsewhere']}) | "
-                     f"{pct(r['best_other_recall_in_stretch'])} ({r['best_other_map']}) |")
+                     f"{r['frames_in_stretch']} | {cells(r, 'own_recall_in_stretch')} | "
+                     f"{cells(r, 'own_recall_elsewhere_in_coverage')} ({r['frames_elsewhere']}) | "
+                     f"{cells(r, 'best_other_recall_in_stretch')} ({r['best_other_map']}) |")
     return "\n".join(lines)
 
 

@@ -141,3 +141,30 @@ def test_retrieval_recall_rejects_mismatched_inputs_naming_the_shape() -> None:
         retrieval_recall(np.zeros((2, 3)), [np.zeros((1, 3))], np.zeros((1, 3)))
     with pytest.raises(EvaluationError, match=r"\(Q, 3\)"):
         retrieval_recall(np.zeros((2, 2)), [np.zeros((1, 3))] * 2, np.zeros((1, 3)))
+
+
+def test_hard_stretch_breakdown_reports_each_threshold_inside_elsewhere_and_for_the_best_other_map() -> None:
+    from types import SimpleNamespace
+
+    from cyberloc_ros.bench.localization import format_breakdown, stretch_breakdown
+
+    s = np.arange(0.0, 100.0, 5.0)  # query frames every 5 m
+    query = SimpleNamespace(role="query", frame_ns=np.arange(len(s)), s_m=s)
+    ref = SimpleNamespace(role="reference", name="A", condition="day", hard_stretch_s_m=(40.0, 70.0),
+                          coverage_s_m=(0.0, 100.0), glare_active=np.ones(1, bool))
+    other = SimpleNamespace(role="reference", name="B", condition="snow", hard_stretch_s_m=None,
+                            coverage_s_m=(0.0, 100.0), glare_active=None)
+    inside = (s >= 40) & (s <= 70 - 9)  # evaluated: the last min(15 m, 30 %) of the stretch left out
+    err_a = np.where(inside, 0.3, 0.02)  # coarse in its stretch: fails at 0.1 m, passes at 0.5 m
+    result = {"map_ids": ["A", "B"], "per_frame": {"stamps_ns": list(range(len(s))), "position_error_m": {
+        "A": err_a.tolist(), "B": [0.05] * len(s)}}}
+    b = stretch_breakdown(result, SimpleNamespace(sessions=[query, ref, other]))
+    assert list(b) == ["A"]
+    r = b["A"]
+    assert r["frames_in_stretch"] == int(inside.sum()) and r["best_other_map"] == "B"
+    assert r["by_threshold_m"]["0.1"]["own_recall_in_stretch"] == 0.0
+    assert r["by_threshold_m"]["0.5"]["own_recall_in_stretch"] == r["own_recall_in_stretch"] == 1.0
+    assert r["by_threshold_m"]["0.1"]["own_recall_elsewhere_in_coverage"] == 1.0
+    assert r["by_threshold_m"]["0.1"]["best_other_recall_in_stretch"] == 1.0
+    assert "| A | day + glare | 40-70 | 40-61 | 5 | 0% / 100% | 100% / 100% (13) | 100% / 100% (B) |" in \
+        format_breakdown(b)
