@@ -118,8 +118,10 @@ class RefineConfig:
     warm_start_pgo: bool = True           # batch: run the PGO EM first, then the variant's EM from its poses
     online_em_iterations: int = 1         # EM iterations per FixedLagRefiner.push
     online_lm_iterations: int = 1         # one warm-started LM step per push; each frame gets `window` of them
-    covariance: str = "calibrated"        # "calibrated": noise levels estimated per term group (refinement_covariance);
-                                          # "design": raw marginals of the M-step graph
+    covariance: str = "design"            # "design": raw marginals of the M-step graph (conservative on the demo
+                                          # benchmark); "calibrated": noise levels estimated per term group from the
+                                          # residuals (refinement_covariance), consistent only when errors are
+                                          # independent frame to frame (map errors are not: README)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

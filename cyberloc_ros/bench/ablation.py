@@ -83,6 +83,26 @@ def ablation_tables(res: Any, gt_all: dict[int, np.ndarray], *, skip: bool = Tru
     return out
 
 
+def _coverage_by_method(res: Any, gt_all: dict[int, np.ndarray]) -> dict[str, float | None]:
+    """PGBA's 1-sigma coverage with each covariance method (refinement.COVARIANCE_METHODS), same poses."""
+    from dataclasses import replace
+
+    from cyberloc_ros.pipeline import BatchConfig, _refine_frames
+    from cyberloc_ros.refinement import COVARIANCE_METHODS, refine_batch
+
+    given = set(res.stamps)
+    gt = {k: v for k, v in gt_all.items() if k in given}
+    frames = _refine_frames(res, res.consensus)
+    base = replace(BatchConfig().refinement, variant="PGBA")
+    out: dict[str, float | None] = {}
+    for method in COVARIANCE_METHODS:
+        r = refine_batch(frames, replace(base, covariance=method))
+        poses = {int(s): r.world_from_cam0[i] for i, s in enumerate(r.stamps_ns) if r.valid[i]}
+        covs = {int(s): r.covariances_ros[i] for i, s in enumerate(r.stamps_ns) if r.valid[i]}
+        out[method] = _coverage(poses, covs, gt)
+    return out
+
+
 def run_ablation(out_json: Path, *, data_dir: Path, preset: str = "demo", every: int = 2,
                  progress: bool = False) -> dict[str, Any]:
     """Prepare (or reuse) the synthetic benchmark, run the batch pipeline with polishing, print and save."""
@@ -95,6 +115,9 @@ def run_ablation(out_json: Path, *, data_dir: Path, preset: str = "demo", every:
     res = run_batch(data.maps, bag, BatchConfig(every=every, skip_matches=True, polish=True, progress=progress))
     gt_all = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
     out = ablation_tables(res, gt_all)
+    out["pgba_1sigma_coverage_by_method"] = _coverage_by_method(res, gt_all)
+    out["markdown"] += "\n\nPGBA 1-sigma coverage by covariance method: " + ", ".join(
+        f"{m} {'-' if v is None else f'{100 * v:.1f}%'}" for m, v in out["pgba_1sigma_coverage_by_method"].items())
     out.update({"preset": preset, "every": every, "query": data.query, "timings_s": res.timings_s})
     print(out["markdown"])
     print("\nchecks:", json.dumps(out["checks"]))
