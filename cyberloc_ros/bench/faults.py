@@ -630,8 +630,9 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
     code, out = _cli(_localize_args(maps, bag, run, ("--rate", f"{rate:g}")), run.parent / f"{run.name}.log")
     row = judge_run(FaultRow(group="overload", scenario=f"replay at {rate:g}x the recorded 10 Hz "
                              f"({repeats} laps of the bag)",
-                             expected="drops counted (as lost: never started), RSS flat, latency of what is "
-                                      "processed bounded"), run, bag, code, out)
+                             expected="frames due while 2 are in the graph dropped at the replay and counted, "
+                                      "queues bounded (a frame lost in one is reported lost), RSS flat, latency of "
+                                      "what is processed bounded"), run, bag, code, out)
     report = json.loads((run / "report.json").read_text()) if (run / "report.json").is_file() else {}
     series = [mb for _, mb in report.get("rss_total_mb_series", [])]
     drift = None
