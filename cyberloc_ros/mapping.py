@@ -30,9 +30,18 @@ from cyberloc_ros.features import (
     preprocess,
 )
 from cyberloc_ros.mapstore import MapWriter
+from cyberloc_ros.patch_alignment import AlignmentConfig, refine_track_observations
 from cyberloc_ros.retrieval import RetrievalDatabase, learn_vocabulary, vlad
 from cyberloc_ros.session import SessionData
-from cyberloc_ros.triangulation import TrackFilter, Tracks, build_tracks, filter_tracks, refine_points, triangulate_dlt
+from cyberloc_ros.triangulation import (
+    TrackFilter,
+    Tracks,
+    build_tracks,
+    filter_tracks,
+    refine_points,
+    reprojection_errors,
+    triangulate_dlt,
+)
 from cyberloc_ros.twoview import relative_pose, sampson_errors_px
 
 __all__ = ["ALL_KINDS", "PRESETS", "MapBuildReport", "MappingConfig", "MappingError", "build_map"]
@@ -57,6 +66,9 @@ class MappingConfig:
     pair_max_angle_deg: float = 60.0
     epipolar_threshold_px: float = 2.0
     track_filter: TrackFilter = field(default_factory=TrackFilter)
+    # Align every observation of a track with its first view before the final triangulation (sub-pixel).
+    refine_observations: bool = True
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     slam_fb_threshold_px: float = 0.5  # KLT forward-backward consistency
     slam_merge_radius_px: float = 1.5  # a keyframe keypoint this close to a track joins it
     slam_max_tracks: int = 3000
@@ -169,30 +181,48 @@ def _select_pairs(db: RetrievalDatabase, poses: np.ndarray, cfg: MappingConfig) 
 
 
 def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingConfig,  # noqa: N803
-                 min_views: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """DLT + structure-only BA + filtering; returns (points (P,3), point_of_track (T,) or -1, views (P,))."""
+                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """DLT, coarse filter, patch alignment, DLT + structure-only BA, filter.
+
+    Returns (points (P,3), point_of_track (T,) or -1, views (P,), kept observations (M,) bool).
+    """
     flt = replace(cfg.track_filter, min_observations=min_views, max_depth_m=cfg.max_depth_m)
     if tracks.num_points == 0:
-        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int32)
-    x = triangulate_dlt(poses, K, tracks.obs_point, tracks.obs_frame, tracks.obs_uv, tracks.num_points)
-    keep_p, keep_o = filter_tracks(poses, K, x, tracks.obs_point, tracks.obs_frame, tracks.obs_uv,
+        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, bool)
+    obs_uv = tracks.obs_uv
+    x = triangulate_dlt(poses, K, tracks.obs_point, tracks.obs_frame, obs_uv, tracks.num_points)
+    keep_p, keep_o = filter_tracks(poses, K, x, tracks.obs_point, tracks.obs_frame, obs_uv,
                                    replace(flt, max_reproj_px=4 * flt.max_reproj_px))
-    o = keep_o
-    x = refine_points(poses, K, np.where(keep_p[:, None], x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
-                      tracks.obs_uv[o])
-    keep_p, keep_o2 = filter_tracks(poses, K, x, tracks.obs_point[o], tracks.obs_frame[o], tracks.obs_uv[o], flt)
+    if cfg.refine_observations and image_of is not None:
+        o = np.flatnonzero(keep_o)
+        _, z = reprojection_errors(poses, K, np.where(keep_p[:, None], x, 0.0), tracks.obs_point[o],
+                                   tracks.obs_frame[o], obs_uv[o])
+        uv_ref, ok = refine_track_observations(image_of, tracks.obs_point[o], tracks.obs_frame[o], obs_uv[o], z,
+                                               cfg.alignment)
+        obs_uv = obs_uv.copy()
+        obs_uv[o] = uv_ref
+        keep_o[o[~ok]] = False
+        x = triangulate_dlt(poses, K, tracks.obs_point[keep_o], tracks.obs_frame[keep_o], obs_uv[keep_o],
+                            tracks.num_points)
+    o = np.flatnonzero(keep_o)
+    x = refine_points(poses, K, np.where(np.isfinite(x), x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
+                      obs_uv[o])
+    keep_p, keep_o2 = filter_tracks(poses, K, x, tracks.obs_point[o], tracks.obs_frame[o], obs_uv[o], flt)
     point_of_track = np.full(tracks.num_points, -1, np.int64)
     point_of_track[keep_p] = np.arange(int(keep_p.sum()))
     views = np.bincount(tracks.obs_point[o][keep_o2], minlength=tracks.num_points)[keep_p].astype(np.int32)
-    return x[keep_p], point_of_track, views
+    kept = np.zeros(len(tracks.obs_point), bool)
+    kept[o[keep_o2]] = True
+    return x[keep_p], point_of_track, views, kept
 
 
-def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: np.ndarray,
+def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: np.ndarray, kept: np.ndarray,
                           frame_subset: np.ndarray | None = None) -> np.ndarray:
-    """Per-keypoint point id (N,) for the keypoint sets indexed by `offsets` (frames of `tracks`)."""
+    """Per-keypoint point id (N,) for the keypoint sets indexed by `offsets`: only observations kept by the filter."""
     kp_point = np.full(int(offsets[-1]), -1, np.int32)
     pid = point_of_track[tracks.obs_point]
-    ok = pid >= 0
+    ok = (pid >= 0) & kept
     frames = tracks.obs_frame[ok] if frame_subset is None else frame_subset[tracks.obs_frame[ok]]
     sel = frames >= 0
     kp_point[offsets[frames[sel]] + tracks.obs_kp[ok][sel]] = pid[ok][sel]
@@ -203,7 +233,8 @@ def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: n
 
 
 def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: np.ndarray,  # noqa: N803
-               cfg: MappingConfig, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     matches = []
     for a, b in _progress(pairs, "sfm: match pairs", cfg):
         m = match_descriptors(feats[a].descriptors, feats[b].descriptors, cfg.features.match_ratio)
@@ -213,8 +244,8 @@ def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: n
             m = m[err < cfg.epipolar_threshold_px]  # epipolar pruning with the known poses
         matches.append(m)
     tracks = build_tracks(np.diff(offsets), pairs, matches, [f.keypoints for f in feats])
-    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=2)
-    return pts, _kp_point_from_tracks(tracks, pot, offsets), views
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__)
+    return pts, _kp_point_from_tracks(tracks, pot, offsets, kept), views
 
 
 def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features], offsets: np.ndarray,
@@ -294,10 +325,11 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
     t = np.concatenate(obs_t)
     tracks = Tracks(obs_point=t, obs_frame=np.concatenate(obs_f).astype(np.int64), obs_kp=np.zeros(len(t), np.int64),
                     obs_uv=np.concatenate(obs_uv).astype(np.float64), num_points=next_id)
-    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=3)
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=3,
+                                         image_of=lambda i: session.images0[frames[i]])
     key_kp = np.concatenate(obs_key_kp)
     kp_point = np.full(int(offsets[-1]), -1, np.int32)
-    has = (key_kp >= 0) & (pot[t] >= 0)
+    has = (key_kp >= 0) & (pot[t] >= 0) & kept
     kp_point[key_kp[has]] = pot[t[has]]
     return pts, kp_point, views
 
@@ -376,12 +408,12 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
     n_nodes = rows * cols
     tracks = build_tracks(np.full(len(images), n_nodes), np.array(pair_list, np.int64).reshape(-1, 2), match_list,
                           [node_uv.astype(np.float64)] * len(images))
-    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=2)
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__)
     # Keep only grid nodes that carry a point; describe them with upright RootSIFT.
     used_nodes: list[np.ndarray] = [np.zeros(0, np.int64)] * len(images)
     node_point: list[np.ndarray] = [np.zeros(0, np.int32)] * len(images)
     pid = pot[tracks.obs_point]
-    ok = pid >= 0
+    ok = (pid >= 0) & kept
     for f in range(len(images)):
         sel = ok & (tracks.obs_frame == f)
         used_nodes[f] = tracks.obs_kp[sel]
@@ -515,7 +547,7 @@ def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig |
     report.counts["pairs"] = len(pairs)
 
     builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
-        "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets),
+        "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets, images),
         "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg),
         "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg),
     }
