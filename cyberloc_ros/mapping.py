@@ -30,7 +30,7 @@ from cyberloc_ros.features import (
     preprocess,
 )
 from cyberloc_ros.mapstore import MapWriter
-from cyberloc_ros.patch_alignment import AlignmentConfig, refine_track_observations
+from cyberloc_ros.patch_alignment import AlignmentConfig, align_patches, refine_track_observations
 from cyberloc_ros.retrieval import RetrievalDatabase, learn_vocabulary, vlad
 from cyberloc_ros.session import SessionData
 from cyberloc_ros.triangulation import (
@@ -69,6 +69,8 @@ class MappingConfig:
     # Align every observation of a track with its first view before the final triangulation (sub-pixel).
     refine_observations: bool = True
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    refined_max_reproj_px: float = 0.5  # aligned observations agree to ~0.2 px: the final filter can be tight
+    keep_unaligned: bool = False  # an observation whose alignment fails stays at its detection (else: dropped)
     slam_fb_threshold_px: float = 0.5  # KLT forward-backward consistency
     slam_merge_radius_px: float = 1.5  # a keyframe keypoint this close to a track joins it
     slam_max_tracks: int = 3000
@@ -80,6 +82,7 @@ class MappingConfig:
     stereo_onnx: str | None = None  # (1,1,H,W) x2 -> (1,1,H,W) disparity; SGBM otherwise
     stereo_num_disparities: int = 128
     stereo_lr_threshold_px: float = 1.0
+    stereo_row_tolerance_px: float = 0.3  # rectified pair: an aligned patch must stay on its row
     max_depth_m: float = 80.0
     workers: int = 2
     seed: int = 0
@@ -194,6 +197,7 @@ def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingC
     x = triangulate_dlt(poses, K, tracks.obs_point, tracks.obs_frame, obs_uv, tracks.num_points)
     keep_p, keep_o = filter_tracks(poses, K, x, tracks.obs_point, tracks.obs_frame, obs_uv,
                                    replace(flt, max_reproj_px=4 * flt.max_reproj_px))
+    aligned = np.zeros(len(obs_uv), bool)
     if cfg.refine_observations and image_of is not None:
         o = np.flatnonzero(keep_o)
         _, z = reprojection_errors(poses, K, np.where(keep_p[:, None], x, 0.0), tracks.obs_point[o],
@@ -202,12 +206,21 @@ def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingC
                                                cfg.alignment)
         obs_uv = obs_uv.copy()
         obs_uv[o] = uv_ref
-        keep_o[o[~ok]] = False
+        aligned[o[ok]] = True
+        if not cfg.keep_unaligned:
+            keep_o[o[~ok]] = False
         x = triangulate_dlt(poses, K, tracks.obs_point[keep_o], tracks.obs_frame[keep_o], obs_uv[keep_o],
                             tracks.num_points)
     o = np.flatnonzero(keep_o)
     x = refine_points(poses, K, np.where(np.isfinite(x), x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
                       obs_uv[o])
+    if aligned.any():
+        # Aligned observations agree to a fraction of a pixel: hold them to a tighter reprojection bound.
+        err, _ = reprojection_errors(poses, K, np.where(np.isfinite(x), x, 0.0), tracks.obs_point[o],
+                                     tracks.obs_frame[o], obs_uv[o])
+        o = o[~(aligned[o] & (err > cfg.refined_max_reproj_px))]
+        x = refine_points(poses, K, np.where(np.isfinite(x), x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
+                          obs_uv[o])
     keep_p, keep_o2 = filter_tracks(poses, K, x, tracks.obs_point[o], tracks.obs_frame[o], obs_uv[o], flt)
     point_of_track = np.full(tracks.num_points, -1, np.int64)
     point_of_track[keep_p] = np.arange(int(keep_p.sum()))
@@ -462,6 +475,26 @@ def _stereo_depth(img0: np.ndarray, img1: np.ndarray, cfg: MappingConfig, stereo
     return np.where(valid, left, np.nan)
 
 
+def _refine_disparity(img0: np.ndarray, img1: np.ndarray, uv: np.ndarray, disparity: np.ndarray,
+                      cfg: MappingConfig) -> np.ndarray:
+    """Sub-pixel disparity (N,) at keypoints `uv` (N, 2): each left patch aligned in the right image.
+
+    Starts from the stereo matcher's disparity; an alignment that fails, leaves the row, or moves
+    farther than one pixel from that disparity marks the keypoint invalid (NaN).
+    """
+    out = np.full(len(uv), np.nan)
+    fin = np.flatnonzero(np.isfinite(disparity))
+    if len(fin) == 0:
+        return out
+    uv0 = np.asarray(uv, np.float64)[fin]
+    init = uv0 - np.c_[disparity[fin], np.zeros(len(fin))]
+    uv1, ok = align_patches(img0, img1, uv0, init, config=cfg.alignment)
+    refined = uv0[:, 0] - uv1[:, 0]
+    ok &= (np.abs(uv1[:, 1] - uv0[:, 1]) <= cfg.stereo_row_tolerance_px) & (np.abs(refined - disparity[fin]) <= 1.0)
+    out[fin[ok]] = refined[ok]
+    return out
+
+
 def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray, feats: list[Features],
                      cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A 3D point for every database keypoint with a valid stereo disparity (bilinear, consistent)."""
@@ -492,6 +525,8 @@ def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray
             wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
             val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
             d[inb] = val
+        if cfg.refine_observations:
+            d = _refine_disparity(session.images0[int(ns)], session.images1[int(ns)], uv, d, cfg)
         z = fx * baseline / d
         valid = np.isfinite(z) & (z > 0) & (z <= cfg.max_depth_m)
         pc = np.stack([(uv[valid, 0] - cx) / fx * z[valid], (uv[valid, 1] - cy) / fy * z[valid], z[valid]], axis=1)

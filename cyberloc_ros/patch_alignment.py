@@ -22,7 +22,7 @@ __all__ = ["AlignmentConfig", "align_patches", "refine_track_observations"]
 class AlignmentConfig:
     """Patch size, iterations and the acceptance tests of one alignment."""
 
-    half_size_px: int = 6  # patch of (2h+1)^2 pixels
+    half_size_px: int = 9  # patch of (2h+1)^2 pixels; 6 leaves grid nodes on weak texture poorly constrained
     iterations: int = 15
     max_shift_px: float = 3.0  # a refined position farther than this from the detection is rejected
     min_ncc: float = 0.8  # Gaussian-weighted normalised cross-correlation after alignment

@@ -36,11 +36,12 @@ def test_all_four_kinds_and_the_retrieval_database_are_stored(built_map: tuple[M
 def test_each_kind_is_accurate_against_the_renderer_geometry(built_map: tuple[MapStore, Any]) -> None:
     store, scene = built_map
     acc = summarize_errors(point_errors(store, scene, store.session, max_range_m=30.0))
-    # Bounds measured on this tiny scene (short baselines, forward motion); see `cyberloc bench mapping`.
-    assert acc["sfm"]["median_m"] < 0.30
-    assert acc["slam"]["median_m"] < 0.60
-    assert acc["dense"]["median_m"] < 0.60
-    assert acc["disparity"]["median_m"] < 0.40
+    # About 1.5x the medians / p90s measured on this tiny scene (short baselines, forward motion) with
+    # patch-aligned observations and sub-pixel disparities; see `cyberloc bench mapping`.
+    assert acc["sfm"]["median_m"] < 0.10 and acc["sfm"]["p90_m"] < 0.90
+    assert acc["slam"]["median_m"] < 0.11 and acc["slam"]["p90_m"] < 0.65
+    assert acc["dense"]["median_m"] < 0.19 and acc["dense"]["p90_m"] < 1.40
+    assert acc["disparity"]["median_m"] < 0.06 and acc["disparity"]["p90_m"] < 0.75
     for kind in acc:
         assert acc[kind]["points"] > 100
 
