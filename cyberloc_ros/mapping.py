@@ -69,8 +69,12 @@ class MappingConfig:
     # Align every observation of a track with its first view before the final triangulation (sub-pixel).
     refine_observations: bool = True
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
-    refined_max_reproj_px: float = 0.5  # aligned observations agree to ~0.2 px: the final filter can be tight
+    refined_max_reproj_px: float = 0.75  # aligned observations agree to a fraction of a pixel: a tighter final filter
     keep_unaligned: bool = False  # an observation whose alignment fails stays at its detection (else: dropped)
+    # sfm and dense: look for every point in the database frames that do not observe it (guided matching),
+    extend_tracks: bool = True
+    extend_max_scale: float = 2.5  # ... where it looks at most this much larger or smaller than in its first view,
+    reject_unverified: bool = True  # and drop a point predicted in two or more of them but found in none
     slam_fb_threshold_px: float = 0.5  # KLT forward-backward consistency
     slam_merge_radius_px: float = 1.5  # a keyframe keypoint this close to a track joins it
     slam_max_tracks: int = 3000
@@ -184,50 +188,142 @@ def _select_pairs(db: RetrievalDatabase, poses: np.ndarray, cfg: MappingConfig) 
 
 
 def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingConfig,  # noqa: N803
-                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None
+                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None, extend: bool = False
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """DLT, coarse filter, patch alignment, DLT + structure-only BA, filter.
+    """DLT, coarse filter, patch alignment, DLT + structure-only BA, track extension, filter.
 
-    Returns (points (P,3), point_of_track (T,) or -1, views (P,), kept observations (M,) bool).
+    With `extend`, every point is also looked for (by patch alignment) in the frames of `poses`
+    that do not observe it. Returns (points (P,3), point_of_track (T,) or -1, views (P,),
+    kept observations (M,) bool).
     """
     flt = replace(cfg.track_filter, min_observations=min_views, max_depth_m=cfg.max_depth_m)
     if tracks.num_points == 0:
         return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, bool)
-    obs_uv = tracks.obs_uv
-    x = triangulate_dlt(poses, K, tracks.obs_point, tracks.obs_frame, obs_uv, tracks.num_points)
-    keep_p, keep_o = filter_tracks(poses, K, x, tracks.obs_point, tracks.obs_frame, obs_uv,
+    obs_point, obs_frame, obs_uv = tracks.obs_point, tracks.obs_frame, tracks.obs_uv
+    x = triangulate_dlt(poses, K, obs_point, obs_frame, obs_uv, tracks.num_points)
+    keep_p, keep_o = filter_tracks(poses, K, x, obs_point, obs_frame, obs_uv,
                                    replace(flt, max_reproj_px=4 * flt.max_reproj_px))
     aligned = np.zeros(len(obs_uv), bool)
-    if cfg.refine_observations and image_of is not None:
+    refine = cfg.refine_observations and image_of is not None
+    if refine:
         o = np.flatnonzero(keep_o)
-        _, z = reprojection_errors(poses, K, np.where(keep_p[:, None], x, 0.0), tracks.obs_point[o],
-                                   tracks.obs_frame[o], obs_uv[o])
-        uv_ref, ok = refine_track_observations(image_of, tracks.obs_point[o], tracks.obs_frame[o], obs_uv[o], z,
-                                               cfg.alignment)
+        _, z = reprojection_errors(poses, K, np.where(keep_p[:, None], x, 0.0), obs_point[o], obs_frame[o], obs_uv[o])
+        uv_ref, ok = refine_track_observations(image_of, obs_point[o], obs_frame[o], obs_uv[o], z, cfg.alignment)
         obs_uv = obs_uv.copy()
         obs_uv[o] = uv_ref
         aligned[o[ok]] = True
         if not cfg.keep_unaligned:
             keep_o[o[~ok]] = False
-        x = triangulate_dlt(poses, K, tracks.obs_point[keep_o], tracks.obs_frame[keep_o], obs_uv[keep_o],
-                            tracks.num_points)
+        x = triangulate_dlt(poses, K, obs_point[keep_o], obs_frame[keep_o], obs_uv[keep_o], tracks.num_points)
     o = np.flatnonzero(keep_o)
-    x = refine_points(poses, K, np.where(np.isfinite(x), x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
-                      obs_uv[o])
-    if aligned.any():
-        # Aligned observations agree to a fraction of a pixel: hold them to a tighter reprojection bound.
-        err, _ = reprojection_errors(poses, K, np.where(np.isfinite(x), x, 0.0), tracks.obs_point[o],
-                                     tracks.obs_frame[o], obs_uv[o])
-        o = o[~(aligned[o] & (err > cfg.refined_max_reproj_px))]
-        x = refine_points(poses, K, np.where(np.isfinite(x), x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
-                          obs_uv[o])
-    keep_p, keep_o2 = filter_tracks(poses, K, x, tracks.obs_point[o], tracks.obs_frame[o], obs_uv[o], flt)
+    x = np.where(np.isfinite(x), x, 0.0)
+    if refine:
+        x, gate = _refine_and_gate(poses, K, x, obs_point[o], obs_frame[o], obs_uv[o], aligned[o], cfg)
+        o = o[gate]
+    else:
+        x = refine_points(poses, K, x, obs_point[o], obs_frame[o], obs_uv[o])
+    m_p, m_f, m_uv = obs_point[o], obs_frame[o], obs_uv[o]
+    unverified = np.zeros(tracks.num_points, bool)
+    if refine and extend and cfg.extend_tracks:
+        keep_p, _ = filter_tracks(poses, K, x, m_p, m_f, m_uv, flt)
+        new_p, new_f, new_uv, predicted = _extend_tracks(poses, K, x, keep_p, m_p, m_f, m_uv, image_of, cfg)
+        verified = np.bincount(new_p, minlength=tracks.num_points)
+        unverified = keep_p & (predicted >= 2) & (verified == 0)
+        m_p, m_f, m_uv = np.concatenate([m_p, new_p]), np.concatenate([m_f, new_f]), np.concatenate([m_uv, new_uv])
+        x, gate = _refine_and_gate(poses, K, x, m_p, m_f, m_uv,
+                                   np.concatenate([aligned[o], np.ones(len(new_p), bool)]), cfg)
+        m_p, m_f, m_uv = m_p[gate], m_f[gate], m_uv[gate]
+        gate_orig = gate[:len(o)]
+        o = o[gate_orig]
+    keep_p, keep_o2 = filter_tracks(poses, K, x, m_p, m_f, m_uv, flt)
+    if cfg.reject_unverified:
+        keep_p &= ~unverified
+        keep_o2 &= keep_p[m_p]
     point_of_track = np.full(tracks.num_points, -1, np.int64)
     point_of_track[keep_p] = np.arange(int(keep_p.sum()))
-    views = np.bincount(tracks.obs_point[o][keep_o2], minlength=tracks.num_points)[keep_p].astype(np.int32)
+    views = np.bincount(m_p[keep_o2], minlength=tracks.num_points)[keep_p].astype(np.int32)
     kept = np.zeros(len(tracks.obs_point), bool)
-    kept[o[keep_o2]] = True
+    kept[o[keep_o2[:len(o)]]] = True
     return x[keep_p], point_of_track, views, kept
+
+
+def _refine_and_gate(poses: np.ndarray, K: np.ndarray, x: np.ndarray, obs_point: np.ndarray,  # noqa: N803
+                     obs_frame: np.ndarray, obs_uv: np.ndarray, aligned: np.ndarray, cfg: MappingConfig
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Structure-only BA, then drop aligned observations beyond `refined_max_reproj_px` and refine again.
+
+    Aligned observations agree to a fraction of a pixel, so they are held to a tighter bound than
+    detections. Returns (points (P, 3), kept observations (M,) bool).
+    """
+    x = refine_points(poses, K, x, obs_point, obs_frame, obs_uv)
+    err, _ = reprojection_errors(poses, K, np.where(np.isfinite(x), x, 0.0), obs_point, obs_frame, obs_uv)
+    gate = ~(aligned & (err > cfg.refined_max_reproj_px))
+    x = refine_points(poses, K, np.where(np.isfinite(x), x, 0.0), obs_point[gate], obs_frame[gate], obs_uv[gate])
+    return x, gate
+
+
+def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np.ndarray,  # noqa: N803
+                   obs_point: np.ndarray, obs_frame: np.ndarray, obs_uv: np.ndarray,
+                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Guided matching: each point's first observation patch-aligned at its projection in every frame without one.
+
+    Only frames near the first view (distance, viewing angle, scale change) where the point projects
+    inside the image, above the hood, are tried. Returns the found observations (obs_point (K,),
+    obs_frame (K,), obs_uv (K, 2)) and per point (P,) how many frames were tried.
+    """
+    num = len(x)
+    predicted = np.zeros(num, np.int64)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), predicted)
+    pts = np.flatnonzero(point_ok)
+    if len(pts) == 0:
+        return empty
+    first = np.full(num, -1, np.int64)
+    first[obs_point[::-1]] = np.arange(len(obs_point))[::-1]
+    ref = first[pts]
+    ref_frame = obs_frame[ref]
+    n_frames = len(poses)
+    observed = np.unique(obs_point * n_frames + obs_frame)
+    img0 = image_of(int(ref_frame[0]))
+    h, w = img0.shape
+    margin = cfg.alignment.half_size_px + 2
+    bottom = h - cfg.features.preprocess.hood_rows - margin
+    centers, axes = poses[:, :3, 3], poses[:, :3, 2]
+    cam_from_world = np.linalg.inv(poses)
+    z_ref = np.einsum("ij,ij->i", cam_from_world[ref_frame, 2, :3], x[pts]) + cam_from_world[ref_frame, 2, 3]
+    cos_max = np.cos(np.radians(cfg.pair_max_angle_deg))
+    c_p, c_f, c_uv, c_scale = [], [], [], []
+    for f in range(n_frames):
+        pc = x[pts] @ cam_from_world[f, :3, :3].T + cam_from_world[f, :3, 3]
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.c_[K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]]
+            scale = z_ref / z
+        cand = ((z >= cfg.track_filter.min_depth_m) & (z <= cfg.max_depth_m)
+                & (uv[:, 0] >= margin) & (uv[:, 0] < w - margin) & (uv[:, 1] >= margin) & (uv[:, 1] < bottom)
+                & (scale > 1 / cfg.extend_max_scale) & (scale < cfg.extend_max_scale)
+                & (np.linalg.norm(centers[ref_frame] - centers[f], axis=1) <= cfg.pair_max_distance_m)
+                & (axes[ref_frame] @ axes[f] >= cos_max)
+                & ~np.isin(pts * n_frames + f, observed))
+        c_p.append(pts[cand])
+        c_f.append(np.full(int(cand.sum()), f, np.int64))
+        c_uv.append(uv[cand])
+        c_scale.append(scale[cand])
+    cp, cf, cuv, cs = (np.concatenate(a) for a in (c_p, c_f, c_uv, c_scale))
+    np.add.at(predicted, cp, 1)
+    found = np.zeros(len(cp), bool)
+    out_uv = cuv.copy()
+    rf = obs_frame[first[cp]]
+    key = rf * n_frames + cf
+    order = np.argsort(key, kind="stable")
+    for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
+        if len(grp) == 0:
+            continue
+        uv_new, ok = align_patches(image_of(int(rf[grp[0]])), image_of(int(cf[grp[0]])), obs_uv[first[cp[grp]]],
+                                   cuv[grp], cs[grp], cfg.alignment)
+        out_uv[grp] = uv_new
+        found[grp] = ok
+    return cp[found], cf[found], out_uv[found], predicted
 
 
 def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: np.ndarray, kept: np.ndarray,
@@ -257,7 +353,8 @@ def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: n
             m = m[err < cfg.epipolar_threshold_px]  # epipolar pruning with the known poses
         matches.append(m)
     tracks = build_tracks(np.diff(offsets), pairs, matches, [f.keypoints for f in feats])
-    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__)
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
+                                         extend=True)
     return pts, _kp_point_from_tracks(tracks, pot, offsets, kept), views
 
 
@@ -421,7 +518,8 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
     n_nodes = rows * cols
     tracks = build_tracks(np.full(len(images), n_nodes), np.array(pair_list, np.int64).reshape(-1, 2), match_list,
                           [node_uv.astype(np.float64)] * len(images))
-    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__)
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
+                                         extend=True)
     # Keep only grid nodes that carry a point; describe them with upright RootSIFT.
     used_nodes: list[np.ndarray] = [np.zeros(0, np.int64)] * len(images)
     node_point: list[np.ndarray] = [np.zeros(0, np.int32)] * len(images)

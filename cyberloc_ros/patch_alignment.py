@@ -25,7 +25,7 @@ class AlignmentConfig:
     half_size_px: int = 9  # patch of (2h+1)^2 pixels; 6 leaves grid nodes on weak texture poorly constrained
     iterations: int = 15
     max_shift_px: float = 3.0  # a refined position farther than this from the detection is rejected
-    min_ncc: float = 0.8  # Gaussian-weighted normalised cross-correlation after alignment
+    min_ncc: float = 0.7  # Gaussian-weighted normalised cross-correlation after alignment (0.8 loses night views)
     chunk: int = 4000
 
 
@@ -109,7 +109,9 @@ def _align_chunk(a: np.ndarray, b: np.ndarray, gx: np.ndarray, gy: np.ndarray, u
         t[idx] += d[:, 4:6]
         gain[idx] += d[:, 6]
         bias[idx] += d[:, 7]
-        active[idx] = np.abs(d[:, 4:6]).max(axis=1) > 1e-3
+        # Converged, or wandered so far that the shift test below rejects it anyway.
+        active[idx] = ((np.abs(d[:, 4:6]).max(axis=1) > 1e-3)
+                       & (np.linalg.norm(t[idx] - uv_init[idx], axis=1) <= 2 * cfg.max_shift_px))
     xb = t[:, 0:1] + m[:, 0, 0:1] * ox + m[:, 0, 1:2] * oy
     yb = t[:, 1:2] + m[:, 1, 0:1] * ox + m[:, 1, 1:2] * oy
     ib = _sample(b, xb, yb)

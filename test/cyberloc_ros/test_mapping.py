@@ -37,10 +37,11 @@ def test_each_kind_is_accurate_against_the_renderer_geometry(built_map: tuple[Ma
     store, scene = built_map
     acc = summarize_errors(point_errors(store, scene, store.session, max_range_m=30.0))
     # About 1.5x the medians / p90s measured on this tiny scene (short baselines, forward motion) with
-    # patch-aligned observations and sub-pixel disparities; see `cyberloc bench mapping`.
-    assert acc["sfm"]["median_m"] < 0.10 and acc["sfm"]["p90_m"] < 0.90
-    assert acc["slam"]["median_m"] < 0.11 and acc["slam"]["p90_m"] < 0.65
-    assert acc["dense"]["median_m"] < 0.19 and acc["dense"]["p90_m"] < 1.40
+    # patch-aligned observations, guided track extension and sub-pixel disparities (measured: sfm
+    # 0.067 / 0.45 m, slam 0.084 / 0.59, dense 0.090 / 0.55, disparity 0.039 / 0.51); see `cyberloc bench mapping`.
+    assert acc["sfm"]["median_m"] < 0.10 and acc["sfm"]["p90_m"] < 0.70
+    assert acc["slam"]["median_m"] < 0.12 and acc["slam"]["p90_m"] < 0.90
+    assert acc["dense"]["median_m"] < 0.135 and acc["dense"]["p90_m"] < 0.85
     assert acc["disparity"]["median_m"] < 0.06 and acc["disparity"]["p90_m"] < 0.75
     for kind in acc:
         assert acc[kind]["points"] > 100
