@@ -96,7 +96,8 @@ class MappingConfig:
         bad = [k for k in self.kinds if k not in ALL_KINDS]
         if bad or not self.kinds:
             raise MappingError(f"unknown map kinds {bad or '(none)'}; choose from {', '.join(ALL_KINDS)}")
-        if self.pairs_per_frame < 1 or self.dense_grid_px < 2 or self.workers < 1:
+        if (self.pairs_per_frame < 1 or self.dense_grid_px < 2 or self.workers < 1 or self.extend_max_scale <= 1.0
+                or self.refined_max_reproj_px <= 0.0):
             raise MappingError(f"invalid mapping config {self}")
 
 

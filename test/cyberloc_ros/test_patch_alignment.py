@@ -100,3 +100,19 @@ def test_track_observations_move_to_their_reference_view_and_references_stay(rng
     assert keep.all()
     np.testing.assert_array_equal(uv[obs_frame == 0], noisy[obs_frame == 0])
     np.testing.assert_allclose(uv[obs_frame > 0], truth[obs_frame > 0], atol=0.06)
+
+
+def test_keypoint_disparities_are_refined_to_a_fraction_of_a_pixel(rng: np.random.Generator) -> None:
+    from cyberloc_ros.mapping import MappingConfig, _refine_disparity
+
+    tex = _Texture(rng)
+    disparity = 7.3  # a fronto-parallel wall: the right image shows the left pixel x at x - 7.3
+    left = tex.render(np.eye(2), np.zeros(2))
+    right = tex.render(np.eye(2), np.array([disparity, 0.0]))
+    uv = _interior_points(rng, 120, left.shape)
+    coarse = disparity + rng.uniform(-0.6, 0.6, len(uv))  # a stereo matcher's integer-ish estimate
+    coarse[:5] = np.nan  # no stereo match there
+    refined = _refine_disparity(left, right, uv, coarse, MappingConfig())
+    assert np.isnan(refined[:5]).all()
+    assert np.isfinite(refined[5:]).all()
+    np.testing.assert_allclose(refined[5:], disparity, atol=0.06)
