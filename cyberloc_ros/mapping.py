@@ -30,9 +30,18 @@ from cyberloc_ros.features import (
     preprocess,
 )
 from cyberloc_ros.mapstore import MapWriter
+from cyberloc_ros.patch_alignment import AlignmentConfig, align_patches, refine_track_observations
 from cyberloc_ros.retrieval import RetrievalDatabase, learn_vocabulary, vlad
 from cyberloc_ros.session import SessionData
-from cyberloc_ros.triangulation import TrackFilter, Tracks, build_tracks, filter_tracks, refine_points, triangulate_dlt
+from cyberloc_ros.triangulation import (
+    TrackFilter,
+    Tracks,
+    build_tracks,
+    filter_tracks,
+    refine_points,
+    reprojection_errors,
+    triangulate_dlt,
+)
 from cyberloc_ros.twoview import relative_pose, sampson_errors_px
 
 __all__ = ["ALL_KINDS", "PRESETS", "MapBuildReport", "MappingConfig", "MappingError", "build_map"]
@@ -57,6 +66,15 @@ class MappingConfig:
     pair_max_angle_deg: float = 60.0
     epipolar_threshold_px: float = 2.0
     track_filter: TrackFilter = field(default_factory=TrackFilter)
+    # Align every observation of a track with its first view before the final triangulation (sub-pixel).
+    refine_observations: bool = True
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    refined_max_reproj_px: float = 0.75  # aligned observations agree to a fraction of a pixel: a tighter final filter
+    keep_unaligned: bool = False  # an observation whose alignment fails stays at its detection (else: dropped)
+    # sfm and dense: look for every point in the database frames that do not observe it (guided matching),
+    extend_tracks: bool = True
+    extend_max_scale: float = 2.5  # ... where it looks at most this much larger or smaller than in its first view,
+    reject_unverified: bool = True  # and drop a point predicted in two or more of them but found in none
     slam_fb_threshold_px: float = 0.5  # KLT forward-backward consistency
     slam_merge_radius_px: float = 1.5  # a keyframe keypoint this close to a track joins it
     slam_max_tracks: int = 3000
@@ -68,6 +86,7 @@ class MappingConfig:
     stereo_onnx: str | None = None  # (1,1,H,W) x2 -> (1,1,H,W) disparity; SGBM otherwise
     stereo_num_disparities: int = 128
     stereo_lr_threshold_px: float = 1.0
+    stereo_row_tolerance_px: float = 0.3  # rectified pair: an aligned patch must stay on its row
     max_depth_m: float = 80.0
     workers: int = 2
     seed: int = 0
@@ -77,7 +96,8 @@ class MappingConfig:
         bad = [k for k in self.kinds if k not in ALL_KINDS]
         if bad or not self.kinds:
             raise MappingError(f"unknown map kinds {bad or '(none)'}; choose from {', '.join(ALL_KINDS)}")
-        if self.pairs_per_frame < 1 or self.dense_grid_px < 2 or self.workers < 1:
+        if (self.pairs_per_frame < 1 or self.dense_grid_px < 2 or self.workers < 1 or self.extend_max_scale <= 1.0
+                or self.refined_max_reproj_px <= 0.0):
             raise MappingError(f"invalid mapping config {self}")
 
 
@@ -169,30 +189,150 @@ def _select_pairs(db: RetrievalDatabase, poses: np.ndarray, cfg: MappingConfig) 
 
 
 def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingConfig,  # noqa: N803
-                 min_views: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """DLT + structure-only BA + filtering; returns (points (P,3), point_of_track (T,) or -1, views (P,))."""
+                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None, extend: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """DLT, coarse filter, patch alignment, DLT + structure-only BA, track extension, filter.
+
+    With `extend`, every point is also looked for (by patch alignment) in the frames of `poses`
+    that do not observe it. Returns (points (P,3), point_of_track (T,) or -1, views (P,),
+    kept observations (M,) bool).
+    """
     flt = replace(cfg.track_filter, min_observations=min_views, max_depth_m=cfg.max_depth_m)
     if tracks.num_points == 0:
-        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int32)
-    x = triangulate_dlt(poses, K, tracks.obs_point, tracks.obs_frame, tracks.obs_uv, tracks.num_points)
-    keep_p, keep_o = filter_tracks(poses, K, x, tracks.obs_point, tracks.obs_frame, tracks.obs_uv,
+        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, bool)
+    obs_point, obs_frame, obs_uv = tracks.obs_point, tracks.obs_frame, tracks.obs_uv
+    x = triangulate_dlt(poses, K, obs_point, obs_frame, obs_uv, tracks.num_points)
+    keep_p, keep_o = filter_tracks(poses, K, x, obs_point, obs_frame, obs_uv,
                                    replace(flt, max_reproj_px=4 * flt.max_reproj_px))
-    o = keep_o
-    x = refine_points(poses, K, np.where(keep_p[:, None], x, 0.0), tracks.obs_point[o], tracks.obs_frame[o],
-                      tracks.obs_uv[o])
-    keep_p, keep_o2 = filter_tracks(poses, K, x, tracks.obs_point[o], tracks.obs_frame[o], tracks.obs_uv[o], flt)
+    aligned = np.zeros(len(obs_uv), bool)
+    refine = cfg.refine_observations and image_of is not None
+    if refine:
+        o = np.flatnonzero(keep_o)
+        _, z = reprojection_errors(poses, K, np.where(keep_p[:, None], x, 0.0), obs_point[o], obs_frame[o], obs_uv[o])
+        uv_ref, ok = refine_track_observations(image_of, obs_point[o], obs_frame[o], obs_uv[o], z, cfg.alignment)
+        obs_uv = obs_uv.copy()
+        obs_uv[o] = uv_ref
+        aligned[o[ok]] = True
+        if not cfg.keep_unaligned:
+            keep_o[o[~ok]] = False
+        x = triangulate_dlt(poses, K, obs_point[keep_o], obs_frame[keep_o], obs_uv[keep_o], tracks.num_points)
+    o = np.flatnonzero(keep_o)
+    x = np.where(np.isfinite(x), x, 0.0)
+    if refine:
+        x, gate = _refine_and_gate(poses, K, x, obs_point[o], obs_frame[o], obs_uv[o], aligned[o], cfg)
+        o = o[gate]
+    else:
+        x = refine_points(poses, K, x, obs_point[o], obs_frame[o], obs_uv[o])
+    m_p, m_f, m_uv = obs_point[o], obs_frame[o], obs_uv[o]
+    unverified = np.zeros(tracks.num_points, bool)
+    if refine and extend and cfg.extend_tracks:
+        keep_p, _ = filter_tracks(poses, K, x, m_p, m_f, m_uv, flt)
+        new_p, new_f, new_uv, predicted = _extend_tracks(poses, K, x, keep_p, m_p, m_f, m_uv, image_of, cfg)
+        verified = np.bincount(new_p, minlength=tracks.num_points)
+        unverified = keep_p & (predicted >= 2) & (verified == 0)
+        m_p, m_f, m_uv = np.concatenate([m_p, new_p]), np.concatenate([m_f, new_f]), np.concatenate([m_uv, new_uv])
+        x, gate = _refine_and_gate(poses, K, x, m_p, m_f, m_uv,
+                                   np.concatenate([aligned[o], np.ones(len(new_p), bool)]), cfg)
+        m_p, m_f, m_uv = m_p[gate], m_f[gate], m_uv[gate]
+        gate_orig = gate[:len(o)]
+        o = o[gate_orig]
+    keep_p, keep_o2 = filter_tracks(poses, K, x, m_p, m_f, m_uv, flt)
+    if cfg.reject_unverified:
+        keep_p &= ~unverified
+        keep_o2 &= keep_p[m_p]
     point_of_track = np.full(tracks.num_points, -1, np.int64)
     point_of_track[keep_p] = np.arange(int(keep_p.sum()))
-    views = np.bincount(tracks.obs_point[o][keep_o2], minlength=tracks.num_points)[keep_p].astype(np.int32)
-    return x[keep_p], point_of_track, views
+    views = np.bincount(m_p[keep_o2], minlength=tracks.num_points)[keep_p].astype(np.int32)
+    kept = np.zeros(len(tracks.obs_point), bool)
+    kept[o[keep_o2[:len(o)]]] = True
+    return x[keep_p], point_of_track, views, kept
 
 
-def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: np.ndarray,
+def _refine_and_gate(poses: np.ndarray, K: np.ndarray, x: np.ndarray, obs_point: np.ndarray,  # noqa: N803
+                     obs_frame: np.ndarray, obs_uv: np.ndarray, aligned: np.ndarray, cfg: MappingConfig
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Structure-only BA, then drop aligned observations beyond `refined_max_reproj_px` and refine again.
+
+    Aligned observations agree to a fraction of a pixel, so they are held to a tighter bound than
+    detections. Returns (points (P, 3), kept observations (M,) bool).
+    """
+    x = refine_points(poses, K, x, obs_point, obs_frame, obs_uv)
+    err, _ = reprojection_errors(poses, K, np.where(np.isfinite(x), x, 0.0), obs_point, obs_frame, obs_uv)
+    gate = ~(aligned & (err > cfg.refined_max_reproj_px))
+    x = refine_points(poses, K, np.where(np.isfinite(x), x, 0.0), obs_point[gate], obs_frame[gate], obs_uv[gate])
+    return x, gate
+
+
+def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np.ndarray,  # noqa: N803
+                   obs_point: np.ndarray, obs_frame: np.ndarray, obs_uv: np.ndarray,
+                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Guided matching: each point's first observation patch-aligned at its projection in every frame without one.
+
+    Only frames near the first view (distance, viewing angle, scale change) where the point projects
+    inside the image, above the hood, are tried. Returns the found observations (obs_point (K,),
+    obs_frame (K,), obs_uv (K, 2)) and per point (P,) how many frames were tried.
+    """
+    num = len(x)
+    predicted = np.zeros(num, np.int64)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), predicted)
+    pts = np.flatnonzero(point_ok)
+    if len(pts) == 0:
+        return empty
+    first = np.full(num, -1, np.int64)
+    first[obs_point[::-1]] = np.arange(len(obs_point))[::-1]
+    ref = first[pts]
+    ref_frame = obs_frame[ref]
+    n_frames = len(poses)
+    observed = np.unique(obs_point * n_frames + obs_frame)
+    img0 = image_of(int(ref_frame[0]))
+    h, w = img0.shape
+    margin = cfg.alignment.half_size_px + 2
+    bottom = h - cfg.features.preprocess.hood_rows - margin
+    centers, axes = poses[:, :3, 3], poses[:, :3, 2]
+    cam_from_world = np.linalg.inv(poses)
+    z_ref = np.einsum("ij,ij->i", cam_from_world[ref_frame, 2, :3], x[pts]) + cam_from_world[ref_frame, 2, 3]
+    cos_max = np.cos(np.radians(cfg.pair_max_angle_deg))
+    c_p, c_f, c_uv, c_scale = [], [], [], []
+    for f in range(n_frames):
+        pc = x[pts] @ cam_from_world[f, :3, :3].T + cam_from_world[f, :3, 3]
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.c_[K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]]
+            scale = z_ref / z
+        cand = ((z >= cfg.track_filter.min_depth_m) & (z <= cfg.max_depth_m)
+                & (uv[:, 0] >= margin) & (uv[:, 0] < w - margin) & (uv[:, 1] >= margin) & (uv[:, 1] < bottom)
+                & (scale > 1 / cfg.extend_max_scale) & (scale < cfg.extend_max_scale)
+                & (np.linalg.norm(centers[ref_frame] - centers[f], axis=1) <= cfg.pair_max_distance_m)
+                & (axes[ref_frame] @ axes[f] >= cos_max)
+                & ~np.isin(pts * n_frames + f, observed))
+        c_p.append(pts[cand])
+        c_f.append(np.full(int(cand.sum()), f, np.int64))
+        c_uv.append(uv[cand])
+        c_scale.append(scale[cand])
+    cp, cf, cuv, cs = (np.concatenate(a) for a in (c_p, c_f, c_uv, c_scale))
+    np.add.at(predicted, cp, 1)
+    found = np.zeros(len(cp), bool)
+    out_uv = cuv.copy()
+    rf = obs_frame[first[cp]]
+    key = rf * n_frames + cf
+    order = np.argsort(key, kind="stable")
+    for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
+        if len(grp) == 0:
+            continue
+        uv_new, ok = align_patches(image_of(int(rf[grp[0]])), image_of(int(cf[grp[0]])), obs_uv[first[cp[grp]]],
+                                   cuv[grp], cs[grp], cfg.alignment)
+        out_uv[grp] = uv_new
+        found[grp] = ok
+    return cp[found], cf[found], out_uv[found], predicted
+
+
+def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: np.ndarray, kept: np.ndarray,
                           frame_subset: np.ndarray | None = None) -> np.ndarray:
-    """Per-keypoint point id (N,) for the keypoint sets indexed by `offsets` (frames of `tracks`)."""
+    """Per-keypoint point id (N,) for the keypoint sets indexed by `offsets`: only observations kept by the filter."""
     kp_point = np.full(int(offsets[-1]), -1, np.int32)
     pid = point_of_track[tracks.obs_point]
-    ok = pid >= 0
+    ok = (pid >= 0) & kept
     frames = tracks.obs_frame[ok] if frame_subset is None else frame_subset[tracks.obs_frame[ok]]
     sel = frames >= 0
     kp_point[offsets[frames[sel]] + tracks.obs_kp[ok][sel]] = pid[ok][sel]
@@ -203,7 +343,8 @@ def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: n
 
 
 def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: np.ndarray,  # noqa: N803
-               cfg: MappingConfig, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     matches = []
     for a, b in _progress(pairs, "sfm: match pairs", cfg):
         m = match_descriptors(feats[a].descriptors, feats[b].descriptors, cfg.features.match_ratio)
@@ -213,8 +354,9 @@ def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: n
             m = m[err < cfg.epipolar_threshold_px]  # epipolar pruning with the known poses
         matches.append(m)
     tracks = build_tracks(np.diff(offsets), pairs, matches, [f.keypoints for f in feats])
-    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=2)
-    return pts, _kp_point_from_tracks(tracks, pot, offsets), views
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
+                                         extend=True)
+    return pts, _kp_point_from_tracks(tracks, pot, offsets, kept), views
 
 
 def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features], offsets: np.ndarray,
@@ -294,10 +436,11 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
     t = np.concatenate(obs_t)
     tracks = Tracks(obs_point=t, obs_frame=np.concatenate(obs_f).astype(np.int64), obs_kp=np.zeros(len(t), np.int64),
                     obs_uv=np.concatenate(obs_uv).astype(np.float64), num_points=next_id)
-    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=3)
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=3,
+                                         image_of=lambda i: session.images0[frames[i]])
     key_kp = np.concatenate(obs_key_kp)
     kp_point = np.full(int(offsets[-1]), -1, np.int32)
-    has = (key_kp >= 0) & (pot[t] >= 0)
+    has = (key_kp >= 0) & (pot[t] >= 0) & kept
     kp_point[key_kp[has]] = pot[t[has]]
     return pts, kp_point, views
 
@@ -376,12 +519,13 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
     n_nodes = rows * cols
     tracks = build_tracks(np.full(len(images), n_nodes), np.array(pair_list, np.int64).reshape(-1, 2), match_list,
                           [node_uv.astype(np.float64)] * len(images))
-    pts, pot, views = _triangulate(poses, K, tracks, cfg, min_views=2)
+    pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
+                                         extend=True)
     # Keep only grid nodes that carry a point; describe them with upright RootSIFT.
     used_nodes: list[np.ndarray] = [np.zeros(0, np.int64)] * len(images)
     node_point: list[np.ndarray] = [np.zeros(0, np.int32)] * len(images)
     pid = pot[tracks.obs_point]
-    ok = pid >= 0
+    ok = (pid >= 0) & kept
     for f in range(len(images)):
         sel = ok & (tracks.obs_frame == f)
         used_nodes[f] = tracks.obs_kp[sel]
@@ -430,6 +574,26 @@ def _stereo_depth(img0: np.ndarray, img1: np.ndarray, cfg: MappingConfig, stereo
     return np.where(valid, left, np.nan)
 
 
+def _refine_disparity(img0: np.ndarray, img1: np.ndarray, uv: np.ndarray, disparity: np.ndarray,
+                      cfg: MappingConfig) -> np.ndarray:
+    """Sub-pixel disparity (N,) at keypoints `uv` (N, 2): each left patch aligned in the right image.
+
+    Starts from the stereo matcher's disparity; an alignment that fails, leaves the row, or moves
+    farther than one pixel from that disparity marks the keypoint invalid (NaN).
+    """
+    out = np.full(len(uv), np.nan)
+    fin = np.flatnonzero(np.isfinite(disparity))
+    if len(fin) == 0:
+        return out
+    uv0 = np.asarray(uv, np.float64)[fin]
+    init = uv0 - np.c_[disparity[fin], np.zeros(len(fin))]
+    uv1, ok = align_patches(img0, img1, uv0, init, config=cfg.alignment)
+    refined = uv0[:, 0] - uv1[:, 0]
+    ok &= (np.abs(uv1[:, 1] - uv0[:, 1]) <= cfg.stereo_row_tolerance_px) & (np.abs(refined - disparity[fin]) <= 1.0)
+    out[fin[ok]] = refined[ok]
+    return out
+
+
 def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray, feats: list[Features],
                      cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A 3D point for every database keypoint with a valid stereo disparity (bilinear, consistent)."""
@@ -460,6 +624,8 @@ def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray
             wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
             val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
             d[inb] = val
+        if cfg.refine_observations:
+            d = _refine_disparity(session.images0[int(ns)], session.images1[int(ns)], uv, d, cfg)
         z = fx * baseline / d
         valid = np.isfinite(z) & (z > 0) & (z <= cfg.max_depth_m)
         pc = np.stack([(uv[valid, 0] - cx) / fx * z[valid], (uv[valid, 1] - cy) / fy * z[valid], z[valid]], axis=1)
@@ -515,7 +681,7 @@ def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig |
     report.counts["pairs"] = len(pairs)
 
     builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
-        "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets),
+        "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets, images),
         "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg),
         "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg),
     }
