@@ -66,13 +66,15 @@ class MappingConfig:
     pair_max_angle_deg: float = 60.0
     epipolar_threshold_px: float = 2.0
     track_filter: TrackFilter = field(default_factory=TrackFilter)
-    # Align every observation of a track with its first view before the final triangulation (sub-pixel).
-    refine_observations: bool = True
+    # Align every observation of a track with its first view before the final triangulation, and each
+    # disparity keypoint in the right image (sub-pixel; preset "precise": 2-4x smaller point errors on the
+    # synthetic scene, 2-4x longer builds, fewer points at night).
+    refine_observations: bool = False
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     refined_max_reproj_px: float = 0.75  # aligned observations agree to a fraction of a pixel: a tighter final filter
     keep_unaligned: bool = False  # an observation whose alignment fails stays at its detection (else: dropped)
     # sfm and dense: look for every point in the database frames that do not observe it (guided matching),
-    extend_tracks: bool = True
+    extend_tracks: bool = False  # (needs refine_observations)
     extend_max_scale: float = 2.5  # ... where it looks at most this much larger or smaller than in its first view,
     reject_unverified: bool = True  # and drop a point predicted in two or more of them but found in none
     slam_fb_threshold_px: float = 0.5  # KLT forward-backward consistency
@@ -104,7 +106,9 @@ class MappingConfig:
 PRESETS: dict[str, MappingConfig] = {
     "fast": MappingConfig(pairs_per_frame=5, features=FeatureConfig(max_keypoints=1000), dense_grid_px=6),
     "default": MappingConfig(),
-    "accurate": MappingConfig(pairs_per_frame=40, features=FeatureConfig(max_keypoints=4000)),
+    "precise": MappingConfig(refine_observations=True, extend_tracks=True),
+    "accurate": MappingConfig(pairs_per_frame=40, features=FeatureConfig(max_keypoints=4000),
+                              refine_observations=True, extend_tracks=True),
 }
 
 

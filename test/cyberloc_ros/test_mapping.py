@@ -36,9 +36,35 @@ def test_all_four_kinds_and_the_retrieval_database_are_stored(built_map: tuple[M
 def test_each_kind_is_accurate_against_the_renderer_geometry(built_map: tuple[MapStore, Any]) -> None:
     store, scene = built_map
     acc = summarize_errors(point_errors(store, scene, store.session, max_range_m=30.0))
-    # About 1.5x the medians / p90s measured on this tiny scene (short baselines, forward motion) with
-    # patch-aligned observations, guided track extension and sub-pixel disparities (measured: sfm
-    # 0.067 / 0.45 m, slam 0.084 / 0.59, dense 0.090 / 0.55, disparity 0.039 / 0.51); see `cyberloc bench mapping`.
+    # Default preset (detections as they are); bounds measured on this tiny scene (short baselines,
+    # forward motion: sfm 0.148, slam 0.389, dense 0.308, disparity 0.158 m); see `cyberloc bench mapping`.
+    assert acc["sfm"]["median_m"] < 0.30
+    assert acc["slam"]["median_m"] < 0.60
+    assert acc["dense"]["median_m"] < 0.60
+    assert acc["disparity"]["median_m"] < 0.40
+    for kind in acc:
+        assert acc[kind]["points"] > 100
+
+
+@pytest.fixture(scope="module")
+def precise_map(synthetic_tiny: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> tuple[MapStore, Any]:
+    from dataclasses import replace
+
+    from cyberloc_ros.mapping import PRESETS
+
+    out = tmp_path_factory.mktemp("precise_map") / "map"
+    build_map(load_session(synthetic_tiny["bags"][synthetic_tiny["references"][0]]), out,
+              replace(PRESETS["precise"], progress=False, workers=1))
+    return MapStore.open(out), synthetic_tiny["scene"]
+
+
+def test_the_precise_preset_is_centimetre_level_against_the_renderer_geometry(
+        precise_map: tuple[MapStore, Any]) -> None:
+    store, scene = precise_map
+    acc = summarize_errors(point_errors(store, scene, store.session, max_range_m=30.0))
+    # About 1.5x the medians / p90s measured on this tiny scene with patch-aligned observations,
+    # guided track extension and sub-pixel disparities (measured: sfm 0.067 / 0.45 m, slam
+    # 0.084 / 0.59, dense 0.090 / 0.55, disparity 0.039 / 0.51).
     assert acc["sfm"]["median_m"] < 0.10 and acc["sfm"]["p90_m"] < 0.70
     assert acc["slam"]["median_m"] < 0.12 and acc["slam"]["p90_m"] < 0.90
     assert acc["dense"]["median_m"] < 0.135 and acc["dense"]["p90_m"] < 0.85
