@@ -6,6 +6,11 @@ incomplete when more than ``capacity`` stamps are pending (drop-oldest, counted 
 ``overflow``) or when its first item is ``timeout_ns`` old (``timeout``); a group behind an
 incomplete one waits for it, so consumers see stamps strictly increasing within a run.
 
+With ``ordered_streams`` (each stream comes from one publisher, in stamp order, as in the node
+graph), an incomplete stamp is also released as soon as every stream it misses has delivered a
+later stamp (``skipped``): those items can no longer come, e.g. the frames a restarted upstream
+process never saw. Without this, every frame behind such a gap would wait the full timeout.
+
 Stamps at or before the last released one are either stragglers (the key was missing when
 that stamp was released: dropped, counted as ``late``) or a time jump (the input restarted, e.g.
 a bag replayed again): the pending groups are flushed (reason ``jump``) and synchronisation
@@ -19,7 +24,7 @@ from typing import Any, Mapping
 
 __all__ = ["RELEASE_REASONS", "StampGate", "StampSynchronizer", "SyncConfig", "SyncError", "SyncGroup"]
 
-RELEASE_REASONS = ("complete", "overflow", "timeout", "flush", "jump")
+RELEASE_REASONS = ("complete", "skipped", "overflow", "timeout", "flush", "jump")
 
 
 class SyncError(ValueError):
@@ -34,6 +39,8 @@ class SyncConfig:
     capacity: int = 10  # most stamps pending; beyond it the oldest is released incomplete
     timeout_ns: int | None = 2_000_000_000  # release an incomplete stamp this long after its first item
     memory: int = 256  # released stamps remembered to tell stragglers from time jumps
+    # each stream delivers its stamps in increasing order: a stream past a stamp will not bring it
+    ordered_streams: bool = False
 
     def __post_init__(self) -> None:
         if not self.keys or len(set(self.keys)) != len(self.keys):
@@ -79,6 +86,7 @@ class StampSynchronizer:
         self._pending: dict[int, _Pending] = {}
         self._released: OrderedDict[int, frozenset[str]] = OrderedDict()
         self._last_released: int | None = None
+        self._latest: dict[str, int] = {}  # stream -> stamp of its latest item (ordered_streams)
 
     @property
     def pending(self) -> int:
@@ -100,6 +108,8 @@ class StampSynchronizer:
             out.extend(self._flush("jump"))
             self._released.clear()
             self._last_released = None
+            self._latest.clear()  # the other streams' stamps are from before the jump
+        self._latest[key] = stamp
         entry = self._pending.get(stamp)
         if entry is None:
             entry = self._pending[stamp] = _Pending(first_ns=int(now_ns), items={})
@@ -132,6 +142,8 @@ class StampSynchronizer:
             entry = self._pending[stamp]
             if len(entry.items) == len(cfg.keys):
                 reason = "complete"
+            elif cfg.ordered_streams and self._passed(stamp, entry):
+                reason = "skipped"
             elif len(self._pending) > cfg.capacity:
                 reason = "overflow"
             elif cfg.timeout_ns is not None and now_ns - entry.first_ns >= cfg.timeout_ns:
@@ -140,6 +152,10 @@ class StampSynchronizer:
                 break
             out.append(self._pop(stamp, reason))
         return out
+
+    def _passed(self, stamp: int, entry: _Pending) -> bool:
+        """Whether every stream missing at `stamp` has delivered a later stamp (so it will not bring this one)."""
+        return all(self._latest.get(k, stamp) > stamp for k in self.config.keys if k not in entry.items)
 
     def _pop(self, stamp: int, reason: str) -> SyncGroup:
         entry = self._pending.pop(stamp)

@@ -281,6 +281,7 @@ def _interesting_counters(report: dict[str, Any]) -> dict[str, int]:
     """Non-zero error / drop / rejection counters of every node, summed over the graph."""
     out: dict[str, int] = {}
     keys = ("errors", "sync_late", "sync_duplicate", "sync_time_jumps", "sync_overflow", "sync_timeout",
+            "sync_skipped",
             "rejected", "no_pose", "resets", "dropped", "time_jumps", "camera_info")
     for node, values in (report.get("diagnostics") or {}).items():
         for k, v in values.items():

@@ -333,6 +333,7 @@ class StampSync:
 
     Declares ``sync_capacity`` and ``sync_timeout_s``; `on_group` gets every released group
     (complete or not) in stamp order, inside the callback that released it.
+    Streams are taken as ordered (``SyncConfig.ordered_streams``).
     """
 
     def __init__(self, node: Node, keys: Sequence[str], on_group: Callable[[SyncGroup], None],
@@ -342,8 +343,11 @@ class StampSync:
         timeout_s = declare_parameter(node, "sync_timeout_s", float(timeout_s),
                                       "a frame waits this long for its other inputs, then goes out incomplete")
         try:
+            # Every input topic has one publisher sending in stamp order (the replay, or an upstream
+            # node releasing in stamp order), so a stream past a frame will never bring it: such a
+            # frame (e.g. one a restarted upstream node never saw) goes out at once, not after the timeout.
             self.core = StampSynchronizer(SyncConfig(keys=tuple(keys), capacity=int(capacity),
-                                                     timeout_ns=int(timeout_s * _NS)))
+                                                     timeout_ns=int(timeout_s * _NS), ordered_streams=True))
         except SyncError as err:
             raise NodeConfigError(f"invalid synchroniser parameters: {err}") from err
         self._on_group = on_group

@@ -1,7 +1,8 @@
 """`cyberloc_pnp`: one pose candidate per map from each frame's 2D-3D correspondences.
 
 Subscribes ``/cyberloc/correspondences`` and ``/cyberloc/retrieval`` (joined by stamp; a frame
-whose retrieval does not come within ``sync_timeout_s`` is solved without it: maps with nothing
+whose retrieval does not come within ``sync_timeout_s``, or never will (the retrieval stream has
+passed it, e.g. the retrieval process was down), is solved without it: maps with nothing
 retrieved then fail as "too few 2D-3D matches" instead of "no retrieval match"), and
 ``/cam0/camera_info`` + ``/cam1/camera_info`` for the rig. Publishes, with the frame's header,
 ``/cyberloc/candidates`` (one row per map, failures included) and ``/cyberloc/candidate_inliers``.

@@ -115,3 +115,36 @@ def test_invalid_configurations_are_rejected(kw: dict) -> None:
 def test_an_unknown_stream_is_rejected() -> None:
     with pytest.raises(SyncError, match="unknown stream"):
         sync().add("d", 1, None, 0)
+
+
+def test_with_ordered_streams_a_stamp_every_missing_stream_has_passed_goes_out_at_once() -> None:
+    # The frames an upstream process never saw (it was down): its streams resume at a later stamp.
+    s = sync(timeout_ns=60 * S, ordered_streams=True)
+    s.add("c", 1, "c1", 0)
+    s.add("c", 2, "c2", 0)
+    assert s.add("a", 3, "a3", S) == []  # b has not passed 1 yet: 1 still waits
+    out = s.add("b", 3, "b3", S)
+    assert [(g.stamp_ns, g.reason) for g in out] == [(1, "skipped"), (2, "skipped")]
+    assert out[0].missing == ("a", "b") and s.counts["skipped"] == 2 and s.counts["timeout"] == 0
+    assert stamps(s.add("c", 3, "c3", S)) == [3]
+    assert s.add("a", 2, "a2", S) == [] and s.counts["late"] == 1  # a straggler after all: dropped
+
+
+def test_with_ordered_streams_a_stamp_waits_for_a_stream_that_has_not_passed_it() -> None:
+    s = sync(timeout_ns=60 * S, ordered_streams=True)
+    for t in (1, 2):
+        for k in ("a", "b"):
+            s.add(k, t, k, 0)
+    assert s.pending == 2  # c is only slow: it has delivered nothing yet
+    out = s.add("c", 1, "c1", 0)
+    assert [(g.stamp_ns, g.reason) for g in out] == [(1, "complete")]
+    assert s.pending == 1  # c is at 1, not past 2
+    assert stamps(s.add("c", 2, "c2", 0)) == [2] and s.counts["skipped"] == 0
+
+
+def test_with_ordered_streams_a_time_jump_forgets_where_the_streams_were() -> None:
+    s = sync(timeout_ns=60 * S, ordered_streams=True)
+    for k in KEYS:
+        s.add(k, 100, k, 0)
+    s.add("a", 10, "a10", 0)  # the input restarted: b and c are not past 10
+    assert s.pending == 1 and s.counts["time_jumps"] == 1 and s.counts["skipped"] == 0
