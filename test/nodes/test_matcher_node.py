@@ -183,3 +183,21 @@ def test_a_frame_whose_features_never_come_gets_empty_tables_after_the_sync_time
     counts = node.diagnostics.counts
     assert counts["errors_frame"] == 1 and counts["frames_out"] == 1
     assert node.sync.core.counts["timeout"] == 1
+
+
+def test_a_frame_the_retrieval_stream_has_passed_goes_out_at_once_not_after_the_sync_timeout(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], frames: dict[str, Any]) -> None:
+    # The retrieval process was down for s1 (only its cam1 image came) and restarted before s2.
+    node, harness = start(ros_context, executor, spin, frames, sync_timeout_s=60.0)
+    s1, s2 = frames["stamps"]
+    images1 = frames["session"].images1
+    harness.pubs[IMAGE1].publish(numpy_to_image(images1[s1], "mono8", s1, "cam1", rclpy_types()))
+    harness.pubs[IMAGE1].publish(numpy_to_image(images1[s2], "mono8", s2, "cam1", rclpy_types()))
+    features, retrieval = frames["inputs"][s2]
+    harness.pubs[FEATURES].publish(structured_to_pointcloud2(features, s2, "cam0"))
+    harness.pubs[RETRIEVAL].publish(structured_to_pointcloud2(retrieval, s2, "cam0"))
+    assert spin(executor, lambda: harness.done(s1, s2), TIMEOUT_S), harness.got  # well before 60 s
+    assert len(harness.got[CORRESPONDENCES][s1]) == 0
+    np.testing.assert_array_equal(harness.got[CORRESPONDENCES][s2], frames["corr"][s2])
+    counts = node.sync.core.counts
+    assert counts["skipped"] == 1 and counts["complete"] == 1 and counts["timeout"] == 0
