@@ -130,7 +130,10 @@ def test_candidates_equal_localize_frame_and_unsolvable_frames_still_get_a_faile
     for c, e in zip(got, frame["expected"]):
         assert (c.map_id, c.ok, c.num_inliers) == (e.map_id, e.ok, e.num_inliers)
         if e.ok:
-            np.testing.assert_allclose(c.world_from_cam0, e.world_from_cam0, atol=1e-9)
+            # Same inliers and points; the poses agree to the final refinement's convergence (poselib's
+            # bundle stops at a step of 1e-8): the same optimum reached from another RANSAC model when the
+            # table's row order differs from the in-process one.
+            np.testing.assert_allclose(c.world_from_cam0, e.world_from_cam0, atol=1e-7)
             np.testing.assert_allclose(c.uv_inliers, e.uv_inliers, atol=1e-4)  # float32 pixels on the wire
             np.testing.assert_allclose(c.points_in_world, e.points_in_world, atol=0)
             gt = frame["session"].map_from_cam0_gt[stamp]
