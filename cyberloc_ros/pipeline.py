@@ -34,7 +34,7 @@ from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, refine_batch
 from cyberloc_ros.session import SessionError, load_session
 
-__all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_sequence", "run_batch"]
+__all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_inputs", "refine_sequence", "run_batch"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -146,7 +146,7 @@ def refine_sequence(res: BatchResult, config: BatchConfig) -> None:
     res.greedy = {d.stamp_ns: d.candidate for d in select_greedy(res.frames)}
     for variant in config.variants:
         t0 = time.perf_counter()
-        out = refine_batch(_refine_frames(res, res.consensus), replace(config.refinement, variant=variant))
+        out = refine_batch(refine_inputs(res, res.consensus), replace(config.refinement, variant=variant))
         res.timings_s[f"refine_{variant}"] = time.perf_counter() - t0
         _store(res, variant, out)
         if variant == "PGBA" and config.polish:
@@ -154,12 +154,12 @@ def refine_sequence(res: BatchResult, config: BatchConfig) -> None:
             polished = polish_frames(out, res.frames, camera)
             sel2 = select_consensus(polished, res.tracks, camera, config.consensus)
             res.polished_consensus = {d.stamp_ns: d.candidate for d in sel2.decisions}
-            out2 = refine_batch(_refine_frames(res, res.polished_consensus), replace(config.refinement, variant=variant))
+            out2 = refine_batch(refine_inputs(res, res.polished_consensus), replace(config.refinement, variant=variant))
             res.timings_s["polish"] = time.perf_counter() - t0
             _store(res, "polished", out2)
 
 
-def _refine_frames(res: BatchResult, selection: dict[int, Candidate | None]) -> list[RefineFrame]:
+def refine_inputs(res: BatchResult, selection: dict[int, Candidate | None]) -> list[RefineFrame]:
     """Refinement inputs: the selected candidate, SLAM relative pose and 2D-2D tracks of every frame."""
     odo = res.odom_from_cam0
     frames = []

@@ -84,23 +84,27 @@ def ablation_tables(res: Any, gt_all: dict[int, np.ndarray], *, skip: bool = Tru
 
 
 def _coverage_by_method(res: Any, gt_all: dict[int, np.ndarray]) -> dict[str, float | None]:
-    """PGBA's 1-sigma coverage with each covariance method (refinement.COVARIANCE_METHODS), same poses."""
+    """PGBA's 1-sigma coverage with each covariance method (refinement.COVARIANCE_METHODS), same poses.
+
+    The configured method's figure is the batch result's own; only the others are refined again.
+    """
     from dataclasses import replace
 
-    from cyberloc_ros.pipeline import BatchConfig, _refine_frames
+    from cyberloc_ros.pipeline import BatchConfig, refine_inputs
     from cyberloc_ros.refinement import COVARIANCE_METHODS, refine_batch
 
     given = set(res.stamps)
     gt = {k: v for k, v in gt_all.items() if k in given}
-    frames = _refine_frames(res, res.consensus)
     base = replace(BatchConfig().refinement, variant="PGBA")
-    out: dict[str, float | None] = {}
-    for method in COVARIANCE_METHODS:
+    out: dict[str, float | None] = {base.covariance: _coverage(res.refined.get("PGBA", {}),
+                                                               res.refined_covariances.get("PGBA", {}), gt)}
+    frames = refine_inputs(res, res.consensus)
+    for method in (m for m in COVARIANCE_METHODS if m != base.covariance):
         r = refine_batch(frames, replace(base, covariance=method))
         poses = {int(s): r.world_from_cam0[i] for i, s in enumerate(r.stamps_ns) if r.valid[i]}
         covs = {int(s): r.covariances_ros[i] for i, s in enumerate(r.stamps_ns) if r.valid[i]}
         out[method] = _coverage(poses, covs, gt)
-    return out
+    return dict(sorted(out.items()))
 
 
 def run_ablation(out_json: Path, *, data_dir: Path, preset: str = "demo", every: int = 2,
