@@ -26,6 +26,7 @@ __all__ = [
     "RootSiftExtractor",
     "make_extractor",
     "match_descriptor_groups",
+    "match_descriptor_groups_guided",
     "match_descriptors",
     "preprocess",
     "resize_keep_aspect",
@@ -381,6 +382,70 @@ def match_descriptor_groups(desc_a: np.ndarray, desc_b: np.ndarray, offsets: np.
         out.append(np.stack([qi, off[chunk[ki]] + best[qi, ki], chunk[ki]], axis=1))
         i = j
     return np.concatenate(out).astype(np.int64) if out else empty
+
+
+def match_descriptor_groups_guided(desc_a: np.ndarray, uv_a: np.ndarray, desc_b: np.ndarray, uv_b: np.ndarray,
+                                   offsets: np.ndarray, radius_px: float, ratio: float = 0.85,
+                                   mutual: bool = True) -> np.ndarray:
+    """:func:`match_descriptor_groups` restricted to pairs whose pixels are within `radius_px`: `uv_b` are
+    b's predicted pixels in a's image (e.g. map points projected from a prior pose; NaN = not visible).
+
+    Nearest and second-nearest neighbour, ratio test and mutual check are taken among the pairs
+    within the radius only (a single candidate passes the ratio test): the prior does the
+    disambiguation the full ratio test would. Cost grows with the pairs, not with len(a) x len(b).
+    """
+    from scipy.spatial import cKDTree
+
+    off = np.asarray(offsets, np.int64).reshape(-1)
+    if off.ndim != 1 or len(off) < 1 or off[0] != 0 or off[-1] != len(desc_b) or np.any(np.diff(off) < 0):
+        raise FeatureError(f"offsets {off[:5]}... must rise from 0 to len(desc_b)={len(desc_b)}")
+    ua = np.asarray(uv_a, np.float64).reshape(-1, 2)
+    ub = np.asarray(uv_b, np.float64).reshape(-1, 2)
+    if len(ua) != len(desc_a) or len(ub) != len(desc_b):
+        raise FeatureError(f"{ua.shape=} {ub.shape=} but expected one pixel per descriptor "
+                           f"({len(desc_a)}, {len(desc_b)})")
+    empty = np.zeros((0, 3), np.int64)
+    if not len(ua) or not len(ub) or radius_px <= 0:
+        return empty
+    if desc_a.shape[1] != desc_b.shape[1]:
+        raise FeatureError(f"descriptor sizes differ: {desc_a.shape=} {desc_b.shape=}")
+    vis = np.flatnonzero(np.all(np.isfinite(ub), axis=1))
+    if not len(vis):
+        return empty
+    pairs = cKDTree(ua).sparse_distance_matrix(cKDTree(ub[vis]), float(radius_px), output_type="ndarray")
+    if not len(pairs):
+        return empty
+    ai = np.asarray(pairs["i"], np.int64)
+    bi = vis[np.asarray(pairs["j"], np.int64)]
+    a = np.asarray(desc_a, np.float32)
+    b = np.asarray(desc_b, np.float32)
+    d2 = np.maximum(np.einsum("ij,ij->i", a[ai], a[ai]) + np.einsum("ij,ij->i", b[bi], b[bi])
+                    - 2.0 * np.einsum("ij,ij->i", a[ai], b[bi]), 0.0)
+    group = np.searchsorted(off, bi, side="right") - 1
+    # Per (a, group): nearest and second-nearest b among the pairs.
+    order = np.lexsort((d2, group, ai))
+    ai, bi, group, d2 = ai[order], bi[order], group[order], d2[order]
+    first = np.ones(len(ai), bool)
+    first[1:] = (ai[1:] != ai[:-1]) | (group[1:] != group[:-1])
+    idx = np.flatnonzero(first)
+    has_second = np.zeros(len(idx), bool)
+    nxt = idx + 1
+    inside = nxt < len(ai)
+    has_second[inside] = ~first[nxt[inside]]
+    second = np.full(len(idx), np.inf, np.float32)
+    second[has_second] = d2[nxt[has_second]]
+    ok = d2[idx] < np.float32(ratio) ** 2 * second
+    if mutual:
+        # b's nearest a (within its group by construction: b belongs to one group).
+        ob = np.lexsort((d2, bi))
+        fb = np.ones(len(ob), bool)
+        fb[1:] = bi[ob][1:] != bi[ob][:-1]
+        best_a = np.full(len(b), -1, np.int64)
+        best_a[bi[ob][fb]] = ai[ob][fb]
+        ok &= best_a[bi[idx]] == ai[idx]
+    sel = idx[ok]
+    out = np.stack([ai[sel], bi[sel], group[sel]], axis=1)
+    return out[np.lexsort((out[:, 0], out[:, 2]))].astype(np.int64)
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from cyberloc_ros.features import (
     LocalFeatureExtractor,
     make_extractor,
     match_descriptor_groups,
+    match_descriptor_groups_guided,
     match_descriptors,
     preprocess,
 )
@@ -70,6 +71,7 @@ __all__ = [
     "match_to_maps",
     "remove_duplicate_matches",
     "retrieve",
+    "prior_gate",
     "solve_candidates",
     "solve_merged",
 ]
@@ -101,6 +103,10 @@ class LocalizationConfig:
     merge_mode: str = "per_kind"  # "per_kind": RANSAC per kind, dedupe, solve again; "pooled": one RANSAC
     consecutive_ratio: float = 0.85
     consecutive_epipolar_px: float | None = 2.0  # essential-matrix check of k-1 -> k matches; None = off
+    # With a prior pose (a tracked keyframe): guided matching radius and PnP gate (px); None = not used.
+    guided_radius_px: float | None = 20.0
+    prior_gate_px: float | None = 30.0
+    prior_top_k: int = 4  # of the retrieved frames, match the ones nearest the prior
 
     def __post_init__(self) -> None:
         bad = [k for k in self.kinds if k not in KINDS]
@@ -111,6 +117,10 @@ class LocalizationConfig:
         if self.top_k < 1 or not 0 < self.match_ratio <= 1 or not 0 < self.consecutive_ratio <= 1:
             raise LocalizationError(f"invalid localization config: top_k={self.top_k} must be >= 1 and the "
                                     f"ratios ({self.match_ratio}, {self.consecutive_ratio}) in (0, 1]")
+        if self.prior_top_k < 1 or any(v is not None and v <= 0 for v in (self.guided_radius_px, self.prior_gate_px)):
+            raise LocalizationError(f"invalid prior settings: prior_top_k={self.prior_top_k} must be >= 1, "
+                                    f"guided_radius_px={self.guided_radius_px} and prior_gate_px={self.prior_gate_px} "
+                                    "> 0 (or None = off)")
         if self.min_inliers < MIN_CORRESPONDENCES:
             raise LocalizationError(f"min_inliers={self.min_inliers}; a pose needs at least {MIN_CORRESPONDENCES}")
 
@@ -409,11 +419,60 @@ def _collapse_repeats(t: Correspondences) -> Correspondences:
     return t.select(np.sort(order[first]))
 
 
+def _predicted_uv(m: LoadedMap, kinds: Sequence[str], kp_db: np.ndarray, world_from_cam0: np.ndarray,
+                  rig: StereoRig) -> list[np.ndarray]:
+    """Per camera, (n, 2) pixels where the database keypoints' 3D points (first kind that has one) project
+    from the prior pose; NaN for keypoints without a point or behind / outside the camera."""
+    xyz = np.full((len(kp_db), 3), np.nan)
+    todo = np.ones(len(kp_db), bool)
+    for kind in kinds:
+        if not todo.any():
+            break
+        pid = np.asarray(m.kp_point(kind)[kp_db[todo]], np.int64)
+        ok = pid >= 0
+        rows = np.flatnonzero(todo)[ok]
+        xyz[rows] = np.asarray(m.points(kind)[pid[ok]], np.float64)
+        todo[rows] = False
+    xyz = xyz @ m.common_from_map[:3, :3].T + m.common_from_map[:3, 3]
+    cam0_from_world = invert_transform(world_from_cam0)
+    out = []
+    for cam, ext in ((rig.cam0, np.eye(4)), (rig.cam1, rig.cam1_from_cam0)):
+        t = ext @ cam0_from_world
+        p = xyz @ t[:3, :3].T + t[:3, 3]
+        uv = np.full((len(p), 2), np.nan)
+        front = p[:, 2] > 0.1
+        uv[front] = np.stack([cam.fx * p[front, 0] / p[front, 2] + cam.cx,
+                              cam.fy * p[front, 1] / p[front, 2] + cam.cy], axis=1)
+        outside = ~((uv[:, 0] >= -50) & (uv[:, 0] < cam.width + 50) & (uv[:, 1] >= -50) & (uv[:, 1] < cam.height + 50))
+        uv[outside] = np.nan
+        out.append(uv)
+    return out
+
+
+def _nearest_retrieved(m: LoadedMap, r: MapRetrieval, world_from_cam0: np.ndarray, top_k: int) -> MapRetrieval:
+    """The `top_k` retrieved frames nearest the prior pose (distance plus 10 m per radian of heading)."""
+    if len(r.rows) <= top_k:
+        return r
+    poses = np.asarray(m.store.array("frames/map_from_cam0")[np.asarray(r.rows)], np.float64)
+    world = m.common_from_map[None] @ poses
+    dist = np.linalg.norm(world[:, :3, 3] - world_from_cam0[:3, 3], axis=1)
+    cos = np.clip(world[:, :3, 2] @ world_from_cam0[:3, 2], -1.0, 1.0)
+    keep = np.sort(np.argsort(dist + 10.0 * np.arccos(cos), kind="stable")[:top_k])
+    return replace(r, rows=r.rows[keep], frame_ns=r.frame_ns[keep], similarity=r.similarity[keep])
+
+
 def match_to_maps(query_features: QueryFeatures, retrieval: Sequence[MapRetrieval], maps: Sequence[LoadedMap],
-                  config: LocalizationConfig) -> Correspondences:
-    """2D-3D correspondences of the query with every retrieved frame of every map, for each used kind."""
+                  config: LocalizationConfig, *, prior_world_from_cam0: Mapping[str, np.ndarray] | None = None,
+                  rig: StereoRig | None = None) -> Correspondences:
+    """2D-3D correspondences of the query with every retrieved frame of every map, for each used kind.
+
+    With a prior pose for a map (and the `rig`), matching is guided: a query keypoint is compared
+    only with database keypoints whose 3D point projects within ``config.guided_radius_px`` of it.
+    """
     if len(retrieval) != len(maps):
         raise LocalizationError(f"{len(retrieval)} retrieval results for {len(maps)} maps")
+    if prior_world_from_cam0 and rig is None:
+        raise LocalizationError("guided matching needs the rig: pass rig= with prior_world_from_cam0")
     cams: list[tuple[int, Features]] = [(0, _as_float32(query_features.cam0))]
     if config.use_stereo_generalized and query_features.cam1 is not None:
         cams.append((1, _as_float32(query_features.cam1)))
@@ -425,6 +484,8 @@ def match_to_maps(query_features: QueryFeatures, retrieval: Sequence[MapRetrieva
         t0 = time.perf_counter()
         if r.map_id != m.map_id:
             raise LocalizationError(f"retrieval result {mi} is for map {r.map_id}, expected {m.map_id}")
+        prior = (prior_world_from_cam0 or {}).get(m.map_id)
+        r = _nearest_retrieved(m, r, prior, config.prior_top_k) if prior is not None else r
         by_set: dict[str, list[str]] = {}
         for kind in config.kinds:
             if kind in m.kinds:
@@ -439,6 +500,8 @@ def match_to_maps(query_features: QueryFeatures, retrieval: Sequence[MapRetrieva
             desc_db = np.concatenate([d for d, _ in per_frame])
             kp_db = np.concatenate([i for _, i in per_frame])
             offsets = np.concatenate([[0], np.cumsum([len(i) for _, i in per_frame])])
+            guide = (_predicted_uv(m, kinds, kp_db, prior, rig)
+                     if prior is not None and rig is not None and config.guided_radius_px and len(kp_db) else None)
             for cam_index, feats in cams:
                 if len(feats) < 2 or not len(desc_db):
                     continue
@@ -446,7 +509,13 @@ def match_to_maps(query_features: QueryFeatures, retrieval: Sequence[MapRetrieva
                     raise LocalizationError(
                         f"query descriptors have {feats.descriptors.shape[1]} values, map {m.map_id}'s "
                         f"{kp_set} descriptors {desc_db.shape[1]}; use the extractor the map was built with")
-                mt = match_descriptor_groups(feats.descriptors, desc_db, offsets, config.match_ratio, config.mutual)
+                if guide is not None:
+                    mt = match_descriptor_groups_guided(feats.descriptors, feats.keypoints, desc_db, guide[cam_index],
+                                                        offsets, config.guided_radius_px, config.match_ratio,
+                                                        config.mutual)
+                else:
+                    mt = match_descriptor_groups(feats.descriptors, desc_db, offsets, config.match_ratio,
+                                                 config.mutual)
                 if not len(mt):
                     continue
                 q, d, g = mt[:, 0], mt[:, 1], mt[:, 2]
@@ -579,10 +648,29 @@ def _solve_group(map_id: str, t: Correspondences, rig: StereoRig, config: Locali
                      uv_inliers=t.uv[cam0], points_in_world=t.points_in_world[cam0], stats=stats)
 
 
+def prior_gate(t: Correspondences, rig: StereoRig, world_from_cam0: np.ndarray, gate_px: float) -> np.ndarray:
+    """Rows of `t` whose point projects within `gate_px` of its pixel from the prior pose (both cameras)."""
+    from cyberloc_ros.pnp import reprojection_errors_px
+
+    cam0_from_world = invert_transform(check_transform(world_from_cam0, "prior world_from_cam0"))
+    err = np.full(len(t), np.inf)
+    for c, (cam, ext) in enumerate(((rig.cam0, np.eye(4)), (rig.cam1, rig.cam1_from_cam0))):
+        sel = t.camera == c
+        if sel.any():
+            err[sel] = reprojection_errors_px(ext @ cam0_from_world, t.uv[sel], t.points_in_world[sel], cam)
+    return np.flatnonzero(err < gate_px)
+
+
 def solve_candidates(correspondences: Correspondences, rig: StereoRig, maps: Sequence[LoadedMap],
                      config: LocalizationConfig, *,
-                     retrieval: Sequence[MapRetrieval] | None = None) -> list[Candidate]:
-    """One Candidate per map (pose in the common frame, or an explicit failure reason), in `maps` order."""
+                     retrieval: Sequence[MapRetrieval] | None = None,
+                     prior_world_from_cam0: Mapping[str, np.ndarray] | None = None) -> list[Candidate]:
+    """One Candidate per map (pose in the common frame, or an explicit failure reason), in `maps` order.
+
+    With a prior pose for a map (e.g. the tracked pose of a keyframe), only correspondences within
+    ``config.prior_gate_px`` of the prior's projection enter that map's RANSAC: most
+    outliers go before sampling, so RANSAC stops early.
+    """
     ids = tuple(m.map_id for m in maps)
     if correspondences.map_ids != ids:
         raise LocalizationError(f"correspondences are for maps {correspondences.map_ids}, not {ids}")
@@ -591,7 +679,17 @@ def solve_candidates(correspondences: Correspondences, rig: StereoRig, maps: Seq
         if retrieval is not None and len(retrieval[mi].rows) == 0:
             out.append(_failure(m.map_id, "no retrieval match", {"matches_total": 0.0}))
             continue
-        out.append(_solve_group(m.map_id, correspondences.select(correspondences.map_index == mi), rig, config))
+        t = correspondences.select(correspondences.map_index == mi)
+        prior = (prior_world_from_cam0 or {}).get(m.map_id)
+        gated = None
+        if prior is not None and config.prior_gate_px is not None:
+            n = len(t)
+            t = t.select(prior_gate(t, rig, prior, config.prior_gate_px))
+            gated = float(n - len(t))
+        c = _solve_group(m.map_id, t, rig, config)
+        if gated is not None:
+            c = replace(c, stats={**c.stats, "prior_gated_out": gated})
+        out.append(c)
     return out
 
 

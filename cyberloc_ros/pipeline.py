@@ -33,6 +33,7 @@ from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, refine_batch
 from cyberloc_ros.session import SessionError, load_session
+from cyberloc_ros.tracking import KeyframeSchedule, MapTracker, TrackingConfig, keyframe_seeds, tracking_prior
 
 __all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_inputs", "refine_sequence", "run_batch"]
 
@@ -51,6 +52,7 @@ class BatchConfig:
     variants: tuple[str, ...] = ("PGO", "PGO_2D2D", "PGO_2D3D", "PGBA")
     skip_matches: bool = False  # also match k-2 -> k (for consensus skip edges)
     polish: bool = False  # one round of pose polishing (prune, re-solve, consensus, PGBA) after PGBA
+    tracking: TrackingConfig | None = None  # keyframes localized fully, frames between tracked (the graph's mode)
     progress: bool = True
 
 
@@ -114,6 +116,9 @@ def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, con
     cam = session.rig.cam0
     res = BatchResult(stamps=stamps, map_ids=[m.map_id for m in maps], frames=[], tracks=[],
                       odom_from_cam0=session.odom_from_cam0, anchor=anchor, camera=cam)
+    if config.tracking is not None:
+        _localize_tracked(res, stamps, maps, session, config)
+        return res
     prev = prev2 = None
     t_loc = 0.0
     for ns in _progress(stamps, "localize", config.progress, len(stamps)):
@@ -134,6 +139,46 @@ def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, con
         t_loc += time.perf_counter() - t0
     res.timings_s["localization_per_frame"] = t_loc / max(len(stamps), 1)
     return res
+
+
+def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[Any], session: Any,
+                      config: BatchConfig) -> None:
+    """Stage 1 as the real-time graph runs it: keyframes localized fully (gated by the tracked prior),
+    every other frame's candidates from the map tracks; the 2D-2D tracks from optical flow."""
+    tcfg = config.tracking
+    assert tcfg is not None
+    lcfg = config.localization
+    use_cam1 = lcfg.use_stereo_generalized
+    tracker = MapTracker(res.map_ids, session.rig, tcfg)
+    schedule = KeyframeSchedule(tcfg.keyframe_interval_s)
+    t_loc = t_track = 0.0
+    keyframes = 0
+    for ns in _progress(stamps, "localize (tracked)", config.progress, len(stamps)):
+        t0 = time.perf_counter()
+        image0, image1 = session.images0.pop(ns), session.images1.pop(ns)
+        tracked = tracker.push(ns, image0, image1 if use_cam1 else None)
+        t_track += time.perf_counter() - t0
+        cands: Sequence[Candidate] = tracked.candidates
+        if schedule.is_keyframe(ns):
+            keyframes += 1
+            qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=image0, image1=image1), maps, lcfg)
+            ret = retrieve(qf, maps, lcfg)
+            prior = tracking_prior(tracked.candidates, tcfg.min_inliers)
+            corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
+            full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
+            tracker.reseed(ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px))
+            # A map the keyframe could not solve keeps its tracked candidate.
+            cands = [f if f.world_from_cam0 is not None or t.world_from_cam0 is None else t
+                     for f, t in zip(full, tracked.candidates)]
+            if config.merged_baseline:
+                res.merged[ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
+        res.frames.append(FrameCandidates(stamp_ns=ns, candidates=tuple(cands)))
+        res.tracks.append(tracked.consecutive)
+        t_loc += time.perf_counter() - t0
+    res.timings_s["localization_per_frame"] = t_loc / max(len(stamps), 1)
+    res.timings_s["keyframes"] = float(keyframes)
+    res.timings_s["tracking_per_frame"] = t_track / max(len(stamps), 1)
+    res.timings_s["keyframe_localization"] = (t_loc - t_track) / max(keyframes, 1)
 
 
 def refine_sequence(res: BatchResult, config: BatchConfig) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph")
+BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph", "tracking")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +47,11 @@ def run(args: argparse.Namespace) -> int:
         from cyberloc_ros.bench.localization import run_synthetic_localization_benchmark
 
         run_synthetic_localization_benchmark(args.out / "localization.json", data_dir=data_dir, preset=preset)
+        return 0
+    if args.bench == "tracking":
+        from cyberloc_ros.bench.tracking import run_tracking_benchmark
+
+        run_tracking_benchmark(args.out / "tracking.json", data_dir=data_dir, preset=preset)
         return 0
     if args.bench == "faults":
         from cyberloc_ros.bench.faults import run_faults_benchmark

@@ -349,3 +349,27 @@ def test_a_rendered_query_session_localizes_in_a_map_built_from_another_session(
         errors.append(_errors(cand.world_from_cam0, session.map_from_cam0_gt[ns]))
     t_err, r_err = np.array(errors).T
     assert t_err.max() < 0.1 and r_err.max() < 0.5, errors
+
+
+def test_a_prior_pose_guides_matching_and_gates_pnp_to_the_same_pose(tmp_path: Path, scene: Scene,
+                                                                     rng: np.random.Generator) -> None:
+    from cyberloc_ros.localization import LocalizationError, prior_gate
+
+    maps = load_maps([write_map(tmp_path / "a", scene, rng)])
+    qf = make_query_features(7, make_query(scene, rng)[0], None, maps)
+    ret = retrieve(qf, maps, CONFIG)
+    plain = match_to_maps(qf, ret, maps, CONFIG)
+    prior = TRUE @ make_transform(np.eye(3), np.array([0.05, 0.0, 0.05]))  # a tracked pose 7 cm off
+    cfg = replace(CONFIG, prior_top_k=3)
+    guided = match_to_maps(qf, ret, maps, cfg, prior_world_from_cam0={"ref": prior}, rig=RIG)
+    assert 0 < len(guided) < len(plain)
+    assert len(np.unique(guided.db_frame)) <= 3  # only the retrieved frames nearest the prior
+    # Every guided match is within the radius of its point's projection from the prior.
+    kept = prior_gate(guided, RIG, prior, cfg.guided_radius_px + 1.0)
+    assert len(kept) == len(guided)
+    cand = solve_candidates(guided, RIG, maps, cfg, retrieval=ret, prior_world_from_cam0={"ref": prior})[0]
+    assert cand.ok and cand.stats["prior_gated_out"] >= 0
+    t_err, r_err = _errors(cand.world_from_cam0, TRUE)
+    assert t_err < 0.01 and r_err < 0.1
+    with pytest.raises(LocalizationError, match="needs the rig"):
+        match_to_maps(qf, ret, maps, cfg, prior_world_from_cam0={"ref": prior})

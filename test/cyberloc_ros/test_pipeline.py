@@ -52,3 +52,22 @@ def test_batch_pipeline_localizes_exactly_the_requested_stamps(synthetic_tiny: d
     assert res.stamps == sorted(wanted) and [f.stamp_ns for f in res.frames] == sorted(wanted)
     with pytest.raises(SessionError, match="not frames of"):
         localize_sequence(list(tiny_maps.values())[:1], bag, BatchConfig(stamps=(frames[0] + 1,), progress=False))
+
+
+def test_tracked_batch_localizes_keyframes_fully_and_tracks_every_frame_between(
+        synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Path]) -> None:
+    from cyberloc_ros.tracking import TrackingConfig
+
+    bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    res = run_batch(list(tiny_maps.values()), bag,
+                    BatchConfig(tracking=TrackingConfig(keyframe_interval_s=1.0), progress=False, variants=("PGBA",),
+                                merged_baseline=False))
+    seconds = {s // 1_000_000_000 for s in res.stamps}  # the first frame of each second is a keyframe
+    assert res.timings_s["keyframes"] == len(seconds) >= 3
+    tracked = [f for f in res.frames if any(c.stats.get("tracked") for c in f.candidates)]
+    assert len(tracked) >= len(res.frames) - len(seconds)
+    assert res.tracks[0] is None and all(t is not None and len(t) > 20 for t in res.tracks[1:])
+    gt = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
+    gt = {k: v for k, v in gt.items() if k in set(res.stamps)}
+    pgba = evaluate_poses("PGBA", res.poses_of("PGBA"), gt)
+    assert pgba.recall[0.1] >= 0.9 and pgba.recall[0.5] == 1.0

@@ -1,0 +1,353 @@
+"""Map tracking between keyframes: every map's 2D-3D inliers followed frame to frame by optical flow.
+
+Full single-image localization (features, retrieval, matching, RANSAC-PnP against every map)
+costs seconds per frame on a 2-core machine. A vehicle needs a pose for every frame within a
+fraction of a second, so the real-time graph localizes *keyframes* fully and tracks in between:
+
+1. :class:`KeyframeSchedule`: a keyframe is the first frame seen in each ``keyframe_interval_s``
+   bucket of stamps (a pure function of the stamps seen, so nodes that see the same frames agree).
+2. :meth:`MapTracker.reseed`: a keyframe's correspondences that fit its candidate pose (per map)
+   become that map's tracks: query pixels (cam0 and cam1) bound to map points.
+3. :meth:`MapTracker.push`: each new stereo frame moves every track by pyramidal Lucas-Kanade
+   with a forward-backward check, then solves each map's pose by RANSAC-PnP on its tracks (the
+   rig as a generalized camera). The result is one :class:`~cyberloc_ros.records.Candidate` per
+   map, as full localization gives, so consensus and refinement run unchanged. The same flow
+   gives the cam0 k-1 -> k 2D-2D matches (tracks plus fresh corners) for the Sampson terms.
+
+Every tracked pose is still an absolute pose against the map's own 3D points (not chained
+relative motion): drift can only come from the 2D tracks, which the forward-backward check and
+the PnP inlier test prune. A keyframe whose result arrives late (the real-time graph) is
+re-based onto the newest frame through the buffered images (:meth:`MapTracker.reseed` with an
+older stamp).
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Mapping, Sequence
+
+import numpy as np
+
+from cyberloc_ros.camera import StereoRig
+from cyberloc_ros.geometry import invert_transform
+from cyberloc_ros.pnp import MIN_CORRESPONDENCES, PnPConfig, SolverError, reprojection_errors_px, \
+    solve_generalized_pnp_ransac, solve_pnp_ransac
+from cyberloc_ros.records import Candidate, TwoViewMatches
+
+if TYPE_CHECKING:
+    from cyberloc_ros.localization import Correspondences
+
+__all__ = ["KeyframeSchedule", "MapTracker", "TrackedFrame", "TrackingConfig", "TrackingError", "keyframe_seeds",
+           "seed_rows",
+           "tracking_prior"]
+
+
+class TrackingError(ValueError):
+    """Tracking inputs that do not fit together (images, stamps, maps, config)."""
+
+
+def _tracking_pnp() -> PnPConfig:
+    # Tracks are mostly inliers: RANSAC stops after a few dozen iterations.
+    return PnPConfig(max_iterations=1_000, min_iterations=20, success_probability=0.999,
+                     max_reprojection_error_px=4.0, min_inliers=MIN_CORRESPONDENCES)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackingConfig:
+    """Keyframe schedule, optical flow and tracked-PnP settings."""
+
+    keyframe_interval_s: float = 1.0  # full localization once per this many seconds of stamps; 0 = every frame
+    window_px: int = 15  # Lucas-Kanade window side
+    pyramid_levels: int = 3
+    max_forward_backward_px: float = 0.5  # a track whose backward flow misses its start by more is dropped
+    seed_max_error_px: float = 3.0  # keyframe correspondences within this of the candidate pose start tracks
+    min_inliers: int = 15  # a tracked candidate needs this many PnP inliers among its tracks
+    corners: int = 200  # extra Shi-Tomasi corners per frame for the k-1 -> k 2D-2D matches
+    epipolar_px: float | None = 2.0  # essential-matrix check of the 2D-2D matches; None = off
+    buffer_frames: int = 100  # images kept to re-base a late keyframe onto the newest frame
+    hood_rows: int = 40  # bottom rows without corners (the car hood)
+    pnp: PnPConfig = field(default_factory=_tracking_pnp)
+
+    def __post_init__(self) -> None:
+        if (self.keyframe_interval_s < 0 or self.window_px < 5 or self.pyramid_levels < 0
+                or self.max_forward_backward_px <= 0 or self.seed_max_error_px <= 0
+                or self.min_inliers < MIN_CORRESPONDENCES or self.buffer_frames < 2 or self.corners < 0):
+            raise TrackingError(f"invalid tracking config {self}: need keyframe_interval_s >= 0, window_px >= 5, "
+                                f"positive thresholds, min_inliers >= {MIN_CORRESPONDENCES}, buffer_frames >= 2")
+
+
+class KeyframeSchedule:
+    """Decides, frame by frame in stamp order, which frames are localized fully."""
+
+    def __init__(self, interval_s: float) -> None:
+        if interval_s < 0:
+            raise TrackingError(f"keyframe interval {interval_s} s; expected >= 0 (0 = every frame a keyframe)")
+        self._interval_ns = int(round(interval_s * 1e9))
+        self._bucket: int | None = None
+
+    def is_keyframe(self, stamp_ns: int) -> bool:
+        """True for the first frame seen in each interval bucket of stamps (every frame when the interval is 0)."""
+        if self._interval_ns <= 0:
+            return True
+        bucket = int(stamp_ns) // self._interval_ns
+        fresh = bucket != self._bucket
+        self._bucket = bucket
+        return fresh
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackedFrame:
+    """What :meth:`MapTracker.push` gives for one frame: a candidate per map and the k-1 -> k matches."""
+
+    stamp_ns: int
+    candidates: tuple[Candidate, ...]
+    consecutive: TwoViewMatches | None
+    stats: Mapping[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Tracks:
+    """One map's tracks: per camera, query pixels at the newest frame and their map points."""
+
+    uv: list[np.ndarray]
+    points: list[np.ndarray]
+    seed_stamp_ns: int
+
+    def __len__(self) -> int:
+        return sum(len(u) for u in self.uv)
+
+
+def seed_rows(uv: np.ndarray, points: np.ndarray, camera: np.ndarray, query_kp: np.ndarray,
+              world_from_cam0: np.ndarray, rig: StereoRig, max_error_px: float) -> np.ndarray:
+    """Rows whose point projects within `max_error_px` of its pixel under the pose, one per query keypoint."""
+    from cyberloc_ros.localization import remove_duplicate_matches
+
+    cam0_from_world = invert_transform(world_from_cam0)
+    err = np.full(len(uv), np.inf)
+    for c, (cam, ext) in enumerate(((rig.cam0, np.eye(4)), (rig.cam1, rig.cam1_from_cam0))):
+        sel = camera == c
+        if sel.any():
+            err[sel] = reprojection_errors_px(ext @ cam0_from_world, uv[sel], points[sel], cam)
+    good = np.flatnonzero(err < max_error_px)
+    keep = remove_duplicate_matches(camera[good], query_kp[good], err[good])
+    return good[keep]
+
+
+def tracking_prior(candidates: Sequence[Candidate], min_inliers: int) -> dict[str, np.ndarray]:
+    """Prior pose per map for a keyframe solve: the map's own tracked pose, else the best-supported one."""
+    ok = [c for c in candidates if c.world_from_cam0 is not None and c.num_inliers >= min_inliers]
+    if not ok:
+        return {}
+    best = max(ok, key=lambda c: c.num_inliers)
+    return {c.map_id: (c.world_from_cam0 if c.world_from_cam0 is not None and c.num_inliers >= min_inliers
+                       else best.world_from_cam0) for c in candidates}
+
+
+class MapTracker:
+    """Tracks every map's keyframe inliers through the query's stereo frames (one tracker per drive)."""
+
+    def __init__(self, map_ids: Sequence[str], rig: StereoRig, config: TrackingConfig | None = None) -> None:
+        import cv2
+
+        self.map_ids = tuple(map_ids)
+        self.rig = rig
+        self.config = config or TrackingConfig()
+        self._tracks: dict[str, _Tracks] = {}
+        self._frames: deque[tuple[int, np.ndarray, np.ndarray | None]] = deque(maxlen=self.config.buffer_frames)
+        self._corners: np.ndarray = np.zeros((0, 2), np.float32)  # corners of the newest frame
+        self._lk = dict(winSize=(self.config.window_px, self.config.window_px), maxLevel=self.config.pyramid_levels,
+                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+
+    @property
+    def latest_stamp_ns(self) -> int | None:
+        """Stamp of the newest frame pushed, or None."""
+        return self._frames[-1][0] if self._frames else None
+
+    def num_tracks(self, map_id: str) -> int:
+        """Tracks (both cameras) held for `map_id`."""
+        t = self._tracks.get(map_id)
+        return len(t) if t is not None else 0
+
+    def reset(self) -> None:
+        """Forget every track and image (a time jump, a new drive)."""
+        self._tracks.clear()
+        self._frames.clear()
+        self._corners = np.zeros((0, 2), np.float32)
+
+    # ------------------------------------------------------------------ optical flow
+
+    def _flow(self, prev: np.ndarray, cur: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(moved pixels, kept mask) of `uv` from `prev` to `cur`, forward-backward checked and inside `cur`."""
+        import cv2
+
+        if not len(uv):
+            return np.zeros((0, 2)), np.zeros(0, bool)
+        p0 = np.ascontiguousarray(uv, np.float32).reshape(-1, 1, 2)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **self._lk)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **self._lk)
+        p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
+        h, w = cur.shape
+        ok = ((st1.reshape(-1) == 1) & (st2.reshape(-1) == 1)
+              & (np.linalg.norm(back - p0.reshape(-1, 2), axis=1) < self.config.max_forward_backward_px)
+              & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1))
+        return p1.astype(np.float64), ok
+
+    def _advance(self, tracks: Mapping[str, _Tracks], prev: tuple[np.ndarray, np.ndarray | None],
+                 cur: tuple[np.ndarray, np.ndarray | None], extra: np.ndarray | None = None
+                 ) -> tuple[dict[str, _Tracks], np.ndarray | None, np.ndarray | None]:
+        """All maps' tracks moved one frame, in one flow call per camera; `extra` cam0 pixels ride along."""
+        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns) for mid, t in tracks.items()}
+        moved_extra = kept_extra = None
+        for c in (0, 1):
+            if prev[c] is None or cur[c] is None:
+                for mid, t in tracks.items():
+                    out[mid].uv.append(np.zeros((0, 2)))
+                    out[mid].points.append(np.zeros((0, 3)))
+                continue
+            parts = [t.uv[c] for t in tracks.values()]
+            if c == 0 and extra is not None:
+                parts.append(np.asarray(extra, np.float64).reshape(-1, 2))
+            uv = np.concatenate(parts) if parts else np.zeros((0, 2))
+            moved, ok = self._flow(prev[c], cur[c], uv)
+            start = 0
+            for mid, t in tracks.items():
+                n = len(t.uv[c])
+                sel = slice(start, start + n)
+                out[mid].uv.append(moved[sel][ok[sel]])
+                out[mid].points.append(t.points[c][ok[sel]])
+                start += n
+            if c == 0 and extra is not None:
+                moved_extra, kept_extra = moved[start:], ok[start:]
+        return out, moved_extra, kept_extra
+
+    # ------------------------------------------------------------------ public stages
+
+    def reseed(self, stamp_ns: int, seeds: Mapping[str, tuple[Sequence[np.ndarray], Sequence[np.ndarray]]]) -> int:
+        """Replace maps' tracks with keyframe `stamp_ns`'s seeds ({map_id: ([uv0, uv1], [points0, points1])}),
+        moved onto the newest frame through the buffered images; returns the frames they were carried over.
+
+        A keyframe older than every buffered image (or not among them) cannot be re-based: TrackingError.
+        """
+        stamps = [s for s, _, _ in self._frames]
+        if int(stamp_ns) not in stamps:
+            raise TrackingError(f"keyframe {stamp_ns} is not among the {len(stamps)} buffered frames; push its "
+                                "images before reseeding, or raise buffer_frames")
+        i = stamps.index(int(stamp_ns))
+        fresh = {}
+        for mid, (uvs, pts) in seeds.items():
+            if mid not in self.map_ids:
+                raise TrackingError(f"seeds for unknown map {mid!r}; maps are {', '.join(self.map_ids)}")
+            if len(uvs) != 2 or len(pts) != 2:
+                raise TrackingError(f"seeds of map {mid}: expected ([uv0, uv1], [points0, points1])")
+            fresh[mid] = _Tracks(uv=[np.asarray(u, np.float64).reshape(-1, 2) for u in uvs],
+                                 points=[np.asarray(p, np.float64).reshape(-1, 3) for p in pts],
+                                 seed_stamp_ns=int(stamp_ns))
+        frames = list(self._frames)
+        for k in range(i + 1, len(frames)):
+            fresh, _, _ = self._advance(fresh, frames[k - 1][1:], frames[k][1:])
+        for mid, t in fresh.items():
+            self._tracks[mid] = t
+        return len(frames) - 1 - i
+
+    def push(self, stamp_ns: int, image0: np.ndarray, image1: np.ndarray | None = None) -> TrackedFrame:
+        """Move every track onto this frame and solve each map's pose from its tracks (one Candidate per map)."""
+        import time
+
+        t0 = time.perf_counter()
+        for name, img in (("image0", image0), ("image1", image1)):
+            if img is not None and (img.ndim != 2 or img.dtype != np.uint8):
+                raise TrackingError(f"frame {stamp_ns} {name}: {img.shape=} {img.dtype=} but expected (H, W) uint8")
+        if self._frames and int(stamp_ns) <= self._frames[-1][0]:
+            raise TrackingError(f"frame {stamp_ns} is not after the last tracked frame {self._frames[-1][0]}")
+        cur = (np.ascontiguousarray(image0), None if image1 is None else np.ascontiguousarray(image1))
+        consecutive = None
+        if self._frames:
+            prev_stamp, p0, p1 = self._frames[-1]
+            self._tracks, moved, kept = self._advance(self._tracks, (p0, p1), cur, extra=self._corners)
+            consecutive = self._consecutive(prev_stamp, int(stamp_ns), self._corners, moved, kept)
+        self._frames.append((int(stamp_ns), cur[0], cur[1]))
+        self._corners = self._detect_corners(cur[0])
+        t_flow = time.perf_counter() - t0
+        candidates = tuple(self._solve(mid) for mid in self.map_ids)
+        stats = {"time_flow_s": t_flow, "time_tracked_pnp_s": time.perf_counter() - t0 - t_flow,
+                 "tracks_total": float(sum(self.num_tracks(m) for m in self.map_ids))}
+        return TrackedFrame(stamp_ns=int(stamp_ns), candidates=candidates, consecutive=consecutive, stats=stats)
+
+    def _detect_corners(self, image: np.ndarray) -> np.ndarray:
+        import cv2
+
+        if self.config.corners <= 0:
+            return np.zeros((0, 2), np.float32)
+        mask = np.full(image.shape, 255, np.uint8)
+        if self.config.hood_rows:
+            mask[-self.config.hood_rows:] = 0
+        c = cv2.goodFeaturesToTrack(image, self.config.corners, 0.01, 10, mask=mask)
+        return np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2)
+
+    def _consecutive(self, stamp_a: int, stamp_b: int, corners: np.ndarray, moved: np.ndarray | None,
+                     kept: np.ndarray | None) -> TwoViewMatches:
+        """cam0 corner flow a -> b as 2D-2D matches, essential-matrix filtered."""
+        if moved is None or kept is None or not kept.any():
+            return TwoViewMatches(stamp_a_ns=stamp_a, stamp_b_ns=stamp_b, uv_a=np.zeros((0, 2)), uv_b=np.zeros((0, 2)))
+        uv_a, uv_b = np.asarray(corners, np.float64)[kept], moved[kept]
+        if self.config.epipolar_px is not None and len(uv_a) >= 8:
+            import poselib
+
+            from cyberloc_ros.pnp import camera_dict
+
+            cam = camera_dict(self.rig.cam0)
+            _, info = poselib.estimate_relative_pose(uv_a, uv_b, cam, cam,
+                                                     {"max_epipolar_error": float(self.config.epipolar_px),
+                                                      "seed": 0, "min_iterations": 50, "max_iterations": 1000}, {})
+            inl = np.asarray(info.get("inliers", np.zeros(len(uv_a))), bool)
+            if inl.shape != (len(uv_a),) or inl.sum() < 5:
+                inl = np.zeros(len(uv_a), bool)
+            uv_a, uv_b = uv_a[inl], uv_b[inl]
+        return TwoViewMatches(stamp_a_ns=stamp_a, stamp_b_ns=stamp_b, uv_a=uv_a, uv_b=uv_b)
+
+    def _solve(self, map_id: str) -> Candidate:
+        """This map's pose from its tracks (tracks that are not inliers are dropped)."""
+        t = self._tracks.get(map_id)
+        stats = {"tracked": 1.0, "tracks": float(len(t) if t is not None else 0)}
+        if t is None:
+            return Candidate(map_id=map_id, world_from_cam0=None, failure="not tracked yet (no keyframe pose)",
+                             stats=stats)
+        need = max(self.config.min_inliers, MIN_CORRESPONDENCES)
+        if len(t) < need:
+            return Candidate(map_id=map_id, world_from_cam0=None, stats=stats,
+                             failure=f"tracking lost: {len(t)} tracks left since keyframe {t.seed_stamp_ns}")
+        cfg = self.config.pnp
+        try:
+            if len(t.uv[1]):
+                res = solve_generalized_pnp_ransac(t.uv, t.points, self.rig, cfg)
+            else:
+                res = solve_pnp_ransac(t.uv[0], t.points[0], self.rig.cam0, cfg)
+        except SolverError as exc:
+            return Candidate(map_id=map_id, world_from_cam0=None, stats=stats, failure=f"tracked PnP failed: {exc}")
+        n0 = len(t.uv[0])
+        inl = res.inliers
+        parts = [inl[:n0], inl[n0:]] if len(t.uv[1]) else [inl, np.zeros(0, bool)]
+        t.uv = [u[m] for u, m in zip(t.uv, parts)]
+        t.points = [p[m] for p, m in zip(t.points, parts)]
+        stats.update(inliers_cam0=float(len(t.uv[0])), inliers_cam1=float(len(t.uv[1])),
+                     inlier_error_px_median=float(np.median(res.errors_px[inl])) if inl.any() else float("nan"))
+        if res.num_inliers < need:
+            return Candidate(map_id=map_id, world_from_cam0=None, stats=stats,
+                             failure=f"tracking lost: {res.num_inliers} tracked inliers < {need}")
+        return Candidate(map_id=map_id, world_from_cam0=invert_transform(res.cam_from_world),
+                         num_inliers=res.num_inliers, uv_inliers=t.uv[0], points_in_world=t.points[0], stats=stats)
+
+
+def keyframe_seeds(correspondences: "Correspondences", candidates: Sequence[Candidate], rig: StereoRig,
+                   max_error_px: float) -> dict[str, tuple[list[np.ndarray], list[np.ndarray]]]:
+    """Per map with a keyframe pose: its correspondences that fit the pose, as tracker seeds (cam0, cam1)."""
+    out: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    ids = list(correspondences.map_ids)
+    for c in candidates:
+        if c.world_from_cam0 is None or c.map_id not in ids:
+            continue
+        t = correspondences.select(correspondences.map_index == ids.index(c.map_id))
+        rows = seed_rows(t.uv, t.points_in_world, t.camera, t.query_kp, c.world_from_cam0, rig, max_error_px)
+        cam = t.camera[rows]
+        out[c.map_id] = ([t.uv[rows[cam == k]] for k in (0, 1)], [t.points_in_world[rows[cam == k]] for k in (0, 1)])
+    return out

@@ -1,0 +1,176 @@
+"""Map tracking between keyframes, on a textured plane rendered by homographies (known poses)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from cyberloc_ros.camera import PinholeCamera, StereoRig
+from cyberloc_ros.features import match_descriptor_groups, match_descriptor_groups_guided
+from cyberloc_ros.geometry import invert_transform
+from cyberloc_ros.tracking import KeyframeSchedule, MapTracker, TrackingConfig, TrackingError, seed_rows
+
+W, H = 640, 360
+CAM = PinholeCamera(fx=400.0, fy=400.0, cx=320.0, cy=180.0, width=W, height=H)
+CAM1_FROM_CAM0 = np.eye(4)
+CAM1_FROM_CAM0[0, 3] = -0.3
+RIG = StereoRig(cam0=CAM, cam1=CAM, cam1_from_cam0=CAM1_FROM_CAM0)
+PLANE_Z = 10.0  # a wall 10 m ahead, facing the camera
+TEX_M_PER_PX = 0.02
+TEX_HALF_M = 15.0
+
+
+def _texture() -> np.ndarray:
+    rng = np.random.default_rng(3)
+    n = int(2 * TEX_HALF_M / TEX_M_PER_PX)
+    tex = rng.random((n, n)).astype(np.float32)
+    tex = cv2.GaussianBlur(tex, (0, 0), 2.0)
+    tex = (tex - tex.min()) / (tex.max() - tex.min())
+    return (tex * 255).astype(np.uint8)
+
+
+TEXTURE = _texture()
+
+
+def _pose(x: float, y: float, z: float, yaw_deg: float) -> np.ndarray:
+    """world_from_cam0: position and a rotation about the camera's y axis."""
+    a = np.deg2rad(yaw_deg)
+    t = np.eye(4)
+    t[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    t[:3, 3] = [x, y, z]
+    return t
+
+
+def _render(world_from_cam0: np.ndarray, cam_from_cam0: np.ndarray = np.eye(4)) -> np.ndarray:
+    """The wall as seen by a camera: texture pixel -> plane point -> image pixel, one homography."""
+    cam_from_world = cam_from_cam0 @ invert_transform(world_from_cam0)
+    r, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    # plane point (X, Y, PLANE_Z) with X = s*u - half, Y = s*v - half
+    s, h = TEX_M_PER_PX, TEX_HALF_M
+    world_from_tex = np.array([[s, 0, -h], [0, s, -h], [0, 0, PLANE_Z]])  # columns: u, v, 1 -> X, Y, Z
+    cam_from_tex = r @ world_from_tex
+    cam_from_tex[:, 2] += t
+    homography = CAM.K @ cam_from_tex
+    return cv2.warpPerspective(TEXTURE, homography, (W, H), flags=cv2.INTER_LINEAR)
+
+
+def _frame(world_from_cam0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return _render(world_from_cam0), _render(world_from_cam0, CAM1_FROM_CAM0)
+
+
+def _seeds(world_from_cam0: np.ndarray, image0: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Corners of cam0 back-projected onto the wall; the same points' pixels in cam1."""
+    uv0 = cv2.goodFeaturesToTrack(image0, 300, 0.01, 12).reshape(-1, 2).astype(np.float64)
+    rays = np.c_[(uv0[:, 0] - CAM.cx) / CAM.fx, (uv0[:, 1] - CAM.cy) / CAM.fy, np.ones(len(uv0))]
+    rays_w = rays @ world_from_cam0[:3, :3].T
+    o = world_from_cam0[:3, 3]
+    depth = (PLANE_Z - o[2]) / rays_w[:, 2]
+    pts = o + rays_w * depth[:, None]
+    c1 = CAM1_FROM_CAM0 @ invert_transform(world_from_cam0)
+    p1 = pts @ c1[:3, :3].T + c1[:3, 3]
+    uv1 = np.c_[CAM.fx * p1[:, 0] / p1[:, 2] + CAM.cx, CAM.fy * p1[:, 1] / p1[:, 2] + CAM.cy]
+    inside = (uv1[:, 0] > 20) & (uv1[:, 0] < W - 20)
+    return [uv0, uv1[inside]], [pts, pts[inside]]
+
+
+def _assert_pose_close(estimate: np.ndarray, truth: np.ndarray, metres: float, degrees: float) -> None:
+    d = invert_transform(truth) @ estimate
+    angle = np.rad2deg(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+    assert np.linalg.norm(d[:3, 3]) < metres and angle < degrees, (np.linalg.norm(d[:3, 3]), angle)
+
+
+POSES = [_pose(0.1 * k, 0.02 * k, 0.4 * k, 0.3 * k) for k in range(5)]
+STAMPS = [1_000_000_000 + 100_000_000 * k for k in range(5)]
+
+
+def test_tracked_candidate_follows_the_keyframe_inliers_to_the_next_frame() -> None:
+    tracker = MapTracker(["mapA", "mapB"], RIG)
+    first = tracker.push(STAMPS[0], *_frame(POSES[0]))
+    assert all(c.world_from_cam0 is None and "not tracked yet" in c.failure for c in first.candidates)
+    assert first.consecutive is None
+    tracker.reseed(STAMPS[0], {"mapA": _seeds(POSES[0], _frame(POSES[0])[0])})
+    out = tracker.push(STAMPS[1], *_frame(POSES[1]))
+    a, b = out.candidates
+    assert b.world_from_cam0 is None and "not tracked yet" in b.failure  # mapB was never seeded
+    assert a.ok and a.num_inliers > 250
+    _assert_pose_close(a.world_from_cam0, POSES[1], metres=0.02, degrees=0.1)
+    assert a.uv_inliers.shape == (len(a.points_in_world), 2) and len(a.uv_inliers) > 150
+    assert out.consecutive is not None and len(out.consecutive) > 100
+    assert (out.consecutive.stamp_a_ns, out.consecutive.stamp_b_ns) == (STAMPS[0], STAMPS[1])
+
+
+def test_a_late_keyframe_is_carried_over_the_buffered_frames_to_the_newest() -> None:
+    tracker = MapTracker(["mapA"], RIG)
+    for k in range(3):
+        tracker.push(STAMPS[k], *_frame(POSES[k]))
+    carried = tracker.reseed(STAMPS[0], {"mapA": _seeds(POSES[0], _frame(POSES[0])[0])})
+    assert carried == 2
+    out = tracker.push(STAMPS[3], *_frame(POSES[3]))
+    assert out.candidates[0].ok
+    _assert_pose_close(out.candidates[0].world_from_cam0, POSES[3], metres=0.03, degrees=0.15)
+
+
+def test_a_map_with_too_few_tracks_fails_with_a_reason_instead_of_a_pose() -> None:
+    tracker = MapTracker(["mapA"], RIG, TrackingConfig(min_inliers=15))
+    tracker.push(STAMPS[0], *_frame(POSES[0]))
+    uvs, pts = _seeds(POSES[0], _frame(POSES[0])[0])
+    tracker.reseed(STAMPS[0], {"mapA": ([uvs[0][:8], uvs[1][:0]], [pts[0][:8], pts[1][:0]])})
+    c = tracker.push(STAMPS[1], *_frame(POSES[1])).candidates[0]
+    assert c.world_from_cam0 is None and c.failure.startswith("tracking lost")
+
+
+def test_tracker_rejects_stamps_that_do_not_increase_and_reseeds_of_unknown_frames() -> None:
+    tracker = MapTracker(["mapA"], RIG)
+    tracker.push(STAMPS[1], *_frame(POSES[1]))
+    with pytest.raises(TrackingError, match="not after"):
+        tracker.push(STAMPS[0], *_frame(POSES[0]))
+    with pytest.raises(TrackingError, match="not among"):
+        tracker.reseed(STAMPS[0], {"mapA": ([np.zeros((0, 2))] * 2, [np.zeros((0, 3))] * 2)})
+    with pytest.raises(TrackingError, match="unknown map"):
+        tracker.reseed(STAMPS[1], {"other": ([np.zeros((0, 2))] * 2, [np.zeros((0, 3))] * 2)})
+
+
+def test_keyframe_schedule_takes_the_first_frame_of_each_interval() -> None:
+    stamps = [int(1e9 * (5 + 0.1 * k)) for k in range(25)]  # 5.0 .. 7.4 s at 10 Hz
+    s = KeyframeSchedule(1.0)
+    picked = [t for t in stamps if s.is_keyframe(t)]
+    assert picked == [stamps[0], stamps[10], stamps[20]]
+    s = KeyframeSchedule(1.0)
+    assert [s.is_keyframe(t) for t in stamps[1:4]] == [True, False, False]  # a dropped first frame moves it
+    every = KeyframeSchedule(0.0)
+    assert all(every.is_keyframe(t) for t in stamps)
+    with pytest.raises(TrackingError):
+        KeyframeSchedule(-1.0)
+
+
+def test_seed_rows_keep_one_row_per_query_keypoint_that_fits_the_pose() -> None:
+    pts = np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 10.0], [0.0, 1.0, 10.0], [1.0, 1.0, 10.0]])
+    uv = np.c_[CAM.fx * pts[:, 0] / pts[:, 2] + CAM.cx, CAM.fy * pts[:, 1] / pts[:, 2] + CAM.cy]
+    uv[2] += 10.0  # does not fit
+    camera = np.zeros(4, np.int64)
+    query_kp = np.array([0, 1, 2, 1])  # rows 1 and 3 share a query keypoint; row 1 fits better
+    uv[3] = uv[1] + 0.5
+    rows = seed_rows(uv, pts, camera, query_kp, np.eye(4), RIG, 3.0)
+    assert rows.tolist() == [0, 1]
+
+
+def test_guided_matching_with_an_unbounded_radius_equals_brute_force_matching() -> None:
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(120, 32)).astype(np.float32)
+    b = np.concatenate([a[rng.permutation(120)[:60]] + 0.3 * rng.normal(size=(60, 32)),
+                        rng.normal(size=(90, 32))]).astype(np.float32)
+    offsets = np.array([0, 50, 50, 150])
+    uv_a, uv_b = rng.random((120, 2)) * 100, rng.random((150, 2)) * 100
+    brute = match_descriptor_groups(a, b, offsets, 0.9, True)
+    guided = match_descriptor_groups_guided(a, uv_a, b, uv_b, offsets, 1e6, 0.9, True)
+    assert len(brute) > 10
+    np.testing.assert_array_equal(guided, brute)
+
+
+def test_guided_matching_ignores_descriptor_matches_outside_the_radius() -> None:
+    a = np.eye(4, dtype=np.float32)
+    b = np.eye(4, dtype=np.float32)
+    uv_a = np.array([[0.0, 0], [100, 0], [200, 0], [300, 0]])
+    uv_b = uv_a + [[1.0, 0], [50, 0], [2, 0], [np.nan, np.nan]]  # b1 too far, b3 not visible
+    m = match_descriptor_groups_guided(a, uv_a, b, uv_b, np.array([0, 4]), 10.0, 0.8, True)
+    assert m.tolist() == [[0, 0, 0], [2, 2, 0]]
