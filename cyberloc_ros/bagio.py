@@ -36,6 +36,7 @@ __all__ = [
     "msgtype_has_header",
     "open_bag",
     "read_geodetic_anchor",
+    "shift_header_stamp",
 ]
 
 ANCHOR_KEY = "cyberloc.geodetic_anchor"
@@ -325,6 +326,41 @@ def header_stamp_ns(data: bytes) -> int:
     endian = "<" if data[1] & 1 else ">"
     sec, nanosec = struct.unpack_from(f"{endian}iI", data, 4)
     return sec * 1_000_000_000 + nanosec
+
+
+# CDR encapsulation (representation identifier, big-endian 2 bytes): plain CDR, big or little endian.
+_CDR_BE, _CDR_LE = 0x0000, 0x0001
+_INT32_MAX = 2**31 - 1
+
+
+def shift_header_stamp(data: bytes, shift_ns: int, msgtype: str | None = None) -> bytes:
+    """`data` (raw CDR starting with a std_msgs/Header) with its header stamp moved by `shift_ns`.
+
+    Only the 8 stamp bytes after the 4-byte encapsulation header change (int32 sec, uint32 nanosec,
+    in the message's own byte order). A zero stamp means "not set" in ROS and stays zero. With
+    `msgtype`, a type that does not start with a Header is refused up front.
+    """
+    if msgtype is not None and not msgtype_has_header(msgtype):
+        raise BagError(f"cannot shift the header stamp of a {msgtype} message: the type does not start with a "
+                       f"std_msgs/msg/Header; leave its topic out of the replay")
+    if len(data) < 12:
+        raise BagError(f"a {len(data)}-byte CDR message is too short to start with a std_msgs/Header")
+    representation = (data[0] << 8) | data[1]
+    if representation not in (_CDR_BE, _CDR_LE):
+        raise BagError(f"CDR encapsulation 0x{representation:04x} is not plain CDR (0x0000 big endian, 0x0001 "
+                       f"little endian); its header stamp cannot be patched in place")
+    endian = "<" if representation == _CDR_LE else ">"
+    sec, nanosec = struct.unpack_from(f"{endian}iI", data, 4)
+    if sec == 0 and nanosec == 0:
+        return bytes(data)
+    if nanosec >= 1_000_000_000:
+        raise BagError(f"header stamp nanosec={nanosec} is not below 1e9; the message is malformed")
+    new_sec, new_nanosec = divmod(sec * 1_000_000_000 + nanosec + int(shift_ns), 1_000_000_000)
+    if not -_INT32_MAX - 1 <= new_sec <= _INT32_MAX:
+        raise BagError(f"header stamp {sec}.{nanosec:09d} s shifted by {shift_ns} ns leaves the int32 seconds range")
+    out = bytearray(data)
+    struct.pack_into(f"{endian}iI", out, 4, new_sec, new_nanosec)
+    return bytes(out)
 
 
 @lru_cache(maxsize=None)

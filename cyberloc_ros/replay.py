@@ -8,6 +8,11 @@ in log-time order, waits. An acknowledgement is cumulative: a stamp ``s`` releas
 whose stamp is ``<= s``. A frame unacknowledged for ``ack_timeout`` is released and counted as a
 timeout so that a downstream that died cannot stall playback forever. While blocked at
 ``rate > 0`` the timeline is shifted by the time spent waiting, so pacing resumes, not catches up.
+
+Loops (``loops > 1``) play the window again and again as one continuous drive: loop k has every log
+time and header stamp moved by ``k * loop_shift_ns`` (the window's span plus one frame period), so
+clock and stamps keep increasing (unlike ``ros2 bag play --loop``, whose time jumps back and makes
+the graph reset). Every played topic must then start with a std_msgs/Header.
 """
 from __future__ import annotations
 
@@ -18,17 +23,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from cyberloc_ros.bagio import BagMessage, BagSummary, header_stamp_ns, msgtype_has_header
+from cyberloc_ros.bagio import BagMessage, BagSummary, header_stamp_ns, msgtype_has_header, shift_header_stamp
 
 __all__ = [
     "DEFAULT_PACE_TOPIC",
     "Dispatch",
+    "LoopedMessages",
     "PublishTally",
     "ReplayConfig",
     "ReplayError",
     "ReplayPlan",
     "ReplayReport",
     "ReplayScheduler",
+    "frame_period_ns",
+    "loop_shift_ns",
     "plan_replay",
     "write_report",
 ]
@@ -54,6 +62,7 @@ class ReplayConfig:
     start_offset_s / duration_s: a window relative to the bag's first message; start_ns / stop_ns
     give it in absolute log time instead (stop is exclusive). topics: () replays every topic.
     ack_topic: std_msgs/msg/Header acknowledgements of processed pace-topic frames (None: off).
+    loops: play the window this many times, each loop's stamps shifted past the previous one's.
     """
 
     bag: Path
@@ -83,6 +92,7 @@ class ReplayConfig:
     # Real time (rate > 0 with acks): a frame due while max_in_flight frames are unacknowledged is
     # skipped on every frame topic (counted as dropped) instead of delaying playback.
     drop_when_busy: bool = False
+    loops: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "bag", Path(self.bag))
@@ -93,6 +103,8 @@ class ReplayConfig:
         object.__setattr__(self, "topics", tuple(self.topics))
         if not isinstance(self.every, int) or isinstance(self.every, bool) or self.every < 1:
             raise ReplayError(f"every={self.every!r} must be an integer >= 1")
+        if not isinstance(self.loops, int) or isinstance(self.loops, bool) or self.loops < 1:
+            raise ReplayError(f"loops={self.loops!r} must be an integer >= 1 (1 plays the window once)")
         if not (isinstance(self.rate, (int, float)) and math.isfinite(self.rate) and self.rate >= 0):
             raise ReplayError(f"rate={self.rate!r} must be a finite number >= 0 (1.0 = recorded speed, "
                               f"0 = as fast as the graph acknowledges)")
@@ -155,6 +167,8 @@ class ReplayPlan:
     topics: tuple[tuple[str, str], ...]
     pace_topic: str | None
     frame_stamp_from_header: bool
+    loops: int = 1
+    loop_shift_ns: int = 0  # how far loop k+1's log times and stamps lie after loop k's (0 with one loop)
 
     @property
     def topic_names(self) -> tuple[str, ...]:
@@ -196,8 +210,103 @@ def plan_replay(config: ReplayConfig, summary: BagSummary) -> ReplayPlan:
     if config.acks_enabled and pace is None:
         raise ReplayError(f"ack_topic {config.ack_topic} is set but the pace topic {config.pace_topic} is not "
                           f"replayed from bag {summary.path}; set pace_topic to one of {names}")
+    shift = 0
+    if config.loops > 1:
+        if headerless := [f"{n} ({types[n]})" for n in names if not msgtype_has_header(types[n])]:
+            raise ReplayError(f"loops={config.loops} shifts every message's header stamp, but topics {headerless} "
+                              f"of bag {summary.path} do not start with a std_msgs/msg/Header; leave them out "
+                              f"with the topic filter or play the bag once")
+        shift = loop_shift_ns(summary, start, stop, config.pace_topic)
     return ReplayPlan(config=config, start_ns=start, stop_ns=stop, topics=tuple((n, types[n]) for n in names),
-                      pace_topic=pace, frame_stamp_from_header=pace is not None and msgtype_has_header(types[pace]))
+                      pace_topic=pace, frame_stamp_from_header=pace is not None and msgtype_has_header(types[pace]),
+                      loops=config.loops, loop_shift_ns=shift)
+
+
+def frame_period_ns(summary: BagSummary, pace_topic: str) -> int:
+    """The bag's frame period: the pace topic's mean, else the most frequent topic's, else one second."""
+    by_name = {t.name: t for t in summary.topics}
+    pace = by_name.get(pace_topic)
+    hz = pace.frequency_hz if pace is not None else None
+    if hz is None:
+        hz = max((f for t in summary.topics if (f := t.frequency_hz) is not None), default=None)
+    return _NS if hz is None else max(1, round(_NS / hz))
+
+
+def loop_shift_ns(summary: BagSummary, start_ns: int, stop_ns: int | None, pace_topic: str) -> int:
+    """How far each loop of the window [start_ns, stop_ns) is shifted: its span plus one frame period."""
+    if summary.start_ns is None or summary.end_ns is None:
+        raise ReplayError(f"bag {summary.path} holds no messages; nothing to loop")
+    first = max(start_ns, summary.start_ns)
+    last = summary.end_ns if stop_ns is None else min(stop_ns - 1, summary.end_ns)
+    return max(0, last - first) + frame_period_ns(summary, pace_topic)
+
+
+class LoopedMessages:
+    """A plan's window `plan.loops` times as one drive; loop k's log times and header stamps move by k * shift.
+
+    `open_window()` returns a fresh stream of the window (an iterable of BagMessage, closed with
+    close() when it has one); the first is opened here, so a bad bag fails now, not on first use.
+    Only the 8 stamp bytes of each message are patched (see bagio.shift_header_stamp).
+    """
+
+    def __init__(self, open_window: Callable[[], Iterable[BagMessage]], plan: ReplayPlan) -> None:
+        self._open = open_window
+        self.loops = plan.loops
+        self.shift_ns = plan.loop_shift_ns
+        self.loop = 0
+        self.messages_in_first_loop = 0
+        self._stream: Any = open_window()
+        self._it: Iterator[BagMessage] = iter(self._stream)
+        self._stamp_range: dict[str, tuple[int, int]] = {}  # loop 0, per topic: (min, max) non-zero stamp
+
+    def __iter__(self) -> "LoopedMessages":
+        return self
+
+    def __next__(self) -> BagMessage:
+        while True:
+            if self._stream is None:
+                raise StopIteration
+            msg = next(self._it, None)
+            if msg is not None:
+                break
+            self._close_current()
+            if self.loop + 1 >= self.loops or self.messages_in_first_loop == 0:
+                raise StopIteration
+            if self.loop == 0:
+                self._check_shift()
+            self.loop += 1
+            self._stream = self._open()
+            self._it = iter(self._stream)
+        if self.loop == 0:
+            self.messages_in_first_loop += 1
+            if self.loops > 1 and msgtype_has_header(msg.msgtype):
+                stamp = header_stamp_ns(msg.data)
+                if stamp:
+                    lo, hi = self._stamp_range.get(msg.topic, (stamp, stamp))
+                    self._stamp_range[msg.topic] = (min(lo, stamp), max(hi, stamp))
+            return msg
+        shift = self.loop * self.shift_ns
+        data = shift_header_stamp(msg.data, shift) if msgtype_has_header(msg.msgtype) else msg.data
+        return msg._replace(log_time_ns=msg.log_time_ns + shift, data=data)
+
+    def _check_shift(self) -> None:
+        """Loop 1 must start after loop 0 on every topic: its stamps may span less than the shift only."""
+        for topic, (lo, hi) in sorted(self._stamp_range.items()):
+            if hi - lo >= self.shift_ns:
+                raise ReplayError(
+                    f"header stamps of {topic} span {(hi - lo) / 1e9:.3f} s, not less than the loop shift "
+                    f"{self.shift_ns / 1e9:.3f} s (the window's log-time span plus one frame period): a second "
+                    f"loop would repeat its stamps; play the bag once or leave {topic} out")
+
+    def _close_current(self) -> None:
+        stream, self._stream = self._stream, None
+        close = getattr(stream, "close", None)
+        if close is not None:
+            close()
+
+    def close(self) -> None:
+        """Stop reading and release the bag."""
+        self._close_current()
 
 
 class Dispatch(NamedTuple):
@@ -468,6 +577,8 @@ class ReplayReport:
     unmatched_topics: tuple[str, ...] = ()
     error: str | None = None
     frames_dropped: int = 0
+    loops: int = 1
+    loop_shift_ns: int = 0
 
     @property
     def total(self) -> int:
@@ -481,7 +592,8 @@ class ReplayReport:
                 "clock_published": self.clock_published, "last_clock_ns": self.last_clock_ns,
                 "frames": self.frames, "ack_timeouts": self.ack_timeouts, "stale_acks": self.stale_acks,
                 "wall_time_s": self.wall_time_s, "unmatched_topics": list(self.unmatched_topics),
-                "frames_dropped": self.frames_dropped, "error": self.error}
+                "frames_dropped": self.frames_dropped, "loops": self.loops, "loop_shift_ns": self.loop_shift_ns,
+                "error": self.error}
 
 
 def write_report(report: ReplayReport, path: str | Path) -> None:

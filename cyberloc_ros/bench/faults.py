@@ -24,7 +24,8 @@ import numpy as np
 
 from cyberloc_ros.bagio import ANCHOR_KEY, BagMessage, bag_summary, iter_raw_messages
 
-__all__ = ["FaultRow", "rewrite_bag", "run_faults_benchmark", "format_table"]
+__all__ = ["FaultRow", "RssVerdict", "format_table", "judge_rss", "overload_loops", "rewrite_bag",
+           "run_faults_benchmark"]
 
 IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
 INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
@@ -267,9 +268,11 @@ def _cli(args: Sequence[str], log: Path, *, timeout_s: float = 900.0,
     return code, log.read_text()
 
 
-def _published_image_stamps(bag: Path) -> list[int]:
+def _published_image_stamps(bag: Path, loops: int = 1, loop_shift_ns: int = 0) -> list[int]:
+    """The cam0 stamps the replay can publish: the bag's, and with loops each loop's shifted copy."""
     with iter_raw_messages(bag, topics=["/cam0/image_rect"]) as stream:
-        return [_stamp_of(m) for m in stream]
+        stamps = [_stamp_of(m) for m in stream]
+    return [s + k * loop_shift_ns if s else s for k in range(loops) for s in stamps]
 
 
 def _cam0_stamps_by_frame(bag: Path) -> dict[int, int]:
@@ -308,7 +311,9 @@ def judge_run(row: FaultRow, run: Path, bag: Path, code: int, output: str, *,
         return row
     report = json.loads(report_path.read_text())
     poses = read_tum(run / "poses.tum") if (run / "poses.tum").is_file() else {}
-    published = set(_published_image_stamps(bag))
+    replay = report.get("replay") or {}
+    # with --loops the replay shifts loop k's stamps by k * loop_shift_ns (zero stamps stay zero)
+    published = set(_published_image_stamps(bag, int(replay.get("loops", 1)), int(replay.get("loop_shift_ns", 0))))
     statuses: dict[str, int] = {}
     reasons: dict[str, int] = {}
     for f in report["frames"]:
@@ -619,72 +624,118 @@ def run_determinism_row(src: Path, maps: Sequence[Path], work: Path, *, frames: 
     return row
 
 
-def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *, repeats: int = 3) -> FaultRow:
-    """Replay at `rate` x the recorded speed: bounded queues, every drop counted, RSS flat, latency bounded."""
+# Overload: how long a full run replays per rate, and when the graph's total RSS counts as flat.
+OVERLOAD_MIN_REPLAY_S = 180.0
+OVERLOAD_QUICK_LOOPS = 4
+RSS_WARMUP_S = 60.0  # caches fill and maps page in first: ignore max(this, RSS_WARMUP_FRACTION of the run)
+RSS_WARMUP_FRACTION = 1 / 3
+RSS_MIN_SAMPLES = 30  # post-warm-up samples (about 1 s apart) below which nothing is claimed
+RSS_MAX_DRIFT_MB = 50.0  # median of the last post-warm-up quarter minus median of the first
+RSS_MAX_SLOPE_MB_PER_MIN = 10.0  # least-squares slope over the post-warm-up part
+LATENCY_MAX_S = 60.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class RssVerdict:
+    """Whether the graph's total RSS stayed flat after warm-up, from (seconds, MiB) samples."""
+
+    samples: int
+    warmup_s: float
+    post_warmup_samples: int
+    drift_mb: float | None  # median of the last post-warm-up quarter minus median of the first
+    slope_mb_per_min: float | None
+    judged: bool
+    flat: bool | None  # None when not judged
+
+    def describe(self) -> str:
+        """One line for the faults table."""
+        if not self.judged:
+            return (f"RSS drift not judged (replay too short: {self.post_warmup_samples} samples after a "
+                    f"{self.warmup_s:.0f} s warm-up, {RSS_MIN_SAMPLES} needed)")
+        return (f"RSS after a {self.warmup_s:.0f} s warm-up ({self.post_warmup_samples} samples): drift "
+                f"{self.drift_mb:+.1f} MiB (last vs first quarter), slope {self.slope_mb_per_min:+.2f} MiB/min "
+                f"(flat: drift < {RSS_MAX_DRIFT_MB:g} MiB and slope < {RSS_MAX_SLOPE_MB_PER_MIN:g} MiB/min): "
+                f"{'flat' if self.flat else 'GROWING'}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return dict(self.__dict__)
+
+
+def judge_rss(series: Sequence[Sequence[float]], *, warmup_s: float = RSS_WARMUP_S,
+              warmup_fraction: float = RSS_WARMUP_FRACTION, min_samples: int = RSS_MIN_SAMPLES,
+              max_drift_mb: float = RSS_MAX_DRIFT_MB,
+              max_slope_mb_per_min: float = RSS_MAX_SLOPE_MB_PER_MIN) -> RssVerdict:
+    """Judge RSS growth after warm-up: quarter medians and a least-squares slope over what remains."""
+    t = np.asarray([float(p[0]) for p in series], np.float64)
+    mb = np.asarray([float(p[1]) for p in series], np.float64)
+    cut = max(warmup_s, warmup_fraction * (float(t[-1]) if len(t) else 0.0))
+    keep = t >= cut
+    t_post, mb_post = t[keep], mb[keep]
+    n = len(t_post)
+    if n < min_samples:
+        return RssVerdict(samples=len(t), warmup_s=cut, post_warmup_samples=n, drift_mb=None,
+                          slope_mb_per_min=None, judged=False, flat=None)
+    q = n // 4
+    drift = float(np.median(mb_post[-q:]) - np.median(mb_post[:q]))
+    slope = float(np.polyfit(t_post / 60.0, mb_post, 1)[0])
+    return RssVerdict(samples=len(t), warmup_s=cut, post_warmup_samples=n, drift_mb=round(drift, 1),
+                      slope_mb_per_min=round(slope, 3), judged=True,
+                      flat=drift < max_drift_mb and slope < max_slope_mb_per_min)
+
+
+def overload_loops(src: Path, rate: float, *, min_replay_s: float = OVERLOAD_MIN_REPLAY_S) -> int:
+    """Loops of bag `src` so that the replay at `rate` lasts at least `min_replay_s` of wall time."""
+    from cyberloc_ros.replay import loop_shift_ns
+
+    s = bag_summary(src)
+    loop_s = loop_shift_ns(s, s.start_ns or 0, None, IMAGE_TOPICS[0]) / 1e9
+    return max(1, math.ceil(min_replay_s * rate / loop_s))
+
+
+def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *, loops: int,
+                     require_rss: bool = True) -> FaultRow:
+    """Replay `loops` laps of `src` at `rate` x the recorded speed: bounded queues, every drop counted, RSS flat
+    after warm-up, latency bounded. Without `require_rss` a replay too short to judge memory is not failed."""
     import shutil
 
-    bag = work / "bags" / f"long_x{repeats}"
-    if not bag.is_dir():
-        _concatenate(src, bag, repeats)
     run = work / "runs" / f"overload_{rate:g}x"
     shutil.rmtree(run, ignore_errors=True)
-    code, out = _cli(_localize_args(maps, bag, run, ("--rate", f"{rate:g}")), run.parent / f"{run.name}.log")
+    t0 = time.monotonic()
+    code, out = _cli(_localize_args(maps, src, run, ("--rate", f"{rate:g}", "--loops", str(loops))),
+                     run.parent / f"{run.name}.log", timeout_s=900.0 + 2 * OVERLOAD_MIN_REPLAY_S)
+    wall = time.monotonic() - t0
     row = judge_run(FaultRow(group="overload", scenario=f"replay at {rate:g}x the recorded 10 Hz "
-                             f"({repeats} laps of the bag)",
+                             f"({loops} loops of the bag, stamps shifted per loop)",
                              expected="frames due while 2 are in the graph dropped at the replay and counted, "
-                                      "queues bounded (a frame lost in one is reported lost), RSS flat, latency of "
-                                      "what is processed bounded"), run, bag, code, out)
+                                      "queues bounded (a frame lost in one is reported lost), RSS flat after "
+                                      f"warm-up, latency of what is processed bounded (max < {LATENCY_MAX_S:g} s)"),
+                    run, src, code, out)
     report = json.loads((run / "report.json").read_text()) if (run / "report.json").is_file() else {}
-    series = [mb for _, mb in report.get("rss_total_mb_series", [])]
-    drift = None
-    if len(series) >= 8:
-        q = len(series) // 4
-        drift = float(np.median(series[-q:]) - np.median(series[q:2 * q]))  # last quarter vs second quarter
+    series = report.get("rss_total_mb_series", [])
+    rss = judge_rss(series)
     lat = report.get("latency_s", {})
+    replay = report.get("replay") or {}
     taken = int((report.get("diagnostics") or {}).get("cyberloc_retrieval", {}).get("frames_in", 0))
     at_replay = int(report.get("frames_dropped", 0))
     at_queue = (row.frames_in or 0) - taken
-    row.details.update(rss_samples=len(series), rss_drift_mb=drift, rss_series=report.get("rss_total_mb_series"),
-                       taken_by_retrieval=taken, dropped_at_replay=at_replay, dropped_at_entry_queue=at_queue)
-    row.observed = (f"replay dropped {at_replay} frames due while 2 were in the graph (counted); retrieval took "
-                    f"{taken} of the {row.frames_in} published ({at_queue} dropped at its bounded queue, reported "
-                    f"lost); RSS {len(series)} samples, second-to-last-quarter drift "
-                    f"{drift if drift is None else round(drift, 1)} MiB, "
-                    f"peak {report.get('peak_rss_mb', {}).get('total')} MiB; latency p95 {_r(lat.get('p95'))} s max "
+    peak = (report.get("peak_rss_mb") or {}).get("total")
+    row.details.update(loops=loops, loop_shift_ns=replay.get("loop_shift_ns"), replay_wall_s=replay.get("wall_time_s"),
+                       run_wall_s=round(wall, 1), rss=rss.to_dict(), rss_series=series, taken_by_retrieval=taken,
+                       dropped_at_replay=at_replay, dropped_at_entry_queue=at_queue, peak_total_rss_mb=peak)
+    row.observed = (f"{loops} loops replayed in {_r(replay.get('wall_time_s'))} s (run {wall:.0f} s); replay dropped "
+                    f"{at_replay} frames due while 2 were in the graph (counted); retrieval took {taken} of the "
+                    f"{row.frames_in} published ({at_queue} dropped at its bounded queue, reported lost); "
+                    f"{rss.describe()}; peak RSS {peak} MiB; latency p95 {_r(lat.get('p95'))} s max "
                     f"{_r(lat.get('max'))} s; " + row.observed)
-    bounded = lat.get("max") is not None and lat["max"] < 60.0
-    row.ok = row.ok and drift is not None and drift < 100.0 and bounded
+    bounded = lat.get("max") is not None and lat["max"] < LATENCY_MAX_S
+    memory_ok = rss.flat is True if (rss.judged or require_rss) else True
+    row.ok = row.ok and bounded and memory_ok
     return row
 
 
 def _r(v: Any) -> Any:
     return None if v is None else round(float(v), 2)
-
-
-def _concatenate(src: Path, dst: Path, repeats: int) -> None:
-    """`src` played `repeats` times back to back with every stamp and log time shifted: one long drive."""
-    s = bag_summary(src)
-    span = (s.end_ns or 0) - (s.start_ns or 0) + 100_000_000
-    ts = _typestore()
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
-    with Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        for key, value in s.custom_data.items():
-            writer.set_custom_data(key, value)
-        conns: dict[str, Any] = {}
-        for lap in range(repeats):
-            with iter_raw_messages(src) as stream:
-                for msg in stream:
-                    if msg.topic not in conns:
-                        conns[msg.topic] = writer.add_connection(msg.topic, msg.msgtype, typestore=ts)
-                    shift = lap * span
-                    data = msg.data
-                    if shift:
-                        obj = ts.deserialize_cdr(msg.data, msg.msgtype)
-                        if hasattr(obj, "header"):
-                            _set_stamp(obj, obj.header.stamp.sec * _NS + obj.header.stamp.nanosec + shift)
-                        data = bytes(ts.serialize_cdr(obj, msg.msgtype))
-                    writer.write(conns[msg.topic], msg.log_time_ns + shift, data)
 
 
 # ---------------------------------------------------------------------------- the benchmark
@@ -735,7 +786,8 @@ def run_faults_benchmark(out_dir: Path, data_dir: Path, *, quick: bool = False,
         emit(run_determinism_row(src, maps, work))
     if want("overload"):
         for rate in (2.0, 4.0):
-            emit(run_overload_row(rate, src, maps, work, repeats=4 if quick else 12))
+            loops = OVERLOAD_QUICK_LOOPS if quick else overload_loops(src, rate)
+            emit(run_overload_row(rate, src, maps, work, loops=loops, require_rss=not quick))
     table = format_table(rows)
     (out_dir / "faults.md").write_text("# cyberloc bench faults\n\n" + table + "\n")
     print("\n" + table)

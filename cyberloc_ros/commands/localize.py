@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "dropped at the replay and counted), 0 = as fast as the graph takes it with "
                              "back-pressure (default)")
     parser.add_argument("--every", type=int, default=1, metavar="N", help="localize every N-th image only")
+    parser.add_argument("--loops", type=int, default=1, metavar="N",
+                        help="replay the bag N times as one long drive, each loop's stamps shifted past the "
+                             "previous one's (soak / overload tests; only loop 1 has ground truth)")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
     parser.add_argument("--variant", default="PGBA", help="refinement variant (PGO, PGO_2D2D, PGO_2D3D, PGBA)")
     parser.add_argument("--ready-timeout", type=float, default=180.0, metavar="S",
@@ -101,6 +104,9 @@ def run(args: argparse.Namespace) -> int:
         check_same_area(stores)
     except (BagError, MapError) as exc:
         print(f"cyberloc localize: error: {exc}", file=sys.stderr)
+        return 2
+    if args.loops < 1:
+        print(f"cyberloc localize: error: --loops {args.loops} must be >= 1 (1 plays the bag once)", file=sys.stderr)
         return 2
     bag_topics = {t.name for t in summary.topics}
     if "/cam0/image_rect" not in bag_topics:
@@ -166,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
         # starts once each of those topics has matched its subscribers, so no frame is lost at the start.
         replay_cmd = [sys.executable, "-m", "cyberloc_ros.nodes.replay", "--bag", str(args.bag), "--rate",
                       str(args.rate), "--summary", str(out / "replay.json"), "--every", str(args.every),
+                      "--loops", str(args.loops),
                       "--topics", *[t for t in REPLAYED_TOPICS if t in bag_topics],
                       "--wait-for-subscribers", "--wait-timeout", "30",
                       # every subscriber of a replayed topic, the collector's included, must have matched
@@ -221,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
     rep.update({
         "mode": "single-process" if args.single_process else "multi-process",
         "bag": str(args.bag), "maps": [str(p) for p in args.maps], "rate": args.rate, "every": args.every,
+        "loops": args.loops,
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
         "frames_dropped": int(replay.get("frames_dropped", 0)), "replay": replay, "peak_rss_mb": rss.peak,

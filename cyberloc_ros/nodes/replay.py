@@ -14,6 +14,10 @@ Clock: with ``publish_clock`` a rosgraph_msgs/Clock is published on ``clock_topi
 before the first message of each new log time, so a ``use_sim_time`` node's clock never runs
 ahead of the data it has been sent. Playback itself is paced by the steady clock, so this node
 must not itself run with ``use_sim_time``.
+
+Loops (``loops`` > 1): the window is played that many times as one continuous drive, each loop's
+log times (so /clock) and header stamps shifted by the window's span plus one frame period, so a
+long replay needs no long bag (frames published / dropped count every loop).
 """
 from __future__ import annotations
 
@@ -38,6 +42,7 @@ from cyberloc_ros.bagio import BagError, bag_summary, iter_raw_messages
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.replay import (
     DEFAULT_PACE_TOPIC,
+    LoopedMessages,
     PublishTally,
     ReplayConfig,
     ReplayError,
@@ -76,6 +81,7 @@ _PARAMS: dict[str, tuple[Any, str]] = {
     "frame_topics": (None, "topics decimated by `every` (images and camera infos by default)"),
     "min_subscribers": (None, "'TOPIC=N' entries: with wait_for_subscribers, wait for N subscribers on TOPIC"),
     "drop_when_busy": (False, "rate > 0 with acks: drop (and count) frames due while max_in_flight are unacked"),
+    "loops": (1, "play the window this many times, each loop's stamps shifted past the previous loop's"),
 }
 
 
@@ -129,7 +135,7 @@ def _from_params(values: dict[str, Any]) -> ReplayConfig:
         summary_path=values["summary_path"] or None, every=int(values["every"]),
         frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default),
         min_subscribers=parse_min_subscribers(values["min_subscribers"] or ()),
-        drop_when_busy=bool(values["drop_when_busy"]))
+        drop_when_busy=bool(values["drop_when_busy"]), loops=int(values["loops"]))
 
 
 def parse_min_subscribers(entries: Sequence[str]) -> tuple[tuple[str, int], ...]:
@@ -192,8 +198,9 @@ class ReplayNode(Node):
         if cfg.ack_topic is not None:
             self.create_subscription(Header, cfg.ack_topic, self._on_ack,
                                      QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-        self._stream = iter_raw_messages(cfg.bag, topics=self.plan.topic_names, start_ns=self.plan.start_ns,
-                                         stop_ns=self.plan.stop_ns)
+        self._stream = LoopedMessages(
+            lambda: iter_raw_messages(cfg.bag, topics=self.plan.topic_names, start_ns=self.plan.start_ns,
+                                      stop_ns=self.plan.stop_ns), self.plan)
         self._scheduler = ReplayScheduler.from_plan(self.plan, self._stream)
         self.tally = PublishTally()
         self.done: Future = Future()
@@ -205,7 +212,8 @@ class ReplayNode(Node):
         window = f"[{self.plan.start_ns}, {self.plan.stop_ns if self.plan.stop_ns is not None else 'end'})"
         self.get_logger().info(
             f"replaying {cfg.bag} ({len(self.plan.topics)} topics, window {window} ns) at rate {cfg.rate:g}"
-            + (f", acks on {cfg.ack_topic} (max {cfg.max_in_flight} in flight)" if cfg.ack_topic else ""))
+            + (f", acks on {cfg.ack_topic} (max {cfg.max_in_flight} in flight)" if cfg.ack_topic else "")
+            + (f", {cfg.loops} loops shifted by {self.plan.loop_shift_ns / 1e9:.3f} s each" if cfg.loops > 1 else ""))
 
     def _now(self) -> int:
         return self._steady.now().nanoseconds
@@ -245,7 +253,7 @@ class ReplayNode(Node):
             return
         try:
             batch = self._scheduler.due(now, max_count=self.config.max_batch)
-        except BagError as err:
+        except (BagError, ReplayError) as err:
             self.get_logger().error(str(err))
             self._finish(error=str(err))
             return
@@ -282,7 +290,8 @@ class ReplayNode(Node):
                             clock_published=self.tally.clock, last_clock_ns=s.last_clock_ns,
                             frames=s.frames_dispatched, ack_timeouts=s.ack_timeouts, stale_acks=s.stale_acks,
                             wall_time_s=wall, unmatched_topics=self._unmatched, error=error,
-                            frames_dropped=s.frames_dropped)
+                            frames_dropped=s.frames_dropped, loops=self.plan.loops,
+                            loop_shift_ns=self.plan.loop_shift_ns)
 
     def stop(self, error: str | None = None) -> ReplayReport:
         """End playback now (e.g. on Ctrl-C): log and write the report, complete `done`."""
@@ -359,6 +368,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
                    help="with --wait-for-subscribers, wait for N subscribers on TOPIC (default 1 per topic)")
     p.add_argument("--drop-when-busy", action="store_true",
                    help="real time (rate > 0 with --ack-topic): drop frames due while --max-in-flight are unacked")
+    p.add_argument("--loops", type=int, default=1, metavar="N",
+                   help="play the bag (or window) N times as one drive: each loop's log times and header stamps "
+                        "shifted by the window's span plus one frame period (default 1)")
     return p
 
 
@@ -372,7 +384,7 @@ def config_from_args(ns: argparse.Namespace) -> ReplayConfig:
                         wait_for_subscribers=ns.wait_for_subscribers, wait_timeout_s=ns.wait_timeout,
                         qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every,
                         min_subscribers=parse_min_subscribers(ns.min_subscribers),
-                        drop_when_busy=ns.drop_when_busy)
+                        drop_when_busy=ns.drop_when_busy, loops=ns.loops)
 
 
 def main(args: Sequence[str] | None = None) -> int:

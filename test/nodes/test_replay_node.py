@@ -91,6 +91,39 @@ def test_replay_delivers_every_message_in_order_byte_identical_and_drives_sim_ti
     assert doc["published"] == bag.counts() and doc["last_clock_ns"] == last_ns
 
 
+def test_two_loops_publish_every_frame_twice_with_stamps_and_clock_always_increasing(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], tmp_path: Path) -> None:
+    from cyberloc_ros.bagio import header_stamp_ns
+
+    bag = write_test_bag(tmp_path / "bag", frames=4, stereo=True)
+    topics = {m.topic: m.msgtype for m in bag.messages if m.topic != "/ground_truth/pose"}
+    recorder = RawRecorder(ros_context, topics)
+    summary_path = tmp_path / "replay_summary.json"
+    replay = replay_node(ros_context, bag.path, rate=1.0, loops=2, topics=sorted(topics), wait_for_subscribers=True,
+                         summary_path=str(summary_path))
+    executor.add_node(recorder.node)
+    executor.add_node(replay)
+
+    report = finish(executor, spin, replay)
+    once = {t: n for t, n in bag.counts().items() if t in topics}
+    twice = {t: 2 * n for t, n in once.items()}
+    assert spin(executor, lambda: recorder.counts() == twice, TIMEOUT_S), recorder.counts()
+
+    shift = 4 * FRAME_PERIOD_NS  # span of 3 periods plus one
+    assert report.published == twice and report.frames == 8 and report.frames_dropped == 0
+    assert (report.loops, report.loop_shift_ns) == (2, shift)
+    for topic in topics:
+        stamps = [header_stamp_ns(raw) for raw in recorder.raw[topic]]
+        recorded = [header_stamp_ns(m.data) for m in bag.on(topic)]
+        assert stamps == recorded + [s + shift for s in recorded], topic
+        assert recorder.raw[topic][:once[topic]] == [m.data for m in bag.on(topic)]  # loop 1 byte-identical
+    seen = recorder.clock_seen
+    assert seen == sorted(seen)
+    assert report.last_clock_ns == bag.messages[-1].log_time_ns + shift
+    doc = json.loads(summary_path.read_text())
+    assert (doc["loops"], doc["loop_shift_ns"], doc["frames"]) == (2, shift, 8)
+
+
 class SlowAcker:
     """A consumer that keeps at most `depth` undelivered frames and acknowledges one per tick."""
 
@@ -238,3 +271,14 @@ def test_main_exits_two_on_a_bad_bag_or_config(tmp_path: Path, capsys: pytest.Ca
     assert "cyberloc_replay: error: bag" in capsys.readouterr().err
     assert main(["cyberloc_replay", "--bag", str(tmp_path), "--rate", "-1"]) == 2
     assert "rate=-1.0" in capsys.readouterr().err
+
+
+def test_main_with_loops_counts_every_loop_in_the_summary(tmp_path: Path) -> None:
+    bag = write_test_bag(tmp_path / "bag", frames=3)
+    summary = tmp_path / "summary.json"
+    assert main(["cyberloc_replay", "--bag", str(bag.path), "--rate", "0", "--loops", "3",
+                 "--summary", str(summary)]) == 0
+    doc = json.loads(summary.read_text())
+    assert doc["published"] == {t: 3 * n for t, n in bag.counts().items()}
+    assert (doc["frames"], doc["loops"], doc["loop_shift_ns"]) == (9, 3, 3 * FRAME_PERIOD_NS)
+    assert doc["last_clock_ns"] == bag.messages[-1].log_time_ns + 2 * 3 * FRAME_PERIOD_NS
