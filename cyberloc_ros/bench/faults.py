@@ -714,6 +714,10 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
     report = json.loads((run / "report.json").read_text()) if (run / "report.json").is_file() else {}
     series = report.get("rss_total_mb_series", [])
     rss = judge_rss(series)
+    # which process would grow: each one's post-warm-up slope (judged with the total's warm-up cut)
+    per_process = {name: judge_rss(s, warmup_s=rss.warmup_s, warmup_fraction=0.0)
+                   for name, s in (report.get("rss_mb_series_by_process") or {}).items() if s}
+    slopes = {name: v.slope_mb_per_min for name, v in per_process.items() if v.judged}
     lat = report.get("latency_s", {})
     replay = report.get("replay") or {}
     taken = int((report.get("diagnostics") or {}).get("cyberloc_retrieval", {}).get("frames_in", 0))
@@ -721,12 +725,18 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
     at_queue = (row.frames_in or 0) - taken
     peak = (report.get("peak_rss_mb") or {}).get("total")
     row.details.update(loops=loops, loop_shift_ns=replay.get("loop_shift_ns"), replay_wall_s=replay.get("wall_time_s"),
-                       run_wall_s=round(wall, 1), rss=rss.to_dict(), rss_series=series, taken_by_retrieval=taken,
+                       run_wall_s=round(wall, 1), rss=rss.to_dict(), rss_series=series,
+                       rss_slope_mb_per_min_by_process=slopes,
+                       rss_drift_mb_by_process={n: v.drift_mb for n, v in per_process.items() if v.judged},
+                       taken_by_retrieval=taken,
                        dropped_at_replay=at_replay, dropped_at_entry_queue=at_queue, peak_total_rss_mb=peak)
     row.observed = (f"{loops} loops replayed in {_r(replay.get('wall_time_s'))} s (run {wall:.0f} s); replay dropped "
                     f"{at_replay} frames due while 2 were in the graph (counted); retrieval took {taken} of the "
                     f"{row.frames_in} published ({at_queue} dropped at its bounded queue, reported lost); "
-                    f"{rss.describe()}; peak RSS {peak} MiB; latency p95 {_r(lat.get('p95'))} s max "
+                    f"{rss.describe()}"
+                    + (f" (steepest process: {max(slopes, key=slopes.__getitem__)} "
+                       f"{max(slopes.values()):+.2f} MiB/min)" if slopes else "")
+                    + f"; peak RSS {peak} MiB; latency p95 {_r(lat.get('p95'))} s max "
                     f"{_r(lat.get('max'))} s; " + row.observed)
     bounded = lat.get("max") is not None and lat["max"] < LATENCY_MAX_S
     memory_ok = rss.flat is True if (rss.judged or require_rss) else True

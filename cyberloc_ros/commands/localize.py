@@ -232,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
         "frames_dropped": int(replay.get("frames_dropped", 0)), "replay": replay, "peak_rss_mb": rss.peak,
-        "rss_total_mb_series": rss.series,
+        "rss_total_mb_series": rss.series, "rss_mb_series_by_process": rss.by_process,
         "restarts": graph.events if graph is not None else [], "domain_id": domain,
         "restart_policy": ({"max_restarts": graph.policy.max_restarts, "backoff_s": graph.policy.backoff_s}
                            if graph is not None else None),
@@ -261,11 +261,12 @@ def _domain_id(requested: int | None) -> int:
 
 
 class RssMonitor:
-    """Peak RSS per process and the graph's total RSS once a second (flat over a long run = no leak)."""
+    """Peak RSS per process and the graph's RSS once a second, in total and per process (flat = no leak)."""
 
     def __init__(self, period_s: float = 1.0) -> None:
         self.peak: dict[str, float] = {}
         self.series: list[tuple[float, float]] = []  # (seconds since the first sample, total MiB)
+        self.by_process: dict[str, list[tuple[float, float]]] = {}  # process -> (seconds, MiB), same instants
         self._period_s = period_s
         self._t0: float | None = None
 
@@ -279,16 +280,21 @@ class RssMonitor:
         if replay_pid is not None:
             pids["replay"] = replay_pid
         total = 0.0
+        now_mb: dict[str, float] = {}
         for name, pid in pids.items():
             try:
                 mb = psutil.Process(pid).memory_info().rss / 2**20
             except psutil.Error:
                 continue
             total += mb
+            now_mb[name] = round(mb, 1)
             self.peak[name] = max(self.peak.get(name, 0.0), round(mb, 1))
         self.peak["total"] = max(self.peak.get("total", 0.0), round(total, 1))
         now = time.monotonic()
         if self._t0 is None:
             self._t0 = now
         if not self.series or now - self._t0 - self.series[-1][0] >= self._period_s:
-            self.series.append((round(now - self._t0, 2), round(total, 1)))
+            t = round(now - self._t0, 2)
+            self.series.append((t, round(total, 1)))
+            for name, mb in now_mb.items():
+                self.by_process.setdefault(name, []).append((t, mb))
