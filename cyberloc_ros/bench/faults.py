@@ -631,7 +631,8 @@ RSS_WARMUP_S = 60.0  # caches fill and maps page in first: ignore max(this, RSS_
 RSS_WARMUP_FRACTION = 1 / 3
 RSS_MIN_SAMPLES = 30  # post-warm-up samples (about 1 s apart) below which nothing is claimed
 RSS_MAX_DRIFT_MB = 50.0  # median of the last post-warm-up quarter minus median of the first
-RSS_MAX_SLOPE_MB_PER_MIN = 10.0  # least-squares slope over the post-warm-up part
+RSS_MAX_SLOPE_MB_PER_MIN = 10.0  # Theil-Sen slope over the post-warm-up part (a few transient spikes of one
+# process's working set swing a least-squares slope by several MiB/min on a 2-minute series)
 LATENCY_MAX_S = 60.0
 
 
@@ -643,7 +644,8 @@ class RssVerdict:
     warmup_s: float
     post_warmup_samples: int
     drift_mb: float | None  # median of the last post-warm-up quarter minus median of the first
-    slope_mb_per_min: float | None
+    slope_mb_per_min: float | None  # Theil-Sen (median of pairwise slopes): robust to transient spikes
+    lsq_slope_mb_per_min: float | None  # least squares, for reference
     judged: bool
     flat: bool | None  # None when not judged
 
@@ -654,7 +656,8 @@ class RssVerdict:
                     f"{self.warmup_s:.0f} s warm-up, {RSS_MIN_SAMPLES} needed)")
         return (f"RSS after a {self.warmup_s:.0f} s warm-up ({self.post_warmup_samples} samples): drift "
                 f"{self.drift_mb:+.1f} MiB (last vs first quarter), slope {self.slope_mb_per_min:+.2f} MiB/min "
-                f"(flat: drift < {RSS_MAX_DRIFT_MB:g} MiB and slope < {RSS_MAX_SLOPE_MB_PER_MIN:g} MiB/min): "
+                f"(Theil-Sen; least squares {self.lsq_slope_mb_per_min:+.2f}) (flat: drift < "
+                f"{RSS_MAX_DRIFT_MB:g} MiB and slope < {RSS_MAX_SLOPE_MB_PER_MIN:g} MiB/min): "
                 f"{'flat' if self.flat else 'GROWING'}")
 
     def to_dict(self) -> dict[str, Any]:
@@ -666,7 +669,7 @@ def judge_rss(series: Sequence[Sequence[float]], *, warmup_s: float = RSS_WARMUP
               warmup_fraction: float = RSS_WARMUP_FRACTION, min_samples: int = RSS_MIN_SAMPLES,
               max_drift_mb: float = RSS_MAX_DRIFT_MB,
               max_slope_mb_per_min: float = RSS_MAX_SLOPE_MB_PER_MIN) -> RssVerdict:
-    """Judge RSS growth after warm-up: quarter medians and a least-squares slope over what remains."""
+    """Judge RSS growth after warm-up: quarter medians and a Theil-Sen slope over what remains."""
     t = np.asarray([float(p[0]) for p in series], np.float64)
     mb = np.asarray([float(p[1]) for p in series], np.float64)
     cut = max(warmup_s, warmup_fraction * (float(t[-1]) if len(t) else 0.0))
@@ -675,12 +678,17 @@ def judge_rss(series: Sequence[Sequence[float]], *, warmup_s: float = RSS_WARMUP
     n = len(t_post)
     if n < min_samples:
         return RssVerdict(samples=len(t), warmup_s=cut, post_warmup_samples=n, drift_mb=None,
-                          slope_mb_per_min=None, judged=False, flat=None)
+                          slope_mb_per_min=None, lsq_slope_mb_per_min=None, judged=False, flat=None)
     q = n // 4
     drift = float(np.median(mb_post[-q:]) - np.median(mb_post[:q]))
-    slope = float(np.polyfit(t_post / 60.0, mb_post, 1)[0])
+    minutes = t_post / 60.0
+    i, j = np.triu_indices(n, k=1)
+    dt = minutes[j] - minutes[i]
+    ok = dt > 0
+    slope = float(np.median((mb_post[j][ok] - mb_post[i][ok]) / dt[ok]))
+    lsq = float(np.polyfit(minutes, mb_post, 1)[0])
     return RssVerdict(samples=len(t), warmup_s=cut, post_warmup_samples=n, drift_mb=round(drift, 1),
-                      slope_mb_per_min=round(slope, 3), judged=True,
+                      slope_mb_per_min=round(slope, 3), lsq_slope_mb_per_min=round(lsq, 3), judged=True,
                       flat=drift < max_drift_mb and slope < max_slope_mb_per_min)
 
 

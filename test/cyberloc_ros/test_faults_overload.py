@@ -33,10 +33,18 @@ def test_steady_growth_after_warm_up_is_reported_with_its_slope() -> None:
     assert "GROWING" in verdict.describe()
 
 
+def test_transient_spikes_of_one_process_do_not_swing_the_slope(rng: np.random.Generator) -> None:
+    mib = 1000 + rng.normal(0.0, 1.0, 240)
+    mib[[70, 71, 90, 91, 100]] += 60  # early post-warm-up bursts of the matcher's working set
+    verdict = judge_rss(_series(240, lambda t: mib[t]))
+    assert verdict.flat and abs(verdict.slope_mb_per_min) < 0.5
+    assert verdict.lsq_slope_mb_per_min < -2.0  # least squares reads the bursts as shrinking memory
+
+
 def test_a_replay_too_short_to_judge_memory_claims_nothing() -> None:
     verdict = judge_rss(_series(75, lambda t: 650 + 10 * t))  # 15 samples after the 60 s warm-up
     assert not verdict.judged and verdict.flat is None
-    assert verdict.drift_mb is None and verdict.slope_mb_per_min is None
+    assert verdict.drift_mb is None and verdict.slope_mb_per_min is None and verdict.lsq_slope_mb_per_min is None
     assert verdict.post_warmup_samples == 15 < RSS_MIN_SAMPLES
     assert verdict.describe().startswith("RSS drift not judged (replay too short: 15 samples")
     assert not judge_rss([]).judged
