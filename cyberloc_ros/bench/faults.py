@@ -18,14 +18,14 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from cyberloc_ros.bagio import ANCHOR_KEY, BagMessage, bag_summary, iter_raw_messages
 
 __all__ = ["FaultRow", "RssVerdict", "format_table", "judge_rss", "overload_loops", "rewrite_bag",
-           "run_faults_benchmark"]
+           "run_faults_benchmark", "view_coverage"]
 
 IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
 INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
@@ -630,10 +630,21 @@ OVERLOAD_QUICK_LOOPS = 4
 RSS_WARMUP_S = 60.0  # caches fill and maps page in first: ignore max(this, RSS_WARMUP_FRACTION of the run)
 RSS_WARMUP_FRACTION = 1 / 3
 RSS_MIN_SAMPLES = 30  # post-warm-up samples (about 1 s apart) below which nothing is claimed
-RSS_MAX_DRIFT_MB = 50.0  # median of the last post-warm-up quarter minus median of the first
-RSS_MAX_SLOPE_MB_PER_MIN = 10.0  # Theil-Sen slope over the post-warm-up part (a few transient spikes of one
-# process's working set swing a least-squares slope by several MiB/min on a 2-minute series)
+RSS_MAX_DRIFT_MB = 50.0  # bounded: median of the last post-warm-up quarter minus median of the first
+RSS_MAX_SLOPE_MB_PER_MIN = 10.0  # not still growing: Theil-Sen slope over the last half of the post-warm-up part
+# Why the last half: under overload the graph takes a pseudo-random subset of the looped bag's views, and the
+# first time it meets a view its LRU caches and mapped map pages grow by a bounded step (seen: +19 MiB in the
+# matcher 110 s in). A leak keeps growing in any window; a step that is over does not. Theil-Sen, not least
+# squares: a few transient bursts of one process's working set swing a least-squares slope by MiB/min.
 LATENCY_MAX_S = 60.0
+
+
+def _theil_sen_per_min(t_s: np.ndarray, mb: np.ndarray) -> float:
+    """Median of the pairwise slopes (MiB/min)."""
+    i, j = np.triu_indices(len(t_s), k=1)
+    dt = (t_s[j] - t_s[i]) / 60.0
+    ok = dt > 0
+    return float(np.median((mb[j][ok] - mb[i][ok]) / dt[ok]))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -644,8 +655,9 @@ class RssVerdict:
     warmup_s: float
     post_warmup_samples: int
     drift_mb: float | None  # median of the last post-warm-up quarter minus median of the first
-    slope_mb_per_min: float | None  # Theil-Sen (median of pairwise slopes): robust to transient spikes
-    lsq_slope_mb_per_min: float | None  # least squares, for reference
+    slope_mb_per_min: float | None  # Theil-Sen over the whole post-warm-up part
+    tail_slope_mb_per_min: float | None  # Theil-Sen over its last half: what "still growing" is judged on
+    lsq_slope_mb_per_min: float | None  # least squares over the whole post-warm-up part, for reference
     judged: bool
     flat: bool | None  # None when not judged
 
@@ -655,10 +667,10 @@ class RssVerdict:
             return (f"RSS drift not judged (replay too short: {self.post_warmup_samples} samples after a "
                     f"{self.warmup_s:.0f} s warm-up, {RSS_MIN_SAMPLES} needed)")
         return (f"RSS after a {self.warmup_s:.0f} s warm-up ({self.post_warmup_samples} samples): drift "
-                f"{self.drift_mb:+.1f} MiB (last vs first quarter), slope {self.slope_mb_per_min:+.2f} MiB/min "
-                f"(Theil-Sen; least squares {self.lsq_slope_mb_per_min:+.2f}) (flat: drift < "
-                f"{RSS_MAX_DRIFT_MB:g} MiB and slope < {RSS_MAX_SLOPE_MB_PER_MIN:g} MiB/min): "
-                f"{'flat' if self.flat else 'GROWING'}")
+                f"{self.drift_mb:+.1f} MiB (last vs first quarter), slope {self.tail_slope_mb_per_min:+.2f} "
+                f"MiB/min over the last half (whole: {self.slope_mb_per_min:+.2f} Theil-Sen, "
+                f"{self.lsq_slope_mb_per_min:+.2f} least squares) (flat: drift < {RSS_MAX_DRIFT_MB:g} MiB and "
+                f"last-half slope < {RSS_MAX_SLOPE_MB_PER_MIN:g} MiB/min): {'flat' if self.flat else 'GROWING'}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -669,7 +681,7 @@ def judge_rss(series: Sequence[Sequence[float]], *, warmup_s: float = RSS_WARMUP
               warmup_fraction: float = RSS_WARMUP_FRACTION, min_samples: int = RSS_MIN_SAMPLES,
               max_drift_mb: float = RSS_MAX_DRIFT_MB,
               max_slope_mb_per_min: float = RSS_MAX_SLOPE_MB_PER_MIN) -> RssVerdict:
-    """Judge RSS growth after warm-up: quarter medians and a Theil-Sen slope over what remains."""
+    """Judge RSS after warm-up: bounded (quarter medians) and not still growing (Theil-Sen over the last half)."""
     t = np.asarray([float(p[0]) for p in series], np.float64)
     mb = np.asarray([float(p[1]) for p in series], np.float64)
     cut = max(warmup_s, warmup_fraction * (float(t[-1]) if len(t) else 0.0))
@@ -678,18 +690,36 @@ def judge_rss(series: Sequence[Sequence[float]], *, warmup_s: float = RSS_WARMUP
     n = len(t_post)
     if n < min_samples:
         return RssVerdict(samples=len(t), warmup_s=cut, post_warmup_samples=n, drift_mb=None,
-                          slope_mb_per_min=None, lsq_slope_mb_per_min=None, judged=False, flat=None)
+                          slope_mb_per_min=None, tail_slope_mb_per_min=None, lsq_slope_mb_per_min=None,
+                          judged=False, flat=None)
     q = n // 4
     drift = float(np.median(mb_post[-q:]) - np.median(mb_post[:q]))
-    minutes = t_post / 60.0
-    i, j = np.triu_indices(n, k=1)
-    dt = minutes[j] - minutes[i]
-    ok = dt > 0
-    slope = float(np.median((mb_post[j][ok] - mb_post[i][ok]) / dt[ok]))
-    lsq = float(np.polyfit(minutes, mb_post, 1)[0])
+    slope = _theil_sen_per_min(t_post, mb_post)
+    tail = _theil_sen_per_min(t_post[n // 2:], mb_post[n // 2:])
+    lsq = float(np.polyfit(t_post / 60.0, mb_post, 1)[0])
     return RssVerdict(samples=len(t), warmup_s=cut, post_warmup_samples=n, drift_mb=round(drift, 1),
-                      slope_mb_per_min=round(slope, 3), lsq_slope_mb_per_min=round(lsq, 3), judged=True,
-                      flat=drift < max_drift_mb and slope < max_slope_mb_per_min)
+                      slope_mb_per_min=round(slope, 3), tail_slope_mb_per_min=round(tail, 3),
+                      lsq_slope_mb_per_min=round(lsq, 3), judged=True,
+                      flat=drift < max_drift_mb and tail < max_slope_mb_per_min)
+
+
+def view_coverage(report: Mapping[str, Any]) -> dict[str, Any]:
+    """Which of the looped bag's views (frame positions within a loop) the graph processed, and when first.
+
+    A view's first visit is when caches grow; the time is its replay time, (stamp - start) / rate.
+    """
+    replay = report.get("replay") or {}
+    start, shift, rate = replay.get("start_ns"), int(replay.get("loop_shift_ns") or 0), float(report.get("rate") or 0)
+    if start is None or shift <= 0:
+        return {}
+    first: dict[int, float] = {}
+    for f in report.get("frames", []):
+        offset = int(f["stamp_ns"]) - int(start)
+        view = offset % shift
+        if view not in first:
+            first[view] = offset / 1e9 / rate if rate > 0 else float("nan")
+    return {"views_processed": len(first),
+            "last_new_view_s": round(max(first.values()), 1) if first else None}
 
 
 def overload_loops(src: Path, rate: float, *, min_replay_s: float = OVERLOAD_MIN_REPLAY_S) -> int:
@@ -725,7 +755,8 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
     # which process would grow: each one's post-warm-up slope (judged with the total's warm-up cut)
     per_process = {name: judge_rss(s, warmup_s=rss.warmup_s, warmup_fraction=0.0)
                    for name, s in (report.get("rss_mb_series_by_process") or {}).items() if s}
-    slopes = {name: v.slope_mb_per_min for name, v in per_process.items() if v.judged}
+    slopes = {name: v.tail_slope_mb_per_min for name, v in per_process.items() if v.judged}
+    views = view_coverage(report)
     lat = report.get("latency_s", {})
     replay = report.get("replay") or {}
     taken = int((report.get("diagnostics") or {}).get("cyberloc_retrieval", {}).get("frames_in", 0))
@@ -736,14 +767,19 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
                        run_wall_s=round(wall, 1), rss=rss.to_dict(), rss_series=series,
                        rss_slope_mb_per_min_by_process=slopes,
                        rss_drift_mb_by_process={n: v.drift_mb for n, v in per_process.items() if v.judged},
+                       rss_whole_slope_mb_per_min_by_process={n: v.slope_mb_per_min for n, v in per_process.items()
+                                                              if v.judged},
+                       view_coverage=views,
                        taken_by_retrieval=taken,
                        dropped_at_replay=at_replay, dropped_at_entry_queue=at_queue, peak_total_rss_mb=peak)
     row.observed = (f"{loops} loops replayed in {_r(replay.get('wall_time_s'))} s (run {wall:.0f} s); replay dropped "
                     f"{at_replay} frames due while 2 were in the graph (counted); retrieval took {taken} of the "
                     f"{row.frames_in} published ({at_queue} dropped at its bounded queue, reported lost); "
                     f"{rss.describe()}"
-                    + (f" (steepest process: {max(slopes, key=slopes.__getitem__)} "
+                    + (f" (steepest process in the last half: {max(slopes, key=slopes.__getitem__)} "
                        f"{max(slopes.values()):+.2f} MiB/min)" if slopes else "")
+                    + (f"; the graph met {views['views_processed']} distinct views of the loop, the last new one "
+                       f"{views['last_new_view_s']} s into the replay" if views else "")
                     + f"; peak RSS {peak} MiB; latency p95 {_r(lat.get('p95'))} s max "
                     f"{_r(lat.get('max'))} s; " + row.observed)
     bounded = lat.get("max") is not None and lat["max"] < LATENCY_MAX_S
