@@ -650,15 +650,10 @@ def _solve_group(map_id: str, t: Correspondences, rig: StereoRig, config: Locali
 
 def prior_gate(t: Correspondences, rig: StereoRig, world_from_cam0: np.ndarray, gate_px: float) -> np.ndarray:
     """Rows of `t` whose point projects within `gate_px` of its pixel from the prior pose (both cameras)."""
-    from cyberloc_ros.pnp import reprojection_errors_px
+    from cyberloc_ros.pnp import rig_reprojection_errors_px
 
-    cam0_from_world = invert_transform(check_transform(world_from_cam0, "prior world_from_cam0"))
-    err = np.full(len(t), np.inf)
-    for c, (cam, ext) in enumerate(((rig.cam0, np.eye(4)), (rig.cam1, rig.cam1_from_cam0))):
-        sel = t.camera == c
-        if sel.any():
-            err[sel] = reprojection_errors_px(ext @ cam0_from_world, t.uv[sel], t.points_in_world[sel], cam)
-    return np.flatnonzero(err < gate_px)
+    pose = check_transform(world_from_cam0, "prior world_from_cam0")
+    return np.flatnonzero(rig_reprojection_errors_px(pose, t.uv, t.points_in_world, t.camera, rig) < gate_px)
 
 
 def solve_candidates(correspondences: Correspondences, rig: StereoRig, maps: Sequence[LoadedMap],

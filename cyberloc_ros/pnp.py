@@ -31,6 +31,7 @@ __all__ = [
     "SolverError",
     "camera_dict",
     "reprojection_errors_px",
+    "rig_reprojection_errors_px",
     "solve_generalized_pnp_ransac",
     "solve_pnp_ransac",
 ]
@@ -166,6 +167,18 @@ def _ransac_options(config: PnPConfig) -> dict[str, Any]:
     return {"max_reproj_error": float(config.max_reprojection_error_px), "max_iterations": int(config.max_iterations),
             "min_iterations": int(config.min_iterations), "success_prob": float(config.success_probability),
             "seed": int(config.seed)}
+
+
+def rig_reprojection_errors_px(world_from_cam0: np.ndarray, uv: np.ndarray, points: np.ndarray,
+                               camera_index: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """(N,) pixel errors of rows observed by cam0 (index 0) or cam1 (index 1) of `rig` at pose `world_from_cam0`."""
+    cam0_from_world = invert_transform(world_from_cam0)
+    err = np.full(len(uv), np.inf)
+    for c, (cam, ext) in enumerate(((rig.cam0, np.eye(4)), (rig.cam1, rig.cam1_from_cam0))):
+        sel = np.asarray(camera_index) == c
+        if sel.any():
+            err[sel] = reprojection_errors_px(ext @ cam0_from_world, uv[sel], points[sel], cam)
+    return err
 
 
 def _bundle_options(config: PnPConfig) -> dict[str, Any]:

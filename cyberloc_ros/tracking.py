@@ -30,7 +30,7 @@ import numpy as np
 
 from cyberloc_ros.camera import StereoRig
 from cyberloc_ros.geometry import invert_transform
-from cyberloc_ros.pnp import MIN_CORRESPONDENCES, PnPConfig, SolverError, reprojection_errors_px, \
+from cyberloc_ros.pnp import MIN_CORRESPONDENCES, PnPConfig, SolverError, rig_reprojection_errors_px, \
     solve_generalized_pnp_ransac, solve_pnp_ransac
 from cyberloc_ros.records import Candidate, TwoViewMatches
 
@@ -122,12 +122,7 @@ def seed_rows(uv: np.ndarray, points: np.ndarray, camera: np.ndarray, query_kp: 
     """Rows whose point projects within `max_error_px` of its pixel under the pose, one per query keypoint."""
     from cyberloc_ros.localization import remove_duplicate_matches
 
-    cam0_from_world = invert_transform(world_from_cam0)
-    err = np.full(len(uv), np.inf)
-    for c, (cam, ext) in enumerate(((rig.cam0, np.eye(4)), (rig.cam1, rig.cam1_from_cam0))):
-        sel = camera == c
-        if sel.any():
-            err[sel] = reprojection_errors_px(ext @ cam0_from_world, uv[sel], points[sel], cam)
+    err = rig_reprojection_errors_px(world_from_cam0, uv, points, camera, rig)
     good = np.flatnonzero(err < max_error_px)
     keep = remove_duplicate_matches(camera[good], query_kp[good], err[good])
     return good[keep]
