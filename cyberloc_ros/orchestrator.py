@@ -8,6 +8,7 @@ No ROS imports here: the processes are plain subprocesses with ROS arguments.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -67,6 +68,7 @@ class NodeProcess:
     argv: list[str]
     log_path: Path
     env: dict[str, str]
+    nice: int = 0  # > 0: a lower CPU priority (background work, e.g. keyframe localization)
     proc: subprocess.Popen | None = None
     restarts: int = 0
     exits: list[int] = field(default_factory=list)
@@ -78,7 +80,10 @@ class NodeProcess:
         self._log = self.log_path.open("a")
         self._log.write(f"--- start {time.strftime('%H:%M:%S')} ---\n")
         self._log.flush()
-        self.proc = subprocess.Popen([sys.executable, "-m", self.module, *self.argv], env=self.env,
+        cmd = [sys.executable, "-m", self.module, *self.argv]
+        if self.nice > 0 and shutil.which("nice"):  # nice execs the command: same pid, every thread niced
+            cmd = ["nice", "-n", str(int(self.nice)), *cmd]
+        self.proc = subprocess.Popen(cmd, env=self.env,
                                      stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      start_new_session=True)
 

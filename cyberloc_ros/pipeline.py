@@ -33,7 +33,8 @@ from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, refine_batch
 from cyberloc_ros.session import SessionError, load_session
-from cyberloc_ros.tracking import KeyframeSchedule, MapTracker, TrackingConfig, keyframe_seeds, tracking_prior
+from cyberloc_ros.tracking import (KeyframeSchedule, MapTracker, OdometryAnchor, TrackingConfig, keyframe_seeds,
+                                   merge_keyframe, tracking_lost, tracking_prior)
 
 __all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_inputs", "refine_sequence", "run_batch"]
 
@@ -151,6 +152,8 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     use_cam1 = lcfg.use_stereo_generalized
     tracker = MapTracker(res.map_ids, session.rig, tcfg)
     schedule = KeyframeSchedule(tcfg.keyframe_interval_s)
+    anchor = OdometryAnchor(tcfg.min_inliers)
+    odom = session.odom_from_cam0
     t_loc = t_track = 0.0
     keyframes = 0
     for ns in _progress(stamps, "localize (tracked)", config.progress, len(stamps)):
@@ -159,19 +162,18 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
         tracked = tracker.push(ns, image0, image1 if use_cam1 else None)
         t_track += time.perf_counter() - t0
         cands: Sequence[Candidate] = tracked.candidates
-        if schedule.is_keyframe(ns):
+        if schedule.is_keyframe(ns, lost=tracking_lost(tracked.candidates), eligible=ns in odom or not odom):
             keyframes += 1
             qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=image0, image1=image1), maps, lcfg)
             ret = retrieve(qf, maps, lcfg)
-            prior = tracking_prior(tracked.candidates, tcfg.min_inliers)
+            prior = tracking_prior(tracked.candidates, tcfg.min_inliers) or anchor.prior(ns, odom.get(ns))
             corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
             full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
             tracker.reseed(ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px))
-            # A map the keyframe could not solve keeps its tracked candidate.
-            cands = [f if f.world_from_cam0 is not None or t.world_from_cam0 is None else t
-                     for f, t in zip(full, tracked.candidates)]
+            cands = merge_keyframe(full, tracked.candidates)  # a map the keyframe could not solve stays tracked
             if config.merged_baseline:
                 res.merged[ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
+        anchor.update(ns, cands, odom.get(ns))
         res.frames.append(FrameCandidates(stamp_ns=ns, candidates=tuple(cands)))
         res.tracks.append(tracked.consecutive)
         t_loc += time.perf_counter() - t0

@@ -26,6 +26,10 @@ __all__ = [
     "FEATURES",
     "FRAME_DONE",
     "INLIER_DTYPE",
+    "KEYFRAMES",
+    "KEYFRAME_CANDIDATES",
+    "KEYFRAME_INLIERS",
+    "KEYFRAME_DTYPE",
     "KIND_CODES",
     "POSE",
     "RETRIEVAL",
@@ -49,6 +53,8 @@ __all__ = [
     "tracks_from_table",
     "tracks_to_table",
     "features_dtype",
+    "prior_from_table",
+    "prior_to_table",
 ]
 
 IMAGE0, IMAGE1 = "/cam0/image_rect", "/cam1/image_rect"
@@ -63,6 +69,11 @@ CANDIDATE_INLIERS = "/cyberloc/candidate_inliers"
 SELECTED = "/cyberloc/selected"
 SELECTED_INLIERS = "/cyberloc/selected_inliers"
 POSE = "/cyberloc/pose"
+# Tracking mode: the pnp node asks for a frame's full localization, with its tracked prior pose per map
+KEYFRAMES = "/cyberloc/keyframes"
+# ... and the matcher answers with the keyframe's full candidates (tables as /cyberloc/candidates)
+KEYFRAME_CANDIDATES = "/cyberloc/keyframe_candidates"
+KEYFRAME_INLIERS = "/cyberloc/keyframe_inliers"
 FRAME_DONE = "/cyberloc/frame_done"  # std_msgs/Header per finished frame: the replay's back-pressure ack
 
 KIND_CODES = {"sfm": 0, "slam": 1, "dense": 2, "disparity": 3}
@@ -79,6 +90,9 @@ CANDIDATE_DTYPE = np.dtype([
     ("map", "<u4"), ("ok", "u1"), ("failure", "u1"), ("num_inliers", "<u4"), ("tx", "<f8"), ("ty", "<f8"),
     ("tz", "<f8"), ("qx", "<f8"), ("qy", "<f8"), ("qz", "<f8"), ("qw", "<f8"),
 ])
+# one row per map with a prior pose (map from cam0); an empty table asks for a keyframe without prior
+KEYFRAME_DTYPE = np.dtype([("map", "<u4"), ("tx", "<f8"), ("ty", "<f8"), ("tz", "<f8"), ("qx", "<f8"),
+                           ("qy", "<f8"), ("qz", "<f8"), ("qw", "<f8")])
 INLIER_DTYPE = np.dtype([("map", "<u4"), ("u", "<f4"), ("v", "<f4"), ("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
 SELECTED_DTYPE = np.dtype([
     ("map", "<i4"), ("score", "<f8"), ("num_inliers", "<u4"), ("tx", "<f8"), ("ty", "<f8"), ("tz", "<f8"),
@@ -147,6 +161,31 @@ def candidates_from_tables(rows: np.ndarray, inliers: np.ndarray, map_ids: list[
         else:
             out.append(Candidate(map_id=map_ids[m], world_from_cam0=None, num_inliers=int(r["num_inliers"]),
                                  failure=names.get(int(r["failure"])) or "other"))
+    return out
+
+
+def prior_to_table(prior: dict[str, np.ndarray], map_ids: Sequence[str]) -> np.ndarray:
+    """A keyframe request's prior poses ({map_id: world_from_cam0}) as a table, in map order."""
+    ids = list(map_ids)
+    unknown = set(prior) - set(ids)
+    if unknown:
+        raise TableError(f"{KEYFRAMES}: prior for unknown maps {sorted(unknown)}; maps are {ids}")
+    rows = np.zeros(len(prior), KEYFRAME_DTYPE)
+    for i, mid in enumerate(sorted(prior, key=ids.index)):
+        rows[i]["map"] = ids.index(mid)
+        _set_pose(rows[i], np.asarray(prior[mid], np.float64))
+    return rows
+
+
+def prior_from_table(table: np.ndarray, map_ids: Sequence[str], topic: str = KEYFRAMES) -> dict[str, np.ndarray]:
+    """Inverse of :func:`prior_to_table`; a bad map index or a non-finite pose is a TableError."""
+    _check_maps(table, len(map_ids), topic)
+    out = {}
+    for r in table:
+        vals = np.array([r[k] for k in ("tx", "ty", "tz", "qx", "qy", "qz", "qw")], np.float64)
+        if not np.all(np.isfinite(vals)) or np.linalg.norm(vals[3:]) < 1e-9:
+            raise TableError(f"{topic}: prior of map {int(r['map'])} is not a finite pose with a unit quaternion")
+        out[map_ids[int(r["map"])]] = _pose_of(r)
     return out
 
 

@@ -37,9 +37,8 @@ from cyberloc_ros.records import Candidate, TwoViewMatches
 if TYPE_CHECKING:
     from cyberloc_ros.localization import Correspondences
 
-__all__ = ["KeyframeSchedule", "MapTracker", "TrackedFrame", "TrackingConfig", "TrackingError", "keyframe_seeds",
-           "seed_rows",
-           "tracking_prior"]
+__all__ = ["KeyframeSchedule", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackingConfig", "TrackingError", "keyframe_seeds",
+           "merge_keyframe", "seed_rows", "tracking_lost", "tracking_prior"]
 
 
 class TrackingError(ValueError):
@@ -64,7 +63,7 @@ class TrackingConfig:
     min_inliers: int = 15  # a tracked candidate needs this many PnP inliers among its tracks
     corners: int = 200  # extra Shi-Tomasi corners per frame for the k-1 -> k 2D-2D matches
     epipolar_px: float | None = 2.0  # essential-matrix check of the 2D-2D matches; None = off
-    buffer_frames: int = 100  # images kept to re-base a late keyframe onto the newest frame
+    buffer_frames: int = 200  # images kept to re-base a late keyframe onto the newest frame
     hood_rows: int = 40  # bottom rows without corners (the car hood)
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
@@ -85,14 +84,74 @@ class KeyframeSchedule:
         self._interval_ns = int(round(interval_s * 1e9))
         self._bucket: int | None = None
 
-    def is_keyframe(self, stamp_ns: int) -> bool:
-        """True for the first frame seen in each interval bucket of stamps (every frame when the interval is 0)."""
+    def is_keyframe(self, stamp_ns: int, *, lost: bool = False, eligible: bool = True) -> bool:
+        """True for the first eligible frame seen in each interval bucket of stamps (every eligible frame when
+        the interval is 0), and for any eligible frame on which tracking is `lost` (no map tracked: relocalize
+        at once). A frame without odometry while the drive has odometry is not eligible: its keyframe pose
+        could not anchor the odometry prior."""
+        if not eligible:
+            return False
         if self._interval_ns <= 0:
             return True
         bucket = int(stamp_ns) // self._interval_ns
         fresh = bucket != self._bucket
         self._bucket = bucket
-        return fresh
+        return fresh or lost
+
+    def reset(self) -> None:
+        """Forget the last bucket (the next frame is a keyframe)."""
+        self._bucket = None
+
+
+def tracking_lost(candidates: Sequence[Candidate]) -> bool:
+    """No map has a tracked pose: the next keyframe should not wait for the schedule."""
+    return not any(c.world_from_cam0 is not None for c in candidates)
+
+
+class OdometryAnchor:
+    """The newest map poses seen, carried to a later frame by the SLAM odometry: a keyframe's prior
+    when no map is tracked (after a loss, or a keyframe result too late to carry its tracks).
+
+    Over a few seconds VIO drifts by centimetres (demo query: 0.08 m and 0.1 deg median after 3 s,
+    0.28 m and 0.15 deg after 10 s), well within the guided matching radius and the prior gate.
+    """
+
+    def __init__(self, min_inliers: int, max_age_s: float = 30.0) -> None:
+        self.min_inliers = int(min_inliers)
+        self.max_age_ns = int(max_age_s * 1e9)
+        self._stamp: int | None = None
+        self._odom: np.ndarray | None = None
+        self._poses: dict[str, np.ndarray] = {}
+
+    @property
+    def stamp_ns(self) -> int | None:
+        """Stamp of the anchor frame, or None."""
+        return self._stamp
+
+    def update(self, stamp_ns: int, candidates: Sequence[Candidate], odom_from_cam0: np.ndarray | None) -> bool:
+        """Anchor at this frame when it has a supported pose and its odometry is known; True if it did."""
+        poses = tracking_prior(candidates, self.min_inliers)
+        if not poses or odom_from_cam0 is None or (self._stamp is not None and int(stamp_ns) < self._stamp):
+            return False
+        self._stamp, self._odom, self._poses = int(stamp_ns), np.asarray(odom_from_cam0, np.float64), poses
+        return True
+
+    def prior(self, stamp_ns: int, odom_from_cam0: np.ndarray | None) -> dict[str, np.ndarray]:
+        """Each anchored map's pose moved to `stamp_ns` by the odometry ({} without anchor, odometry, or when stale)."""
+        if (self._stamp is None or odom_from_cam0 is None or int(stamp_ns) < self._stamp
+                or int(stamp_ns) - self._stamp > self.max_age_ns):
+            return {}
+        delta = invert_transform(self._odom) @ np.asarray(odom_from_cam0, np.float64)
+        return {mid: pose @ delta for mid, pose in self._poses.items()}
+
+    def reset(self) -> None:
+        """Forget the anchor (a time jump, a new drive)."""
+        self._stamp, self._odom, self._poses = None, None, {}
+
+
+def merge_keyframe(full: Sequence[Candidate], tracked: Sequence[Candidate]) -> list[Candidate]:
+    """A keyframe's candidates: the full localization's, except where it failed and tracking did not."""
+    return [f if f.world_from_cam0 is not None or t.world_from_cam0 is None else t for f, t in zip(full, tracked)]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,6 +217,10 @@ class MapTracker:
         """Stamp of the newest frame pushed, or None."""
         return self._frames[-1][0] if self._frames else None
 
+    def buffered_stamps(self) -> list[int]:
+        """Stamps of the buffered frames, oldest first."""
+        return [s for s, _, _ in self._frames]
+
     def num_tracks(self, map_id: str) -> int:
         """Tracks (both cameras) held for `map_id`."""
         t = self._tracks.get(map_id)
@@ -217,10 +280,16 @@ class MapTracker:
 
     # ------------------------------------------------------------------ public stages
 
-    def reseed(self, stamp_ns: int, seeds: Mapping[str, tuple[Sequence[np.ndarray], Sequence[np.ndarray]]]) -> int:
+    def reseed(self, stamp_ns: int, seeds: Mapping[str, tuple[Sequence[np.ndarray], Sequence[np.ndarray]]], *,
+               newest_world_from_cam0: Mapping[str, np.ndarray] | None = None, max_chain: int = 5) -> int:
         """Replace maps' tracks with keyframe `stamp_ns`'s seeds ({map_id: ([uv0, uv1], [points0, points1])}),
-        moved onto the newest frame through the buffered images; returns the frames they were carried over.
+        moved onto the newest frame; returns the frames they were carried over.
 
+        Up to `max_chain` frames late (or without a predicted pose) the seeds are moved through the
+        buffered images one frame at a time. Later, with a predicted pose of the newest frame per map
+        (`newest_world_from_cam0`, e.g. the keyframe pose moved by the odometry), each seed's map
+        point is projected into the newest frame and that guess refined by one Lucas-Kanade step from
+        the keyframe's own image (forward-backward checked): one flow call per camera, however late.
         A keyframe older than every buffered image (or not among them) cannot be re-based: TrackingError.
         """
         stamps = [s for s, _, _ in self._frames]
@@ -238,11 +307,65 @@ class MapTracker:
                                  points=[np.asarray(p, np.float64).reshape(-1, 3) for p in pts],
                                  seed_stamp_ns=int(stamp_ns))
         frames = list(self._frames)
-        for k in range(i + 1, len(frames)):
-            fresh, _, _ = self._advance(fresh, frames[k - 1][1:], frames[k][1:])
+        late = len(frames) - 1 - i
+        if late > max_chain and newest_world_from_cam0:
+            fresh = self._transfer(fresh, frames[i][1:], frames[-1][1:], newest_world_from_cam0)
+        else:
+            for k in range(i + 1, len(frames)):
+                fresh, _, _ = self._advance(fresh, frames[k - 1][1:], frames[k][1:])
         for mid, t in fresh.items():
             self._tracks[mid] = t
         return len(frames) - 1 - i
+
+    def _transfer(self, tracks: Mapping[str, _Tracks], key: tuple[np.ndarray, np.ndarray | None],
+                  cur: tuple[np.ndarray, np.ndarray | None], predicted: Mapping[str, np.ndarray]) -> dict[str, _Tracks]:
+        """Tracks of a late keyframe moved straight onto the newest frame, from predicted poses (see reseed)."""
+        import cv2
+
+        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns) for mid, t in tracks.items()}
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        for c, (cam, ext) in enumerate(((self.rig.cam0, np.eye(4)), (self.rig.cam1, self.rig.cam1_from_cam0))):
+            starts, guesses, owners, points = [], [], [], []
+            for mid, t in tracks.items():
+                pose = predicted.get(mid)
+                if pose is None or not len(t.uv[c]) or key[c] is None or cur[c] is None:
+                    continue
+                in_cam = (ext @ invert_transform(pose) @ np.c_[t.points[c], np.ones(len(t.points[c]))].T).T[:, :3]
+                front = in_cam[:, 2] > 0.1
+                guess = np.full((len(in_cam), 2), -1.0)
+                guess[front] = cam.project(in_cam[front])
+                starts.append(t.uv[c])
+                guesses.append(guess)
+                owners.append(np.full(len(guess), len(points)))
+                points.append((mid, t.points[c]))
+            if not starts:
+                for o in out.values():
+                    o.uv.append(np.zeros((0, 2)))
+                    o.points.append(np.zeros((0, 3)))
+                continue
+            p0 = np.ascontiguousarray(np.concatenate(starts), np.float32).reshape(-1, 1, 2)
+            g = np.concatenate(guesses)
+            h, w = cur[c].shape
+            inside = (g[:, 0] >= 0) & (g[:, 1] >= 0) & (g[:, 0] <= w - 1) & (g[:, 1] <= h - 1)
+            p1 = np.ascontiguousarray(np.where(inside[:, None], g, p0.reshape(-1, 2)), np.float32).reshape(-1, 1, 2)
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(key[c], cur[c], p0, p1.copy(), flags=flags, **self._lk)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(cur[c], key[c], p1, p0.copy(), flags=flags, **self._lk)
+            p1, back = p1.reshape(-1, 2).astype(np.float64), back.reshape(-1, 2)
+            ok = (inside & (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1)
+                  & (np.linalg.norm(back - p0.reshape(-1, 2), axis=1) < self.config.max_forward_backward_px)
+                  & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1))
+            owner = np.concatenate(owners)
+            seen = set()
+            for k, (mid, pts) in enumerate(points):
+                sel = owner == k
+                out[mid].uv.append(p1[sel][ok[sel]])
+                out[mid].points.append(pts[ok[sel]])
+                seen.add(mid)
+            for mid, o in out.items():
+                if mid not in seen:
+                    o.uv.append(np.zeros((0, 2)))
+                    o.points.append(np.zeros((0, 3)))
+        return out
 
     def push(self, stamp_ns: int, image0: np.ndarray, image1: np.ndarray | None = None) -> TrackedFrame:
         """Move every track onto this frame and solve each map's pose from its tracks (one Candidate per map)."""

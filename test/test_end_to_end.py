@@ -23,17 +23,25 @@ def _ground_truth(bag: Path, run_dir: Path) -> dict[int, np.ndarray]:
     return load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
 
 
+@pytest.mark.parametrize("mode", ["tracking", "no-tracking"])
 def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_tiny: dict[str, Any],
                                                                     tiny_maps: dict[str, Path],
-                                                                    tmp_path: Path) -> None:
+                                                                    tmp_path: Path, mode: str) -> None:
     from cyberloc_ros.cli import main
 
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
     run = tmp_path / "run"
     code = main(["localize", "--maps", *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(run),
-                 "--single-process"])
+                 "--single-process", *(["--no-tracking"] if mode == "no-tracking" else [])])
     assert code == 0
     report = json.loads((run / "report.json").read_text())
+    if mode == "tracking":  # keyframes fully localized, every other frame tracked (wait mode at --rate 0)
+        pnp = report["diagnostics"]["cyberloc_pnp"]
+        assert report["tracking"] == {"keyframe_interval_s": 1.0, "keyframe_wait": True}
+        assert 0 < int(pnp["keyframes_done"]) == int(pnp["keyframes_asked"]) < report["frames_received"] / 2
+        assert int(pnp.get("keyframe_timeouts", 0)) == 0
+    else:
+        assert report["tracking"] is None
     assert report["frames_published"] == report["frames_received"] > 20
     assert report["frames_lost"] == 0
     assert report["frames_localized"] + report["frames_failed"] == report["frames_received"]

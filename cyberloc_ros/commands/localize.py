@@ -27,6 +27,13 @@ READY_SUBSCRIPTIONS = {
     "/cyberloc/selected": 1, "/cyberloc/selected_inliers": 1, "/cyberloc/tracks": 2, "/slam/odometry": 1,
     "/cyberloc/pose": 1, "/cyberloc/frame_done": 1,
 }
+# Tracking mode: the pnp node takes both images too, and retrieval + matcher take its keyframe requests.
+READY_SUBSCRIPTIONS_TRACKING = READY_SUBSCRIPTIONS | {"/cam0/image_rect": 3, "/cam1/image_rect": 2,
+                                                      "/slam/odometry": 2, "/cyberloc/keyframes": 2,
+                                                      "/cyberloc/keyframe_candidates": 1,
+                                                      "/cyberloc/keyframe_inliers": 1}
+# Multi-process tracking mode: keyframe localization runs at a lower CPU priority than tracking.
+BACKGROUND_NICE = {"retrieval": 10, "matcher": 10}
 
 
 REPLAYED_TOPICS = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info", "/slam/odometry")
@@ -46,6 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay the bag N times as one long drive, each loop's stamps shifted past the "
                              "previous one's (soak / overload tests; only loop 1 has ground truth)")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
+    parser.add_argument("--keyframe-interval", type=float, default=1.0, metavar="S",
+                        help="localize one keyframe per S seconds of stamps fully (and any frame on which tracking "
+                             "is lost) and track every map in between (default 1.0; 0 = every frame a keyframe)")
+    parser.add_argument("--no-tracking", action="store_true",
+                        help="localize every frame fully (retrieval, matching, PnP per frame; no map tracking)")
     parser.add_argument("--variant", default="PGBA", help="refinement variant (PGO, PGO_2D2D, PGO_2D3D, PGBA)")
     parser.add_argument("--ready-timeout", type=float, default=180.0, metavar="S",
                         help="give up if the graph is not ready after S seconds")
@@ -63,16 +75,31 @@ def _params(args: argparse.Namespace) -> dict[str, dict[str, object]]:
     maps = [str(p.resolve()) for p in args.maps]
     # Stages run in order, so a frame's inputs arrive late only by the upstream processing time: the
     # synchronisers wait long (bounded by their capacity) instead of releasing frames incomplete.
-    return {"/**": {"maps": maps, "use_sim_time": True, "sync_timeout_s": float(args.sync_timeout),
-                    "sync_capacity": 50},
-            "/cyberloc_refiner": {"variant": args.variant}}
+    common: dict[str, object] = {"maps": maps, "use_sim_time": True, "sync_timeout_s": float(args.sync_timeout),
+                                 "sync_capacity": 50, "tracking": _tracking(args)}
+    if _tracking(args):
+        common["keyframe_interval_s"] = float(args.keyframe_interval)
+    return {"/**": common, "/cyberloc_refiner": {"variant": args.variant},
+            # --rate 0: each keyframe's full result before the next frame (deterministic, as the batch pipeline)
+            "/cyberloc_pnp": {"keyframe_wait": args.rate == 0,
+                              # a held keyframe gives up well before the run's stall timeout
+                              "keyframe_timeout_s": max(1.0, min(15.0, 0.5 * float(args.stall_timeout)))}}
 
 
-def _wait_ready(node: Any, graph: Any, timeout_s: float) -> dict[str, int]:
+def _tracking(args: argparse.Namespace) -> bool:
+    return not getattr(args, "no_tracking", False)
+
+
+def _ready_subscriptions(args: argparse.Namespace) -> dict[str, int]:
+    return READY_SUBSCRIPTIONS_TRACKING if _tracking(args) else READY_SUBSCRIPTIONS
+
+
+def _wait_ready(node: Any, graph: Any, timeout_s: float, ready: dict[str, int] | None = None) -> dict[str, int]:
+    ready = READY_SUBSCRIPTIONS if ready is None else ready
     deadline = time.monotonic() + timeout_s
     while True:
-        counts = {t: node.count_subscribers(t) for t in READY_SUBSCRIPTIONS}
-        missing = {t: c for t, c in counts.items() if c < READY_SUBSCRIPTIONS[t]}
+        counts = {t: node.count_subscribers(t) for t in ready}
+        missing = {t: c for t, c in counts.items() if c < ready[t]}
         if not missing:
             return counts
         if graph is not None:
@@ -104,6 +131,9 @@ def run(args: argparse.Namespace) -> int:
         check_same_area(stores)
     except (BagError, MapError) as exc:
         print(f"cyberloc localize: error: {exc}", file=sys.stderr)
+        return 2
+    if args.keyframe_interval < 0:
+        print(f"cyberloc localize: error: --keyframe-interval {args.keyframe_interval} must be >= 0", file=sys.stderr)
         return 2
     if args.loops < 1:
         print(f"cyberloc localize: error: --loops {args.loops} must be >= 1 (1 plays the bag once)", file=sys.stderr)
@@ -140,13 +170,12 @@ def run(args: argparse.Namespace) -> int:
             from cyberloc_ros.nodes.refiner import RefinerNode
             from cyberloc_ros.nodes.retrieval import RetrievalNode
 
-            common = [Parameter("maps", value=[str(p.resolve()) for p in args.maps]),
-                      Parameter("use_sim_time", value=True),
-                      Parameter("sync_timeout_s", value=float(args.sync_timeout)),
-                      Parameter("sync_capacity", value=50)]
+            node_params = _params(args)
+            common = [Parameter(k, value=v) for k, v in node_params["/**"].items()]
             nodes_inproc = [RetrievalNode(context=ctx, parameter_overrides=common),
                             MatcherNode(context=ctx, parameter_overrides=common),
-                            PnPNode(context=ctx, parameter_overrides=common),
+                            PnPNode(context=ctx, parameter_overrides=[
+                                *common, *(Parameter(k, value=v) for k, v in node_params["/cyberloc_pnp"].items())]),
                             ConsensusNode(context=ctx, parameter_overrides=common),
                             RefinerNode(context=ctx, parameter_overrides=[*common,
                                                                           Parameter("variant", value=args.variant)])]
@@ -155,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
                 executor.add_node(n)
         else:
             procs = [NodeProcess(name=name, module=module, env=env, log_path=out / "logs" / f"{name}.log",
-                                 argv=["--ros-args", "--params-file", str(params), "-r", f"__node:=cyberloc_{name}"])
+                                 argv=["--ros-args", "--params-file", str(params), "-r", f"__node:=cyberloc_{name}"],
+                                 nice=BACKGROUND_NICE.get(name, 0) if _tracking(args) else 0)
                      for name, module in GRAPH_NODES]
             graph = ProcessGraph(procs, RestartPolicy(max_restarts=args.max_restarts))
             graph.start()
@@ -163,7 +193,8 @@ def run(args: argparse.Namespace) -> int:
         executor.add_node(collector)
         spin = threading.Thread(target=executor.spin, daemon=True)
         spin.start()
-        ready = _wait_ready(collector, graph, args.ready_timeout)
+        ready_subs = _ready_subscriptions(args)
+        ready = _wait_ready(collector, graph, args.ready_timeout, ready_subs)
         t_ready = time.monotonic()
         print(f"graph ready in {t_ready - t_start:.1f} s ({len(ready)} topics subscribed); replaying {args.bag}",
               flush=True)
@@ -176,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
                       "--topics", *[t for t in REPLAYED_TOPICS if t in bag_topics],
                       "--wait-for-subscribers", "--wait-timeout", "30",
                       # every subscriber of a replayed topic, the collector's included, must have matched
-                      "--min-subscribers", *[f"{t}={READY_SUBSCRIPTIONS.get(t, 1)}" for t in REPLAYED_TOPICS
+                      "--min-subscribers", *[f"{t}={ready_subs.get(t, 1)}" for t in REPLAYED_TOPICS
                                              if t in bag_topics]]
         replay_cmd += ["--ack-topic", "/cyberloc/frame_done", "--max-in-flight", "2"]
         if args.rate > 0:
@@ -229,6 +260,8 @@ def run(args: argparse.Namespace) -> int:
         "mode": "single-process" if args.single_process else "multi-process",
         "bag": str(args.bag), "maps": [str(p) for p in args.maps], "rate": args.rate, "every": args.every,
         "loops": args.loops,
+        "tracking": ({"keyframe_interval_s": args.keyframe_interval, "keyframe_wait": args.rate == 0}
+                     if _tracking(args) else None),
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
         "frames_dropped": int(replay.get("frames_dropped", 0)), "replay": replay, "peak_rss_mb": rss.peak,

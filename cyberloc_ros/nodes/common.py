@@ -38,7 +38,7 @@ from rclpy.qos import (
 )
 
 from cyberloc_ros import tables
-from cyberloc_ros.camera import CameraError
+from cyberloc_ros.camera import CameraError, StereoRig
 from cyberloc_ros.consensus import ConsensusError
 from cyberloc_ros.features import FeatureError, Features
 from cyberloc_ros.geometry import GeometryError
@@ -63,9 +63,12 @@ from cyberloc_ros.tables import (
     retrieval_from_table,
     retrieval_to_table,
 )
+from cyberloc_ros.tracking import TrackingConfig, TrackingError
 from cyberloc_ros.twoview import TwoViewError
 from msg_bridges import (
     BridgeError,
+    camera_info_to_pinhole,
+    camera_infos_to_stereo_rig,
     pointcloud2_to_structured,
     structured_to_pointcloud2,
 )
@@ -74,6 +77,7 @@ __all__ = [
     "PIPELINE_ERRORS",
     "Diagnostics",
     "InputQoS",
+    "RigFromInfos",
     "NodeConfigError",
     "NodeInputError",
     "PipelineNode",
@@ -85,6 +89,7 @@ __all__ = [
     "declare_localization_config",
     "declare_maps",
     "declare_parameter",
+    "declare_tracking",
     "decode_table",
     "features_from_table",
     "features_to_table",
@@ -106,7 +111,7 @@ class NodeInputError(ValueError):
 # Subsystem errors a node counts, reports and survives (one frame's output becomes empty / failed).
 PIPELINE_ERRORS: tuple[type[Exception], ...] = (
     BridgeError, NodeInputError, LocalizationError, FeatureError, RetrievalError, SolverError, RecordError,
-    ConsensusError, TwoViewError, CameraError, GeometryError, MapError, SyncError, TableError)
+    ConsensusError, TwoViewError, CameraError, GeometryError, MapError, SyncError, TableError, TrackingError)
 
 _NS = 1_000_000_000
 
@@ -115,7 +120,12 @@ _NS = 1_000_000_000
 
 
 def declare_parameter(node: Node, name: str, default: Any, description: str) -> Any:
-    """Declare one parameter (floats accept integers from the command line) and return its value."""
+    """Declare one parameter (floats accept integers from the command line) and return its value.
+
+    A parameter the node already declared (two helpers sharing one) returns its value.
+    """
+    if node.has_parameter(name):
+        return node.get_parameter(name).value
     is_float = isinstance(default, float)
     value = node.declare_parameter(
         name, default, ParameterDescriptor(description=description, dynamic_typing=is_float)).value
@@ -186,6 +196,25 @@ def declare_localization_config(node: Node, names: Sequence[str]) -> Localizatio
         get, put, description = _LOCALIZATION_PARAMS[name]
         config = put(config, declare_parameter(node, name, get(config), description))
     return config
+
+
+def declare_tracking(node: Node) -> TrackingConfig | None:
+    """Declare ``tracking`` and ``keyframe_interval_s``; the TrackingConfig, or None when not tracking.
+
+    Tracking mode (the real-time graph): the pnp node tracks every frame against the maps and asks
+    for a full localization of keyframes only (``/cyberloc/keyframes``); the retrieval and matcher
+    nodes work on those frames only. Every node of a graph must be given the same value.
+    """
+    on = declare_parameter(node, "tracking", False,
+                           "keyframe mode: full localization of keyframes only, map tracking in between "
+                           "(give every node the same value)")
+    interval = declare_parameter(node, "keyframe_interval_s", 1.0,
+                                 "a keyframe per this many seconds of stamps (and whenever tracking is lost)")
+    if not isinstance(on, bool):
+        raise NodeConfigError(f"parameter 'tracking'={on!r} must be true or false")
+    if interval < 0:
+        raise NodeConfigError(f"parameter 'keyframe_interval_s'={interval} must be >= 0 (0: every frame)")
+    return TrackingConfig(keyframe_interval_s=float(interval)) if on else None
 
 
 @dataclass(frozen=True)
@@ -300,6 +329,49 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
+# ---------------------------------------------------------------------------- camera rig
+
+
+class RigFromInfos:
+    """The stereo rig of the latest /cam0 and /cam1 camera infos (cam0 alone for a mono graph).
+
+    CameraInfo comes with every image: the rig is rebuilt only when a calibration changes; a bad
+    one is reported and the previous rig kept.
+    """
+
+    def __init__(self, diagnostics: "Diagnostics", stereo: bool) -> None:
+        self._diagnostics = diagnostics
+        self.stereo = bool(stereo)
+        self._infos: dict[int, Any] = {}
+        self._keys: dict[int, tuple] = {}
+        self._rig: StereoRig | None = None
+        self._stale = False
+
+    def on_info(self, index: int, msg: Any) -> None:
+        """Take camera `index`'s CameraInfo."""
+        key = (tuple(msg.k), tuple(msg.p), tuple(msg.d), msg.width, msg.height)
+        if self._keys.get(index) != key:
+            self._infos[index], self._keys[index] = msg, key
+            self._stale = True
+
+    def rig(self) -> StereoRig:
+        """The current rig; NodeInputError before valid infos have come."""
+        if self._stale:
+            try:
+                if self.stereo and 1 in self._infos and 0 in self._infos:
+                    self._rig = camera_infos_to_stereo_rig(self._infos[0], self._infos[1])
+                elif 0 in self._infos and not self.stereo:
+                    cam0 = camera_info_to_pinhole(self._infos[0])
+                    self._rig = StereoRig(cam0=cam0, cam1=cam0, cam1_from_cam0=np.eye(4))
+            except BridgeError as err:
+                self._diagnostics.error("camera_info", err)  # keep the previous rig
+            self._stale = False
+        if self._rig is None:
+            need = ("/cam0/camera_info and /cam1/camera_info" if self.stereo else tables.INFO0)
+            raise NodeInputError(f"no valid {need} received yet; cannot solve PnP")
+        return self._rig
+
+
 # ---------------------------------------------------------------------------- base class
 
 
@@ -337,10 +409,11 @@ class StampSync:
     """
 
     def __init__(self, node: Node, keys: Sequence[str], on_group: Callable[[SyncGroup], None],
-                 diagnostics: Diagnostics, *, timeout_s: float = 2.0, capacity: int = 10) -> None:
+                 diagnostics: Diagnostics, *, timeout_s: float = 2.0, capacity: int = 10,
+                 label: str = "sync", timeout_param: str = "sync_timeout_s") -> None:
         capacity = declare_parameter(node, "sync_capacity", capacity,
                                      "most frames waiting for their other inputs; the oldest goes out incomplete")
-        timeout_s = declare_parameter(node, "sync_timeout_s", float(timeout_s),
+        timeout_s = declare_parameter(node, timeout_param, float(timeout_s),
                                       "a frame waits this long for its other inputs, then goes out incomplete")
         try:
             # Every input topic has one publisher sending in stamp order (the replay, or an upstream
@@ -352,8 +425,8 @@ class StampSync:
             raise NodeConfigError(f"invalid synchroniser parameters: {err}") from err
         self._on_group = on_group
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        diagnostics.add_source(lambda: {f"sync_{k}": v for k, v in self.core.counts.items()}
-                               | {"sync_pending": self.core.pending})
+        diagnostics.add_source(lambda: {f"{label}_{k}": v for k, v in self.core.counts.items()}
+                               | {f"{label}_pending": self.core.pending})
         node.create_timer(min(0.1, max(timeout_s / 4, 0.01)), self.poll, clock=self._steady)
 
     def add(self, key: str, stamp_ns: int, item: Any) -> None:

@@ -7,6 +7,14 @@ epipolar filter. Publishes, with the frame's header, ``/cyberloc/correspondences
 ``/cyberloc/tracks`` (cam0 matches with the previous frame; empty for the first frame, after a
 failure or a time jump). A frame missing features or retrieval gives empty tables; one missing
 its cam1 image is matched with cam0 only; both are counted on ``/diagnostics``.
+
+Tracking mode (``tracking`` true): only keyframes are matched, the frames the pnp node asks for
+on ``/cyberloc/keyframes``; the request's prior pose per map guides the matching (nearest
+retrieved frames, radius-restricted search; the rig comes from both camera infos). The keyframe's
+full candidates are solved here too (RANSAC-PnP gated by the prior), so the pnp node never
+stops tracking for a keyframe: ``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``
+(tables as ``/cyberloc/candidates``; failed rows when the frame could not be solved) go with the
+correspondences. ``/cyberloc/tracks`` is the pnp node's (from optical flow), not published here.
 """
 from __future__ import annotations
 
@@ -19,7 +27,14 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.features import make_extractor, preprocess
-from cyberloc_ros.localization import QueryFeatures, make_query_features, match_consecutive, match_to_maps
+from cyberloc_ros.localization import (
+    QueryFeatures,
+    make_query_features,
+    match_consecutive,
+    match_to_maps,
+    solve_candidates,
+)
+from cyberloc_ros.records import Candidate
 from cyberloc_ros.nodes.common import (
     PipelineNode,
     PIPELINE_ERRORS,
@@ -29,6 +44,8 @@ from cyberloc_ros.nodes.common import (
     declare_input_qos,
     declare_localization_config,
     declare_maps,
+    declare_tracking,
+    RigFromInfos,
     decode_table,
     features_from_table,
     publish_table,
@@ -43,10 +60,17 @@ from cyberloc_ros.tables import (
     FEATURES,
     IMAGE1,
     INFO0,
+    INFO1,
+    KEYFRAME_CANDIDATES,
+    KEYFRAME_DTYPE,
+    KEYFRAME_INLIERS,
+    KEYFRAMES,
     RETRIEVAL,
     RETRIEVAL_DTYPE,
     TRACK_DTYPE,
     TRACKS,
+    candidates_to_tables,
+    prior_from_table,
     tracks_to_table,
 )
 from msg_bridges import BridgeError, camera_info_to_pinhole, header_stamp_ns, image_to_numpy
@@ -63,18 +87,26 @@ class MatcherNode(PipelineNode):
         self.maps = declare_maps(self)
         self.config = declare_localization_config(
             self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "consecutive_ratio",
-                   "consecutive_epipolar_px"))
+                   "consecutive_epipolar_px", "min_inliers", "pnp_max_reprojection_error_px"))
         qos = declare_input_qos(self)
         self.diagnostics = self.declare_diagnostics()
         self._stereo = self.config.use_stereo_generalized
-        keys = ("features", "retrieval", *(("image1",) if self._stereo else ()))
+        self.tracking = declare_tracking(self) is not None
+        keys = ("features", "retrieval", *(("keyframe",) if self.tracking else ()),
+                *(("image1",) if self._stereo else ()))
         self.sync = StampSync(self, keys, self._on_frame, self.diagnostics)
         self._gate1 = StampGate()
         self._extractor = make_extractor(self.config.features) if self._stereo else None
         self._camera0: PinholeCamera | None = None
         self._previous: QueryFeatures | None = None
         self._correspondences_pub = self.create_publisher(PointCloud2, CORRESPONDENCES, qos.table)
-        self._tracks_pub = self.create_publisher(PointCloud2, TRACKS, qos.table)
+        self._tracks_pub = None if self.tracking else self.create_publisher(PointCloud2, TRACKS, qos.table)
+        self.rigs = RigFromInfos(self.diagnostics, self._stereo)
+        if self.tracking:
+            self.create_subscription(PointCloud2, KEYFRAMES, lambda m: self._add("keyframe", m), qos.table)
+            self.create_subscription(CameraInfo, INFO1, lambda m: self.rigs.on_info(1, m), qos.image)
+            self._kf_candidates_pub = self.create_publisher(PointCloud2, KEYFRAME_CANDIDATES, qos.table)
+            self._kf_inliers_pub = self.create_publisher(PointCloud2, KEYFRAME_INLIERS, qos.table)
         self.create_subscription(PointCloud2, FEATURES, lambda m: self._add("features", m), qos.table)
         self.create_subscription(PointCloud2, RETRIEVAL, lambda m: self._add("retrieval", m), qos.table)
         if self._stereo:
@@ -94,6 +126,7 @@ class MatcherNode(PipelineNode):
         self.sync.add(key, stamp, msg)
 
     def _on_info0(self, msg: CameraInfo) -> None:
+        self.rigs.on_info(0, msg)
         try:
             camera = camera_info_to_pinhole(msg)
         except BridgeError as err:
@@ -102,11 +135,15 @@ class MatcherNode(PipelineNode):
         self._camera0 = camera
 
     def _on_frame(self, group: SyncGroup) -> None:
+        if self.tracking and "keyframe" not in group.items:
+            self.diagnostics.count("frames_not_keyframe")  # tracked by the pnp node, not matched here
+            return
         t0 = time.perf_counter()
         stamp = group.stamp_ns
         frame_id = next(iter(group.items.values())).header.frame_id
         corr = np.zeros(0, CORRESPONDENCE_DTYPE)
         qf = None
+        candidates: list[Candidate] | None = None
         try:
             if "features" not in group.items or "retrieval" not in group.items:
                 raise NodeInputError(f"frame {stamp}: no {' or '.join(group.missing)} within the sync bounds "
@@ -117,16 +154,42 @@ class MatcherNode(PipelineNode):
             with self.diagnostics.stage("features_cam1"):
                 cam1 = self._cam1_features(group)
             qf = make_query_features(stamp, cam0, cam1, self.maps)
+            prior, rig = self._prior(group)
             with self.diagnostics.stage("matching"):
-                corr = correspondences_to_table(match_to_maps(qf, retrieval, self.maps, self.config))
+                matches = match_to_maps(qf, retrieval, self.maps, self.config, prior_world_from_cam0=prior, rig=rig)
+                corr = correspondences_to_table(matches)
+            if self.tracking:
+                with self.diagnostics.stage("pnp"):
+                    candidates = solve_candidates(matches, self.rigs.rig(), self.maps, self.config,
+                                                  retrieval=retrieval, prior_world_from_cam0=prior)
         except PIPELINE_ERRORS as err:
             self.diagnostics.error("frame", err)
-        tracks = self._tracks(qf, stamp)
-        self._previous = qf
+            candidates = [Candidate(map_id=m.map_id, world_from_cam0=None, failure=f"other: {err}") for m in self.maps]
         publish_table(self._correspondences_pub, corr, stamp, frame_id)
-        publish_table(self._tracks_pub, tracks, stamp, frame_id)
+        if self.tracking:
+            rows, inliers = candidates_to_tables(candidates, [m.map_id for m in self.maps])
+            publish_table(self._kf_candidates_pub, rows, stamp, frame_id)
+            publish_table(self._kf_inliers_pub, inliers, stamp, frame_id)
+        if self._tracks_pub is not None:
+            tracks = self._tracks(qf, stamp)
+            self._previous = qf
+            publish_table(self._tracks_pub, tracks, stamp, frame_id)
         self.diagnostics.count("frames_out")
         self.diagnostics.add_time("total", time.perf_counter() - t0)
+
+    def _prior(self, group: SyncGroup) -> tuple[dict[str, np.ndarray] | None, Any]:
+        """A keyframe request's prior poses (None without a request or an empty one) and the rig to use them."""
+        if "keyframe" not in group.items:
+            return None, None
+        prior = prior_from_table(decode_table(group.items["keyframe"], KEYFRAME_DTYPE, KEYFRAMES),
+                                 [m.map_id for m in self.maps], KEYFRAMES)
+        if not prior:
+            return None, None
+        try:
+            return prior, self.rigs.rig()
+        except NodeInputError as err:  # no camera infos yet: match unguided
+            self.diagnostics.error("prior", err)
+            return None, None
 
     def _cam1_features(self, group: SyncGroup) -> Any:
         """cam1 features for the generalized camera, or None (mono) when the image is missing or bad."""

@@ -1,21 +1,55 @@
-"""`cyberloc_pnp`: one pose candidate per map from each frame's 2D-3D correspondences.
+"""`cyberloc_pnp`: one pose candidate per map for each frame, from full localization or from map tracking.
 
-Subscribes ``/cyberloc/correspondences`` and ``/cyberloc/retrieval`` (joined by stamp; a frame
-whose retrieval does not come within ``sync_timeout_s``, or never will (the retrieval stream has
-passed it, e.g. the retrieval process was down), is solved without it: maps with nothing
-retrieved then fail as "too few 2D-3D matches" instead of "no retrieval match"), and
-``/cam0/camera_info`` + ``/cam1/camera_info`` for the rig. Publishes, with the frame's header,
-``/cyberloc/candidates`` (one row per map, failures included) and ``/cyberloc/candidate_inliers``.
-A frame that cannot be solved (no rig yet, undecodable table) gets a failed row for every map.
+Full mode (``tracking`` false): subscribes ``/cyberloc/correspondences`` and
+``/cyberloc/retrieval`` (joined by stamp; a frame whose retrieval does not come within
+``sync_timeout_s``, or never will (the retrieval stream has passed it, e.g. the retrieval
+process was down), is solved without it: maps with nothing retrieved then fail as "too few 2D-3D
+matches" instead of "no retrieval match"), and ``/cam0/camera_info`` + ``/cam1/camera_info`` for
+the rig. Publishes, with the frame's header, ``/cyberloc/candidates`` (one row per map, failures
+included) and ``/cyberloc/candidate_inliers``. A frame that cannot be solved (no rig yet,
+undecodable table) gets a failed row for every map.
+
+Tracking mode (``tracking`` true, the real-time graph; see :mod:`cyberloc_ros.tracking`): the
+node also subscribes the stereo images and is the graph's entry for candidates. Every frame's
+map tracks are moved by optical flow and each map's pose solved from them; the node publishes the
+candidates, the inliers and ``/cyberloc/tracks`` (cam0 k-1 -> k matches from the same flow) for
+every frame. A keyframe (one per ``keyframe_interval_s`` of stamps, and any frame on which no map
+is tracked) is also published on ``/cyberloc/keyframes`` with its tracked pose per map as the
+prior; the retrieval and matcher nodes localize it fully (the matcher solves its candidates,
+gated by the prior, at a lower priority), and its correspondences and candidates
+(``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``) come back here to re-seed
+the tracks. Tracking never stops for a keyframe.
+
+* ``keyframe_wait`` true (``cyberloc localize --rate 0``): a keyframe's candidates are published
+  once its full result is in (at most ``keyframe_timeout_s`` later), and later frames wait:
+  the output is deterministic and equals the batch pipeline's.
+* ``keyframe_wait`` false (real time): a keyframe is published at once from tracking; its full
+  result, when it comes, re-seeds the tracks through the buffered images (at most
+  ``max_carry_frames``; an older result only anchors the odometry prior). At most one keyframe
+  is outstanding.
+
+A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
+carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
+only the very first keyframe of a drive is localized without one.
+
+Images go through the same stamp gate as the retrieval node's (rejected stamps yield nothing);
+an image that cannot be decoded or does not fit the camera info gives failed candidates and
+empty tracks for its frame, and tracking goes on from the previous good frame.
 """
 from __future__ import annotations
 
 import time
+from collections import deque
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
-from sensor_msgs.msg import CameraInfo, PointCloud2
+from rclpy.clock import Clock, ClockType
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
+from cyberloc_ros.bagio import BagError
+from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
 from cyberloc_ros.camera import StereoRig
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.localization import solve_candidates
@@ -23,36 +57,100 @@ from cyberloc_ros.nodes.common import (
     PipelineNode,
     PIPELINE_ERRORS,
     NodeInputError,
+    RigFromInfos,
     StampSync,
     correspondences_from_table,
     declare_input_qos,
     declare_localization_config,
     declare_maps,
+    declare_parameter,
+    declare_tracking,
     decode_table,
     publish_table,
     retrieval_from_table,
     run_node,
 )
-from cyberloc_ros.records import Candidate
-from cyberloc_ros.sync import SyncGroup
+from collections import OrderedDict
+
+from nav_msgs.msg import Odometry
+
+from cyberloc_ros.records import Candidate, TwoViewMatches
+from cyberloc_ros.sync import StampGate, SyncGroup
 from cyberloc_ros.tables import (
+    CANDIDATE_DTYPE,
     CANDIDATE_INLIERS,
     CANDIDATES,
     CORRESPONDENCE_DTYPE,
     CORRESPONDENCES,
+    IMAGE0,
+    IMAGE1,
     INFO0,
     INFO1,
+    INLIER_DTYPE,
+    KEYFRAME_CANDIDATES,
+    KEYFRAME_INLIERS,
+    KEYFRAMES,
+    ODOMETRY,
     RETRIEVAL,
     RETRIEVAL_DTYPE,
+    TRACK_DTYPE,
+    TRACKS,
+    candidates_from_tables,
     candidates_to_tables,
+    prior_to_table,
+    tracks_to_table,
 )
-from msg_bridges import BridgeError, camera_info_to_pinhole, camera_infos_to_stereo_rig, header_stamp_ns
+from cyberloc_ros.tracking import (
+    KeyframeSchedule,
+    MapTracker,
+    OdometryAnchor,
+    TrackedFrame,
+    keyframe_seeds,
+    merge_keyframe,
+    tracking_lost,
+    tracking_prior,
+)
+from msg_bridges import BridgeError, header_stamp_ns, image_to_numpy, odometry_to_record
 
 __all__ = ["PnPNode", "main"]
 
+_NS = 1_000_000_000
+
+
+@dataclass
+class _Request:
+    """A keyframe asked for: its tracked result, prior and when it was asked."""
+
+    stamp_ns: int
+    frame_id: str
+    tracked: TrackedFrame
+    prior: dict[str, np.ndarray]
+    asked_ns: int
+    t_frame: float  # perf_counter when the frame's images were taken up
+    hold: bool  # keyframe_wait: the frame's output waits for the result
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def gray8(image: np.ndarray, what: str) -> np.ndarray:
+    """An image as (H, W) uint8 for optical flow (colour to gray, 16-bit scaled); NodeInputError else."""
+    import cv2
+
+    a = np.asarray(image)
+    if a.ndim == 3 and a.shape[2] in (3, 4):
+        a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY if a.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)
+    elif a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim != 2:
+        raise NodeInputError(f"{what}: image of shape {a.shape} is not a gray or colour image")
+    if a.dtype == np.uint16:
+        a = (a >> 8).astype(np.uint8)
+    if a.dtype != np.uint8:
+        raise NodeInputError(f"{what}: {a.dtype} pixels; expected 8- or 16-bit images (mono8, rgb8, bgr8, mono16)")
+    return np.ascontiguousarray(a)
+
 
 class PnPNode(PipelineNode):
-    """Solves every map's pose candidate (RANSAC-PnP per kind, merged) for each frame."""
+    """Solves every map's pose candidate for each frame (full RANSAC-PnP, or map tracking between keyframes)."""
 
     NODE_NAME = "cyberloc_pnp"
 
@@ -61,19 +159,28 @@ class PnPNode(PipelineNode):
         self.map_ids = [m.map_id for m in self.maps]
         self.config = declare_localization_config(
             self, ("use_stereo_generalized", "min_inliers", "pnp_max_reprojection_error_px"))
+        self.track_config = declare_tracking(self)
         qos = declare_input_qos(self)
         self.diagnostics = self.declare_diagnostics()
-        self.sync = StampSync(self, ("correspondences", "retrieval"), self._on_frame, self.diagnostics)
-        self._infos: dict[int, CameraInfo] = {}
-        self._info_keys: dict[int, tuple] = {}
-        self._rig: StereoRig | None = None
-        self._rig_stale = False
+        self.rigs = RigFromInfos(self.diagnostics, self.config.use_stereo_generalized)
         self._candidates_pub = self.create_publisher(PointCloud2, CANDIDATES, qos.table)
         self._inliers_pub = self.create_publisher(PointCloud2, CANDIDATE_INLIERS, qos.table)
+        self.create_subscription(CameraInfo, INFO0, lambda m: self.rigs.on_info(0, m), qos.image)
+        self.create_subscription(CameraInfo, INFO1, lambda m: self.rigs.on_info(1, m), qos.image)
+        if self.track_config is None:
+            self.sync = StampSync(self, ("correspondences", "retrieval"), self._on_frame, self.diagnostics)
+            self.create_subscription(PointCloud2, RETRIEVAL, lambda m: self._add("retrieval", m), qos.table)
+        else:
+            self._setup_tracking(qos)
         self.create_subscription(PointCloud2, CORRESPONDENCES, lambda m: self._add("correspondences", m), qos.table)
-        self.create_subscription(PointCloud2, RETRIEVAL, lambda m: self._add("retrieval", m), qos.table)
-        self.create_subscription(CameraInfo, INFO0, lambda m: self._on_info(0, m), qos.image)
-        self.create_subscription(CameraInfo, INFO1, lambda m: self._on_info(1, m), qos.image)
+
+    @property
+    def _infos(self) -> dict[int, CameraInfo]:
+        return self.rigs._infos
+
+    def rig(self) -> StereoRig:
+        """The rig of the latest camera infos (cam0 alone when not solving the generalized camera)."""
+        return self.rigs.rig()
 
     def _add(self, key: str, msg: Any) -> None:
         try:
@@ -81,58 +188,338 @@ class PnPNode(PipelineNode):
         except BridgeError as err:
             self.diagnostics.error(f"stamp_{key}", err)
             return
-        self.sync.add(key, stamp, msg)
+        if self.track_config is None:
+            self.sync.add(key, stamp, msg)
+        else:
+            self.results.add(key, stamp, msg)
 
-    def _on_info(self, index: int, msg: CameraInfo) -> None:
-        # CameraInfo comes with every image: rebuild the rig only when the calibration changes.
-        key = (tuple(msg.k), tuple(msg.p), tuple(msg.d), msg.width, msg.height)
-        if self._info_keys.get(index) != key:
-            self._infos[index], self._info_keys[index] = msg, key
-            self._rig_stale = True
+    def _publish(self, stamp: int, frame_id: str, candidates: Sequence[Candidate],
+                 consecutive: TwoViewMatches | None = None, *, tracks: bool = False) -> None:
+        rows, inliers = candidates_to_tables(list(candidates), self.map_ids)
+        publish_table(self._candidates_pub, rows, stamp, frame_id)
+        publish_table(self._inliers_pub, inliers, stamp, frame_id)
+        if tracks:
+            table = tracks_to_table(consecutive) if consecutive is not None else np.zeros(0, TRACK_DTYPE)
+            publish_table(self._tracks_pub, table, stamp, frame_id)
+        self.diagnostics.count("frames_out")
+        self.diagnostics.count("candidates_ok", int(rows["ok"].sum()))
 
-    def rig(self) -> StereoRig:
-        """The rig of the latest camera infos (cam0 alone when not solving the generalized camera)."""
-        if self._rig_stale:
-            try:
-                if self.config.use_stereo_generalized and 1 in self._infos and 0 in self._infos:
-                    self._rig = camera_infos_to_stereo_rig(self._infos[0], self._infos[1])
-                elif 0 in self._infos and not self.config.use_stereo_generalized:
-                    cam0 = camera_info_to_pinhole(self._infos[0])
-                    self._rig = StereoRig(cam0=cam0, cam1=cam0, cam1_from_cam0=np.eye(4))
-            except BridgeError as err:
-                self.diagnostics.error("camera_info", err)  # keep the previous rig
-            self._rig_stale = False
-        if self._rig is None:
-            need = "/cam0/camera_info and /cam1/camera_info" if self.config.use_stereo_generalized else INFO0
-            raise NodeInputError(f"no valid {need} received yet; cannot solve PnP")
-        return self._rig
+    def _solve_full(self, group: SyncGroup) -> list[Candidate]:
+        """One candidate per map of a frame's correspondences (+ retrieval) group."""
+        stamp = group.stamp_ns
+        if "correspondences" not in group.items:
+            raise NodeInputError(f"frame {stamp}: no correspondences within the sync bounds ({group.reason})")
+        table = decode_table(group.items["correspondences"], CORRESPONDENCE_DTYPE, CORRESPONDENCES)
+        corr = correspondences_from_table(table, self.map_ids, CORRESPONDENCES)
+        retrieval = None
+        if "retrieval" in group.items:
+            retrieval = retrieval_from_table(decode_table(group.items["retrieval"], RETRIEVAL_DTYPE, RETRIEVAL),
+                                             self.maps, RETRIEVAL)
+        else:
+            self.diagnostics.count("frames_without_retrieval")
+        with self.diagnostics.stage("pnp"):
+            return solve_candidates(corr, self.rig(), self.maps, self.config, retrieval=retrieval)
+
+    # ------------------------------------------------------------------ full mode
 
     def _on_frame(self, group: SyncGroup) -> None:
         t0 = time.perf_counter()
         stamp = group.stamp_ns
         frame_id = next(iter(group.items.values())).header.frame_id
         try:
-            if "correspondences" not in group.items:
-                raise NodeInputError(f"frame {stamp}: no correspondences within the sync bounds ({group.reason})")
-            table = decode_table(group.items["correspondences"], CORRESPONDENCE_DTYPE, CORRESPONDENCES)
-            corr = correspondences_from_table(table, self.map_ids, CORRESPONDENCES)
-            retrieval = None
-            if "retrieval" in group.items:
-                retrieval = retrieval_from_table(decode_table(group.items["retrieval"], RETRIEVAL_DTYPE, RETRIEVAL),
-                                                 self.maps, RETRIEVAL)
-            else:
-                self.diagnostics.count("frames_without_retrieval")
-            with self.diagnostics.stage("pnp"):
-                candidates = solve_candidates(corr, self.rig(), self.maps, self.config, retrieval=retrieval)
+            candidates = self._solve_full(group)
         except PIPELINE_ERRORS as err:
             self.diagnostics.error("frame", err)
             candidates = [Candidate(map_id=i, world_from_cam0=None, failure=f"other: {err}") for i in self.map_ids]
-        rows, inliers = candidates_to_tables(candidates, self.map_ids)
-        publish_table(self._candidates_pub, rows, stamp, frame_id)
-        publish_table(self._inliers_pub, inliers, stamp, frame_id)
-        self.diagnostics.count("frames_out")
-        self.diagnostics.count("candidates_ok", int(rows["ok"].sum()))
+        self._publish(stamp, frame_id, candidates)
         self.diagnostics.add_time("total", time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------ tracking mode
+
+    def _setup_tracking(self, qos: Any) -> None:
+        cfg = self.track_config
+        self._wait = bool(declare_parameter(self, "keyframe_wait", False,
+                                            "publish a keyframe only with its full result and hold later frames "
+                                            "until then (deterministic; --rate 0)"))
+        self._kf_timeout_ns = int(_NS * declare_parameter(
+            self, "keyframe_timeout_s", 15.0, "a keyframe's full result is given up after this long"))
+        self._max_gap_ns = int(_NS * declare_parameter(
+            self, "tracking_max_gap_s", 2.0, "a larger gap between frames restarts tracking"))
+        self._max_carry = int(declare_parameter(self, "max_carry_frames", 30,
+                                                "a keyframe result this many frames late re-seeds no tracks "
+                                                "(it anchors the odometry prior)"))
+        self._anchor = OdometryAnchor(cfg.min_inliers)
+        self._odom: OrderedDict[int, np.ndarray] = OrderedDict()
+        keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
+        # A frame's images and odometry come from one source at one time: a short wait joins them.
+        self.frames = StampSync(self, keys, self._on_images, self.diagnostics, label="sync_frame",
+                                timeout_param="frame_sync_timeout_s", timeout_s=2.0)
+        self._odom_expected = True  # until frames keep coming without odometry (a drive without SLAM)
+        self._odom_misses = 0
+        self.results = StampSync(self, ("correspondences", "candidates", "inliers"), self._on_result,
+                                 self.diagnostics, label="sync_keyframe")
+        self._schedule = KeyframeSchedule(cfg.keyframe_interval_s)
+        self._tracker: MapTracker | None = None
+        self._gate = StampGate()
+        self._requests: dict[int, _Request] = {}
+        self._held: _Request | None = None
+        self._queue: deque[SyncGroup] = deque()
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._tracks_pub = self.create_publisher(PointCloud2, TRACKS, qos.table)
+        self._keyframes_pub = self.create_publisher(PointCloud2, KEYFRAMES, qos.table)
+        self.create_subscription(PointCloud2, KEYFRAME_CANDIDATES, lambda m: self._add("candidates", m), qos.table)
+        self.create_subscription(PointCloud2, KEYFRAME_INLIERS, lambda m: self._add("inliers", m), qos.table)
+        self.create_subscription(Image, IMAGE0, self._on_raw_image0, qos.image, raw=True)
+        self.create_subscription(Odometry, ODOMETRY, self._on_odometry, qos.image)
+        if self.config.use_stereo_generalized:
+            self.create_subscription(Image, IMAGE1, self._on_image1, qos.image)
+        self.create_timer(0.2, self._on_timer, clock=self._steady)
+        self.diagnostics.add_source(lambda: {"keyframes_outstanding": len(self._requests),
+                                             "frames_held": len(self._queue) + (self._held is not None)})
+        self.get_logger().info(f"tracking {len(self.maps)} maps, keyframe every {cfg.keyframe_interval_s} s, "
+                               f"{'waiting for' if self._wait else 'not waiting for'} keyframe results")
+
+    def _on_raw_image0(self, raw: bytes) -> None:
+        self.diagnostics.count("frames_in")
+        try:
+            stamp = raw_header_stamp_ns(raw)
+        except BagError as err:
+            self.diagnostics.error("stamp", err)
+            self.diagnostics.count("rejected_stamp")
+            return
+        reason = self._gate.admit(stamp)
+        if reason is not None:  # the retrieval node and the run's ledger reject the same frames
+            self.diagnostics.count("rejected_stamp")
+            self.diagnostics.error("stamp", reason)
+            return
+        try:
+            item: Any = deserialize_message(raw, Image)
+        except (RuntimeError, ValueError, TypeError) as err:  # rclpy raises untyped errors for bad CDR
+            item = NodeInputError(f"{IMAGE0} at {stamp} ns: {len(raw)}-byte CDR cannot be decoded: {err}")
+        self.frames.add("image0", stamp, item)
+        if not self._odom_expected:  # no odometry stream: do not wait for it
+            self.frames.add("odom", stamp, None)
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        try:
+            rec = odometry_to_record(msg)
+        except BridgeError as err:
+            self.diagnostics.error("odometry", err)
+            return
+        self._odom[rec.stamp_ns] = rec.parent_from_child
+        while len(self._odom) > 2000:
+            self._odom.popitem(last=False)
+        if not self._odom_expected:
+            self._odom_expected = True
+            self.diagnostics.count("odometry_resumed")
+        self.frames.add("odom", rec.stamp_ns, rec.parent_from_child)
+
+    def odometry_at(self, stamp_ns: int, tolerance_ns: int = 5_000_000) -> np.ndarray | None:
+        """The SLAM pose (odom from cam0) of a frame, within `tolerance_ns`, or None."""
+        if stamp_ns in self._odom:
+            return self._odom[stamp_ns]
+        for s in reversed(self._odom):  # the newest are the likely ones
+            if abs(s - stamp_ns) <= tolerance_ns:
+                return self._odom[s]
+            if s < stamp_ns - tolerance_ns:
+                break
+        return None
+
+    def _on_image1(self, msg: Image) -> None:
+        try:
+            stamp = header_stamp_ns(msg.header)
+        except BridgeError as err:
+            self.diagnostics.error("stamp_image1", err)
+            return
+        self.frames.add("image1", stamp, msg)
+
+    def _on_images(self, group: SyncGroup) -> None:
+        if "image0" not in group.items:
+            return  # odometry or a cam1 image whose cam0 image was rejected or lost: not a frame of the graph
+        if group.items.get("odom") is not None:
+            self._odom_misses = 0
+        elif self._odom_expected and "odom" not in group.items:
+            self.diagnostics.count("frames_without_odometry")
+            self._odom_misses += 1
+            if self._odom_misses >= 3:
+                self._odom_expected = False
+                self.diagnostics.error("odometry", f"3 frames in a row without {ODOMETRY}; frames no longer wait "
+                                                   "for it (keyframe priors come from tracking only)")
+        if self._held is not None:
+            self._queue.append(group)
+            return
+        self._take(group)
+
+    def _images(self, group: SyncGroup) -> tuple[np.ndarray, np.ndarray | None]:
+        stamp = group.stamp_ns
+        item0 = group.items["image0"]
+        if isinstance(item0, Exception):
+            raise item0
+        rig = self.rig()
+        image0 = gray8(image_to_numpy(item0), f"{IMAGE0} at {stamp} ns")
+        size = (rig.cam0.height, rig.cam0.width)
+        if image0.shape != size:
+            raise NodeInputError(f"{IMAGE0} at {stamp} ns is {image0.shape[1]}x{image0.shape[0]} but "
+                                 f"/cam0/camera_info says {size[1]}x{size[0]}")
+        image1 = None
+        if self.config.use_stereo_generalized:
+            msg1 = group.items.get("image1")
+            if msg1 is None:
+                self.diagnostics.count("frames_without_cam1")
+            else:
+                try:
+                    image1 = gray8(image_to_numpy(msg1), f"{IMAGE1} at {stamp} ns")
+                    if image1.shape != (rig.cam1.height, rig.cam1.width):
+                        raise NodeInputError(f"{IMAGE1} at {stamp} ns is {image1.shape[1]}x{image1.shape[0]} but "
+                                             f"/cam1/camera_info says {rig.cam1.width}x{rig.cam1.height}")
+                except PIPELINE_ERRORS as err:
+                    self.diagnostics.error("image1", err)
+                    image1 = None
+        return image0, image1
+
+    def _track(self, stamp: int, image0: np.ndarray, image1: np.ndarray | None) -> TrackedFrame:
+        rig = self.rig()
+        t = self._tracker
+        if t is None or t.rig is not rig:
+            if t is not None:
+                self.diagnostics.count("tracking_restarts_calibration")
+            t = self._tracker = MapTracker(self.map_ids, rig, self.track_config)
+            self._schedule.reset()
+        last = t.latest_stamp_ns
+        if last is not None and (stamp <= last or stamp - last > self._max_gap_ns):
+            self.diagnostics.count("tracking_restarts_gap")
+            t.reset()
+            self._schedule.reset()
+            if stamp <= last:
+                self._anchor.reset()
+        with self.diagnostics.stage("tracking"):
+            return t.push(stamp, image0, image1)
+
+    def _take(self, group: SyncGroup) -> None:
+        """One frame: track it; publish it, or ask for its full localization (and maybe hold it)."""
+        t0 = time.perf_counter()
+        stamp = group.stamp_ns
+        item0 = group.items["image0"]
+        frame_id = "" if isinstance(item0, Exception) else item0.header.frame_id
+        try:
+            tracked = self._track(stamp, *self._images(group))
+        except PIPELINE_ERRORS as err:
+            self.diagnostics.error("frame", err)
+            self._publish(stamp, frame_id, [Candidate(map_id=i, world_from_cam0=None, failure=f"other: {err}")
+                                            for i in self.map_ids], None, tracks=True)
+            return
+        self.diagnostics.count("candidates_tracked", sum(c.world_from_cam0 is not None for c in tracked.candidates))
+        odom = group.items.get("odom")
+        self._anchor.update(stamp, tracked.candidates, odom)
+        # with odometry in the drive, a keyframe needs its own (its pose must anchor the odometry prior)
+        if self._schedule.is_keyframe(stamp, lost=tracking_lost(tracked.candidates),
+                                      eligible=odom is not None or not self._odom_expected):
+            if self._wait or not self._requests:
+                self._ask(stamp, frame_id, tracked, t0, odom)
+                if self._wait:
+                    return
+            else:
+                self.diagnostics.count("keyframes_skipped_busy")
+        self._publish(stamp, frame_id, tracked.candidates, tracked.consecutive, tracks=True)
+        self.diagnostics.add_time("total", time.perf_counter() - t0)
+
+    def _ask(self, stamp: int, frame_id: str, tracked: TrackedFrame, t0: float, odom: np.ndarray | None) -> None:
+        prior = tracking_prior(tracked.candidates, self.track_config.min_inliers)
+        if not prior:
+            prior = self._anchor.prior(stamp, odom)
+            self.diagnostics.count("keyframes_odometry_prior" if prior else "keyframes_without_prior")
+        req = _Request(stamp_ns=stamp, frame_id=frame_id, tracked=tracked, prior=prior,
+                       asked_ns=self._steady.now().nanoseconds, t_frame=t0, hold=self._wait)
+        self._requests[stamp] = req
+        if self._wait:
+            self._held = req
+        publish_table(self._keyframes_pub, prior_to_table(prior, self.map_ids), stamp, frame_id)
+        self.diagnostics.count("keyframes_asked")
+
+    def _on_result(self, group: SyncGroup) -> None:
+        """A keyframe's correspondences: solve it fully, re-seed the tracks, publish it if held."""
+        stamp = group.stamp_ns
+        for old in [s for s in self._requests if s < stamp]:  # answered out of order: never will be
+            self._give_up(self._requests[old], "its full result never came (a later keyframe's did)")
+        req = self._requests.pop(stamp, None)
+        if req is None:
+            self.diagnostics.count("keyframe_results_unasked")  # e.g. after its timeout
+            return
+        full = None
+        try:
+            missing = [k for k in ("correspondences", "candidates", "inliers") if k not in group.items]
+            if missing:
+                raise NodeInputError(f"keyframe {stamp}: no {' or '.join(missing)} within the sync bounds "
+                                     f"({group.reason})")
+            corr = correspondences_from_table(
+                decode_table(group.items["correspondences"], CORRESPONDENCE_DTYPE, CORRESPONDENCES),
+                self.map_ids, CORRESPONDENCES)
+            full = candidates_from_tables(decode_table(group.items["candidates"], CANDIDATE_DTYPE, KEYFRAME_CANDIDATES),
+                                          decode_table(group.items["inliers"], INLIER_DTYPE, KEYFRAME_INLIERS),
+                                          self.map_ids)
+            if [c.map_id for c in full] != self.map_ids:
+                raise NodeInputError(f"{KEYFRAME_CANDIDATES} at {stamp}: rows for maps {[c.map_id for c in full]}, "
+                                     f"expected one per map in order {self.map_ids}")
+            self._anchor.update(stamp, merge_keyframe(full, req.tracked.candidates), self.odometry_at(stamp))
+            seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px)
+            predicted = self._predicted_newest(stamp, full)
+            late = self._frames_since(stamp)
+            if late > self._max_carry and not predicted:
+                raise NodeInputError(f"keyframe {stamp}: result {late} frames late (max_carry_frames="
+                                     f"{self._max_carry}) and no odometry to predict the newest frame; it anchors "
+                                     "the odometry prior only")
+            with self.diagnostics.stage("reseed"):
+                carried = (self._tracker.reseed(stamp, seeds, newest_world_from_cam0=predicted)
+                           if self._tracker is not None else 0)
+            self.diagnostics.count("keyframes_done")
+            self.diagnostics.add_time("keyframe_delay", (self._steady.now().nanoseconds - req.asked_ns) / _NS)
+            self.diagnostics.count("keyframe_frames_carried", carried)
+        except PIPELINE_ERRORS as err:
+            self.diagnostics.error("keyframe", err)
+        if req.hold:
+            cands = merge_keyframe(full, req.tracked.candidates) if full is not None else req.tracked.candidates
+            self._release(req, cands)
+
+    def _predicted_newest(self, stamp: int, full: Sequence[Candidate]) -> dict[str, np.ndarray]:
+        """Each solved map's keyframe pose moved to the newest tracked frame by the odometry ({} without it)."""
+        newest = self._tracker.latest_stamp_ns if self._tracker is not None else None
+        if newest is None or newest == stamp:
+            return {}
+        o_key, o_new = self.odometry_at(stamp), self.odometry_at(newest)
+        if o_key is None or o_new is None:
+            return {}
+        delta = np.linalg.solve(o_key, o_new)  # odometry keyframe -> newest (cam0 frames)
+        return {c.map_id: c.world_from_cam0 @ delta for c in full if c.world_from_cam0 is not None}
+
+    def _frames_since(self, stamp: int) -> int:
+        """Frames the tracker took after `stamp` (0 for the newest)."""
+        t = self._tracker
+        if t is None:
+            return 0
+        stamps = t.buffered_stamps()
+        return len(stamps) - 1 - stamps.index(stamp) if stamp in stamps else len(stamps)
+
+    def _give_up(self, req: _Request, why: str) -> None:
+        self._requests.pop(req.stamp_ns, None)
+        self.diagnostics.count("keyframe_timeouts")
+        self.diagnostics.error("keyframe", f"keyframe {req.stamp_ns}: {why}; its tracked candidates stand")
+        if req.hold:
+            self._release(req, req.tracked.candidates)
+
+    def _release(self, req: _Request, candidates: Sequence[Candidate]) -> None:
+        """Publish a held keyframe, then the frames that waited behind it (until the next held keyframe)."""
+        if self._held is not req:
+            return
+        self._held = None
+        self._publish(req.stamp_ns, req.frame_id, candidates, req.tracked.consecutive, tracks=True)
+        self.diagnostics.add_time("total", time.perf_counter() - req.t_frame)
+        while self._queue and self._held is None:
+            self._take(self._queue.popleft())
+
+    def _on_timer(self) -> None:
+        now = self._steady.now().nanoseconds
+        for req in [r for r in self._requests.values() if now - r.asked_ns > self._kf_timeout_ns]:
+            self._give_up(req, f"no full result within keyframe_timeout_s={self._kf_timeout_ns / _NS:g} s")
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -8,6 +8,11 @@ other than /cam0/camera_info's) gives empty tables and a diagnostic. The node is
 entry: an image whose stamp the :class:`~cyberloc_ros.sync.StampGate` rejects (zero, repeated,
 out of order) yields nothing and is counted as ``rejected_stamp`` (the run's ledger applies the
 same gate).
+
+Tracking mode (``tracking`` true): only the frames the pnp node asks for on
+``/cyberloc/keyframes`` are processed (images are held by stamp until asked for, or until the
+request stream has passed them); a keyframe whose image never came (dropped, or rejected by its
+stamp) is answered with empty tables and a diagnostic, so the pnp node never waits in vain.
 """
 from __future__ import annotations
 
@@ -30,14 +35,17 @@ from cyberloc_ros.nodes.common import (
     declare_input_qos,
     declare_localization_config,
     declare_maps,
+    declare_tracking,
+    StampSync,
     features_to_table,
     publish_table,
     retrieval_to_table,
     NodeInputError,
     run_node,
 )
-from cyberloc_ros.sync import StampGate
-from cyberloc_ros.tables import FEATURES, IMAGE0, INFO0, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
+from cyberloc_ros.sync import StampGate, SyncGroup
+from cyberloc_ros.tables import FEATURES, IMAGE0, INFO0, KEYFRAMES, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
+from msg_bridges import BridgeError, header_stamp_ns
 from msg_bridges import image_to_numpy
 
 __all__ = ["RetrievalNode", "main"]
@@ -61,6 +69,10 @@ class RetrievalNode(PipelineNode):
         self._retrieval_pub = self.create_publisher(PointCloud2, RETRIEVAL, qos.table)
         self._gate = StampGate()
         self._image_size: tuple[int, int] | None = None  # (width, height) of the latest /cam0/camera_info
+        self.tracking = declare_tracking(self) is not None
+        if self.tracking:  # images wait (by stamp) for the pnp node's keyframe requests
+            self.sync = StampSync(self, ("image", "keyframe"), self._on_keyframe_group, self.diagnostics)
+            self.create_subscription(PointCloud2, KEYFRAMES, self._on_keyframe, qos.table)
         # raw: an undecodable image still has a header stamp to answer with, so the stream goes on
         self.create_subscription(Image, IMAGE0, self._on_raw_image, qos.image, raw=True)
         self.create_subscription(CameraInfo, INFO0, self._on_info, qos.image)
@@ -83,6 +95,32 @@ class RetrievalNode(PipelineNode):
             self.diagnostics.count("rejected_stamp")
             self.diagnostics.error("stamp", reason)
             return
+        if self.tracking:
+            self.sync.add("image", stamp, raw)
+            return
+        self._decode_and_process(raw, stamp)
+
+    def _on_keyframe(self, msg: PointCloud2) -> None:
+        try:
+            stamp = header_stamp_ns(msg.header)
+        except BridgeError as err:
+            self.diagnostics.error("stamp_keyframe", err)
+            return
+        self.sync.add("keyframe", stamp, msg)
+
+    def _on_keyframe_group(self, group: SyncGroup) -> None:
+        if "keyframe" not in group.items:
+            self.diagnostics.count("frames_not_keyframe")
+            return
+        self.diagnostics.count("keyframes")
+        if "image" not in group.items:
+            self.diagnostics.error("keyframe", f"keyframe {group.stamp_ns}: its {IMAGE0} image was not received "
+                                               f"({group.reason}); answered with empty tables")
+            self._publish_empty(group.stamp_ns, group.items["keyframe"].header.frame_id)
+            return
+        self._decode_and_process(group.items["image"], group.stamp_ns)
+
+    def _decode_and_process(self, raw: bytes, stamp: int) -> None:
         try:
             msg = deserialize_message(raw, Image)
         except (RuntimeError, ValueError, TypeError) as err:  # rclpy raises untyped errors for bad CDR

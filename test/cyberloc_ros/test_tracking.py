@@ -174,3 +174,40 @@ def test_guided_matching_ignores_descriptor_matches_outside_the_radius() -> None
     uv_b = uv_a + [[1.0, 0], [50, 0], [2, 0], [np.nan, np.nan]]  # b1 too far, b3 not visible
     m = match_descriptor_groups_guided(a, uv_a, b, uv_b, np.array([0, 4]), 10.0, 0.8, True)
     assert m.tolist() == [[0, 0, 0], [2, 2, 0]]
+
+
+def test_keyframe_schedule_relocalizes_at_once_when_lost_and_skips_frames_without_odometry() -> None:
+    sched = KeyframeSchedule(1.0)
+    assert not sched.is_keyframe(100, eligible=False)  # the drive has odometry, this frame has none
+    assert sched.is_keyframe(200)
+    assert not sched.is_keyframe(300_000_000)
+    assert sched.is_keyframe(400_000_000, lost=True)  # nothing tracked: do not wait for the next second
+    assert not sched.is_keyframe(500_000_000)
+    sched.reset()
+    assert sched.is_keyframe(600_000_000)
+
+
+def test_odometry_anchor_moves_the_last_pose_by_the_odometry_and_goes_stale() -> None:
+    from cyberloc_ros.records import Candidate
+    from cyberloc_ros.tracking import OdometryAnchor
+
+    def pose(x: float) -> np.ndarray:
+        t = np.eye(4)
+        t[0, 3] = x
+        return t
+
+    anchor = OdometryAnchor(min_inliers=15, max_age_s=5.0)
+    assert anchor.prior(0, pose(0)) == {}
+    weak = [Candidate(map_id="a", world_from_cam0=pose(1.0), num_inliers=3)]
+    assert not anchor.update(1_000_000_000, weak, pose(0.0))  # too few inliers to anchor
+    good = [Candidate(map_id="a", world_from_cam0=pose(10.0), num_inliers=100),
+            Candidate(map_id="b", world_from_cam0=None, failure="PnP failed")]
+    assert not anchor.update(1_000_000_000, good, None)  # no odometry at the frame
+    assert anchor.update(1_000_000_000, good, pose(2.0))
+    prior = anchor.prior(3_000_000_000, pose(5.0))  # moved 3 m by the odometry since the anchor
+    assert set(prior) == {"a", "b"}  # a map without a pose borrows the best-supported one's
+    np.testing.assert_allclose(prior["a"][:3, 3], [13.0, 0, 0])
+    assert anchor.prior(7_000_000_000, pose(9.0)) == {}  # older than max_age_s
+    assert anchor.prior(500_000_000, pose(1.0)) == {}  # before the anchor
+    anchor.reset()
+    assert anchor.stamp_ns is None

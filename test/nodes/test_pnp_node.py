@@ -34,14 +34,25 @@ from cyberloc_ros.tables import (  # noqa: E402
     CORRESPONDENCE_DTYPE,
     CORRESPONDENCES,
     FAILURE_CODES,
+    IMAGE0,
+    IMAGE1,
     INFO0,
     INFO1,
+    KEYFRAME_CANDIDATES,
+    KEYFRAME_INLIERS,
+    KEYFRAMES,
+    ODOMETRY,
     RETRIEVAL,
     RETRIEVAL_DTYPE,
+    TRACKS,
     candidates_from_tables,
+    candidates_to_tables,
 )
 from msg_bridges import (  # noqa: E402
+    OdometryRecord,
+    record_to_odometry,
     header_stamp_ns,
+    numpy_to_image,
     pointcloud2_to_structured,
     rclpy_types,
     stereo_rig_to_camera_infos,
@@ -162,3 +173,161 @@ def test_frames_before_any_camera_info_fail_for_every_map_instead_of_waiting(
     rows = harness.got[CANDIDATES][frame["stamp"]]
     assert len(rows) == 2 and not rows["ok"].any()
     assert "camera_info" in node.diagnostics.last_error
+
+
+# ---------------------------------------------------------------------------- tracking mode
+
+
+class TrackingHarness(Harness):
+    """Also publishes the stereo images and records keyframe requests and tracks."""
+
+    def __init__(self, ctx: Any) -> None:
+        super().__init__(ctx)
+        from sensor_msgs.msg import Image
+
+        self.node.destroy_publisher(self.pubs.pop(RETRIEVAL))  # tracking: the matcher solves keyframes
+        from nav_msgs.msg import Odometry
+
+        self.pubs |= {t: self.node.create_publisher(Image, t, RELIABLE) for t in (IMAGE0, IMAGE1)}
+        self.pubs[ODOMETRY] = self.node.create_publisher(Odometry, ODOMETRY, RELIABLE)
+        self.pubs |= {t: self.node.create_publisher(PointCloud2, t, RELIABLE)
+                      for t in (KEYFRAME_CANDIDATES, KEYFRAME_INLIERS)}
+        self.got |= {KEYFRAMES: {}, TRACKS: {}}
+        for topic in (KEYFRAMES, TRACKS):
+            self.node.create_subscription(PointCloud2, topic, self._recorder(topic), RELIABLE)
+
+    def done(self, *stamps: int) -> bool:
+        return all(s in self.got[t] for t in (CANDIDATES, CANDIDATE_INLIERS, TRACKS) for s in stamps)
+
+    def result(self, stamp: int, frame: dict[str, Any]) -> None:
+        """The matcher's answer to keyframe `stamp`: correspondences and full candidates."""
+        rows, inliers = candidates_to_tables(frame["expected"], [m.map_id for m in frame["maps"]])
+        self.pubs[KEYFRAME_CANDIDATES].publish(structured_to_pointcloud2(rows, stamp, "cam0"))
+        self.pubs[KEYFRAME_INLIERS].publish(structured_to_pointcloud2(inliers, stamp, "cam0"))
+        self.pubs[CORRESPONDENCES].publish(structured_to_pointcloud2(frame["correspondences"], stamp, "cam0"))
+
+    def images(self, session: Any, stamp: int, odometry: bool = True) -> None:
+        """One frame as the replay sends it: both images and (when the session has it) the SLAM pose."""
+        for topic, image in ((IMAGE0, session.images0[stamp]), (IMAGE1, session.images1[stamp])):
+            self.pubs[topic].publish(numpy_to_image(image, "mono8", stamp, "cam0", types=rclpy_types()))
+        if odometry and stamp in session.odom_from_cam0:
+            z = np.zeros((6, 6))
+            rec = OdometryRecord(stamp_ns=stamp, parent_frame="odom", child_frame="cam0",
+                                 parent_from_child=session.odom_from_cam0[stamp], pose_covariance_ros=z,
+                                 linear_velocity=np.zeros(3), angular_velocity=np.zeros(3), twist_covariance_ros=z)
+            self.pubs[ODOMETRY].publish(record_to_odometry(rec, types=rclpy_types()))
+
+
+@pytest.fixture(scope="module")
+def track_frame(frame: dict[str, Any]) -> dict[str, Any]:
+    """As `frame`, for a ground-truth frame near map 0 that two more frames follow (a keyframe to track from)."""
+    maps, session = frame["maps"], frame["session"]
+    stamps = sorted(session.images0)
+    db = np.asarray(maps[0].store.array("frames/map_from_cam0"))[:, :3, 3]
+    truth = session.interpolated_ground_truth()
+    stamp = min((int(ns) for ns in session.keyframes
+                 if stamps.index(int(ns)) + 3 <= len(stamps)
+                 and all(int(t) in truth and int(t) in session.odom_from_cam0
+                         for t in stamps[stamps.index(int(ns)):stamps.index(int(ns)) + 3])),
+                key=lambda ns: np.linalg.norm(db - session.map_from_cam0_gt[ns][:3, 3], axis=1).min())
+    qf = extract_query_features(QueryFrame(stamp_ns=stamp, image0=session.images0[stamp],
+                                           image1=session.images1[stamp]), maps, CONFIG)
+    retrieval = retrieve(qf, maps, CONFIG)
+    return frame | {"stamp": stamp, "correspondences": correspondences_to_table(match_to_maps(qf, retrieval, maps,
+                                                                                                CONFIG)),
+                    "retrieval": retrieval_to_table(retrieval), "expected": localize_frame(qf, session.rig, maps, CONFIG)}
+
+
+def start_tracking(ros_context: Any, executor: Any, spin: Callable[..., bool], frame: dict[str, Any],
+                   **params: Any) -> tuple[PnPNode, TrackingHarness, list[int]]:
+    overrides = [Parameter("maps", value=frame["map_dirs"]), Parameter("tracking", value=True),
+                 Parameter("keyframe_interval_s", value=100.0), *(Parameter(k, value=v) for k, v in params.items())]
+    node = PnPNode(context=ros_context, parameter_overrides=overrides)
+    harness = TrackingHarness(ros_context)
+    executor.add_node(node)
+    executor.add_node(harness.node)
+    assert spin(executor, lambda: all(p.get_subscription_count() > 0 for p in harness.pubs.values()), TIMEOUT_S)
+    session = frame["session"]
+    info0, info1 = stereo_rig_to_camera_infos(session.rig, frame["stamp"], types=rclpy_types())
+    harness.pubs[INFO0].publish(info0)
+    harness.pubs[INFO1].publish(info1)
+    assert spin(executor, lambda: len(node._infos) == 2, TIMEOUT_S)
+    stamps = sorted(session.images0)
+    i = stamps.index(frame["stamp"])
+    return node, harness, stamps[i:i + 3]
+
+
+def _error_m(rows: np.ndarray, inliers: np.ndarray, frame: dict[str, Any], stamp: int) -> float:
+    got = candidates_from_tables(rows, inliers, [m.map_id for m in frame["maps"]])
+    truth = frame["session"].interpolated_ground_truth()[int(stamp)]  # VIO-interpolated between keyframes
+    ok = [c for c in got if c.ok]
+    assert ok, rows
+    return min(float(np.linalg.norm(c.world_from_cam0[:3, 3] - truth[:3, 3])) for c in ok)
+
+
+def test_tracking_mode_holds_a_keyframe_for_its_full_result_then_tracks_the_next_frames(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=True)
+    for s in (s0, s1, s2):
+        harness.images(frame["session"], s)
+    assert spin(executor, lambda: s0 in harness.got[KEYFRAMES], TIMEOUT_S)
+    assert len(harness.got[KEYFRAMES][s0]) == 0  # nothing tracked yet: a keyframe without prior
+    spin(executor, lambda: False, 1.0)
+    assert harness.got[CANDIDATES] == {}, "a held keyframe (and the frames behind it) must wait for its result"
+    harness.result(s0, frame)
+    assert spin(executor, lambda: harness.done(s0, s1, s2), 2 * TIMEOUT_S), harness.got
+    got0 = candidates_from_tables(harness.got[CANDIDATES][s0], harness.got[CANDIDATE_INLIERS][s0],
+                                  [m.map_id for m in frame["maps"]])
+    assert [c.num_inliers for c in got0] == [e.num_inliers for e in frame["expected"]]  # the keyframe's full solve
+    assert len(harness.got[TRACKS][s0]) == 0 and len(harness.got[TRACKS][s1]) > 50  # flow k-1 -> k
+    for s in (s1, s2):  # tracked from the keyframe's inliers: still an absolute pose against the map
+        assert harness.got[CANDIDATES][s]["ok"].any()
+        assert _error_m(harness.got[CANDIDATES][s], harness.got[CANDIDATE_INLIERS][s], frame, s) < 0.2
+    assert s1 not in harness.got[KEYFRAMES] and s2 not in harness.got[KEYFRAMES]
+    assert node.diagnostics.counts["keyframes_done"] == 1 and node.diagnostics.counts["frames_out"] == 3
+
+
+def test_tracking_mode_gives_up_a_keyframe_after_its_timeout_and_goes_on(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (s0, s1, _) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=True,
+                                                keyframe_timeout_s=0.5)
+    for s in (s0, s1):
+        harness.images(frame["session"], s)
+    assert spin(executor, lambda: harness.done(s0, s1), TIMEOUT_S)
+    for s in (s0, s1):  # never localized: failed rows, never a made-up pose; each asked as a keyframe
+        assert not harness.got[CANDIDATES][s]["ok"].any() and len(harness.got[CANDIDATES][s]) == 2
+        assert s in harness.got[KEYFRAMES]
+    assert node.diagnostics.counts["keyframe_timeouts"] == 2
+
+
+def test_real_time_tracking_publishes_at_once_and_a_late_keyframe_result_reseeds_through_buffered_frames(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False)
+    for s in (s0, s1):
+        harness.images(frame["session"], s)
+    assert spin(executor, lambda: harness.done(s0, s1), TIMEOUT_S)
+    assert not harness.got[CANDIDATES][s1]["ok"].any()  # the keyframe's result is not in yet
+    assert list(harness.got[KEYFRAMES]) == [s0]  # one keyframe outstanding at a time
+    harness.result(s0, frame)
+    assert spin(executor, lambda: node.diagnostics.counts["keyframes_done"] == 1, TIMEOUT_S)
+    assert node.diagnostics.counts["keyframe_frames_carried"] == 1  # s0's seeds moved onto s1
+    harness.images(frame["session"], s2)
+    assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
+    assert _error_m(harness.got[CANDIDATES][s2], harness.got[CANDIDATE_INLIERS][s2], frame, s2) < 0.2
+
+
+def test_tracking_mode_answers_an_undecodable_or_missized_image_with_failed_rows(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (s0, s1, _) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False)
+    small = frame["session"].images0[s0][::2, ::2]
+    harness.pubs[IMAGE0].publish(numpy_to_image(small, "mono8", s0, "cam0", types=rclpy_types()))
+    assert spin(executor, lambda: harness.done(s0), TIMEOUT_S)  # its cam1 image never comes: out after the timeout
+    rows = harness.got[CANDIDATES][s0]
+    assert len(rows) == 2 and not rows["ok"].any() and np.all(rows["failure"] == FAILURE_CODES["other"])
+    assert "camera_info says" in node.diagnostics.last_error and s0 in harness.got[TRACKS]
+    harness.images(frame["session"], s1)  # the stream goes on
+    assert spin(executor, lambda: s1 in harness.got[KEYFRAMES], TIMEOUT_S)
