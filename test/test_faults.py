@@ -18,11 +18,11 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 def test_a_sigkilled_pnp_node_is_restarted_and_every_frame_is_accounted_for(
         synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Path], tmp_path: Path) -> None:
     row = run_kill_row("pnp", synthetic_tiny["bags"][synthetic_tiny["query"]], list(tiny_maps.values()), tmp_path,
-                       frames=10, after_s=8.0)
+                       frames=20, after_s=4.0)  # mid-run: the tracked graph takes 20 frames in about 10 s
     assert row.details["restarted"], row.observed
     assert row.details["other_restarts"] == []
     assert row.silent_losses == 0 and row.fabricated == 0, row.observed
-    assert row.accounted == row.frames_in == 10
+    assert row.accounted == row.frames_in == 20
     assert row.details["localized_after_restart"] > 0, row.observed
 
 

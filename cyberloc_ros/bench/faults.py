@@ -554,8 +554,8 @@ def _kill_node_during(module: str, after_s: float, record: dict[str, Any]) -> Ca
     return during
 
 
-def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, frames: int = 12,
-                 after_s: float = 10.0) -> FaultRow:
+def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, frames: int = 24,
+                 after_s: float = 4.0) -> FaultRow:
     """Kill one node process mid-run: the orchestrator restarts it, the graph resumes, every frame accounted."""
     import shutil
 

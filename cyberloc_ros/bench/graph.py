@@ -25,10 +25,10 @@ TARGETS = {"fps_min": 5.0, "latency_p95_s_max": 0.5, "rss_total_mb_max": 3 * 102
 
 
 def _run_localize(map_dirs: Sequence[Path], bag: Path, run_dir: Path, rate: float, every: int,
-                  stall_timeout_s: float) -> tuple[int, float]:
+                  stall_timeout_s: float, tracking: bool = True) -> tuple[int, float]:
     cmd = [sys.executable, "-m", "cyberloc_ros.cli", "localize", "--maps", *map(str, map_dirs), "--bag", str(bag),
            "--out", str(run_dir), "--rate", str(rate), "--every", str(every),
-           "--stall-timeout", str(stall_timeout_s)]
+           "--stall-timeout", str(stall_timeout_s), *([] if tracking else ["--no-tracking"])]
     run_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with (run_dir.parent / "localize.log").open("w") as log:
@@ -38,18 +38,25 @@ def _run_localize(map_dirs: Sequence[Path], bag: Path, run_dir: Path, rate: floa
 
 def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path, *, rate: float = 1.0,
                         every: int = 1, batch: bool = True, stall_timeout_s: float = 20.0,
+                        tracking: bool = True, full_batch: bool = True,
                         echo: Callable[[str], None] | None = print) -> dict[str, Any]:
-    """Run the graph at `rate`, evaluate its streamed poses and the batch pipeline's; write graph.json/.md."""
+    """Run the graph at `rate`, evaluate its streamed poses and the batch pipeline's; write graph.json/.md.
+
+    The batch references: the same mode as the graph (tracked keyframes over every frame the graph
+    was given, or full localization of each), and with `full_batch` also full per-frame
+    localization of the ground-truth frames. The streamed poses must be within 2 points of both.
+    """
     from cyberloc_ros.bagio import bag_summary
     from cyberloc_ros.evaluation import evaluate_poses, read_tum
     from cyberloc_ros.geometry import GeodeticAnchor
     from cyberloc_ros.pipeline import BatchConfig, run_batch
     from cyberloc_ros.session import load_session
+    from cyberloc_ros.tracking import TrackingConfig
 
     out_dir.mkdir(parents=True, exist_ok=True)
     run_dir = out_dir / "run"
     load_before = os.getloadavg()
-    rc, wall_s = _run_localize(map_dirs, query_bag, run_dir, rate, every, stall_timeout_s)
+    rc, wall_s = _run_localize(map_dirs, query_bag, run_dir, rate, every, stall_timeout_s, tracking)
     load_after = os.getloadavg()
     if not (run_dir / "report.json").is_file():
         raise RuntimeError(f"cyberloc localize exited with {rc} and wrote no report; see {out_dir / 'localize.log'}")
@@ -67,6 +74,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     streamed = evaluate_poses("graph /cyberloc/pose", read_tum(run_dir / "poses.tum"), gt)
     result: dict[str, Any] = {
         "query_bag": str(query_bag), "maps": [str(m) for m in map_dirs], "rate": rate, "every": every,
+        "tracking": rep.get("tracking"),
         "exit_code": rc, "wall_s": wall_s,
         "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
         "images_in_bag": images, "bag_duration_s": duration_s,
@@ -81,15 +89,32 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     }
     if batch and gt:
         t0 = time.perf_counter()
-        res = run_batch(map_dirs, query_bag, BatchConfig(stamps=tuple(given), progress=False, merged_baseline=False,
-                                                        variants=("PGBA",)))
+        if tracking:  # the same keyframes-and-tracking pipeline, over the frames the graph was given
+            received = tuple(sorted(int(f["stamp_ns"]) for f in rep.get("frames", [])))
+            interval = float((rep.get("tracking") or {}).get("keyframe_interval_s", 1.0))
+            cfg = BatchConfig(stamps=received, progress=False, merged_baseline=False, variants=("PGBA",),
+                              tracking=TrackingConfig(keyframe_interval_s=interval))
+        else:
+            cfg = BatchConfig(stamps=tuple(given), progress=False, merged_baseline=False, variants=("PGBA",))
+        res = run_batch(map_dirs, query_bag, cfg)
         offline = evaluate_poses("batch PGBA", res.poses_of("PGBA"), gt)
         consensus = evaluate_poses("batch consensus", res.poses_of("consensus"), gt)
+        result["batch_mode"] = "tracking" if tracking else "full"
         result["batch"] = offline.to_dict()
         result["batch_consensus"] = consensus.to_dict()
         result["batch_s"] = time.perf_counter() - t0
-        result["streamed_minus_batch_points"] = {f"{t:g}": 100 * (streamed.recall[t] - offline.recall[t])
-                                                 for t in streamed.recall}
+        gaps = {f"{t:g}": 100 * (streamed.recall[t] - offline.recall[t]) for t in streamed.recall}
+        if tracking and full_batch:  # and full per-frame localization, the pipeline tracking replaces
+            t0 = time.perf_counter()
+            full = run_batch(map_dirs, query_bag, BatchConfig(stamps=tuple(given), progress=False,
+                                                             merged_baseline=False, variants=("PGBA",)))
+            full_rec = evaluate_poses("batch PGBA (full per frame)", full.poses_of("PGBA"), gt)
+            result["batch_full"] = full_rec.to_dict()
+            result["batch_full_s"] = time.perf_counter() - t0
+            result["streamed_minus_batch_full_points"] = {f"{t:g}": 100 * (streamed.recall[t] - full_rec.recall[t])
+                                                          for t in streamed.recall}
+            gaps = {k: min(v, result["streamed_minus_batch_full_points"][k]) for k, v in gaps.items()}
+        result["streamed_minus_batch_points"] = gaps
     result["targets"] = _check_targets(result)
     (out_dir / "graph.json").write_text(json.dumps(result, indent=1, default=str))
     text = format_markdown(result)
@@ -130,7 +155,9 @@ def format_markdown(r: dict[str, Any]) -> str:
     fmt = lambda v, spec=".2f": "-" if v is None else format(v, spec)  # noqa: E731
     lat = r.get("latency_s") or {}
     rss = r.get("peak_rss_mb") or {}
-    lines = [f"### Node graph at rate {r['rate']:g} ({r['query_bag']})", "",
+    mode = (f"tracking, keyframe every {r['tracking'].get('keyframe_interval_s')} s" if r.get("tracking")
+            else "full localization of every frame")
+    lines = [f"### Node graph at rate {r['rate']:g}, {mode} ({r['query_bag']})", "",
              "| figure | value |", "|---|---|",
              f"| images in the bag (recorded {fmt(r.get('bag_duration_s'), '.1f')} s) | {r['images_in_bag']} |",
              f"| frames published / dropped at the replay | {r.get('frames_published')} / {r.get('frames_dropped')} |",
@@ -151,10 +178,13 @@ def format_markdown(r: dict[str, Any]) -> str:
         lines.append("")
     cols = [("streamed /cyberloc/pose", r["streamed"])]
     if "batch" in r:
-        cols += [("batch PGBA (same frames)", r["batch"]), ("batch consensus", r["batch_consensus"])]
+        cols += [(f"batch PGBA ({r.get('batch_mode', 'full')}, same frames)", r["batch"]),
+                 ("batch consensus", r["batch_consensus"])]
+    if "batch_full" in r:
+        cols.append(("batch PGBA (full per frame)", r["batch_full"]))
     ths = list(r["streamed"]["recall"])
     lines += [f"Recall over the {r['evaluated_frames']} frames the graph was given (a frame without a pose is a miss)",
-              "", "| threshold | " + " | ".join(c for c, _ in cols) + (" | streamed - batch (points) |"
+              "", "| threshold | " + " | ".join(c for c, _ in cols) + (" | streamed - batch (points, worst) |"
                                                                        if "batch" in r else " |"),
               "|---|" + "---|" * (len(cols) + ("batch" in r))]
     for th in ths:

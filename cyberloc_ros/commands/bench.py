@@ -21,6 +21,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", nargs="+", default=(), metavar="GROUP",
                         choices=("files", "inputs", "kill", "determinism", "overload"),
                         help="faults: run only these groups of the matrix")
+    parser.add_argument("--rate", type=float, default=1.0,
+                        help="graph: replay rate (1.0 recorded speed, the target; 0 every frame, deterministic)")
+    parser.add_argument("--no-tracking", action="store_true",
+                        help="graph: localize every frame fully instead of keyframes + map tracking")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         from cyberloc_ros.bench.graph import run_graph_benchmark
 
         data = prepare_synthetic(data_dir, preset)
-        run_graph_benchmark(data.maps, data.bags[data.query], args.out)
+        run_graph_benchmark(data.maps, data.bags[data.query], args.out, rate=args.rate,
+                            tracking=not args.no_tracking)
         return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
