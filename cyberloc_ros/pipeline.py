@@ -162,7 +162,7 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
         tracked = tracker.push(ns, image0, image1 if use_cam1 else None)
         t_track += time.perf_counter() - t0
         cands: Sequence[Candidate] = tracked.candidates
-        if schedule.is_keyframe(ns, lost=tracking_lost(tracked.candidates), eligible=ns in odom or not odom):
+        if schedule.is_keyframe(ns, lost=tracking_lost(tracked.candidates)):
             keyframes += 1
             qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=image0, image1=image1), maps, lcfg)
             ret = retrieve(qf, maps, lcfg)

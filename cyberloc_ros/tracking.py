@@ -63,7 +63,7 @@ class TrackingConfig:
     min_inliers: int = 15  # a tracked candidate needs this many PnP inliers among its tracks
     corners: int = 200  # extra Shi-Tomasi corners per frame for the k-1 -> k 2D-2D matches
     epipolar_px: float | None = 2.0  # essential-matrix check of the 2D-2D matches; None = off
-    buffer_frames: int = 200  # images kept to re-base a late keyframe onto the newest frame
+    buffer_frames: int = 60  # images kept to re-base a late keyframe onto the newest frame (6 s at 10 Hz)
     hood_rows: int = 40  # bottom rows without corners (the car hood)
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
@@ -87,8 +87,8 @@ class KeyframeSchedule:
     def is_keyframe(self, stamp_ns: int, *, lost: bool = False, eligible: bool = True) -> bool:
         """True for the first eligible frame seen in each interval bucket of stamps (every eligible frame when
         the interval is 0), and for any eligible frame on which tracking is `lost` (no map tracked: relocalize
-        at once). A frame without odometry while the drive has odometry is not eligible: its keyframe pose
-        could not anchor the odometry prior."""
+        at once). The real-time graph passes ``eligible=False`` for a frame without odometry in a drive
+        that has it: a late keyframe result of that frame could not anchor the odometry prior."""
         if not eligible:
             return False
         if self._interval_ns <= 0:

@@ -32,6 +32,7 @@ READY_SUBSCRIPTIONS_TRACKING = READY_SUBSCRIPTIONS | {"/cam0/image_rect": 3, "/c
                                                       "/slam/odometry": 2, "/cyberloc/keyframes": 2,
                                                       "/cyberloc/keyframe_candidates": 1,
                                                       "/cyberloc/keyframe_inliers": 1}
+MALLOC_MMAP_THRESHOLD = 256 * 1024  # bytes; node processes (see run())
 # Multi-process tracking mode: keyframe localization runs at a lower CPU priority than tracking.
 BACKGROUND_NICE = {"retrieval": 10, "matcher": 10}
 
@@ -148,6 +149,10 @@ def run(args: argparse.Namespace) -> int:
     domain = _domain_id(args.domain_id)
     os.environ["ROS_DOMAIN_ID"] = str(domain)  # this process's context and every child use it
     env = dict(os.environ)
+    # glibc raises its mmap threshold after freeing a large block, so later large numpy temporaries (the
+    # matcher's distance matrices) stay on the heap and RSS ratchets up in steps; a fixed threshold returns
+    # them to the OS at once. The user's own setting wins.
+    env.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP_THRESHOLD))
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)

@@ -411,9 +411,10 @@ class PnPNode(PipelineNode):
         self.diagnostics.count("candidates_tracked", sum(c.world_from_cam0 is not None for c in tracked.candidates))
         odom = group.items.get("odom")
         self._anchor.update(stamp, tracked.candidates, odom)
-        # with odometry in the drive, a keyframe needs its own (its pose must anchor the odometry prior)
+        # Real time, with odometry in the drive: a keyframe needs its own, since its late result must anchor
+        # the odometry prior (held keyframes are solved at once, as in the batch pipeline: any frame will do).
         if self._schedule.is_keyframe(stamp, lost=tracking_lost(tracked.candidates),
-                                      eligible=odom is not None or not self._odom_expected):
+                                      eligible=self._wait or odom is not None or not self._odom_expected):
             if self._wait or not self._requests:
                 self._ask(stamp, frame_id, tracked, t0, odom)
                 if self._wait:
