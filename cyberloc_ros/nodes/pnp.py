@@ -165,14 +165,25 @@ class PnPNode(PipelineNode):
         self.rigs = RigFromInfos(self.diagnostics, self.config.use_stereo_generalized)
         self._candidates_pub = self.create_publisher(PointCloud2, CANDIDATES, qos.table)
         self._inliers_pub = self.create_publisher(PointCloud2, CANDIDATE_INLIERS, qos.table)
-        self.create_subscription(CameraInfo, INFO0, lambda m: self.rigs.on_info(0, m), qos.image)
-        self.create_subscription(CameraInfo, INFO1, lambda m: self.rigs.on_info(1, m), qos.image)
+        self.create_subscription(CameraInfo, INFO0, lambda m: self._on_info(0, m), qos.image)
+        self.create_subscription(CameraInfo, INFO1, lambda m: self._on_info(1, m), qos.image)
         if self.track_config is None:
             self.sync = StampSync(self, ("correspondences", "retrieval"), self._on_frame, self.diagnostics)
             self.create_subscription(PointCloud2, RETRIEVAL, lambda m: self._add("retrieval", m), qos.table)
         else:
             self._setup_tracking(qos)
         self.create_subscription(PointCloud2, CORRESPONDENCES, lambda m: self._add("correspondences", m), qos.table)
+
+    def _on_info(self, index: int, msg: CameraInfo) -> None:
+        self.rigs.on_info(index, msg)
+        if self.track_config is not None and self._rig_wait is not None:
+            try:
+                self.rigs.rig()
+            except NodeInputError:
+                return
+            group, self._rig_wait = self._rig_wait[0], None
+            self._take(group)
+            self._drain()
 
     @property
     def _infos(self) -> dict[int, CameraInfo]:
@@ -264,6 +275,10 @@ class PnPNode(PipelineNode):
         self._requests: dict[int, _Request] = {}
         self._held: _Request | None = None
         self._queue: deque[SyncGroup] = deque()
+        # The first frame may come before its camera infos (other topics of the same instant): it waits for
+        # them (once, up to frame_sync_timeout_s), so a run does not depend on which message came first.
+        self._rig_wait: tuple[SyncGroup, int] | None = None
+        self._rig_waited = False
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._tracks_pub = self.create_publisher(PointCloud2, TRACKS, qos.table)
         self._keyframes_pub = self.create_publisher(PointCloud2, KEYFRAMES, qos.table)
@@ -345,10 +360,24 @@ class PnPNode(PipelineNode):
                 self._odom_expected = False
                 self.diagnostics.error("odometry", f"3 frames in a row without {ODOMETRY}; frames no longer wait "
                                                    "for it (keyframe priors come from tracking only)")
-        if self._held is not None:
+        if self._held is not None or self._rig_wait is not None:
             self._queue.append(group)
             return
+        if not self._rig_waited:
+            try:
+                self.rigs.rig()
+            except NodeInputError:
+                self._rig_waited = True
+                self._rig_wait = (group, self._steady.now().nanoseconds)
+                self.diagnostics.count("frames_waiting_for_camera_info")
+                return
+            self._rig_waited = True
         self._take(group)
+
+    def _drain(self) -> None:
+        """Take the frames that waited (until the next held keyframe)."""
+        while self._queue and self._held is None and self._rig_wait is None:
+            self._take(self._queue.popleft())
 
     def _images(self, group: SyncGroup) -> tuple[np.ndarray, np.ndarray | None]:
         stamp = group.stamp_ns
@@ -514,11 +543,14 @@ class PnPNode(PipelineNode):
         self._held = None
         self._publish(req.stamp_ns, req.frame_id, candidates, req.tracked.consecutive, tracks=True)
         self.diagnostics.add_time("total", time.perf_counter() - req.t_frame)
-        while self._queue and self._held is None:
-            self._take(self._queue.popleft())
+        self._drain()
 
     def _on_timer(self) -> None:
         now = self._steady.now().nanoseconds
+        if self._rig_wait is not None and now - self._rig_wait[1] > self.frames.core.config.timeout_ns:
+            group, self._rig_wait = self._rig_wait[0], None
+            self._take(group)  # fails for every map: no camera info
+            self._drain()
         for req in [r for r in self._requests.values() if now - r.asked_ns > self._kf_timeout_ns]:
             self._give_up(req, f"no full result within keyframe_timeout_s={self._kf_timeout_ns / _NS:g} s")
 
