@@ -69,6 +69,7 @@ from msg_bridges import (
     BridgeError,
     camera_info_to_pinhole,
     camera_infos_to_stereo_rig,
+    header_stamp_ns,
     pointcloud2_to_structured,
     structured_to_pointcloud2,
 )
@@ -424,6 +425,7 @@ class StampSync:
         except SyncError as err:
             raise NodeConfigError(f"invalid synchroniser parameters: {err}") from err
         self._on_group = on_group
+        self._diagnostics = diagnostics
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         diagnostics.add_source(lambda: {f"{label}_{k}": v for k, v in self.core.counts.items()}
                                | {f"{label}_pending": self.core.pending})
@@ -432,6 +434,15 @@ class StampSync:
     def add(self, key: str, stamp_ns: int, item: Any) -> None:
         """Add one input; released groups are handled at once."""
         self._emit(self.core.add(key, stamp_ns, item, self._steady.now().nanoseconds))
+
+    def add_message(self, key: str, msg: Any) -> None:
+        """Add a message under its header stamp; a bad stamp is counted as error ``stamp_<key>`` and dropped."""
+        try:
+            stamp = header_stamp_ns(msg.header)
+        except BridgeError as err:
+            self._diagnostics.error(f"stamp_{key}", err)
+            return
+        self.add(key, stamp, msg)
 
     def poll(self) -> None:
         """Release the frames whose wait timed out."""

@@ -110,7 +110,7 @@ from cyberloc_ros.tracking import (
     tracking_lost,
     tracking_prior,
 )
-from msg_bridges import BridgeError, header_stamp_ns, image_to_numpy, odometry_to_record
+from msg_bridges import BridgeError, image_to_numpy, odometry_to_record
 
 __all__ = ["PnPNode", "main"]
 
@@ -194,15 +194,7 @@ class PnPNode(PipelineNode):
         return self.rigs.rig()
 
     def _add(self, key: str, msg: Any) -> None:
-        try:
-            stamp = header_stamp_ns(msg.header)
-        except BridgeError as err:
-            self.diagnostics.error(f"stamp_{key}", err)
-            return
-        if self.track_config is None:
-            self.sync.add(key, stamp, msg)
-        else:
-            self.results.add(key, stamp, msg)
+        (self.sync if self.track_config is None else self.results).add_message(key, msg)
 
     def _publish(self, stamp: int, frame_id: str, candidates: Sequence[Candidate],
                  consecutive: TwoViewMatches | None = None, *, tracks: bool = False) -> None:
@@ -287,7 +279,7 @@ class PnPNode(PipelineNode):
         self.create_subscription(Image, IMAGE0, self._on_raw_image0, qos.image, raw=True)
         self.create_subscription(Odometry, ODOMETRY, self._on_odometry, qos.image)
         if self.config.use_stereo_generalized:
-            self.create_subscription(Image, IMAGE1, self._on_image1, qos.image)
+            self.create_subscription(Image, IMAGE1, lambda m: self.frames.add_message("image1", m), qos.image)
         self.create_timer(0.2, self._on_timer, clock=self._steady)
         self.diagnostics.add_source(lambda: {"keyframes_outstanding": len(self._requests),
                                              "frames_held": len(self._queue) + (self._held is not None)})
@@ -339,14 +331,6 @@ class PnPNode(PipelineNode):
             if s < stamp_ns - tolerance_ns:
                 break
         return None
-
-    def _on_image1(self, msg: Image) -> None:
-        try:
-            stamp = header_stamp_ns(msg.header)
-        except BridgeError as err:
-            self.diagnostics.error("stamp_image1", err)
-            return
-        self.frames.add("image1", stamp, msg)
 
     def _on_images(self, group: SyncGroup) -> None:
         if "image0" not in group.items:

@@ -45,7 +45,6 @@ from cyberloc_ros.nodes.common import (
 )
 from cyberloc_ros.sync import StampGate, SyncGroup
 from cyberloc_ros.tables import FEATURES, IMAGE0, INFO0, KEYFRAMES, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
-from msg_bridges import BridgeError, header_stamp_ns
 from msg_bridges import image_to_numpy
 
 __all__ = ["RetrievalNode", "main"]
@@ -72,7 +71,7 @@ class RetrievalNode(PipelineNode):
         self.tracking = declare_tracking(self) is not None
         if self.tracking:  # images wait (by stamp) for the pnp node's keyframe requests
             self.sync = StampSync(self, ("image", "keyframe"), self._on_keyframe_group, self.diagnostics)
-            self.create_subscription(PointCloud2, KEYFRAMES, self._on_keyframe, qos.table)
+            self.create_subscription(PointCloud2, KEYFRAMES, lambda m: self.sync.add_message("keyframe", m), qos.table)
         # raw: an undecodable image still has a header stamp to answer with, so the stream goes on
         self.create_subscription(Image, IMAGE0, self._on_raw_image, qos.image, raw=True)
         self.create_subscription(CameraInfo, INFO0, self._on_info, qos.image)
@@ -99,14 +98,6 @@ class RetrievalNode(PipelineNode):
             self.sync.add("image", stamp, raw)
             return
         self._decode_and_process(raw, stamp)
-
-    def _on_keyframe(self, msg: PointCloud2) -> None:
-        try:
-            stamp = header_stamp_ns(msg.header)
-        except BridgeError as err:
-            self.diagnostics.error("stamp_keyframe", err)
-            return
-        self.sync.add("keyframe", stamp, msg)
 
     def _on_keyframe_group(self, group: SyncGroup) -> None:
         if "keyframe" not in group.items:
