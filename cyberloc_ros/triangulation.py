@@ -82,8 +82,10 @@ def build_tracks(num_kp_per_frame: np.ndarray, pair_frames: np.ndarray, pair_mat
     nodes, frame_of, r = nodes[keep], frame_of[keep], r[keep]
     uniq, track_id = np.unique(r, return_inverse=True)
     kp = nodes - offsets[frame_of]
-    uv = np.concatenate([np.asarray(kp_uv[f], np.float64)[k][None] for f, k in zip(frame_of, kp)]) if len(nodes) \
-        else np.zeros((0, 2))
+    # One gather from all keypoints (a per-node row view would keep a float64 copy of its whole frame alive).
+    all_uv = (np.concatenate([np.asarray(u, np.float64).reshape(-1, 2) for u in kp_uv]) if len(kp_uv)
+              else np.zeros((0, 2)))
+    uv = all_uv[nodes] if len(nodes) else np.zeros((0, 2))
     order = np.lexsort((frame_of, track_id))
     return Tracks(obs_point=track_id[order].astype(np.int64), obs_frame=frame_of[order].astype(np.int64),
                   obs_kp=kp[order].astype(np.int64), obs_uv=uv[order], num_points=len(uniq))

@@ -1,7 +1,8 @@
 """``cyberloc bench mapping``: per-kind build time, point counts, accuracy and peak memory.
 
 Renders a synthetic scene (benchmark preset: 1,000-frame sessions; ``--quick``: demo preset),
-converts it with the real converter, builds every reference session's maps in a child process
+converts it with the real converter, builds every reference session's maps (and, in the benchmark
+preset, the full-coverage query session's, 1,000+ frames) in a child process
 (`cyberloc map`) whose peak RSS (with its worker processes) is sampled, scores each kind's 3D points against the
 scene's exact geometry, and measures the RSS of a process that loads the whole map set for
 localization. Writes JSON and prints a markdown table.
@@ -17,7 +18,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_mapping_benchmark"]
+__all__ = ["TARGETS", "run_mapping_benchmark", "target_checks"]
+
+# Issue targets on this 2-core machine: one 1,000-frame session, all four kinds.
+TARGETS = {"all_kinds_wall_s_max": 900, "peak_rss_mb_max": 6144, "map_set_load_rss_mb_max": 3072}
 
 _LOAD_PROBE = """
 import json, resource, sys
@@ -73,8 +77,10 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
     results: dict[str, Any] = {"preset": preset, "host": platform.node(), "python": platform.python_version(),
                                "sessions": []}
     map_dirs = []
+    # The reference sessions cover stretches of the route; the benchmark preset's query session covers all of
+    # it (1,000+ frames) and is also built, as the "1,000-frame session" of the targets (not part of the map set).
     for plan in scene.sessions:
-        if plan.role != "reference":
+        if plan.role != "reference" and (quick or plan.role != "query"):
             continue
         bag = data_dir / "bags" / preset / plan.name
         if not (bag / "metadata.yaml").is_file():
@@ -85,17 +91,19 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
                                                str(map_dir), "--overwrite", "--quiet"])
         store = MapStore.open(map_dir)
         acc = summarize_errors(point_errors(store, scene, plan.name))
-        entry = {"session": plan.name, "condition": plan.condition, "frames": plan.num_frames,
+        entry = {"session": plan.name, "role": plan.role, "condition": plan.condition, "frames": plan.num_frames,
                  "database_frames": store.counts.get("frames"), "wall_s": round(wall, 1),
                  "peak_rss_mb": round(peak_mb, 1), "timings_s": store.manifest["meta"].get("timings_s", {}),
                  "counts": store.counts, "accuracy_under_30m": acc}
         results["sessions"].append(entry)
-        map_dirs.append(str(map_dir))
+        if plan.role == "reference":
+            map_dirs.append(str(map_dir))
     probe = subprocess.run([sys.executable, "-c", _LOAD_PROBE, *map_dirs], capture_output=True, text=True,
                            check=True)
     load = json.loads(probe.stdout.strip().splitlines()[-1])
     results["map_set_load_rss_mb"] = round(load["maxrss_kb"] / 1024.0, 1)
-    results["targets"] = {"all_kinds_wall_s_max": 900, "peak_rss_mb_max": 6144, "map_set_load_rss_mb_max": 3072}
+    results["targets"] = dict(TARGETS)
+    results["checks"] = target_checks(results)
     out_json.parent.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(results, indent=1))
     print(_table(results))
@@ -103,20 +111,31 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
     return results
 
 
+def target_checks(r: dict[str, Any]) -> dict[str, bool]:
+    """Each target met? Per built session: all kinds' wall time and peak RSS; the reference map set's load RSS."""
+    return {"all_kinds_wall_s": all(e["wall_s"] <= TARGETS["all_kinds_wall_s_max"] for e in r["sessions"]),
+            "peak_rss_mb": all(e["peak_rss_mb"] <= TARGETS["peak_rss_mb_max"] for e in r["sessions"]),
+            "map_set_load_rss_mb": r["map_set_load_rss_mb"] <= TARGETS["map_set_load_rss_mb_max"]}
+
+
 def _table(r: dict[str, Any]) -> str:
     kinds = ("sfm", "slam", "dense", "disparity")
     lines = [f"## Mapping benchmark ({r['preset']} preset)", "",
-             "| session | condition | frames | db frames | wall s | peak RSS MB | "
+             "| session | role | condition | frames | db frames | wall s | peak RSS MB | "
              + " | ".join(f"{k} s" for k in kinds) + " | " + " | ".join(f"{k} pts" for k in kinds) + " | "
              + " | ".join(f"{k} median err m" for k in kinds) + " |",
-             "|" + "---|" * (6 + 3 * len(kinds))]
+             "|" + "---|" * (7 + 3 * len(kinds))]
     for s in r["sessions"]:
         t, c, a = s["timings_s"], s["counts"], s["accuracy_under_30m"]
-        lines.append(f"| {s['session']} | {s['condition']} | {s['frames']} | {s['database_frames']} | {s['wall_s']} | "
+        lines.append(f"| {s['session']} | {s.get('role', 'reference')} | {s['condition']} | {s['frames']} | {s['database_frames']} | {s['wall_s']} | "
                      f"{s['peak_rss_mb']} | " + " | ".join(f"{t.get(k, float('nan')):.1f}" for k in kinds) + " | "
                      + " | ".join(str(c.get(f"{k}_points", "-")) for k in kinds) + " | "
                      + " | ".join(f"{a[k]['median_m']:.3f}" if k in a else "-" for k in kinds) + " |")
     lines.append("")
+    refs = [s for s in r["sessions"] if s.get("role", "reference") == "reference"]
     lines.append(f"map set loaded for localization: {r['map_set_load_rss_mb']} MB RSS "
-                 f"({len(r['sessions'])} maps)")
+                 f"({len(refs)} reference maps)")
+    if "checks" in r:
+        lines.append("targets (per session: all kinds <= 15 min, peak RSS <= 6 GB; map set <= 3 GB): "
+                     + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in r["checks"].items()))
     return "\n".join(lines)

@@ -91,3 +91,20 @@ def test_map_points_lie_within_the_depth_limit_of_a_database_camera(built_map: t
     # Every point is within the depth limits of some database camera.
     d = np.linalg.norm(pts[:, None, :] - poses[None, :, :3, 3], axis=2).min(axis=1)
     assert np.all(d < 80.0)
+
+
+def test_mapping_benchmark_table_names_each_session_role_and_which_targets_are_met() -> None:
+    from cyberloc_ros.bench.mapping import _table, target_checks
+
+    kinds = ("sfm", "slam", "dense", "disparity")
+    entry = {"session": "s", "role": "reference", "condition": "day", "frames": 950, "database_frames": 327,
+             "wall_s": 808.5, "peak_rss_mb": 5008.4, "timings_s": dict.fromkeys(kinds, 1.0),
+             "counts": {f"{k}_points": 10 for k in kinds},
+             "accuracy_under_30m": {k: {"median_m": 0.1} for k in kinds}}
+    query = entry | {"session": "q", "role": "query", "frames": 1007, "peak_rss_mb": 6737.4}
+    r = {"preset": "benchmark", "sessions": [entry, query], "map_set_load_rss_mb": 787.5}
+    r["checks"] = target_checks(r)
+    assert r["checks"] == {"all_kinds_wall_s": True, "peak_rss_mb": False, "map_set_load_rss_mb": True}
+    table = _table(r)
+    assert "| q | query | day | 1007 |" in table and "(1 reference maps)" in table
+    assert "peak_rss_mb NOT met" in table
