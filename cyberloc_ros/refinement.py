@@ -42,7 +42,13 @@ from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.geometry import check_transform, invert_transform
 from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches, check_uv_points
 from cyberloc_ros.refinement_covariance import GROUPS as COVARIANCE_GROUPS
-from cyberloc_ros.refinement_covariance import CovarianceError, calibrated_covariances
+from cyberloc_ros.refinement_covariance import (
+    CovarianceError,
+    MapErrorShare,
+    calibrated_covariances,
+    evidence_covariance,
+    point_keys,
+)
 from cyberloc_ros.refinement_factors import (
     ROBUST_KERNELS,
     make_sampson_factor,
@@ -64,6 +70,7 @@ __all__ = [
     "RefinedPoses",
     "SyntheticProblem",
     "build_graph",
+    "map_error_terms",
     "pose_covariances",
     "e_step",
     "initial_poses",
@@ -118,10 +125,11 @@ class RefineConfig:
     warm_start_pgo: bool = True           # batch: run the PGO EM first, then the variant's EM from its poses
     online_em_iterations: int = 1         # EM iterations per FixedLagRefiner.push
     online_lm_iterations: int = 1         # one warm-started LM step per push; each frame gets `window` of them
-    covariance: str = "design"            # "design": raw marginals of the M-step graph (conservative on the demo
-                                          # benchmark); "calibrated": noise levels estimated per term group from the
-                                          # residuals (refinement_covariance), consistent only when errors are
-                                          # independent frame to frame (map errors are not: README)
+    covariance: str = "design"            # "design": raw marginals of the M-step graph (conservative: about 2x too
+                                          # large on the demo benchmark); "calibrated": noise levels estimated per
+                                          # term group from the residuals (refinement_covariance) plus each frame's
+                                          # map-error term (the share of its 2D-3D residual that repeats on the same
+                                          # map points frame to frame); still too small on the demo (README)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -547,8 +555,13 @@ def build_graph(problem: RefineProblem, weights: dict[int, float], poses: dict[i
 
 def pose_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, groups: dict[str, list],
                      frames: Sequence[int], wanted: Sequence[int], method: str,
+                     map_terms: dict[int, np.ndarray] | None = None,
                      ) -> tuple[dict[int, np.ndarray], dict[str, float]]:
-    """gtsam-order marginal covariances of `wanted` frames: raw design marginals or calibrated (module doc)."""
+    """gtsam-order marginal covariances of `wanted` frames: raw design marginals or calibrated (module doc).
+
+    `map_terms` (calibrated only) are per-frame map-error covariances (:func:`map_error_terms`) added
+    to the calibrated marginals.
+    """
     if method == "design":
         marg = _marginals(graph, values)
         return {k: marg.marginalCovariance(X(k)) for k in wanted}, {}
@@ -556,7 +569,44 @@ def pose_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, gr
         cov, comps = calibrated_covariances(groups, values, {k: X(k) for k in frames}, wanted)
     except CovarianceError as err:
         raise RefineError(f"marginal covariances failed: {err}") from err
+    for k, extra in (map_terms or {}).items():
+        if k in cov:
+            cov[k] = cov[k] + extra
     return cov, comps.as_stats()
+
+
+def _frame_evidence(fr: RefineFrame | None, pose: np.ndarray | None, config: RefineConfig,
+                    ) -> tuple[np.ndarray | None, dict[bytes, np.ndarray] | None]:
+    """A frame's own 2D-3D evidence covariance at `pose` and its residuals by map point (None, None if none)."""
+    if fr is None or pose is None or not fr.has_pose:
+        return None, None
+    ev = evidence_covariance(pose, fr.uv_inliers, fr.points_in_world, fr.camera, min_depth_m=config.min_depth_m)
+    if ev is None:
+        return None, None
+    return ev[0], dict(zip(point_keys(fr.points_in_world), ev[1]))
+
+
+def map_error_terms(frames: Sequence[RefineFrame], poses: dict[int, np.ndarray], config: RefineConfig,
+                    share: MapErrorShare | None = None) -> tuple[dict[int, np.ndarray], float]:
+    """Per-frame map-error covariances (gtsam order) of a sequence and the map share rho they use.
+
+    The map share of the 2D-3D residual (refinement_covariance.MapErrorShare, over consecutive
+    frames of `frames` with poses) times each frame's own evidence covariance: the part of its
+    uncertainty that averaging over neighbouring frames does not remove, because they see the
+    same map points with the same errors.
+    """
+    share = share or MapErrorShare()
+    evidence: dict[int, np.ndarray] = {}
+    prev: dict[bytes, np.ndarray] | None = None
+    prev_k = None
+    for k in sorted(poses):
+        cov, resid = _frame_evidence(frames[k], poses[k], config)
+        share.add(prev if prev_k == k - 1 else None, resid)
+        prev, prev_k = resid, k
+        if cov is not None:
+            evidence[k] = cov
+    rho = share.value
+    return {k: rho * c for k, c in evidence.items()}, rho
 
 
 def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
@@ -678,7 +728,12 @@ def refine_batch(frames: Sequence[RefineFrame], config: RefineConfig, *,
         cov = np.full((n, 6, 6), np.nan)
         if poses:
             graph, values, groups = _grouped_graph(problem, weights, poses)
-            covs, cstats = pose_covariances(graph, values, groups, sorted(poses), sorted(poses), config.covariance)
+            terms = None
+            if config.covariance == "calibrated":
+                terms, rho = map_error_terms(frames, poses, config)
+                stats["map_error_share"] = rho
+            covs, cstats = pose_covariances(graph, values, groups, sorted(poses), sorted(poses), config.covariance,
+                                            terms)
             stats.update(cstats)
             for k, p in poses.items():
                 cov[k] = ros_covariance_from_gtsam(p, covs[k])
@@ -729,6 +784,7 @@ class FixedLagRefiner:
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(config.odom_sigmas)
         self.stats = {"pushes": 0.0, "dropped_skips": 0.0, "lm_iterations": 0.0, "marginalised": 0.0}
         self.last_variance_factors: dict[str, float] = {}   # of the newest covariance (calibrated method)
+        self._map_share = MapErrorShare()                    # running over the whole stream (calibrated method)
 
     def _window_graph(self, active: Sequence[int]) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         graph, values, _ = self._grouped_window_graph(active)
@@ -851,11 +907,24 @@ class FixedLagRefiner:
         cov = None
         if self.compute_covariance:
             graph, values, groups = self._grouped_window_graph(active)
-            covs, cstats = pose_covariances(graph, values, groups, active, [b], self.config.covariance)
+            terms = None
+            if self.config.covariance == "calibrated":
+                terms = self._map_error_term(b)
+            covs, cstats = pose_covariances(graph, values, groups, active, [b], self.config.covariance, terms)
+            if terms is not None:
+                cstats["map_error_share"] = self._map_share.value
             self.last_variance_factors = cstats
             cov = ros_covariance_from_gtsam(self._poses[b], covs[b])
         return RefinedPose(stamp_ns=frame.stamp_ns, world_from_cam0=self._poses[b].copy(),
                            weight=self._weights.get(b, float("nan")), covariance_ros=cov)
+
+    def _map_error_term(self, b: int) -> dict[int, np.ndarray]:
+        """The newest frame's map-error covariance; the (b-1, b) residuals update the running map share."""
+        cov, resid = _frame_evidence(self._frames[b], self._poses.get(b), self.config)
+        if b - 1 >= self._start:
+            _, prev = _frame_evidence(self._frames[b - 1], self._poses.get(b - 1), self.config)
+            self._map_share.add(prev, resid)
+        return {} if cov is None else {b: self._map_share.value * cov}
 
     def poses(self) -> RefinedPoses:
         """Current best estimates of every frame seen (final for marginalised frames); no covariances."""

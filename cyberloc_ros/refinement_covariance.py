@@ -36,7 +36,11 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-__all__ = ["CovarianceError", "GROUPS", "VarianceComponents", "calibrated_covariances"]
+from cyberloc_ros.camera import PinholeCamera
+from cyberloc_ros.refinement_factors import reprojection_residuals
+
+__all__ = ["CovarianceError", "GROUPS", "MapErrorShare", "VarianceComponents", "calibrated_covariances",
+           "evidence_covariance"]
 
 GROUPS = ("global_pose", "reprojection_2d3d", "odometry", "sampson_2d2d")
 FIXED_GROUP = "marginalised"
@@ -48,6 +52,10 @@ _FACTOR_RANGE = (1e-4, 1e4)        # variance factors outside this are clipped (
 # within-frame reprojection residuals cannot reveal; so the 2D-3D term keeps its design weight
 # relative to the prior (lambda_1) and both are scaled by the factor the priors' residuals give.
 TIED = {"reprojection_2d3d": "global_pose"}
+
+
+_MIN_SHARED = 30                   # shared map points before the map-error share is trusted (else 0)
+_MIN_EVIDENCE = 10                 # 2D-3D inliers for a frame's own evidence covariance
 
 
 class CovarianceError(RuntimeError):
@@ -256,3 +264,76 @@ def _solve_factors(groups: list[str], c: np.ndarray, rows: Mapping[str, float], 
     for g, t in tied.items():
         factors[g] = factors[t]
     return factors
+
+
+# --------------------------------------------------------------------------------------------
+# Map error: the part of a frame's 2D-3D evidence its neighbours cannot average away
+# --------------------------------------------------------------------------------------------
+
+def evidence_covariance(world_from_cam: np.ndarray, uv: np.ndarray, points_in_world: np.ndarray,
+                        camera: PinholeCamera, *, min_depth_m: float = 0.1,
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(gtsam-order 6x6 covariance, (N, 2) pixel residuals) of the pose from this frame's 2D-3D inliers alone.
+
+    ``s^2 (J^T J)^-1`` at the given pose, with ``s^2`` the frame's residual variance per pixel
+    coordinate (``|r|^2 / (2N - 6)``); None with fewer than 10 inliers or a degenerate set.
+    """
+    if len(uv) < _MIN_EVIDENCE:
+        return None
+    r, jac = reprojection_residuals(world_from_cam, uv, points_in_world, camera, min_depth_m=min_depth_m,
+                                    jacobian=True)
+    j = jac.reshape(-1, _DIM)
+    flat = r.reshape(-1)
+    s2 = float(flat @ flat) / max(len(flat) - _DIM, 1)
+    try:
+        info = scipy.linalg.cho_factor(j.T @ j, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+    cov = s2 * scipy.linalg.cho_solve(info, np.eye(_DIM), check_finite=False)
+    if not np.isfinite(cov).all():
+        return None
+    return 0.5 * (cov + cov.T), r
+
+
+def point_keys(points_in_world: np.ndarray) -> list[bytes]:
+    """Identity of map points across frames: the exact bytes of their coordinates (one map array row each)."""
+    pts = np.ascontiguousarray(points_in_world, dtype=np.float64)
+    return [row.tobytes() for row in pts]
+
+
+class MapErrorShare:
+    """Fraction of the 2D-3D residual that persists from frame to frame on the same map point.
+
+    A map point's position error moves its projection the same way in consecutive frames; the
+    query's keypoint noise does not. Over points seen in consecutive frames, with residuals
+    ``a`` (frame k-1) and ``b`` (frame k), ``rho = sum a.b / sum (|a|^2 + |b|^2) / 2`` is the
+    persistent (map) share of the residual variance, clipped to [0, 1]. That share of a
+    frame's own evidence covariance does not shrink when the refinement averages neighbouring
+    frames (they see the same map error), so it is added to the calibrated covariance.
+    It is 0 until `_MIN_SHARED` shared points have been seen (independent errors).
+    """
+
+    def __init__(self) -> None:
+        self.cross = 0.0
+        self.power = 0.0
+        self.shared = 0
+
+    def add(self, prev: dict[bytes, np.ndarray] | None, cur: dict[bytes, np.ndarray] | None) -> None:
+        """Accumulate the points common to two consecutive frames' {point key: (2,) residual}."""
+        if not prev or not cur:
+            return
+        common = prev.keys() & cur.keys()
+        if not common:
+            return
+        a = np.array([prev[k] for k in common])
+        b = np.array([cur[k] for k in common])
+        self.cross += float(np.sum(a * b))
+        self.power += 0.5 * float(np.sum(a * a) + np.sum(b * b))
+        self.shared += len(common)
+
+    @property
+    def value(self) -> float:
+        """The map share rho in [0, 1] (0 before enough shared points)."""
+        if self.shared < _MIN_SHARED or self.power <= 0.0:
+            return 0.0
+        return float(np.clip(self.cross / self.power, 0.0, 1.0))

@@ -3,7 +3,7 @@
 Subscribes ``/cyberloc/selected`` + ``/cyberloc/selected_inliers`` + ``/cyberloc/tracks`` (joined by
 stamp), ``/slam/odometry`` and ``/cam0/camera_info``. Publishes, for every frame it can refine,
 ``/cyberloc/pose`` (geometry_msgs/PoseWithCovarianceStamped, frame ``map``, stamp = the image's,
-RELIABLE, covariance from the GTSAM marginals in ROS order), ``/cyberloc/odometry``
+RELIABLE, ROS-order covariance: parameter ``covariance``, README), ``/cyberloc/odometry``
 (nav_msgs/Odometry), ``/cyberloc/path`` (nav_msgs/Path); for every frame ``/cyberloc/frame_done``
 (std_msgs/Header, frame_id "ok" or "no_pose: <reason>": the replay's back-pressure ack); and
 ``/diagnostics``. The body frame is ``cam0`` by default, or ``base_link`` (any name) through the
@@ -11,6 +11,8 @@ static ``base_from_cam0`` extrinsic. With ``publish_tf`` and tf2_msgs importable
 goes on ``/tf`` as robot_localization / AMCL do.
 """
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 from rclpy.node import Node
@@ -29,6 +31,7 @@ from cyberloc_ros.nodes.common import (
 )
 from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
 from cyberloc_ros.records import Candidate
+from cyberloc_ros.refinement import COVARIANCE_METHODS, RefineConfig
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.sync import SyncGroup
 from cyberloc_ros.tables import (
@@ -82,6 +85,12 @@ class RefinerNode(Node):
                                  "static extrinsic base_from_cam0, 16 values row-major (used unless body_frame=cam0)")
         self.publish_tf = declare_parameter(self, "publish_tf", False, "broadcast map -> odom on /tf (needs tf2_msgs)")
         self.path_length = declare_parameter(self, "path_length", 10000, "poses kept in /cyberloc/path")
+        covariance = declare_parameter(self, "covariance", RefineConfig().covariance,
+                                       "covariance of /cyberloc/pose: calibrated (noise levels from the residuals "
+                                       "plus map error) or design (raw graph marginals)")
+        if covariance not in COVARIANCE_METHODS:
+            raise NodeConfigError(f"parameter 'covariance'={covariance!r}; choose one of "
+                                  f"{', '.join(COVARIANCE_METHODS)}")
         presets = {"PGO": "pgo", "PGO_2D2D": "pgo_2d2d", "PGO_2D3D": "pgo_2d3d", "PGBA": "pgba_online"}
         if variant not in presets:
             raise NodeConfigError(f"parameter 'variant'={variant!r}; choose one of {', '.join(presets)}")
@@ -89,7 +98,8 @@ class RefinerNode(Node):
             self.base_from_cam0 = check_transform(np.asarray(extr, np.float64).reshape(4, 4), "base_from_cam0")
         except ValueError as err:
             raise NodeConfigError(f"parameter 'base_from_cam0': {err}") from err
-        self.config = OnlineRefinerConfig(refine=REFINE_PRESETS[presets[variant]], window=int(window))
+        self.config = OnlineRefinerConfig(refine=replace(REFINE_PRESETS[presets[variant]], covariance=covariance),
+                                          window=int(window))
         qos = declare_input_qos(self)
         self.diag = Diagnostics(self)
         self.refiner: OnlineRefiner | None = None

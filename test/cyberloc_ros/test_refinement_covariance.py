@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from cyberloc_ros.refinement import PRESETS, RefineConfig, RefineError, make_synthetic_problem, refine_batch
+from cyberloc_ros.refinement import (
+    PRESETS,
+    RefineConfig,
+    RefineError,
+    make_synthetic_problem,
+    map_error_terms,
+    refine_batch,
+    ros_covariance_from_gtsam,
+)
 from cyberloc_ros.refinement_covariance import CovarianceError, calibrated_covariances
 
 
@@ -97,3 +105,75 @@ def test_a_frame_without_any_constraint_is_reported_as_singular():
     groups = {"global_pose": groups["global_pose"][:3], "odometry": groups["odometry"][:2]}   # frames 3-5 float
     with pytest.raises(CovarianceError, match="singular"):
         calibrated_covariances(groups, values, {k: X(k) for k in range(6)})
+
+
+def _shared_map_problem(n: int, rng: np.random.Generator, point_sigma_m: float, pixel_sigma: float):
+    """A forward drive through one fixed map whose points carry persistent errors, seen by many frames each."""
+    from cyberloc_ros.camera import PinholeCamera
+    from cyberloc_ros.refinement import RefineFrame
+    from cyberloc_ros.refinement_factors import solve_pose_from_points
+
+    cam = PinholeCamera(width=800, height=400, fx=500.0, fy=500.0, cx=400.0, cy=200.0)
+    m = 60 * n
+    true_pts = np.stack([rng.choice([-1.0, 1.0], m) * rng.uniform(3.0, 15.0, m), rng.uniform(-3.0, 1.5, m),
+                         rng.uniform(-5.0, n + 45.0, m)], axis=1)
+    map_pts = true_pts + rng.normal(0.0, point_sigma_m, true_pts.shape)       # the map's own, fixed errors
+    truth, frames = [], []
+    for k in range(n):
+        pose = gtsam.Pose3(gtsam.Rot3.Yaw(0.02 * np.sin(k / 9.0)), np.array([0.3 * np.sin(k / 13.0), 0.0, 1.0 * k]))
+        truth.append(pose.matrix())
+        pc = (true_pts - truth[k][:3, 3]) @ truth[k][:3, :3]
+        seen = (pc[:, 2] > 3.0) & (pc[:, 2] < 40.0)
+        uv = pc[seen, :2] / pc[seen, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        uv = uv[inside] + rng.normal(0.0, pixel_sigma, (int(inside.sum()), 2))
+        pts = map_pts[np.flatnonzero(seen)[inside]]
+        p_k, _ = solve_pose_from_points(truth[k], uv, pts, cam, sigma_px=pixel_sigma)
+        rel = None
+        if k:
+            rel = (np.linalg.inv(truth[k - 1]) @ truth[k])
+            rel = gtsam.Pose3(rel).retract(rng.normal(0.0, [0.001] * 3 + [0.01] * 3)).matrix()
+        frames.append(RefineFrame(stamp_ns=k + 1, camera=cam, world_from_cam0=p_k, uv_inliers=uv,
+                                  points_in_world=pts, cam_prev_from_cam=rel))
+    return frames, np.array(truth)
+
+
+def test_map_errors_shared_by_consecutive_frames_enter_the_calibrated_covariance():
+    # 3 cm persistent point errors against 0.3 px keypoint noise: most of the 2D-3D residual is the
+    # map's and repeats from frame to frame, so averaging neighbours does not remove it.
+    frames, truth = _shared_map_problem(120, np.random.default_rng(21), point_sigma_m=0.03, pixel_sigma=0.3)
+    cover, sig = {}, {}
+    for method in ("design", "calibrated"):
+        res = refine_batch(frames, replace(PRESETS["pgo_2d3d"], covariance=method))
+        sigma = np.sqrt(np.diagonal(res.covariances_ros[:, :3, :3], axis1=1, axis2=2))
+        err = np.abs(res.world_from_cam0[:, :3, 3] - truth[:, :3, 3])
+        cover[method], sig[method] = float((err < sigma).mean()), float(np.median(sigma))
+    rho = res.stats["map_error_share"]
+    # The map term adds what the calibrated marginals alone miss.
+    poses = {k: res.world_from_cam0[k] for k in range(len(frames))}
+    terms, rho_again = map_error_terms(frames, poses, PRESETS["pgo_2d3d"])
+    alone = np.stack([res.covariances_ros[k] - ros_covariance_from_gtsam(poses[k], terms[k]) for k in poses])
+    sigma_alone = np.sqrt(np.diagonal(alone[:, :3, :3], axis1=1, axis2=2))
+    cover["marginals alone"] = float((err < sigma_alone).mean())
+    print(f"1-sigma position coverage {cover}, median sigma {sig}, map share {rho:.2f}")
+    assert rho_again == pytest.approx(rho) and len(terms) == len(frames)
+    assert 0.5 < rho < 1.0
+    assert 0.55 <= cover["calibrated"] <= 0.85           # Gaussian: 0.683 (360 strongly correlated samples)
+    assert cover["marginals alone"] < cover["calibrated"]
+    assert cover["design"] > 0.95
+
+
+def test_map_error_share_is_zero_without_shared_points_and_one_for_identical_residuals():
+    from cyberloc_ros.refinement_covariance import MapErrorShare
+
+    share = MapErrorShare()
+    rng = np.random.default_rng(3)
+    a = {bytes([i]): rng.normal(size=2) for i in range(40)}
+    share.add(a, {bytes([100 + i]): rng.normal(size=2) for i in range(40)})
+    assert share.value == 0.0 and share.shared == 0
+    share.add(a, dict(a))
+    assert share.value == pytest.approx(1.0)
+    indep = MapErrorShare()
+    for _ in range(50):
+        indep.add({bytes([i]): rng.normal(size=2) for i in range(40)}, {bytes([i]): rng.normal(size=2) for i in range(40)})
+    assert indep.value < 0.1
