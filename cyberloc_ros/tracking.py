@@ -122,6 +122,7 @@ class OdometryAnchor:
         self._stamp: int | None = None
         self._odom: np.ndarray | None = None
         self._poses: dict[str, np.ndarray] = {}
+        self._support: dict[str, int] = {}      # maps solved at the anchor frame itself: their inliers
 
     @property
     def stamp_ns(self) -> int | None:
@@ -134,6 +135,8 @@ class OdometryAnchor:
         if not poses or odom_from_cam0 is None or (self._stamp is not None and int(stamp_ns) < self._stamp):
             return False
         self._stamp, self._odom, self._poses = int(stamp_ns), np.asarray(odom_from_cam0, np.float64), poses
+        self._support = {c.map_id: int(c.num_inliers) for c in candidates
+                         if c.world_from_cam0 is not None and c.num_inliers >= self.min_inliers}
         return True
 
     def prior(self, stamp_ns: int, odom_from_cam0: np.ndarray | None) -> dict[str, np.ndarray]:
@@ -144,9 +147,23 @@ class OdometryAnchor:
         delta = invert_transform(self._odom) @ np.asarray(odom_from_cam0, np.float64)
         return {mid: pose @ delta for mid, pose in self._poses.items()}
 
+    def carried(self, stamp_ns: int, odom_from_cam0: np.ndarray | None) -> dict[str, Candidate]:
+        """The anchor frame's own solved poses moved to `stamp_ns`, as candidates ({} as for :meth:`prior`).
+
+        A late keyframe result's way into the graph when its tracks could not be carried over: the
+        measurement of the past frame, transported to the present by the odometry (once: the pose
+        graph chains the following frames by the odometry itself). `num_inliers` is the anchor
+        frame's; the candidate has no 2D-3D inliers of its own frame.
+        """
+        poses = self.prior(stamp_ns, odom_from_cam0)
+        age_s = (int(stamp_ns) - self._stamp) / 1e9 if self._stamp is not None else 0.0
+        return {mid: Candidate(map_id=mid, world_from_cam0=poses[mid], num_inliers=n,
+                               stats={"odometry_carried_s": age_s})
+                for mid, n in self._support.items() if mid in poses}
+
     def reset(self) -> None:
         """Forget the anchor (a time jump, a new drive)."""
-        self._stamp, self._odom, self._poses = None, None, {}
+        self._stamp, self._odom, self._poses, self._support = None, None, {}, {}
 
 
 def merge_keyframe(full: Sequence[Candidate], tracked: Sequence[Candidate]) -> list[Candidate]:

@@ -26,7 +26,9 @@ the tracks. Tracking never stops for a keyframe.
 * ``keyframe_wait`` false (real time): a keyframe is published at once from tracking; its full
   result, when it comes, re-seeds the tracks through the buffered images (at most
   ``max_carry_frames``; an older result only anchors the odometry prior). At most one keyframe
-  is outstanding.
+  is outstanding. A map whose tracks did not survive the delay gets, on the next frame, the
+  keyframe's pose moved there by the odometry (once per result, no inliers of that frame): a late
+  measurement reaches the pose graph, which chains the following frames by the odometry.
 
 A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
@@ -252,6 +254,7 @@ class PnPNode(PipelineNode):
                                                 "a keyframe result this many frames late re-seeds no tracks "
                                                 "(it anchors the odometry prior)"))
         self._anchor = OdometryAnchor(cfg.min_inliers)
+        self._carry_pending = False   # a keyframe result anchored the odometry: carry it to the next frame
         self._odom: OrderedDict[int, np.ndarray] = OrderedDict()
         keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
         # A frame's images and odometry come from one source at one time: a short wait joins them.
@@ -434,7 +437,16 @@ class PnPNode(PipelineNode):
                     return
             else:
                 self.diagnostics.count("keyframes_skipped_busy")
-        self._publish(stamp, frame_id, tracked.candidates, tracked.consecutive, tracks=True)
+        candidates = tracked.candidates
+        if self._carry_pending:
+            # A late keyframe result whose tracks did not survive reaches the graph as its pose moved here by
+            # the odometry (maps tracked on this frame keep their own candidate).
+            self._carry_pending = False
+            carried = self._anchor.carried(stamp, odom)
+            candidates = [c if c.world_from_cam0 is not None else carried.get(c.map_id, c) for c in candidates]
+            self.diagnostics.count("keyframe_poses_carried_by_odometry",
+                                   sum(c is carried.get(c.map_id) for c in candidates))
+        self._publish(stamp, frame_id, candidates, tracked.consecutive, tracks=True)
         self.diagnostics.add_time("total", time.perf_counter() - t0)
 
     def _ask(self, stamp: int, frame_id: str, tracked: TrackedFrame, t0: float, odom: np.ndarray | None) -> None:
@@ -474,7 +486,9 @@ class PnPNode(PipelineNode):
             if [c.map_id for c in full] != self.map_ids:
                 raise NodeInputError(f"{KEYFRAME_CANDIDATES} at {stamp}: rows for maps {[c.map_id for c in full]}, "
                                      f"expected one per map in order {self.map_ids}")
-            self._anchor.update(stamp, merge_keyframe(full, req.tracked.candidates), self.odometry_at(stamp))
+            anchored = self._anchor.update(stamp, merge_keyframe(full, req.tracked.candidates),
+                                           self.odometry_at(stamp))
+            self._carry_pending = anchored and not req.hold
             seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px)
             predicted = self._predicted_newest(stamp, full)
             late = self._frames_since(stamp)

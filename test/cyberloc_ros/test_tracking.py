@@ -209,5 +209,11 @@ def test_odometry_anchor_moves_the_last_pose_by_the_odometry_and_goes_stale() ->
     np.testing.assert_allclose(prior["a"][:3, 3], [13.0, 0, 0])
     assert anchor.prior(7_000_000_000, pose(9.0)) == {}  # older than max_age_s
     assert anchor.prior(500_000_000, pose(1.0)) == {}  # before the anchor
+    # As measurements for a later frame: only the maps solved at the anchor, with its inlier count.
+    carried = anchor.carried(3_000_000_000, pose(5.0))
+    assert set(carried) == {"a"} and carried["a"].num_inliers == 100 and len(carried["a"].uv_inliers) == 0
+    np.testing.assert_allclose(carried["a"].world_from_cam0[:3, 3], [13.0, 0, 0])
+    assert carried["a"].stats["odometry_carried_s"] == pytest.approx(2.0)
+    assert anchor.carried(7_000_000_000, pose(9.0)) == {}
     anchor.reset()
-    assert anchor.stamp_ns is None
+    assert anchor.stamp_ns is None and anchor.carried(3_000_000_000, pose(5.0)) == {}

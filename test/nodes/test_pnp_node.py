@@ -199,12 +199,13 @@ class TrackingHarness(Harness):
     def done(self, *stamps: int) -> bool:
         return all(s in self.got[t] for t in (CANDIDATES, CANDIDATE_INLIERS, TRACKS) for s in stamps)
 
-    def result(self, stamp: int, frame: dict[str, Any]) -> None:
-        """The matcher's answer to keyframe `stamp`: correspondences and full candidates."""
+    def result(self, stamp: int, frame: dict[str, Any], *, seeds: bool = True) -> None:
+        """The matcher's answer to keyframe `stamp`: correspondences (none without `seeds`) and full candidates."""
         rows, inliers = candidates_to_tables(frame["expected"], [m.map_id for m in frame["maps"]])
         self.pubs[KEYFRAME_CANDIDATES].publish(structured_to_pointcloud2(rows, stamp, "cam0"))
         self.pubs[KEYFRAME_INLIERS].publish(structured_to_pointcloud2(inliers, stamp, "cam0"))
-        self.pubs[CORRESPONDENCES].publish(structured_to_pointcloud2(frame["correspondences"], stamp, "cam0"))
+        corr = frame["correspondences"] if seeds else frame["correspondences"][:0]
+        self.pubs[CORRESPONDENCES].publish(structured_to_pointcloud2(corr, stamp, "cam0"))
 
     def images(self, session: Any, stamp: int, odometry: bool = True) -> None:
         """One frame as the replay sends it: both images and (when the session has it) the SLAM pose."""
@@ -317,6 +318,34 @@ def test_real_time_tracking_publishes_at_once_and_a_late_keyframe_result_reseeds
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
     assert _error_m(harness.got[CANDIDATES][s2], harness.got[CANDIDATE_INLIERS][s2], frame, s2) < 0.2
+
+
+def test_real_time_a_late_keyframe_result_without_surviving_tracks_reaches_the_next_frame_by_odometry(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False)
+    for s in (s0, s1):
+        harness.images(frame["session"], s)
+    assert spin(executor, lambda: harness.done(s0, s1), TIMEOUT_S)
+    harness.result(s0, frame, seeds=False)  # solved, but no track survives onto the newest frame
+    assert spin(executor, lambda: node.diagnostics.counts["keyframes_done"] == 1, TIMEOUT_S)
+    harness.images(frame["session"], s2)
+    assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
+    rows = harness.got[CANDIDATES][s2]
+    solved = [e for e in frame["expected"] if e.ok]
+    assert rows["ok"].sum() == len(solved) and node.diagnostics.counts["keyframe_poses_carried_by_odometry"] >= 1
+    # The keyframe's measurement, moved by the odometry: its inlier count, none of this frame's own.
+    assert sorted(rows["num_inliers"][rows["ok"] == 1]) == sorted(e.num_inliers for e in solved)
+    assert len(harness.got[CANDIDATE_INLIERS][s2]) == 0
+    got = {c.map_id: c for c in candidates_from_tables(rows, harness.got[CANDIDATE_INLIERS][s2],
+                                                       [m.map_id for m in frame["maps"]])}
+    odo, truth = frame["session"].odom_from_cam0, frame["session"].interpolated_ground_truth()
+    for e in solved:
+        moved = e.world_from_cam0 @ np.linalg.solve(odo[s0], odo[s2])
+        np.testing.assert_allclose(got[e.map_id].world_from_cam0, moved, atol=1e-6)
+    # Two frames of odometry add millimetres to the best keyframe solve's own error.
+    best = min(np.linalg.norm(e.world_from_cam0[:3, 3] - truth[s0][:3, 3]) for e in solved)
+    assert _error_m(rows, harness.got[CANDIDATE_INLIERS][s2], frame, s2) < best + 0.05
 
 
 def test_tracking_mode_answers_an_undecodable_or_missized_image_with_failed_rows(
