@@ -102,6 +102,9 @@ def _cam_from_world(world_from_cam: np.ndarray) -> np.ndarray:
     return out
 
 
+_DLT_CHUNK = 200_000  # observations per pass of triangulate_dlt
+
+
 def triangulate_dlt(world_from_cam: np.ndarray, K: np.ndarray, obs_point: np.ndarray, obs_frame: np.ndarray,  # noqa: N803
                     obs_uv: np.ndarray, num_points: int) -> np.ndarray:
     """Linear (DLT, normalised coordinates) triangulation of every track; (P, 3) world points."""
@@ -109,13 +112,17 @@ def triangulate_dlt(world_from_cam: np.ndarray, K: np.ndarray, obs_point: np.nda
         raise TriangulationError(f"{obs_uv.shape=} {obs_point.shape=} {obs_frame.shape=} do not agree")
     cfw = _cam_from_world(np.asarray(world_from_cam, np.float64))[:, :3, :]
     kinv = np.linalg.inv(K)
-    xn = (np.c_[obs_uv, np.ones(len(obs_uv))] @ kinv.T)[:, :2]
-    p = cfw[obs_frame]  # (M, 3, 4)
-    rows1 = xn[:, 0:1] * p[:, 2] - p[:, 0]
-    rows2 = xn[:, 1:2] * p[:, 2] - p[:, 1]
-    # Accumulate A^T A per track (4x4), then the smallest eigenvector.
+    # Accumulate A^T A per track (4x4), then the smallest eigenvector. In chunks of observations: the
+    # per-observation temporaries are ~0.5 kB each (a 1,000-frame SLAM map has millions of observations);
+    # np.add.at adds in order, so the sums are the same as in one pass.
     ata = np.zeros((num_points, 4, 4))
-    np.add.at(ata, obs_point, np.einsum("mi,mj->mij", rows1, rows1) + np.einsum("mi,mj->mij", rows2, rows2))
+    for a in range(0, len(obs_point), _DLT_CHUNK):
+        sl = slice(a, a + _DLT_CHUNK)
+        xn = (np.c_[obs_uv[sl], np.ones(len(obs_uv[sl]))] @ kinv.T)[:, :2]
+        p = cfw[obs_frame[sl]]  # (m, 3, 4)
+        rows1 = xn[:, 0:1] * p[:, 2] - p[:, 0]
+        rows2 = xn[:, 1:2] * p[:, 2] - p[:, 1]
+        np.add.at(ata, obs_point[sl], np.einsum("mi,mj->mij", rows1, rows1) + np.einsum("mi,mj->mij", rows2, rows2))
     _, vecs = np.linalg.eigh(ata)
     xh = vecs[:, :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):

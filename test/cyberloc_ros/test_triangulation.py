@@ -101,3 +101,16 @@ def test_filters_drop_outlier_observations_points_behind_and_small_angles(rng: n
     assert not keep_p[3]
     keep_p, _ = filter_tracks(poses, K, x, tr.obs_point, tr.obs_frame, tr.obs_uv, TrackFilter(min_angle_deg=20.0))
     assert not keep_p.any()
+
+
+def test_dlt_in_chunks_of_observations_gives_the_same_points_as_one_pass(monkeypatch) -> None:
+    import cyberloc_ros.triangulation as tri
+
+    rng = np.random.default_rng(4)
+    poses = np.tile(np.eye(4), (6, 1, 1))
+    poses[:, 0, 3] = np.arange(6) * 0.5
+    K = np.array([[500.0, 0, 400], [0, 500, 200], [0, 0, 1]])  # noqa: N806
+    op, of, uv = np.sort(rng.integers(0, 40, 500)), rng.integers(0, 6, 500), rng.uniform(0, 800, (500, 2))
+    one = tri.triangulate_dlt(poses, K, op, of, uv, 40)
+    monkeypatch.setattr(tri, "_DLT_CHUNK", 7)
+    np.testing.assert_array_equal(tri.triangulate_dlt(poses, K, op, of, uv, 40), one)
