@@ -102,7 +102,7 @@ def _cam_from_world(world_from_cam: np.ndarray) -> np.ndarray:
     return out
 
 
-_DLT_CHUNK = 200_000  # observations per pass of triangulate_dlt
+_DLT_CHUNK = 200_000  # observations per pass of triangulate_dlt and of each refine_points iteration
 
 
 def triangulate_dlt(world_from_cam: np.ndarray, K: np.ndarray, obs_point: np.ndarray, obs_frame: np.ndarray,  # noqa: N803
@@ -153,24 +153,28 @@ def refine_points(world_from_cam: np.ndarray, K: np.ndarray, points: np.ndarray,
     x = np.array(points, np.float64, copy=True)
     n = len(x)
     for _ in range(iterations):
-        pc = np.einsum("mij,mj->mi", r_all, x[obs_point]) + t_all
-        z = np.where(np.abs(pc[:, 2]) < 1e-6, 1e-6, pc[:, 2])
-        u = fx * pc[:, 0] / z + cx
-        v = fy * pc[:, 1] / z + cy
-        res = np.stack([u - obs_uv[:, 0], v - obs_uv[:, 1]], axis=1)
-        # d(u,v)/d(pc) then chain with R.
-        j_pc = np.zeros((len(z), 2, 3))
-        j_pc[:, 0, 0] = fx / z
-        j_pc[:, 0, 2] = -fx * pc[:, 0] / z**2
-        j_pc[:, 1, 1] = fy / z
-        j_pc[:, 1, 2] = -fy * pc[:, 1] / z**2
-        jac = np.einsum("mij,mjk->mik", j_pc, r_all)
-        e = np.linalg.norm(res, axis=1)
-        w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12))
         h = np.zeros((n, 3, 3))
         g = np.zeros((n, 3))
-        np.add.at(h, obs_point, w[:, None, None] * np.einsum("mji,mjk->mik", jac, jac))
-        np.add.at(g, obs_point, w[:, None] * np.einsum("mji,mj->mi", jac, res))
+        # In chunks of observations (as triangulate_dlt): np.add.at adds in order, the sums are the same.
+        for a in range(0, len(obs_point), _DLT_CHUNK):
+            sl = slice(a, a + _DLT_CHUNK)
+            r_c = r_all[sl]
+            pc = np.einsum("mij,mj->mi", r_c, x[obs_point[sl]]) + t_all[sl]
+            z = np.where(np.abs(pc[:, 2]) < 1e-6, 1e-6, pc[:, 2])
+            u = fx * pc[:, 0] / z + cx
+            v = fy * pc[:, 1] / z + cy
+            res = np.stack([u - obs_uv[sl, 0], v - obs_uv[sl, 1]], axis=1)
+            # d(u,v)/d(pc) then chain with R.
+            j_pc = np.zeros((len(z), 2, 3))
+            j_pc[:, 0, 0] = fx / z
+            j_pc[:, 0, 2] = -fx * pc[:, 0] / z**2
+            j_pc[:, 1, 1] = fy / z
+            j_pc[:, 1, 2] = -fy * pc[:, 1] / z**2
+            jac = np.einsum("mij,mjk->mik", j_pc, r_c)
+            e = np.linalg.norm(res, axis=1)
+            w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12))
+            np.add.at(h, obs_point[sl], w[:, None, None] * np.einsum("mji,mjk->mik", jac, jac))
+            np.add.at(g, obs_point[sl], w[:, None] * np.einsum("mji,mj->mi", jac, res))
         h += np.eye(3) * 1e-9
         ok = np.linalg.det(h) > 1e-12
         step = np.zeros_like(x)

@@ -103,7 +103,7 @@ def test_filters_drop_outlier_observations_points_behind_and_small_angles(rng: n
     assert not keep_p.any()
 
 
-def test_dlt_in_chunks_of_observations_gives_the_same_points_as_one_pass(monkeypatch) -> None:
+def test_dlt_and_point_refinement_in_chunks_of_observations_give_the_same_points_as_one_pass(monkeypatch) -> None:
     import cyberloc_ros.triangulation as tri
 
     rng = np.random.default_rng(4)
@@ -112,5 +112,8 @@ def test_dlt_in_chunks_of_observations_gives_the_same_points_as_one_pass(monkeyp
     K = np.array([[500.0, 0, 400], [0, 500, 200], [0, 0, 1]])  # noqa: N806
     op, of, uv = np.sort(rng.integers(0, 40, 500)), rng.integers(0, 6, 500), rng.uniform(0, 800, (500, 2))
     one = tri.triangulate_dlt(poses, K, op, of, uv, 40)
+    refined = tri.refine_points(poses, K, np.where(np.isfinite(one), one, 0.0), op, of, uv)
     monkeypatch.setattr(tri, "_DLT_CHUNK", 7)
     np.testing.assert_array_equal(tri.triangulate_dlt(poses, K, op, of, uv, 40), one)
+    np.testing.assert_array_equal(tri.refine_points(poses, K, np.where(np.isfinite(one), one, 0.0), op, of, uv),
+                                  refined)
