@@ -303,17 +303,24 @@ def test_tracking_mode_gives_up_a_keyframe_after_its_timeout_and_goes_on(
     assert node.diagnostics.counts["keyframe_timeouts"] == 2
 
 
-def test_real_time_tracking_publishes_at_once_and_a_late_keyframe_result_reseeds_through_buffered_frames(
-        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
-    frame = track_frame
+def _late_keyframe_result(ros_context: Any, executor: Any, spin: Callable[..., bool], frame: dict[str, Any], *,
+                          seeds: bool) -> tuple[PnPNode, TrackingHarness, list[int]]:
+    """Real time: frames s0 (the keyframe) and s1 published at once, then s0's full result comes in."""
     node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False)
     for s in (s0, s1):
         harness.images(frame["session"], s)
     assert spin(executor, lambda: harness.done(s0, s1), TIMEOUT_S)
     assert not harness.got[CANDIDATES][s1]["ok"].any()  # the keyframe's result is not in yet
     assert list(harness.got[KEYFRAMES]) == [s0]  # one keyframe outstanding at a time
-    harness.result(s0, frame)
+    harness.result(s0, frame, seeds=seeds)
     assert spin(executor, lambda: node.diagnostics.counts["keyframes_done"] == 1, TIMEOUT_S)
+    return node, harness, [s0, s1, s2]
+
+
+def test_real_time_tracking_publishes_at_once_and_a_late_keyframe_result_reseeds_through_buffered_frames(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (_, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True)
     assert node.diagnostics.counts["keyframe_frames_carried"] == 1  # s0's seeds moved onto s1
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
@@ -323,12 +330,8 @@ def test_real_time_tracking_publishes_at_once_and_a_late_keyframe_result_reseeds
 def test_real_time_a_late_keyframe_result_without_surviving_tracks_reaches_the_next_frame_by_odometry(
         ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
     frame = track_frame
-    node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False)
-    for s in (s0, s1):
-        harness.images(frame["session"], s)
-    assert spin(executor, lambda: harness.done(s0, s1), TIMEOUT_S)
-    harness.result(s0, frame, seeds=False)  # solved, but no track survives onto the newest frame
-    assert spin(executor, lambda: node.diagnostics.counts["keyframes_done"] == 1, TIMEOUT_S)
+    # Solved, but no track survives onto the newest frame.
+    node, harness, (s0, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=False)
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
     rows = harness.got[CANDIDATES][s2]
