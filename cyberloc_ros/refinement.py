@@ -587,7 +587,7 @@ def _frame_evidence(fr: RefineFrame | None, pose: np.ndarray | None, config: Ref
 
 
 def map_error_terms(frames: Sequence[RefineFrame], poses: dict[int, np.ndarray], config: RefineConfig,
-                    share: MapErrorShare | None = None) -> tuple[dict[int, np.ndarray], float]:
+                    ) -> tuple[dict[int, np.ndarray], float]:
     """Per-frame map-error covariances (gtsam order) of a sequence and the map share rho they use.
 
     The map share of the 2D-3D residual (refinement_covariance.MapErrorShare, over consecutive
@@ -595,7 +595,7 @@ def map_error_terms(frames: Sequence[RefineFrame], poses: dict[int, np.ndarray],
     uncertainty that averaging over neighbouring frames does not remove, because they see the
     same map points with the same errors.
     """
-    share = share or MapErrorShare()
+    share = MapErrorShare()
     evidence: dict[int, np.ndarray] = {}
     prev: dict[bytes, np.ndarray] | None = None
     prev_k = None

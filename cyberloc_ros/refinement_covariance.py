@@ -40,7 +40,7 @@ from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.refinement_factors import reprojection_residuals
 
 __all__ = ["CovarianceError", "GROUPS", "MapErrorShare", "VarianceComponents", "calibrated_covariances",
-           "evidence_covariance"]
+           "evidence_covariance", "point_keys"]
 
 GROUPS = ("global_pose", "reprojection_2d3d", "odometry", "sampson_2d2d")
 FIXED_GROUP = "marginalised"
