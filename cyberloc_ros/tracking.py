@@ -37,8 +37,8 @@ from cyberloc_ros.records import Candidate, TwoViewMatches
 if TYPE_CHECKING:
     from cyberloc_ros.localization import Correspondences
 
-__all__ = ["KeyframeSchedule", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackingConfig", "TrackingError", "keyframe_seeds",
-           "merge_keyframe", "seed_rows", "tracking_lost", "tracking_prior"]
+__all__ = ["KeyframeSchedule", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackingConfig", "TrackingError",
+           "check_against_keyframe", "keyframe_seeds", "merge_keyframe", "seed_rows", "tracking_lost", "tracking_prior"]
 
 
 class TrackingError(ValueError):
@@ -65,12 +65,19 @@ class TrackingConfig:
     epipolar_px: float | None = 2.0  # essential-matrix check of the 2D-2D matches; None = off
     buffer_frames: int = 60  # images kept to re-base a late keyframe onto the newest frame (6 s at 10 Hz)
     hood_rows: int = 40  # bottom rows without corners (the car hood)
+    # Real-time graph (keyframe results come late, tracks live for seconds): a tracked pose farther than this
+    # from the last keyframe's pose moved by the odometry fails and its map's tracks are dropped (tracks that
+    # slid onto the wrong texture); None = no check. The bound grows by `deviation_per_m` per metre driven
+    # since that keyframe (odometry drift). Held keyframes (--rate 0, the batch pipeline) do not check.
+    max_deviation_m: float | None = 0.5
+    deviation_per_m: float = 0.02
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:
         if (self.keyframe_interval_s < 0 or self.window_px < 5 or self.pyramid_levels < 0
                 or self.max_forward_backward_px <= 0 or self.seed_max_error_px <= 0
-                or self.min_inliers < MIN_CORRESPONDENCES or self.buffer_frames < 2 or self.corners < 0):
+                or self.min_inliers < MIN_CORRESPONDENCES or self.buffer_frames < 2 or self.corners < 0
+                or (self.max_deviation_m is not None and self.max_deviation_m <= 0) or self.deviation_per_m < 0):
             raise TrackingError(f"invalid tracking config {self}: need keyframe_interval_s >= 0, window_px >= 5, "
                                 f"positive thresholds, min_inliers >= {MIN_CORRESPONDENCES}, buffer_frames >= 2")
 
@@ -147,6 +154,12 @@ class OdometryAnchor:
         delta = invert_transform(self._odom) @ np.asarray(odom_from_cam0, np.float64)
         return {mid: pose @ delta for mid, pose in self._poses.items()}
 
+    def travelled_m(self, odom_from_cam0: np.ndarray | None) -> float:
+        """Odometry distance (straight line) from the anchor frame to this pose; 0 without either."""
+        if self._odom is None or odom_from_cam0 is None:
+            return 0.0
+        return float(np.linalg.norm(np.asarray(odom_from_cam0, np.float64)[:3, 3] - self._odom[:3, 3]))
+
     def carried(self, stamp_ns: int, odom_from_cam0: np.ndarray | None) -> dict[str, Candidate]:
         """The anchor frame's own solved poses moved to `stamp_ns`, as candidates ({} as for :meth:`prior`).
 
@@ -164,6 +177,41 @@ class OdometryAnchor:
     def reset(self) -> None:
         """Forget the anchor (a time jump, a new drive)."""
         self._stamp, self._odom, self._poses, self._support = None, None, {}, {}
+
+
+def check_against_keyframe(candidates: Sequence[Candidate], keyframe: OdometryAnchor, stamp_ns: int,
+                           odom_from_cam0: np.ndarray | None, config: TrackingConfig) -> tuple[list[Candidate], list[str]]:
+    """(candidates, map ids whose tracks must go): a tracked pose that left `keyframe` (an anchor updated with
+    keyframe results only) moved here by the odometry by more than ``max_deviation_m`` plus
+    ``deviation_per_m`` per metre driven since then fails with the distance as its reason.
+
+    Tracks that slid onto the wrong texture still agree among themselves, so RANSAC keeps them and
+    the tracked pose can be metres off with a hundred inliers, after a second or two of tracking.
+    The keyframe's own pose carried by the odometry drifts by about 1 % of the distance instead.
+    Without a keyframe anchor or odometry nothing is checked.
+    """
+    if config.max_deviation_m is None:
+        return list(candidates), []
+    predicted = keyframe.prior(stamp_ns, odom_from_cam0)
+    if not predicted:
+        return list(candidates), []
+    travelled = keyframe.travelled_m(odom_from_cam0)
+    bound = config.max_deviation_m + config.deviation_per_m * travelled
+    out, dropped = [], []
+    for c in candidates:
+        ref = predicted.get(c.map_id)
+        if c.world_from_cam0 is None or ref is None:
+            out.append(c)
+            continue
+        dev = float(np.linalg.norm(c.world_from_cam0[:3, 3] - ref[:3, 3]))
+        if dev <= bound:
+            out.append(c)
+            continue
+        dropped.append(c.map_id)
+        out.append(Candidate(map_id=c.map_id, world_from_cam0=None, stats={**c.stats, "deviation_m": dev},
+                             failure=f"tracking lost: tracked pose {dev:.2f} m from the last keyframe moved by the "
+                                     f"odometry (bound {bound:.2f} m after {travelled:.1f} m)"))
+    return out, dropped
 
 
 def merge_keyframe(full: Sequence[Candidate], tracked: Sequence[Candidate]) -> list[Candidate]:
@@ -242,6 +290,11 @@ class MapTracker:
         """Tracks (both cameras) held for `map_id`."""
         t = self._tracks.get(map_id)
         return len(t) if t is not None else 0
+
+    def drop(self, map_ids: Sequence[str]) -> None:
+        """Forget these maps' tracks (they fail until the next keyframe re-seeds them)."""
+        for mid in map_ids:
+            self._tracks.pop(mid, None)
 
     def reset(self) -> None:
         """Forget every track and image (a time jump, a new drive)."""

@@ -23,7 +23,7 @@ def _ground_truth(bag: Path, run_dir: Path) -> dict[int, np.ndarray]:
     return load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
 
 
-@pytest.mark.parametrize("mode", ["tracking", "no-tracking"])
+@pytest.mark.parametrize("mode", ["tracking", "no-tracking", "cam0-only-keyframes"])
 def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_tiny: dict[str, Any],
                                                                     tiny_maps: dict[str, Path],
                                                                     tmp_path: Path, mode: str) -> None:
@@ -32,14 +32,20 @@ def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
     run = tmp_path / "run"
     code = main(["localize", "--maps", *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(run),
-                 "--single-process", *(["--no-tracking"] if mode == "no-tracking" else [])])
+                 "--single-process", *{"tracking": [], "no-tracking": ["--no-tracking"],
+                                       "cam0-only-keyframes": ["--keyframe-cameras", "cam0"]}[mode]])
     assert code == 0
     report = json.loads((run / "report.json").read_text())
-    if mode == "tracking":  # keyframes fully localized, every other frame tracked (wait mode at --rate 0)
+    if mode != "no-tracking":  # keyframes fully localized, every other frame tracked (wait mode at --rate 0)
         pnp = report["diagnostics"]["cyberloc_pnp"]
-        assert report["tracking"] == {"keyframe_interval_s": 1.0, "keyframe_wait": True}
+        cam0_only = mode == "cam0-only-keyframes"
+        assert report["tracking"] == {"keyframe_interval_s": 1.0, "keyframe_wait": True,
+                                      "keyframe_cameras": "cam0" if cam0_only else "stereo"}
         assert 0 < int(pnp["keyframes_done"]) == int(pnp["keyframes_asked"]) < report["frames_received"] / 2
         assert int(pnp.get("keyframe_timeouts", 0)) == 0
+        # every keyframe after the first has the tracked prior: matched with cam0 only in that mode
+        mono = int(report["diagnostics"]["cyberloc_matcher"].get("keyframes_cam0_only", 0))
+        assert (1 <= mono <= int(pnp["keyframes_done"]) - 1) if cam0_only else mono == 0
     else:
         assert report["tracking"] is None
     assert report["frames_published"] == report["frames_received"] > 20

@@ -49,6 +49,9 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     from cyberloc_ros.bagio import bag_summary
     from cyberloc_ros.evaluation import evaluate_poses, read_tum
     from cyberloc_ros.geometry import GeodeticAnchor
+    from dataclasses import replace
+
+    from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
     from cyberloc_ros.pipeline import BatchConfig, run_batch
     from cyberloc_ros.session import load_session
     from cyberloc_ros.tracking import TrackingConfig
@@ -92,8 +95,10 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         if tracking:  # the same keyframes-and-tracking pipeline, over the frames the graph was given
             received = tuple(sorted(int(f["stamp_ns"]) for f in rep.get("frames", [])))
             interval = float((rep.get("tracking") or {}).get("keyframe_interval_s", 1.0))
+            stereo = (rep.get("tracking") or {}).get("keyframe_cameras", "stereo") == "stereo"
             cfg = BatchConfig(stamps=received, progress=False, merged_baseline=False, variants=("PGBA",),
-                              tracking=TrackingConfig(keyframe_interval_s=interval))
+                              tracking=TrackingConfig(keyframe_interval_s=interval),
+                              localization=replace(LOCALIZATION_PRESETS["default"], prior_stereo=stereo))
         else:
             cfg = BatchConfig(stamps=tuple(given), progress=False, merged_baseline=False, variants=("PGBA",))
         res = run_batch(map_dirs, query_bag, cfg)

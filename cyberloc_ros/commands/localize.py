@@ -57,6 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keyframe-interval", type=float, default=1.0, metavar="S",
                         help="localize one keyframe per S seconds of stamps fully (and any frame on which tracking "
                              "is lost) and track every map in between (default 1.0; 0 = every frame a keyframe)")
+    parser.add_argument("--keyframe-cameras", choices=("auto", "stereo", "cam0"), default="auto",
+                        help="what keyframes with a prior pose (all but the first and those after a loss of "
+                             "tracking) extract and match: the stereo rig, or cam0 only (about half the CPU, so at "
+                             "a real rate their results come back sooner); auto (default): cam0 at a real rate, "
+                             "stereo at --rate 0 (matcher parameter prior_stereo)")
     parser.add_argument("--no-tracking", action="store_true",
                         help="localize every frame fully (retrieval, matching, PnP per frame; no map tracking)")
     parser.add_argument("--variant", default="PGBA", help="refinement variant (PGO, PGO_2D2D, PGO_2D3D, PGBA)")
@@ -81,10 +86,19 @@ def _params(args: argparse.Namespace) -> dict[str, dict[str, object]]:
     if _tracking(args):
         common["keyframe_interval_s"] = float(args.keyframe_interval)
     return {"/**": common, "/cyberloc_refiner": {"variant": args.variant},
+            "/cyberloc_matcher": {"prior_stereo": _keyframe_cameras(args) == "stereo"},
             # --rate 0: each keyframe's full result before the next frame (deterministic, as the batch pipeline)
             "/cyberloc_pnp": {"keyframe_wait": args.rate == 0,
                               # a held keyframe gives up well before the run's stall timeout
                               "keyframe_timeout_s": max(1.0, min(15.0, 0.5 * float(args.stall_timeout)))}}
+
+
+def _keyframe_cameras(args: argparse.Namespace) -> str:
+    """stereo or cam0: --keyframe-cameras, auto resolved by the rate."""
+    chosen = getattr(args, "keyframe_cameras", "auto")
+    if chosen == "auto":
+        return "stereo" if args.rate == 0 else "cam0"
+    return chosen
 
 
 def _tracking(args: argparse.Namespace) -> bool:
@@ -176,14 +190,14 @@ def run(args: argparse.Namespace) -> int:
             from cyberloc_ros.nodes.retrieval import RetrievalNode
 
             node_params = _params(args)
-            common = [Parameter(k, value=v) for k, v in node_params["/**"].items()]
-            nodes_inproc = [RetrievalNode(context=ctx, parameter_overrides=common),
-                            MatcherNode(context=ctx, parameter_overrides=common),
-                            PnPNode(context=ctx, parameter_overrides=[
-                                *common, *(Parameter(k, value=v) for k, v in node_params["/cyberloc_pnp"].items())]),
-                            ConsensusNode(context=ctx, parameter_overrides=common),
-                            RefinerNode(context=ctx, parameter_overrides=[*common,
-                                                                          Parameter("variant", value=args.variant)])]
+
+            def overrides(node_name: str) -> list[Parameter]:  # as the params file gives each process
+                merged = {**node_params["/**"], **node_params.get(f"/{node_name}", {})}
+                return [Parameter(k, value=v) for k, v in merged.items()]
+
+            nodes_inproc = [cls(context=ctx, parameter_overrides=overrides(name)) for cls, name in (
+                (RetrievalNode, "cyberloc_retrieval"), (MatcherNode, "cyberloc_matcher"), (PnPNode, "cyberloc_pnp"),
+                (ConsensusNode, "cyberloc_consensus"), (RefinerNode, "cyberloc_refiner"))]
             executor = MultiThreadedExecutor(num_threads=4, context=ctx)
             for n in nodes_inproc:
                 executor.add_node(n)
@@ -265,7 +279,8 @@ def run(args: argparse.Namespace) -> int:
         "mode": "single-process" if args.single_process else "multi-process",
         "bag": str(args.bag), "maps": [str(p) for p in args.maps], "rate": args.rate, "every": args.every,
         "loops": args.loops,
-        "tracking": ({"keyframe_interval_s": args.keyframe_interval, "keyframe_wait": args.rate == 0}
+        "tracking": ({"keyframe_interval_s": args.keyframe_interval, "keyframe_wait": args.rate == 0,
+                      "keyframe_cameras": _keyframe_cameras(args)}
                      if _tracking(args) else None),
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,

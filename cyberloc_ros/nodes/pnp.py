@@ -29,6 +29,9 @@ the tracks. Tracking never stops for a keyframe.
   is outstanding. A map whose tracks did not survive the delay gets, on the next frame, the
   keyframe's pose moved there by the odometry (once per result, no inliers of that frame): a late
   measurement reaches the pose graph, which chains the following frames by the odometry.
+  A tracked pose farther than ``max_track_deviation_m`` (+ 2 % of the distance driven) from the
+  last keyframe's result moved by the odometry fails, and that map's tracks are dropped
+  (:func:`~cyberloc_ros.tracking.check_against_keyframe`).
 
 A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
@@ -42,7 +45,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -107,6 +110,7 @@ from cyberloc_ros.tracking import (
     MapTracker,
     OdometryAnchor,
     TrackedFrame,
+    check_against_keyframe,
     keyframe_seeds,
     merge_keyframe,
     tracking_lost,
@@ -253,7 +257,13 @@ class PnPNode(PipelineNode):
         self._max_carry = int(declare_parameter(self, "max_carry_frames", 30,
                                                 "a keyframe result this many frames late re-seeds no tracks "
                                                 "(it anchors the odometry prior)"))
+        deviation = float(declare_parameter(
+            self, "max_track_deviation_m", cfg.max_deviation_m or 0.0,
+            "real time: a tracked pose farther than this (plus 2 % of the distance driven since) from the last "
+            "keyframe moved by the odometry fails and its tracks are dropped; <= 0 disables the check"))
+        cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None)
         self._anchor = OdometryAnchor(cfg.min_inliers)
+        self._keyframe_anchor = OdometryAnchor(cfg.min_inliers)  # keyframe results only: checks tracked poses
         self._carry_pending = False   # a keyframe result anchored the odometry: carry it to the next frame
         self._odom: OrderedDict[int, np.ndarray] = OrderedDict()
         keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
@@ -408,6 +418,7 @@ class PnPNode(PipelineNode):
             self._schedule.reset()
             if stamp <= last:
                 self._anchor.reset()
+                self._keyframe_anchor.reset()
         with self.diagnostics.stage("tracking"):
             return t.push(stamp, image0, image1)
 
@@ -424,8 +435,16 @@ class PnPNode(PipelineNode):
             self._publish(stamp, frame_id, [Candidate(map_id=i, world_from_cam0=None, failure=f"other: {err}")
                                             for i in self.map_ids], None, tracks=True)
             return
-        self.diagnostics.count("candidates_tracked", sum(c.world_from_cam0 is not None for c in tracked.candidates))
         odom = group.items.get("odom")
+        # Real time only: held keyframes (--rate 0) re-seed the tracks before they get older than one interval.
+        checked, drop = ((tracked.candidates, []) if self._wait else
+                         check_against_keyframe(tracked.candidates, self._keyframe_anchor, stamp, odom,
+                                                self.track_config))
+        if drop:
+            self._tracker.drop(drop)
+            self.diagnostics.count("tracked_poses_off_the_keyframe_odometry", len(drop))
+            tracked = replace(tracked, candidates=tuple(checked))
+        self.diagnostics.count("candidates_tracked", sum(c.world_from_cam0 is not None for c in tracked.candidates))
         self._anchor.update(stamp, tracked.candidates, odom)
         # Real time, with odometry in the drive: a keyframe needs its own, since its late result must anchor
         # the odometry prior (held keyframes are solved at once, as in the batch pipeline: any frame will do).
@@ -486,8 +505,9 @@ class PnPNode(PipelineNode):
             if [c.map_id for c in full] != self.map_ids:
                 raise NodeInputError(f"{KEYFRAME_CANDIDATES} at {stamp}: rows for maps {[c.map_id for c in full]}, "
                                      f"expected one per map in order {self.map_ids}")
-            anchored = self._anchor.update(stamp, merge_keyframe(full, req.tracked.candidates),
-                                           self.odometry_at(stamp))
+            merged = merge_keyframe(full, req.tracked.candidates)
+            anchored = self._anchor.update(stamp, merged, self.odometry_at(stamp))
+            self._keyframe_anchor.update(stamp, merged, self.odometry_at(stamp))
             self._carry_pending = anchored and not req.hold
             seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px)
             predicted = self._predicted_newest(stamp, full)

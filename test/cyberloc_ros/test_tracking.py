@@ -217,3 +217,32 @@ def test_odometry_anchor_moves_the_last_pose_by_the_odometry_and_goes_stale() ->
     assert anchor.carried(7_000_000_000, pose(9.0)) == {}
     anchor.reset()
     assert anchor.stamp_ns is None and anchor.carried(3_000_000_000, pose(5.0)) == {}
+
+
+def test_a_tracked_pose_that_left_the_keyframe_moved_by_the_odometry_fails_and_its_tracks_go() -> None:
+    from cyberloc_ros.records import Candidate
+    from cyberloc_ros.tracking import OdometryAnchor, check_against_keyframe
+
+    def pose(x: float, y: float = 0.0) -> np.ndarray:
+        t = np.eye(4)
+        t[:2, 3] = x, y
+        return t
+
+    cfg = TrackingConfig(max_deviation_m=0.5, deviation_per_m=0.02)
+    keyframe = OdometryAnchor(min_inliers=15)
+    tracked = [Candidate(map_id="a", world_from_cam0=pose(20.0, 0.4), num_inliers=150),   # 0.4 m off: kept
+               Candidate(map_id="b", world_from_cam0=pose(20.0, 1.2), num_inliers=150),   # 1.2 m off: fails
+               Candidate(map_id="c", world_from_cam0=None, failure="tracking lost")]
+    assert check_against_keyframe(tracked, keyframe, 2_000_000_000, pose(10.0), cfg) == (tracked, [])  # no keyframe
+    solved = [Candidate(map_id="a", world_from_cam0=pose(10.0), num_inliers=300),
+              *(Candidate(map_id=m, world_from_cam0=None, failure="PnP failed") for m in "bc")]
+    keyframe.update(1_000_000_000, solved, pose(0.0))  # b and c are checked against a's keyframe pose
+    out, drop = check_against_keyframe(tracked, keyframe, 2_000_000_000, pose(10.0), cfg)  # 10 m driven: 0.7 m
+    assert drop == ["b"] and out[0] is tracked[0] and out[2] is tracked[2]
+    assert out[1].world_from_cam0 is None and "1.20 m from the last keyframe" in out[1].failure
+    assert out[1].stats["deviation_m"] == pytest.approx(1.2)
+    later = [Candidate(map_id="b", world_from_cam0=pose(50.0, 1.2), num_inliers=150)]
+    far, drop = check_against_keyframe(later, keyframe, 4_000_000_000, pose(40.0), cfg)  # 40 m driven: 1.3 m
+    assert drop == [] and far == later  # the bound grows with the odometry's drift
+    off = TrackingConfig(max_deviation_m=None)
+    assert check_against_keyframe(tracked, keyframe, 2_000_000_000, pose(10.0), off) == (tracked, [])

@@ -283,7 +283,7 @@ def test_tracking_mode_holds_a_keyframe_for_its_full_result_then_tracks_the_next
     assert [c.num_inliers for c in got0] == [e.num_inliers for e in frame["expected"]]  # the keyframe's full solve
     assert len(harness.got[TRACKS][s0]) == 0 and len(harness.got[TRACKS][s1]) > 50  # flow k-1 -> k
     for s in (s1, s2):  # tracked from the keyframe's inliers: still an absolute pose against the map
-        assert harness.got[CANDIDATES][s]["ok"].any()
+        assert harness.got[CANDIDATES][s]["ok"].any(), str(sorted(node.diagnostics.counts.items()))
         assert _error_m(harness.got[CANDIDATES][s], harness.got[CANDIDATE_INLIERS][s], frame, s) < 0.2
     assert s1 not in harness.got[KEYFRAMES] and s2 not in harness.got[KEYFRAMES]
     assert node.diagnostics.counts["keyframes_done"] == 1 and node.diagnostics.counts["frames_out"] == 3
