@@ -108,9 +108,10 @@ class LocalizationConfig:
     guided_radius_px: float | None = 20.0
     prior_gate_px: float | None = 30.0
     prior_top_k: int = 4  # of the retrieved frames, match the ones nearest the prior
-    # With a prior, also extract and match cam1 (generalized camera); False: cam0 only, about half a
-    # keyframe's CPU (a real-rate graph's keyframes then come back sooner). No effect without a prior.
-    prior_stereo: bool = True
+    # Tracked mode's keyframes also extract and match cam1 (generalized camera); False: cam0 only, about
+    # half a keyframe's CPU, so a real-rate graph's keyframes come back sooner. Frames localized one by
+    # one (no tracking) always use the rig.
+    keyframe_stereo: bool = True
 
     def __post_init__(self) -> None:
         bad = [k for k in self.kinds if k not in KINDS]
@@ -299,21 +300,21 @@ def make_query_features(stamp_ns: int, cam0: Features, cam1: Features | None, ma
     return QueryFeatures(stamp_ns=int(stamp_ns), cam0=cam0, cam1=cam1, vlad_by_map=vecs, timings_s=timings)
 
 
-def uses_cam1(config: LocalizationConfig, *, prior: bool = False) -> bool:
-    """Whether a frame's cam1 is extracted and matched: the generalized camera, unless a prior makes it
-    optional and ``prior_stereo`` is off."""
-    return config.use_stereo_generalized and (config.prior_stereo or not prior)
+def uses_cam1(config: LocalizationConfig, *, keyframe: bool = False) -> bool:
+    """Whether a frame's cam1 is extracted and matched: the generalized camera, except for a tracked
+    mode's keyframe with ``keyframe_stereo`` off."""
+    return config.use_stereo_generalized and (config.keyframe_stereo or not keyframe)
 
 
 def extract_query_features(query: QueryFrame, maps: Sequence[LoadedMap], config: LocalizationConfig, *,
-                           extractor: LocalFeatureExtractor | None = None, prior: bool = False) -> QueryFeatures:
+                           extractor: LocalFeatureExtractor | None = None, keyframe: bool = False) -> QueryFeatures:
     """Pre-process and describe the query images (cam1 only for the generalized camera, see
-    :func:`uses_cam1`; `prior`: the frame will be matched with a prior pose) and its VLADs."""
+    :func:`uses_cam1`; `keyframe`: a tracked mode's keyframe) and its VLADs."""
     ex = extractor or make_extractor(config.features)
     t0 = time.perf_counter()
     cam0 = ex.extract(preprocess(query.image0, config.features.preprocess))
     cam1 = None
-    if uses_cam1(config, prior=prior) and query.image1 is not None:
+    if uses_cam1(config, keyframe=keyframe) and query.image1 is not None:
         cam1 = ex.extract(preprocess(query.image1, config.features.preprocess))
     return make_query_features(query.stamp_ns, cam0, cam1, maps, timings_s={"features": time.perf_counter() - t0})
 

@@ -164,10 +164,10 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
         cands: Sequence[Candidate] = tracked.candidates
         if schedule.is_keyframe(ns, lost=tracking_lost(tracked.candidates)):
             keyframes += 1
-            prior = tracking_prior(tracked.candidates, tcfg.min_inliers) or anchor.prior(ns, odom.get(ns))
             qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=image0, image1=image1), maps, lcfg,
-                                        prior=bool(prior))
+                                        keyframe=True)
             ret = retrieve(qf, maps, lcfg)
+            prior = tracking_prior(tracked.candidates, tcfg.min_inliers) or anchor.prior(ns, odom.get(ns))
             corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
             full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
             tracker.reseed(ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px))

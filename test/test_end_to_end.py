@@ -43,9 +43,9 @@ def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_
                                       "keyframe_cameras": "cam0" if cam0_only else "stereo"}
         assert 0 < int(pnp["keyframes_done"]) == int(pnp["keyframes_asked"]) < report["frames_received"] / 2
         assert int(pnp.get("keyframe_timeouts", 0)) == 0
-        # every keyframe after the first has the tracked prior: matched with cam0 only in that mode
+        # in that mode every keyframe is matched with cam0 only
         mono = int(report["diagnostics"]["cyberloc_matcher"].get("keyframes_cam0_only", 0))
-        assert (1 <= mono <= int(pnp["keyframes_done"]) - 1) if cam0_only else mono == 0
+        assert mono == (int(pnp["keyframes_done"]) if cam0_only else 0)
     else:
         assert report["tracking"] is None
     assert report["frames_published"] == report["frames_received"] > 20

@@ -98,7 +98,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
             stereo = (rep.get("tracking") or {}).get("keyframe_cameras", "stereo") == "stereo"
             cfg = BatchConfig(stamps=received, progress=False, merged_baseline=False, variants=("PGBA",),
                               tracking=TrackingConfig(keyframe_interval_s=interval),
-                              localization=replace(LOCALIZATION_PRESETS["default"], prior_stereo=stereo))
+                              localization=replace(LOCALIZATION_PRESETS["default"], keyframe_stereo=stereo))
         else:
             cfg = BatchConfig(stamps=tuple(given), progress=False, merged_baseline=False, variants=("PGBA",))
         res = run_batch(map_dirs, query_bag, cfg)

@@ -58,10 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="localize one keyframe per S seconds of stamps fully (and any frame on which tracking "
                              "is lost) and track every map in between (default 1.0; 0 = every frame a keyframe)")
     parser.add_argument("--keyframe-cameras", choices=("auto", "stereo", "cam0"), default="auto",
-                        help="what keyframes with a prior pose (all but the first and those after a loss of "
-                             "tracking) extract and match: the stereo rig, or cam0 only (about half the CPU, so at "
-                             "a real rate their results come back sooner); auto (default): cam0 at a real rate, "
-                             "stereo at --rate 0 (matcher parameter prior_stereo)")
+                        help="what keyframes extract and match: the stereo rig, or cam0 only (about half the "
+                             "CPU, so at a real rate their results come back sooner); auto (default): cam0 at a "
+                             "real rate, stereo at --rate 0 (matcher parameter keyframe_stereo)")
     parser.add_argument("--no-tracking", action="store_true",
                         help="localize every frame fully (retrieval, matching, PnP per frame; no map tracking)")
     parser.add_argument("--variant", default="PGBA", help="refinement variant (PGO, PGO_2D2D, PGO_2D3D, PGBA)")
@@ -86,7 +85,7 @@ def _params(args: argparse.Namespace) -> dict[str, dict[str, object]]:
     if _tracking(args):
         common["keyframe_interval_s"] = float(args.keyframe_interval)
     return {"/**": common, "/cyberloc_refiner": {"variant": args.variant},
-            "/cyberloc_matcher": {"prior_stereo": _keyframe_cameras(args) == "stereo"},
+            "/cyberloc_matcher": {"keyframe_stereo": _keyframe_cameras(args) == "stereo"},
             # --rate 0: each keyframe's full result before the next frame (deterministic, as the batch pipeline)
             "/cyberloc_pnp": {"keyframe_wait": args.rate == 0,
                               # a held keyframe gives up well before the run's stall timeout

@@ -173,9 +173,9 @@ _LOCALIZATION_PARAMS: dict[str, tuple[Callable[[LocalizationConfig], Any],
     "use_stereo_generalized": (lambda c: c.use_stereo_generalized,
                                lambda c, v: replace(c, use_stereo_generalized=bool(v)),
                                "also match cam1 and solve the rig as a generalized camera"),
-    "prior_stereo": (lambda c: c.prior_stereo, lambda c, v: replace(c, prior_stereo=bool(v)),
-                     "keyframes with a prior pose also extract and match cam1; false: cam0 only (about half "
-                     "the keyframe CPU)"),
+    "keyframe_stereo": (lambda c: c.keyframe_stereo, lambda c, v: replace(c, keyframe_stereo=bool(v)),
+                        "tracking mode: keyframes also extract and match cam1; false: cam0 only (about half "
+                        "the keyframe CPU)"),
     "min_inliers": (lambda c: c.min_inliers, lambda c, v: replace(c, min_inliers=int(v)),
                     "inliers a map's final pose needs"),
     "pnp_max_reprojection_error_px": (lambda c: float(c.pnp.max_reprojection_error_px),

@@ -87,7 +87,7 @@ class MatcherNode(PipelineNode):
     def _setup(self) -> None:
         self.maps = declare_maps(self)
         self.config = declare_localization_config(
-            self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "prior_stereo", "consecutive_ratio",
+            self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "keyframe_stereo", "consecutive_ratio",
                    "consecutive_epipolar_px", "min_inliers", "pnp_max_reprojection_error_px"))
         qos = declare_input_qos(self)
         self.diagnostics = self.declare_diagnostics()
@@ -154,11 +154,11 @@ class MatcherNode(PipelineNode):
                                              self.maps, RETRIEVAL)
             prior, rig = self._prior(group)
             cam1 = None
-            if uses_cam1(self.config, prior=prior is not None):
+            if uses_cam1(self.config, keyframe=self.tracking):
                 with self.diagnostics.stage("features_cam1"):
                     cam1 = self._cam1_features(group)
             else:
-                self.diagnostics.count("keyframes_cam0_only")  # a prior, and prior_stereo is off
+                self.diagnostics.count("keyframes_cam0_only")  # keyframe_stereo is off
             qf = make_query_features(stamp, cam0, cam1, self.maps)
             with self.diagnostics.stage("matching"):
                 matches = match_to_maps(qf, retrieval, self.maps, self.config, prior_world_from_cam0=prior, rig=rig)

@@ -73,7 +73,7 @@ def test_tracked_batch_localizes_keyframes_fully_and_tracks_every_frame_between(
     assert pgba.recall[0.1] >= 0.9 and pgba.recall[0.5] == 1.0
 
 
-def test_tracked_batch_with_prior_stereo_off_matches_cam1_only_on_keyframes_without_a_prior(
+def test_tracked_batch_with_keyframe_stereo_off_matches_keyframes_with_cam0_only(
         synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Path]) -> None:
     from dataclasses import replace
 
@@ -83,13 +83,15 @@ def test_tracked_batch_with_prior_stereo_off_matches_cam1_only_on_keyframes_with
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
     res = run_batch(list(tiny_maps.values()), bag,
                     BatchConfig(tracking=TrackingConfig(keyframe_interval_s=1.0), progress=False, variants=("PGBA",),
-                                merged_baseline=False, localization=replace(LocalizationConfig(), prior_stereo=False)))
+                                merged_baseline=False, localization=replace(LocalizationConfig(), keyframe_stereo=False)))
     keyframes = [f for f in res.frames if any(c.ok and not c.stats.get("tracked") for c in f.candidates)]
     assert len(keyframes) >= 3
     cam1 = [max(c.stats.get("inliers_cam1", 0.0) for c in f.candidates if c.ok and not c.stats.get("tracked"))
             for f in keyframes]
-    assert cam1[0] > 0  # the first keyframe has no prior: the generalized camera
-    assert all(n == 0 for n in cam1[1:])  # later keyframes have the tracked prior: cam0 only
+    assert all(n == 0 for n in cam1)  # no keyframe matched cam1
+    full = run_batch(list(tiny_maps.values()), bag, BatchConfig(stamps=res.stamps[:1], progress=False,
+                                                                  variants=("PGBA",), merged_baseline=False))
+    assert max(c.stats.get("inliers_cam1", 0.0) for c in full.frames[0].candidates if c.ok) > 0  # per frame: the rig
     gt = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
     gt = {k: v for k, v in gt.items() if k in set(res.stamps)}
     pgba = evaluate_poses("PGBA", res.poses_of("PGBA"), gt)
