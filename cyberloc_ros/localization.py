@@ -63,7 +63,6 @@ __all__ = [
     "QueryFeatures",
     "QueryFrame",
     "extract_query_features",
-    "uses_cam1",
     "load_maps",
     "localize_frame",
     "localize_merged",
@@ -75,6 +74,7 @@ __all__ = [
     "prior_gate",
     "solve_candidates",
     "solve_merged",
+    "uses_cam1",
 ]
 
 KINDS = ("sfm", "slam", "dense", "disparity")
