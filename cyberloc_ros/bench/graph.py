@@ -46,11 +46,11 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     was given, or full localization of each), and with `full_batch` also full per-frame
     localization of the ground-truth frames. The streamed poses must be within 2 points of both.
     """
+    from dataclasses import replace
+
     from cyberloc_ros.bagio import bag_summary
     from cyberloc_ros.evaluation import evaluate_poses, read_tum
     from cyberloc_ros.geometry import GeodeticAnchor
-    from dataclasses import replace
-
     from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
     from cyberloc_ros.pipeline import BatchConfig, run_batch
     from cyberloc_ros.session import load_session

@@ -152,7 +152,6 @@ class MatcherNode(PipelineNode):
             cam0 = features_from_table(group.items["features"], FEATURES)
             retrieval = retrieval_from_table(decode_table(group.items["retrieval"], RETRIEVAL_DTYPE, RETRIEVAL),
                                              self.maps, RETRIEVAL)
-            prior, rig = self._prior(group)
             cam1 = None
             if uses_cam1(self.config, keyframe=self.tracking):
                 with self.diagnostics.stage("features_cam1"):
@@ -160,6 +159,7 @@ class MatcherNode(PipelineNode):
             else:
                 self.diagnostics.count("keyframes_cam0_only")  # keyframe_stereo is off
             qf = make_query_features(stamp, cam0, cam1, self.maps)
+            prior, rig = self._prior(group)
             with self.diagnostics.stage("matching"):
                 matches = match_to_maps(qf, retrieval, self.maps, self.config, prior_world_from_cam0=prior, rig=rig)
                 corr = correspondences_to_table(matches)
