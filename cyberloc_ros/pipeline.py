@@ -33,10 +33,12 @@ from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, refine_batch
 from cyberloc_ros.session import SessionError, load_session
-from cyberloc_ros.tracking import (KeyframeSchedule, MapTracker, OdometryAnchor, TrackingConfig, keyframe_seeds,
-                                   merge_keyframe, tracking_lost, tracking_prior)
+from cyberloc_ros.tracking import (KeyframeSchedule, MapTracker, OdometryAnchor, TrackDrift, TrackingConfig,
+                                   TrackingError, check_against_keyframe, keyframe_seeds, merge_keyframe,
+                                   tracking_lost, tracking_prior)
 
-__all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_inputs", "refine_sequence", "run_batch"]
+__all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_inputs", "refine_sequence", "run_batch",
+           "stream_poses"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,6 +56,9 @@ class BatchConfig:
     skip_matches: bool = False  # also match k-2 -> k (for consensus skip edges)
     polish: bool = False  # one round of pose polishing (prune, re-solve, consensus, PGBA) after PGBA
     tracking: TrackingConfig | None = None  # keyframes localized fully, frames between tracked (the graph's mode)
+    # Tracked mode: each keyframe's full result is applied this many frames after its own, as the real-time graph
+    # gets it (one outstanding; the checks of tracked poses on); 0 = at once, as held keyframes (--rate 0).
+    keyframe_delay_frames: int = 0
     progress: bool = True
 
 
@@ -145,36 +150,79 @@ def localize_sequence(map_dirs: Sequence[Path | str], query_bag: Path | str, con
 def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[Any], session: Any,
                       config: BatchConfig) -> None:
     """Stage 1 as the real-time graph runs it: keyframes localized fully (gated by the tracked prior),
-    every other frame's candidates from the map tracks; the 2D-2D tracks from optical flow."""
+    every other frame's candidates from the map tracks; the 2D-2D tracks from optical flow.
+
+    With ``keyframe_delay_frames`` D > 0 it follows the real-time pnp node: a keyframe's result is
+    applied D frames later (re-seeding the tracks through the buffered frames, anchoring the
+    odometry, carried to the next frame for maps whose tracks did not survive), one keyframe is
+    outstanding at a time (one due meanwhile is asked right after), and tracked poses are checked
+    against the last keyframe moved by the odometry (:func:`check_against_keyframe`, :class:`TrackDrift`).
+    """
     tcfg = config.tracking
     assert tcfg is not None
+    delay = int(config.keyframe_delay_frames)
+    if delay < 0:
+        raise TrackingError(f"keyframe_delay_frames={delay}; expected >= 0 (0 = results at once)")
     lcfg = config.localization
     use_cam1 = lcfg.use_stereo_generalized
     tracker = MapTracker(res.map_ids, session.rig, tcfg)
     schedule = KeyframeSchedule(tcfg.keyframe_interval_s)
     anchor = OdometryAnchor(tcfg.min_inliers)
+    kf_anchor = OdometryAnchor(tcfg.min_inliers)  # keyframe results only (real time: the checks' reference)
+    drift = TrackDrift(tcfg)
     odom = session.odom_from_cam0
+    pending: dict[int, tuple[int, Any, list[Candidate], list[Candidate]]] = {}  # apply at frame i: its result
+    owed = carry = False
     t_loc = t_track = 0.0
     keyframes = 0
-    for ns in _progress(stamps, "localize (tracked)", config.progress, len(stamps)):
+    for i, ns in enumerate(_progress(stamps, "localize (tracked)", config.progress, len(stamps))):
         t0 = time.perf_counter()
         image0, image1 = session.images0.pop(ns), session.images1.pop(ns)
+        if i in pending:  # a late result comes in before this frame is tracked
+            k_ns, corr, full, tracked_k = pending.pop(i)
+            merged = merge_keyframe(full, tracked_k)
+            carry = anchor.update(k_ns, merged, odom.get(k_ns))
+            kf_anchor.update(k_ns, merged, odom.get(k_ns))
+            newest = tracker.latest_stamp_ns
+            predicted = {}
+            if newest is not None and odom.get(k_ns) is not None and odom.get(newest) is not None:
+                delta = np.linalg.solve(odom[k_ns], odom[newest])
+                predicted = {c.map_id: c.world_from_cam0 @ delta for c in full if c.world_from_cam0 is not None}
+            tracker.reseed(k_ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px),
+                           newest_world_from_cam0=predicted)
         tracked = tracker.push(ns, image0, image1 if use_cam1 else None)
         t_track += time.perf_counter() - t0
         cands: Sequence[Candidate] = tracked.candidates
-        if schedule.is_keyframe(ns, lost=tracking_lost(tracked.candidates)):
-            keyframes += 1
-            qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=image0, image1=image1), maps, lcfg,
-                                        keyframe=True)
-            ret = retrieve(qf, maps, lcfg)
-            prior = tracking_prior(tracked.candidates, tcfg.min_inliers) or anchor.prior(ns, odom.get(ns))
-            corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
-            full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
-            tracker.reseed(ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px))
-            cands = merge_keyframe(full, tracked.candidates)  # a map the keyframe could not solve stays tracked
-            if config.merged_baseline:
-                res.merged[ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
-        anchor.update(ns, cands, odom.get(ns))
+        o = odom.get(ns)
+        if delay > 0:
+            cands, dropped = check_against_keyframe(cands, kf_anchor, ns, o, tcfg)
+            cands, drifted = drift.check(cands, kf_anchor, ns, o, tracker)
+            tracker.drop([*dropped, *drifted])
+            anchor.update(ns, cands, o)
+        eligible = delay == 0 or o is not None
+        if schedule.is_keyframe(ns, lost=tracking_lost(cands), eligible=eligible) or (owed and eligible):
+            owed = bool(pending)
+            if not pending:
+                keyframes += 1
+                qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=image0, image1=image1), maps, lcfg,
+                                            keyframe=True)
+                ret = retrieve(qf, maps, lcfg)
+                prior = tracking_prior(cands, tcfg.min_inliers) or anchor.prior(ns, o)
+                corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
+                full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
+                if config.merged_baseline:
+                    res.merged[ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
+                if delay > 0:
+                    pending[i + delay] = (ns, corr, full, list(cands))
+                else:
+                    tracker.reseed(ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px))
+                    cands = merge_keyframe(full, cands)  # a map the keyframe could not solve stays tracked
+        if delay == 0:
+            anchor.update(ns, cands, o)
+        elif carry:
+            carry = False
+            carried = anchor.carried(ns, o)
+            cands = [c if c.world_from_cam0 is not None else carried.get(c.map_id, c) for c in cands]
         res.frames.append(FrameCandidates(stamp_ns=ns, candidates=tuple(cands)))
         res.tracks.append(tracked.consecutive)
         t_loc += time.perf_counter() - t0
@@ -182,6 +230,26 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     res.timings_s["keyframes"] = float(keyframes)
     res.timings_s["tracking_per_frame"] = t_track / max(len(stamps), 1)
     res.timings_s["keyframe_localization"] = (t_loc - t_track) / max(keyframes, 1)
+
+
+def stream_poses(res: BatchResult, config: BatchConfig) -> dict[int, np.ndarray]:
+    """What the graph streams on /cyberloc/pose for these candidates: each frame's pose at once, from the
+    online consensus window and the fixed-lag refiner fed frame by frame (with the SLAM odometry)."""
+    from cyberloc_ros.consensus import ConsensusWindow
+    from cyberloc_ros.online_refiner import OnlineRefiner
+
+    window = ConsensusWindow(config.consensus, camera=res.camera)
+    refiner = OnlineRefiner(res.camera)
+    tracks = dict(zip(res.stamps, res.tracks))
+    out: dict[int, np.ndarray] = {}
+    for frame, tr in zip(res.frames, res.tracks):
+        if frame.stamp_ns in res.odom_from_cam0:
+            refiner.add_odometry(frame.stamp_ns, res.odom_from_cam0[frame.stamp_ns])
+        for d in window.push(frame, tr):
+            pose = refiner.add_frame(d.stamp_ns, d.candidate, tracks.get(d.stamp_ns)).pose
+            if pose.world_from_cam0 is not None:
+                out[d.stamp_ns] = pose.world_from_cam0
+    return out
 
 
 def refine_sequence(res: BatchResult, config: BatchConfig) -> None:

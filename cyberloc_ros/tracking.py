@@ -18,7 +18,9 @@ Every tracked pose is still an absolute pose against the map's own 3D points (no
 relative motion): drift can only come from the 2D tracks, which the forward-backward check and
 the PnP inlier test prune. A keyframe whose result arrives late (the real-time graph) is
 re-based onto the newest frame through the buffered images (:meth:`MapTracker.reseed` with an
-older stamp).
+older stamp). Tracks that live that long drift, so the real-time graph also checks every tracked
+pose against the last keyframe result carried by the odometry (:func:`check_against_keyframe`
+for gross errors, :class:`TrackDrift` for what the tracks added since their seeds).
 """
 from __future__ import annotations
 
@@ -37,8 +39,9 @@ from cyberloc_ros.records import Candidate, TwoViewMatches
 if TYPE_CHECKING:
     from cyberloc_ros.localization import Correspondences
 
-__all__ = ["KeyframeSchedule", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackingConfig", "TrackingError",
-           "check_against_keyframe", "keyframe_seeds", "merge_keyframe", "seed_rows", "tracking_lost", "tracking_prior"]
+__all__ = ["KeyframeSchedule", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackDrift", "TrackingConfig",
+           "TrackingError", "check_against_keyframe", "keyframe_seeds", "merge_keyframe", "seed_rows",
+           "tracking_lost", "tracking_prior"]
 
 
 class TrackingError(ValueError):
@@ -64,6 +67,10 @@ class TrackingConfig:
     corners: int = 200  # extra Shi-Tomasi corners per frame for the k-1 -> k 2D-2D matches
     epipolar_px: float | None = 2.0  # essential-matrix check of the 2D-2D matches; None = off
     buffer_frames: int = 60  # images kept to re-base a late keyframe onto the newest frame (6 s at 10 Hz)
+    # A late keyframe's seeds are moved through up to this many buffered images one frame at a time; an
+    # older result is projected straight onto the newest frame from its predicted pose (one flow step
+    # across a large change of view: at --rate 1 on the demo, 27 % recall at 0.1 m instead of 68 %).
+    chain_frames: int = 30
     hood_rows: int = 40  # bottom rows without corners (the car hood)
     # Real-time graph (keyframe results come late, tracks live for seconds): a tracked pose farther than this
     # from the last keyframe's pose moved by the odometry fails and its map's tracks are dropped (tracks that
@@ -71,13 +78,20 @@ class TrackingConfig:
     # since that keyframe (odometry drift). Held keyframes (--rate 0, the batch pipeline) do not check.
     max_deviation_m: float | None = 0.5
     deviation_per_m: float = 0.02
+    # Also real time: a tracked pose whose offset from that keyframe prediction changed by more than this
+    # since its tracks were seeded fails too (:class:`TrackDrift`: the tracks drift, whatever the keyframe's
+    # own error); the bound grows by `drift_per_m` per metre driven since the seeds' first frame.
+    max_drift_m: float | None = 0.04
+    drift_per_m: float = 0.005
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:
         if (self.keyframe_interval_s < 0 or self.window_px < 5 or self.pyramid_levels < 0
                 or self.max_forward_backward_px <= 0 or self.seed_max_error_px <= 0
                 or self.min_inliers < MIN_CORRESPONDENCES or self.buffer_frames < 2 or self.corners < 0
-                or (self.max_deviation_m is not None and self.max_deviation_m <= 0) or self.deviation_per_m < 0):
+                or self.chain_frames < 0
+                or (self.max_deviation_m is not None and self.max_deviation_m <= 0) or self.deviation_per_m < 0
+                or (self.max_drift_m is not None and self.max_drift_m <= 0) or self.drift_per_m < 0):
             raise TrackingError(f"invalid tracking config {self}: need keyframe_interval_s >= 0, window_px >= 5, "
                                 f"positive thresholds, min_inliers >= {MIN_CORRESPONDENCES}, buffer_frames >= 2")
 
@@ -135,6 +149,11 @@ class OdometryAnchor:
     def stamp_ns(self) -> int | None:
         """Stamp of the anchor frame, or None."""
         return self._stamp
+
+    @property
+    def odometry(self) -> np.ndarray | None:
+        """Odometry pose of the anchor frame, or None."""
+        return None if self._odom is None else self._odom.copy()
 
     def update(self, stamp_ns: int, candidates: Sequence[Candidate], odom_from_cam0: np.ndarray | None) -> bool:
         """Anchor at this frame when it has a supported pose and its odometry is known; True if it did."""
@@ -214,6 +233,71 @@ def check_against_keyframe(candidates: Sequence[Candidate], keyframe: OdometryAn
     return out, dropped
 
 
+class TrackDrift:
+    """Real time: fails tracked poses whose tracks drifted since they were seeded.
+
+    Tracks slide a little every frame and the slide accumulates (demo at ``--rate 1``: tracked poses
+    10-50 cm off one to two seconds after a reseed, while the keyframe pose carried by the odometry
+    stays within 2-5 cm). Per map, the reference is the offset between the seeds' own pose at their
+    keyframe (:meth:`MapTracker.seed_pose`, before they were moved onto later frames) and that
+    keyframe's result; a tracked pose fails, and that map's tracks must go, when its offset from the
+    keyframe moved here by the odometry differs from the reference by more than ``max_drift_m`` +
+    ``drift_per_m`` per metre driven since the keyframe. The keyframe's own error is in both offsets
+    and cancels: only what the tracks added counts. A map tracked from an older keyframe than the
+    anchor's (its seeds failed there) takes its reference on its first frame after the new anchor.
+    """
+
+    def __init__(self, config: TrackingConfig) -> None:
+        self.config = config
+        self._ref: dict[str, tuple[int, int, np.ndarray, np.ndarray]] = {}  # map -> (seed, anchor, offset, odom)
+
+    def reset(self) -> None:
+        """Forget every reference (a time jump, a new drive)."""
+        self._ref.clear()
+
+    def check(self, candidates: Sequence[Candidate], keyframe: OdometryAnchor, stamp_ns: int,
+              odom_from_cam0: np.ndarray | None, tracker: "MapTracker") -> tuple[list[Candidate], list[str]]:
+        """(candidates, map ids whose tracks must go); `keyframe` is an anchor updated with keyframe results
+        only, `tracker` the one that tracked the candidates. Without odometry or a keyframe nothing is checked."""
+        cfg = self.config
+        predicted = keyframe.prior(stamp_ns, odom_from_cam0) if cfg.max_drift_m is not None else {}
+        anchor_stamp = keyframe.stamp_ns
+        if not predicted or odom_from_cam0 is None or anchor_stamp is None:
+            return list(candidates), []
+        odom = np.asarray(odom_from_cam0, np.float64)
+        at_anchor = keyframe.prior(anchor_stamp, keyframe.odometry)
+        out, dropped = [], []
+        for c in candidates:
+            ref, seed = predicted.get(c.map_id), tracker.seed_stamp(c.map_id)
+            if c.world_from_cam0 is None or ref is None or seed is None:
+                self._ref.pop(c.map_id, None)
+                out.append(c)
+                continue
+            offset = c.world_from_cam0[:3, 3] - ref[:3, 3]
+            known = self._ref.get(c.map_id)
+            if known is None or known[0] != seed or known[1] != anchor_stamp:
+                seeded = tracker.seed_pose(c.map_id)
+                if seed == anchor_stamp and seeded is not None and c.map_id in at_anchor:
+                    known = (seed, anchor_stamp, seeded[:3, 3] - at_anchor[c.map_id][:3, 3],
+                             np.asarray(keyframe.odometry, np.float64)[:3, 3].copy())
+                else:  # tracked from an older keyframe: referenced here
+                    known = (seed, anchor_stamp, offset, odom[:3, 3].copy())
+                self._ref[c.map_id] = known
+            travelled = float(np.linalg.norm(odom[:3, 3] - known[3]))
+            drift = float(np.linalg.norm(offset - known[2]))
+            bound = cfg.max_drift_m + cfg.drift_per_m * travelled
+            if drift <= bound:
+                out.append(c)
+                continue
+            self._ref.pop(c.map_id, None)
+            dropped.append(c.map_id)
+            out.append(Candidate(map_id=c.map_id, world_from_cam0=None, stats={**c.stats, "drift_m": drift},
+                                 failure=f"tracking lost: tracks drifted {drift:.2f} m against the last keyframe moved "
+                                         f"by the odometry since they were seeded (bound {bound:.2f} m after "
+                                         f"{travelled:.1f} m)"))
+        return out, dropped
+
+
 def merge_keyframe(full: Sequence[Candidate], tracked: Sequence[Candidate]) -> list[Candidate]:
     """A keyframe's candidates: the full localization's, except where it failed and tracking did not."""
     return [f if f.world_from_cam0 is not None or t.world_from_cam0 is None else t for f, t in zip(full, tracked)]
@@ -236,6 +320,7 @@ class _Tracks:
     uv: list[np.ndarray]
     points: list[np.ndarray]
     seed_stamp_ns: int
+    seed_pose: np.ndarray | None = None  # the seeds' own pose at the keyframe (before they moved)
 
     def __len__(self) -> int:
         return sum(len(u) for u in self.uv)
@@ -291,6 +376,17 @@ class MapTracker:
         t = self._tracks.get(map_id)
         return len(t) if t is not None else 0
 
+    def seed_stamp(self, map_id: str) -> int | None:
+        """Stamp of the keyframe `map_id`'s tracks were seeded from (None: not tracked)."""
+        t = self._tracks.get(map_id)
+        return None if t is None else t.seed_stamp_ns
+
+    def seed_pose(self, map_id: str) -> np.ndarray | None:
+        """World-from-cam0 pose the seeds of `map_id`'s tracks gave at their keyframe (None: not tracked, or
+        too few seeds to solve)."""
+        t = self._tracks.get(map_id)
+        return None if t is None or t.seed_pose is None else t.seed_pose.copy()
+
     def drop(self, map_ids: Sequence[str]) -> None:
         """Forget these maps' tracks (they fail until the next keyframe re-seeds them)."""
         for mid in map_ids:
@@ -324,7 +420,8 @@ class MapTracker:
                  cur: tuple[np.ndarray, np.ndarray | None], extra: np.ndarray | None = None
                  ) -> tuple[dict[str, _Tracks], np.ndarray | None, np.ndarray | None]:
         """All maps' tracks moved one frame, in one flow call per camera; `extra` cam0 pixels ride along."""
-        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns) for mid, t in tracks.items()}
+        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns, seed_pose=t.seed_pose)
+               for mid, t in tracks.items()}
         moved_extra = kept_extra = None
         for c in (0, 1):
             if prev[c] is None or cur[c] is None:
@@ -351,12 +448,13 @@ class MapTracker:
     # ------------------------------------------------------------------ public stages
 
     def reseed(self, stamp_ns: int, seeds: Mapping[str, tuple[Sequence[np.ndarray], Sequence[np.ndarray]]], *,
-               newest_world_from_cam0: Mapping[str, np.ndarray] | None = None, max_chain: int = 5) -> int:
+               newest_world_from_cam0: Mapping[str, np.ndarray] | None = None, max_chain: int | None = None) -> int:
         """Replace maps' tracks with keyframe `stamp_ns`'s seeds ({map_id: ([uv0, uv1], [points0, points1])}),
         moved onto the newest frame; returns the frames they were carried over.
 
-        Up to `max_chain` frames late (or without a predicted pose) the seeds are moved through the
-        buffered images one frame at a time. Later, with a predicted pose of the newest frame per map
+        Up to `max_chain` frames late (default ``config.chain_frames``; or without a predicted pose) the
+        seeds are moved through the buffered images one frame at a time. Later, with a predicted pose of
+        the newest frame per map
         (`newest_world_from_cam0`, e.g. the keyframe pose moved by the odometry), each seed's map
         point is projected into the newest frame and that guess refined by one Lucas-Kanade step from
         the keyframe's own image (forward-backward checked): one flow call per camera, however late.
@@ -376,9 +474,11 @@ class MapTracker:
             fresh[mid] = _Tracks(uv=[np.asarray(u, np.float64).reshape(-1, 2) for u in uvs],
                                  points=[np.asarray(p, np.float64).reshape(-1, 3) for p in pts],
                                  seed_stamp_ns=int(stamp_ns))
+        for t in fresh.values():
+            t.seed_pose = self._seed_pose(t)
         frames = list(self._frames)
         late = len(frames) - 1 - i
-        if late > max_chain and newest_world_from_cam0:
+        if late > (self.config.chain_frames if max_chain is None else max_chain) and newest_world_from_cam0:
             fresh = self._transfer(fresh, frames[i][1:], frames[-1][1:], newest_world_from_cam0)
         else:
             for k in range(i + 1, len(frames)):
@@ -392,7 +492,8 @@ class MapTracker:
         """Tracks of a late keyframe moved straight onto the newest frame, from predicted poses (see reseed)."""
         import cv2
 
-        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns) for mid, t in tracks.items()}
+        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns, seed_pose=t.seed_pose)
+               for mid, t in tracks.items()}
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         for c, (cam, ext) in enumerate(((self.rig.cam0, np.eye(4)), (self.rig.cam1, self.rig.cam1_from_cam0))):
             starts, guesses, owners, points = [], [], [], []
@@ -493,6 +594,19 @@ class MapTracker:
             uv_a, uv_b = uv_a[inl], uv_b[inl]
         return TwoViewMatches(stamp_a_ns=stamp_a, stamp_b_ns=stamp_b, uv_a=uv_a, uv_b=uv_b)
 
+    def _seed_pose(self, t: _Tracks) -> np.ndarray | None:
+        """Pose of tracks at their own frame, solved as tracked frames are (None if it cannot be)."""
+        if len(t) < max(self.config.min_inliers, MIN_CORRESPONDENCES):
+            return None
+        try:
+            if len(t.uv[1]):
+                res = solve_generalized_pnp_ransac(t.uv, t.points, self.rig, self.config.pnp)
+            else:
+                res = solve_pnp_ransac(t.uv[0], t.points[0], self.rig.cam0, self.config.pnp)
+        except SolverError:
+            return None
+        return invert_transform(res.cam_from_world)
+
     def _solve(self, map_id: str) -> Candidate:
         """This map's pose from its tracks (tracks that are not inliers are dropped)."""
         t = self._tracks.get(map_id)
@@ -517,12 +631,13 @@ class MapTracker:
         parts = [inl[:n0], inl[n0:]] if len(t.uv[1]) else [inl, np.zeros(0, bool)]
         t.uv = [u[m] for u, m in zip(t.uv, parts)]
         t.points = [p[m] for p, m in zip(t.points, parts)]
+        pose = invert_transform(res.cam_from_world)
         stats.update(inliers_cam0=float(len(t.uv[0])), inliers_cam1=float(len(t.uv[1])),
                      inlier_error_px_median=float(np.median(res.errors_px[inl])) if inl.any() else float("nan"))
         if res.num_inliers < need:
             return Candidate(map_id=map_id, world_from_cam0=None, stats=stats,
                              failure=f"tracking lost: {res.num_inliers} tracked inliers < {need}")
-        return Candidate(map_id=map_id, world_from_cam0=invert_transform(res.cam_from_world),
+        return Candidate(map_id=map_id, world_from_cam0=pose,
                          num_inliers=res.num_inliers, uv_inliers=t.uv[0], points_in_world=t.points[0], stats=stats)
 
 

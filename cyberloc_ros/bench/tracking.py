@@ -4,7 +4,13 @@ The offline pipeline (:func:`cyberloc_ros.pipeline.run_batch`) runs once with ev
 localized fully (the paper's setting) and once per keyframe interval with
 :class:`~cyberloc_ros.tracking.TrackingConfig` (keyframes localized fully, gated and guided by
 the tracked prior; every other frame's candidates from optical-flow tracks of the maps' inliers).
-Reported per mode: recall of consensus and PGBA at every threshold, the gap to full
+The real-time modes emulate the graph at the recorded rate: each keyframe's result is applied a
+fixed number of frames after its own (``BatchConfig.keyframe_delay_frames``; the graph measures
+about 0.8-1.1 s, 8-11 frames at 10 Hz, on this machine), with the real-time checks of tracked
+poses, so a change of the real-time logic can be measured deterministically, without the graph's
+timing noise. ``streamed`` is what the graph publishes at once (online consensus window and
+fixed-lag refiner, :func:`cyberloc_ros.pipeline.stream_poses`).
+Reported per mode: recall of consensus, PGBA and streamed at every threshold, the gap to full
 localization in points, and CPU time per frame (process time of the localization stage, split
 into tracking per frame and full localization per keyframe). ``cpu_bound_fps_2_cores`` is
 2 / (CPU s per frame): an upper bound for a pipelined graph on two cores, not a measured rate
@@ -17,16 +23,21 @@ import json
 import os
 import time
 from pathlib import Path
+from dataclasses import replace
 from typing import Any, Callable, Sequence
 
 __all__ = ["format_markdown", "run_tracking_benchmark"]
 
 
-def _one(map_dirs: Sequence[Path], bag: Path, tracking: Any, gt_all: dict[int, Any]) -> dict[str, Any]:
+def _one(map_dirs: Sequence[Path], bag: Path, tracking: Any, gt_all: dict[int, Any], delay: int = 0,
+         localization: Any = None) -> dict[str, Any]:
     from cyberloc_ros.evaluation import evaluate_poses
-    from cyberloc_ros.pipeline import BatchConfig, localize_sequence, refine_sequence
+    from cyberloc_ros.pipeline import BatchConfig, localize_sequence, refine_sequence, stream_poses
 
-    cfg = BatchConfig(tracking=tracking, merged_baseline=False, variants=("PGBA",), progress=False)
+    cfg = BatchConfig(tracking=tracking, merged_baseline=False, variants=("PGBA",), progress=False,
+                      keyframe_delay_frames=delay)
+    if localization is not None:
+        cfg = replace(cfg, localization=localization)
     c0, w0 = time.process_time(), time.perf_counter()
     res = localize_sequence(map_dirs, bag, cfg)
     cpu_loc, wall_loc = time.process_time() - c0, time.perf_counter() - w0
@@ -35,6 +46,7 @@ def _one(map_dirs: Sequence[Path], bag: Path, tracking: Any, gt_all: dict[int, A
     n = max(len(res.stamps), 1)
     out: dict[str, Any] = {
         "keyframe_interval_s": None if tracking is None else tracking.keyframe_interval_s,
+        "keyframe_delay_frames": delay,
         "frames": len(res.stamps), "evaluated_frames": len(gt),
         "keyframes": int(res.timings_s.get("keyframes", len(res.stamps))),
         "localization_cpu_s_per_frame": cpu_loc / n, "localization_wall_s_per_frame": wall_loc / n,
@@ -43,8 +55,10 @@ def _one(map_dirs: Sequence[Path], bag: Path, tracking: Any, gt_all: dict[int, A
         "cpu_bound_fps_2_cores": 2.0 / (cpu_loc / n) if cpu_loc > 0 else None,
         "recall": {}, "median_rotation_error_deg": {},
     }
-    for method in ("consensus", "PGBA"):
-        r = evaluate_poses(method, res.poses_of(method), gt)
+    streamed = stream_poses(res, cfg)
+    for method, poses in (("consensus", res.poses_of("consensus")), ("PGBA", res.poses_of("PGBA")),
+                          ("streamed", streamed)):
+        r = evaluate_poses(method, poses, gt)
         out["recall"][method] = {f"{t:g}": v for t, v in r.recall.items()}
         out["median_rotation_error_deg"][method] = r.to_dict().get("rotation_error_deg", {}).get("median")
     return out
@@ -59,7 +73,10 @@ def format_markdown(result: dict[str, Any]) -> str:
              "|---|---|---|---|---|---|"]
 
     def name(m: dict[str, Any]) -> str:
-        return "full, every frame" if m["keyframe_interval_s"] is None else f"keyframe every {m['keyframe_interval_s']:g} s"
+        if m["keyframe_interval_s"] is None:
+            return "full, every frame"
+        late = m.get("keyframe_delay_frames", 0)
+        return f"keyframe every {m['keyframe_interval_s']:g} s" + (f", results {late} frames late" if late else "")
 
     def f(v: Any, nd: int = 3) -> str:
         return "-" if v is None else f"{v:.{nd}f}"
@@ -69,7 +86,7 @@ def format_markdown(result: dict[str, Any]) -> str:
                      f"{f(m['tracking_s_per_frame'])} | {f(m['keyframe_localization_s'], 2)} | "
                      f"{f(m['cpu_bound_fps_2_cores'], 1)} |")
     thresholds = list(modes[0]["recall"]["PGBA"])
-    for method in ("consensus", "PGBA"):
+    for method in ("consensus", "PGBA", "streamed"):
         lines += ["", f"{method} recall over {modes[0]['evaluated_frames']} ground-truth frames "
                   "(gap to full localization in points)", "",
                   "| threshold | " + " | ".join(name(m) for m in modes) + " |", "|---|" + "---|" * len(modes)]
@@ -85,9 +102,13 @@ def format_markdown(result: dict[str, Any]) -> str:
 
 def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "demo",
                            intervals: Sequence[float] = (0.5, 1.0), full: bool = True,
-                           echo: Callable[[str], None] | None = print) -> dict[str, Any]:
-    """Full localization and keyframe tracking at each interval on the synthetic benchmark; JSON + markdown."""
+                           delays: Sequence[int] = (9, 12), echo: Callable[[str], None] | None = print
+                           ) -> dict[str, Any]:
+    """Full localization and keyframe tracking at each interval on the synthetic benchmark, then the real-time
+    graph's stages emulated offline with keyframe results `delays` frames late (1 s interval, cam0
+    keyframes as at a real rate); JSON + markdown."""
     from cyberloc_ros.bench.data import prepare_synthetic
+    from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
     from cyberloc_ros.localization import load_maps
     from cyberloc_ros.session import load_session
     from cyberloc_ros.tracking import TrackingConfig
@@ -98,12 +119,15 @@ def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "dem
     gt_all = load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
     load_before = os.getloadavg()
     modes = []
-    for interval in ([None] if full else []) + list(intervals):
-        tracking = None if interval is None else TrackingConfig(keyframe_interval_s=float(interval))
-        modes.append(_one(maps, bag, tracking, gt_all))
+    runs = [(None, 0)] if full else []
+    runs += [(float(i), 0) for i in intervals] + [(1.0, int(d)) for d in delays]
+    for interval, delay in runs:
+        tracking = None if interval is None else TrackingConfig(keyframe_interval_s=interval)
+        cam0 = replace(LOCALIZATION_PRESETS["default"], keyframe_stereo=False) if delay else None
+        modes.append(_one(maps, bag, tracking, gt_all, delay, cam0))
         if echo:
             m = modes[-1]
-            echo(f"{'full' if interval is None else f'keyframe {interval:g} s'}: CPU {m['localization_cpu_s_per_frame']:.3f}"
+            echo(f"{'full' if interval is None else f'keyframe {interval:g} s, delay {delay}'}: CPU {m['localization_cpu_s_per_frame']:.3f}"
                  f" s/frame, PGBA @0.05/0.1 m {m['recall']['PGBA']['0.05']:.3f}/{m['recall']['PGBA']['0.1']:.3f}")
     result = {"query_bag": str(bag), "maps": [str(m) for m in maps], "preset": preset, "modes": modes,
               "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())}}

@@ -26,12 +26,16 @@ the tracks. Tracking never stops for a keyframe.
 * ``keyframe_wait`` false (real time): a keyframe is published at once from tracking; its full
   result, when it comes, re-seeds the tracks through the buffered images (at most
   ``max_carry_frames``; an older result only anchors the odometry prior). At most one keyframe
-  is outstanding. A map whose tracks did not survive the delay gets, on the next frame, the
+  is outstanding; one that comes due meanwhile is asked on the first frame after the result
+  (``keyframes_asked_late``). A map whose tracks did not survive the delay gets, on the next frame, the
   keyframe's pose moved there by the odometry (once per result, no inliers of that frame): a late
   measurement reaches the pose graph, which chains the following frames by the odometry.
-  A tracked pose farther than ``max_track_deviation_m`` (+ 2 % of the distance driven) from the
-  last keyframe's result moved by the odometry fails, and that map's tracks are dropped
-  (:func:`~cyberloc_ros.tracking.check_against_keyframe`).
+  A late result's seeds are moved through the buffered images frame by frame (up to the tracking
+  config's ``chain_frames``). A tracked pose farther than ``max_track_deviation_m`` (+ 2 % of the
+  distance driven) from the last keyframe's result moved by the odometry fails, and that map's
+  tracks are dropped (:func:`~cyberloc_ros.tracking.check_against_keyframe`); so does one whose
+  offset from that prediction changed by more than ``max_track_drift_m`` (+ 0.5 % of the distance
+  driven) since its tracks were seeded (:class:`~cyberloc_ros.tracking.TrackDrift`).
 
 A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
@@ -109,6 +113,7 @@ from cyberloc_ros.tracking import (
     KeyframeSchedule,
     MapTracker,
     OdometryAnchor,
+    TrackDrift,
     TrackedFrame,
     check_against_keyframe,
     keyframe_seeds,
@@ -261,10 +266,18 @@ class PnPNode(PipelineNode):
             self, "max_track_deviation_m", cfg.max_deviation_m or 0.0,
             "real time: a tracked pose farther than this (plus 2 % of the distance driven since) from the last "
             "keyframe moved by the odometry fails and its tracks are dropped; <= 0 disables the check"))
-        cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None)
+        drift = float(declare_parameter(
+            self, "max_track_drift_m", cfg.max_drift_m or 0.0,
+            "real time: a tracked pose whose offset from the last keyframe moved by the odometry changed by more "
+            "than this (plus 0.5 % of the distance driven) since its tracks were seeded fails and its tracks are "
+            "dropped; <= 0 disables the check"))
+        cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None,
+                                          max_drift_m=drift if drift > 0 else None)
+        self._drift = TrackDrift(cfg)
         self._anchor = OdometryAnchor(cfg.min_inliers)
         self._keyframe_anchor = OdometryAnchor(cfg.min_inliers)  # keyframe results only: checks tracked poses
         self._carry_pending = False   # a keyframe result anchored the odometry: carry it to the next frame
+        self._keyframe_owed = False   # a keyframe came due while one was outstanding
         self._odom: OrderedDict[int, np.ndarray] = OrderedDict()
         keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
         # A frame's images and odometry come from one source at one time: a short wait joins them.
@@ -416,6 +429,8 @@ class PnPNode(PipelineNode):
             self.diagnostics.count("tracking_restarts_gap")
             t.reset()
             self._schedule.reset()
+            self._drift.reset()
+            self._keyframe_owed = False
             if stamp <= last:
                 self._anchor.reset()
                 self._keyframe_anchor.reset()
@@ -441,20 +456,32 @@ class PnPNode(PipelineNode):
                          check_against_keyframe(tracked.candidates, self._keyframe_anchor, stamp, odom,
                                                 self.track_config))
         if drop:
-            self._tracker.drop(drop)
             self.diagnostics.count("tracked_poses_off_the_keyframe_odometry", len(drop))
+        if not self._wait:
+            checked, drifted = self._drift.check(checked, self._keyframe_anchor, stamp, odom, self._tracker)
+            self.diagnostics.count("tracked_poses_drifted", len(drifted))
+            drop = [*drop, *drifted]
+        if drop:
+            self._tracker.drop(drop)
             tracked = replace(tracked, candidates=tuple(checked))
         self.diagnostics.count("candidates_tracked", sum(c.world_from_cam0 is not None for c in tracked.candidates))
         self._anchor.update(stamp, tracked.candidates, odom)
         # Real time, with odometry in the drive: a keyframe needs its own, since its late result must anchor
         # the odometry prior (held keyframes are solved at once, as in the batch pipeline: any frame will do).
-        if self._schedule.is_keyframe(stamp, lost=tracking_lost(tracked.candidates),
-                                      eligible=self._wait or odom is not None or not self._odom_expected):
+        # A keyframe due while one is outstanding is owed: asked on the first frame after that result (a
+        # result slower than the interval would otherwise halve the keyframe rate).
+        eligible = self._wait or odom is not None or not self._odom_expected
+        if (self._schedule.is_keyframe(stamp, lost=tracking_lost(tracked.candidates), eligible=eligible)
+                or (self._keyframe_owed and eligible)):
             if self._wait or not self._requests:
+                if self._keyframe_owed:
+                    self.diagnostics.count("keyframes_asked_late")
+                self._keyframe_owed = False
                 self._ask(stamp, frame_id, tracked, t0, odom)
                 if self._wait:
                     return
-            else:
+            elif not self._keyframe_owed:
+                self._keyframe_owed = True
                 self.diagnostics.count("keyframes_skipped_busy")
         candidates = tracked.candidates
         if self._carry_pending:

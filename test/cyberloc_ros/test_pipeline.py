@@ -96,3 +96,31 @@ def test_tracked_batch_with_keyframe_stereo_off_matches_keyframes_with_cam0_only
     gt = {k: v for k, v in gt.items() if k in set(res.stamps)}
     pgba = evaluate_poses("PGBA", res.poses_of("PGBA"), gt)
     assert pgba.recall[0.1] >= 0.9 and pgba.recall[0.5] == 1.0
+
+
+def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
+        synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Path]) -> None:
+    import pytest
+
+    from cyberloc_ros.pipeline import localize_sequence, stream_poses
+    from cyberloc_ros.tracking import TrackingConfig, TrackingError
+
+    bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    cfg = BatchConfig(tracking=TrackingConfig(keyframe_interval_s=1.0), progress=False, variants=("PGBA",),
+                      merged_baseline=False, keyframe_delay_frames=3)
+    res = localize_sequence(list(tiny_maps.values()), bag, cfg)
+    first = next(i for i, f in enumerate(res.frames) if any(c.ok for c in f.candidates))
+    assert first >= 3  # nothing before the first keyframe's result comes in, 3 frames after it was asked
+    # Every candidate is tracked or carried by the odometry: no frame gets its own full localization.
+    assert all(c.stats.get("tracked") or "odometry_carried_s" in c.stats for f in res.frames for c in f.candidates
+               if c.ok)
+    assert res.timings_s["keyframes"] >= 3
+    streamed = stream_poses(res, cfg)
+    assert set(streamed) <= set(res.stamps) and min(streamed) >= res.stamps[first]
+    gt = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
+    gt = {k: v for k, v in gt.items() if k in set(res.stamps[first:])}
+    rec = evaluate_poses("streamed", streamed, gt)
+    assert rec.recall[0.1] >= 0.85 and rec.recall[0.2] == 1.0  # measured: 100 % at 0.1 m on 9 frames
+    with pytest.raises(TrackingError, match="keyframe_delay_frames"):
+        localize_sequence(list(tiny_maps.values()), bag, BatchConfig(tracking=TrackingConfig(), progress=False,
+                                                                     keyframe_delay_frames=-1))

@@ -104,7 +104,8 @@ def test_a_late_keyframe_is_carried_over_the_buffered_frames_to_the_newest() -> 
     for k in range(3):
         tracker.push(STAMPS[k], *_frame(POSES[k]))
     carried = tracker.reseed(STAMPS[0], {"mapA": _seeds(POSES[0], _frame(POSES[0])[0])})
-    assert carried == 2
+    assert carried == 2 and tracker.seed_stamp("mapA") == STAMPS[0]
+    _assert_pose_close(tracker.seed_pose("mapA"), POSES[0], metres=0.01, degrees=0.1)  # the seeds at their frame
     out = tracker.push(STAMPS[3], *_frame(POSES[3]))
     assert out.candidates[0].ok
     _assert_pose_close(out.candidates[0].world_from_cam0, POSES[3], metres=0.03, degrees=0.15)
@@ -246,3 +247,55 @@ def test_a_tracked_pose_that_left_the_keyframe_moved_by_the_odometry_fails_and_i
     assert drop == [] and far == later  # the bound grows with the odometry's drift
     off = TrackingConfig(max_deviation_m=None)
     assert check_against_keyframe(tracked, keyframe, 2_000_000_000, pose(10.0), off) == (tracked, [])
+
+
+def test_tracks_that_drift_from_the_keyframe_moved_by_the_odometry_fail_whatever_the_keyframe_error() -> None:
+    from cyberloc_ros.records import Candidate
+    from cyberloc_ros.tracking import OdometryAnchor, TrackDrift
+
+    def pose(x: float, y: float = 0.0) -> np.ndarray:
+        t = np.eye(4)
+        t[:2, 3] = x, y
+        return t
+
+    class Seeds:  # what TrackDrift reads of a MapTracker
+        def __init__(self, stamps: dict, poses: dict) -> None:
+            self.stamps, self.poses = stamps, poses
+
+        def seed_stamp(self, m: str) -> int | None:
+            return self.stamps.get(m)
+
+        def seed_pose(self, m: str) -> np.ndarray | None:
+            return self.poses.get(m)
+
+    cfg = TrackingConfig(max_drift_m=0.04, drift_per_m=0.005)
+    drift = TrackDrift(cfg)
+    keyframe = OdometryAnchor(min_inliers=15)
+    kf = 1_000_000_000
+    # The keyframe's result for map a is 0.3 m off to the side of its seeds' own pose (say the seeds are right).
+    keyframe.update(kf, [Candidate(map_id="a", world_from_cam0=pose(10.0, 0.3), num_inliers=300),
+                         Candidate(map_id="b", world_from_cam0=pose(10.0), num_inliers=200)], pose(0.0))
+    seeds = Seeds({"a": kf, "b": kf}, {"a": pose(10.0), "b": pose(10.0)})
+
+    def tracked(ya: float, yb: float, x: float) -> list[Candidate]:
+        return [Candidate(map_id="a", world_from_cam0=pose(x, ya), num_inliers=150),
+                Candidate(map_id="b", world_from_cam0=pose(x, yb), num_inliers=150)]
+
+    # 2 m on: a's tracked pose keeps its seeds' 0.3 m offset from the keyframe (no drift); b slid 3 cm: both kept.
+    out, drop = drift.check(tracked(0.0, 0.03, 12.0), keyframe, kf + 100_000_000, pose(2.0), seeds)
+    assert drop == [] and all(c.ok for c in out)
+    # 10 m on (bound 0.04 + 0.05 m): a slid 8 cm from its seeds' offset (kept), b 12 cm (fails, tracks go).
+    out, drop = drift.check(tracked(0.08, 0.12, 20.0), keyframe, kf + 500_000_000, pose(10.0), seeds)
+    assert drop == ["b"] and out[0].ok and not out[1].ok
+    assert "drifted 0.12 m" in out[1].failure and out[1].stats["drift_m"] == pytest.approx(0.12)
+    # Without odometry, or with the check off, nothing is checked.
+    assert drift.check(tracked(0.0, 5.0, 20.0), keyframe, kf + 600_000_000, None, seeds)[1] == []
+    off = TrackDrift(TrackingConfig(max_drift_m=None))
+    assert off.check(tracked(0.0, 5.0, 20.0), keyframe, kf + 600_000_000, pose(10.0), seeds)[1] == []
+    # A map tracked from an older keyframe than the anchor's is referenced on its first frame after it.
+    old = Seeds({"a": kf - 1_000_000_000}, {})
+    fresh = TrackDrift(cfg)
+    assert fresh.check(tracked(2.0, 0.0, 12.0)[:1], keyframe, kf + 100_000_000, pose(2.0), old)[1] == []
+    assert fresh.check(tracked(2.03, 0.0, 13.0)[:1], keyframe, kf + 200_000_000, pose(3.0), old)[1] == []
+    assert fresh.check(tracked(2.2, 0.0, 14.0)[:1], keyframe, kf + 300_000_000, pose(4.0), old)[1] == ["a"]
+

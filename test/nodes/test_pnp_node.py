@@ -304,9 +304,9 @@ def test_tracking_mode_gives_up_a_keyframe_after_its_timeout_and_goes_on(
 
 
 def _late_keyframe_result(ros_context: Any, executor: Any, spin: Callable[..., bool], frame: dict[str, Any], *,
-                          seeds: bool) -> tuple[PnPNode, TrackingHarness, list[int]]:
+                          seeds: bool, **params: Any) -> tuple[PnPNode, TrackingHarness, list[int]]:
     """Real time: frames s0 (the keyframe) and s1 published at once, then s0's full result comes in."""
-    node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False)
+    node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False, **params)
     for s in (s0, s1):
         harness.images(frame["session"], s)
     assert spin(executor, lambda: harness.done(s0, s1), TIMEOUT_S)
@@ -320,11 +320,53 @@ def _late_keyframe_result(ros_context: Any, executor: Any, spin: Callable[..., b
 def test_real_time_tracking_publishes_at_once_and_a_late_keyframe_result_reseeds_through_buffered_frames(
         ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
     frame = track_frame
-    node, harness, (_, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True)
+    # The tiny scene's map points are tens of centimetres off, so its tracked pose moves by decimetres against
+    # the keyframe's as tracks drop out: the drift check (next test) is off here.
+    node, harness, (_, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
+                                                      max_track_drift_m=0.0)
     assert node.diagnostics.counts["keyframe_frames_carried"] == 1  # s0's seeds moved onto s1
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
+    assert len(harness.got[CANDIDATE_INLIERS][s2]) > 0  # tracked: this frame's own inliers
     assert _error_m(harness.got[CANDIDATES][s2], harness.got[CANDIDATE_INLIERS][s2], frame, s2) < 0.2
+
+
+def test_real_time_a_keyframe_due_while_one_is_outstanding_is_asked_on_the_first_frame_after_its_result(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    # s1 is due (nothing tracked yet) while s0 is outstanding; s2 is not due by the schedule (100 s interval)
+    # and is tracked, but it is the first frame after s0's result: it takes the owed keyframe.
+    node, harness, (_, s1, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
+                                                       max_track_drift_m=0.0)
+    assert node.diagnostics.counts["keyframes_skipped_busy"] == 1
+    harness.images(frame["session"], s2)
+    assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
+    assert spin(executor, lambda: s2 in harness.got[KEYFRAMES], TIMEOUT_S)
+    assert s1 not in harness.got[KEYFRAMES] and node.diagnostics.counts["keyframes_asked_late"] == 1
+    assert len(harness.got[KEYFRAMES][s2]) > 0  # with its tracked pose as the prior
+
+
+def test_real_time_a_tracked_pose_that_drifted_from_its_seeds_fails_and_the_keyframe_comes_by_odometry(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    # With the default bound: on the tiny scene s2's tracked pose moved 0.25 m against the keyframe's pose
+    # carried by the odometry since its seeds (bound about 0.12 m): it fails, its tracks go, and the map's
+    # candidate is the keyframe's result moved to s2 instead.
+    node, harness, (s0, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True)
+    harness.images(frame["session"], s2)
+    assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
+    assert node.diagnostics.counts["tracked_poses_drifted"] == 1
+    assert node._tracker.num_tracks(frame["maps"][0].map_id) == 0
+    rows = harness.got[CANDIDATES][s2]
+    assert len(harness.got[CANDIDATE_INLIERS][s2]) == 0
+    assert node.diagnostics.counts["keyframe_poses_carried_by_odometry"] >= 1
+    odo = frame["session"].odom_from_cam0
+    got = {c.map_id: c for c in candidates_from_tables(rows, harness.got[CANDIDATE_INLIERS][s2],
+                                                       [m.map_id for m in frame["maps"]])}
+    for e in frame["expected"]:
+        if e.ok:
+            moved = e.world_from_cam0 @ np.linalg.solve(odo[s0], odo[s2])
+            np.testing.assert_allclose(got[e.map_id].world_from_cam0, moved, atol=1e-6)
 
 
 def test_real_time_a_late_keyframe_result_without_surviving_tracks_reaches_the_next_frame_by_odometry(
