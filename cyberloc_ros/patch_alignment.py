@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["AlignmentConfig", "align_patches", "refine_track_observations"]
+__all__ = ["AlignmentConfig", "align_patches", "align_patches_many", "refine_track_observations"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -26,7 +26,11 @@ class AlignmentConfig:
     iterations: int = 15
     max_shift_px: float = 3.0  # a refined position farther than this from the detection is rejected
     min_ncc: float = 0.7  # Gaussian-weighted normalised cross-correlation after alignment (0.8 loses night views)
-    chunk: int = 4000
+    chunk: int = 4000  # observations aligned in one batch
+    atlas_frames: int = 16  # ... of at most this many target frames
+
+
+_PAD_PX = 48  # border of every frame in a batch's atlas: a patch may reach this far outside its image
 
 
 def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -34,6 +38,66 @@ def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
     return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REFLECT)
+
+
+def _padded_channels(img: np.ndarray) -> np.ndarray:
+    """(3, H+2p, W+2p) float32: intensity and central-difference gradients, border-reflected by `_PAD_PX`.
+
+    Sampling it inside the border gives what sampling the unpadded image and its gradient images
+    with BORDER_REFLECT gives, so frames can share one atlas (one remap call per iteration)."""
+    import cv2
+
+    b = np.asarray(img, np.float32)
+    gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=1) * 0.5  # central differences
+    gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=1) * 0.5
+    return np.stack([cv2.copyMakeBorder(c, _PAD_PX, _PAD_PX, _PAD_PX, _PAD_PX, cv2.BORDER_REFLECT) for c in (b, gx, gy)])
+
+
+class _Patch:
+    """The (2h+1)^2 pixel offsets of a patch, their Gaussian weights, and index tables of the normal equations.
+
+    The Jacobian row of parameter a (warp m00, m10, m01, m11, tx, ty, gain, bias) at a pixel is
+    f_a * m_a, f in (Ix, Iy, -T, -1), m in (1, ox, oy). Every entry of J^T W J and J^T W r is
+    then one weighted pixel sum of a product of two f (or f and the residual) times a monomial in
+    (ox, oy): one (n*11, P) x (P, 6) matrix product per iteration instead of n (8, P) x (P, 8) ones.
+    """
+
+    # (f, m) of the 8 parameters; f: 0 Ix, 1 Iy, 2 -T, 3 -1; m: 0 one, 1 ox, 2 oy.
+    _F = (0, 1, 0, 1, 0, 1, 2, 3)
+    _M = (1, 1, 2, 2, 0, 0, 0, 0)
+
+    def __init__(self, half_size_px: int) -> None:
+        o = np.arange(-half_size_px, half_size_px + 1, dtype=np.float32)
+        self.ox, self.oy = (g.ravel() for g in np.meshgrid(o, o))
+        sigma = half_size_px / 1.5
+        self.w = np.exp(-(self.ox**2 + self.oy**2) / (2 * sigma**2)).astype(np.float32)
+        ox, oy = self.ox, self.oy
+        # Weighted monomials: 1, ox, oy, ox^2, ox*oy, oy^2.
+        self.mono = np.ascontiguousarray(np.stack([np.ones_like(ox), ox, oy, ox * ox, ox * oy, oy * oy], 1)
+                                         * self.w[:, None], np.float32)
+        mono_of = {(0, 0): 0, (0, 1): 1, (0, 2): 2, (1, 1): 3, (1, 2): 4, (2, 2): 5}
+        # Products sampled per pixel (rows of the per-iteration stack): Ix^2, IxIy, Iy^2, IxT, IyT, Ix, Iy,
+        # then Ix r, Iy r, T r, r. Products of the template with itself (T^2, T, 1) are fixed per patch and
+        # come after the 11 x 6 sums as three constant columns (66, 67, 68).
+        prod_of = {(0, 0): (0, 1.0), (0, 1): (1, 1.0), (1, 1): (2, 1.0), (0, 2): (3, -1.0), (1, 2): (4, -1.0),
+                   (0, 3): (5, -1.0), (1, 3): (6, -1.0)}
+        const_of = {(2, 2): 66, (2, 3): 67, (3, 3): 68}
+        self.h_index = np.zeros(64, np.int64)
+        self.h_sign = np.zeros(64, np.float64)
+        for a in range(8):
+            for b in range(8):
+                fa, fb = sorted((self._F[a], self._F[b]))
+                k = a * 8 + b
+                if (fa, fb) in const_of:
+                    self.h_index[k], self.h_sign[k] = const_of[(fa, fb)], 1.0
+                else:
+                    row, sign = prod_of[(fa, fb)]
+                    self.h_index[k] = row * 6 + mono_of[tuple(sorted((self._M[a], self._M[b])))]
+                    self.h_sign[k] = sign
+        g_row = (7, 8, 9, 10)
+        g_sign = (1.0, 1.0, -1.0, -1.0)
+        self.g_index = np.array([g_row[self._F[a]] * 6 + self._M[a] for a in range(8)], np.int64)
+        self.g_sign = np.array([g_sign[self._F[a]] for a in range(8)], np.float64)
 
 
 def align_patches(img_ref: np.ndarray, img: np.ndarray, uv_ref: np.ndarray, uv_init: np.ndarray,
@@ -44,38 +108,98 @@ def align_patches(img_ref: np.ndarray, img: np.ndarray, uv_ref: np.ndarray, uv_i
     Starts at `uv_init` with an isotropic scale `scale_init` (N,) (size in `img` / size in
     `img_ref`, 1 when None) and fits a 6-parameter affine warp plus gain and bias.
     """
-    import cv2
-
-    cfg = config or AlignmentConfig()
     uv_ref = np.asarray(uv_ref, np.float64)
     uv_init = np.asarray(uv_init, np.float64)
     if uv_ref.shape != uv_init.shape or uv_ref.ndim != 2 or uv_ref.shape[1] != 2:
         raise ValueError(f"{uv_ref.shape=} {uv_init.shape=} but expected two (N, 2) arrays")
+    frames = (img_ref, img)
+    zeros = np.zeros(len(uv_ref), np.int64)
+    return align_patches_many(frames.__getitem__, zeros, zeros + 1, uv_ref, uv_init, scale_init, config)
+
+
+def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndarray, frame: np.ndarray,
+                       uv_ref: np.ndarray, uv_init: np.ndarray, scale_init: np.ndarray | None = None,
+                       config: AlignmentConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`align_patches` for many frame pairs at once: patch `uv_ref[i]` of frame `ref_frame[i]` found in `frame[i]`.
+
+    `image_of(f)` returns frame f's (H, W) uint8 image (all of one size). The observations are
+    aligned in batches of about `config.chunk`, sorted by target frame; each batch samples all its
+    target frames through one atlas, so the cost does not grow with the number of frame pairs.
+    Returns positions (N, 2) and an ok mask (N,), as `align_patches`.
+    """
+    cfg = config or AlignmentConfig()
+    uv_ref = np.asarray(uv_ref, np.float64)
+    uv_init = np.asarray(uv_init, np.float64)
+    ref_frame = np.asarray(ref_frame, np.int64)
+    frame = np.asarray(frame, np.int64)
     n = len(uv_ref)
+    if (uv_ref.shape != uv_init.shape or uv_ref.ndim != 2 or uv_ref.shape[1] != 2
+            or ref_frame.shape != (n,) or frame.shape != (n,)):
+        raise ValueError(f"{uv_ref.shape=} {uv_init.shape=} {ref_frame.shape=} {frame.shape=} but expected "
+                         "(N, 2), (N, 2), (N,), (N,)")
     out = uv_init.copy()
     ok = np.zeros(n, bool)
     if n == 0:
         return out, ok
-    a = np.asarray(img_ref, np.float32)
-    b = np.asarray(img, np.float32)
-    gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=1) * 0.5  # central differences
-    gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=1) * 0.5
-    o = np.arange(-cfg.half_size_px, cfg.half_size_px + 1, dtype=np.float32)
-    ox, oy = (g.ravel() for g in np.meshgrid(o, o))
-    sigma = cfg.half_size_px / 1.5
-    w = np.exp(-(ox**2 + oy**2) / (2 * sigma**2)).astype(np.float32)
     scale = np.ones(n) if scale_init is None else np.clip(np.asarray(scale_init, np.float64), 0.25, 4.0)
-    for s0 in range(0, n, cfg.chunk):
-        sl = slice(s0, min(n, s0 + cfg.chunk))
-        out[sl], ok[sl] = _align_chunk(a, b, gx, gy, uv_ref[sl], uv_init[sl], scale[sl], ox, oy, w, cfg)
+    patch = _Patch(cfg.half_size_px)
+    order = np.lexsort((ref_frame, frame))
+    max_slots = max(1, cfg.atlas_frames)
+    refs: dict[int, np.ndarray] = {}  # float32 reference images, a bounded cache
+    padded: dict[int, np.ndarray] = {}
+    pos = 0
+    while pos < n:
+        # One batch: up to `chunk` observations of at most `atlas_frames` consecutive target frames.
+        stop = min(n, pos + cfg.chunk)
+        fr_sorted = frame[order[pos:stop]]
+        uniq = np.unique(fr_sorted)
+        if len(uniq) > max_slots:
+            stop = pos + int(np.searchsorted(fr_sorted, uniq[max_slots]))
+            uniq = uniq[:max_slots]
+        idx = order[pos:stop]
+        pos = stop
+        for f in list(padded):
+            if f not in uniq:
+                del padded[f]
+        for f in uniq:
+            if int(f) not in padded:
+                padded[int(f)] = _padded_channels(image_of(int(f)))
+        atlas = padded[int(uniq[0])] if len(uniq) == 1 else np.concatenate([padded[int(f)] for f in uniq], axis=1)
+        slot = np.searchsorted(uniq, frame[idx])
+        tpl = np.empty((len(idx), len(patch.ox)), np.float32)
+        rf = ref_frame[idx]
+        grp_order = np.argsort(rf, kind="stable")
+        bounds = np.flatnonzero(np.diff(rf[grp_order])) + 1
+        for grp in np.split(grp_order, bounds):
+            f = int(rf[grp[0]])
+            if f not in refs:
+                if len(refs) >= 64:
+                    refs.clear()
+                refs[f] = np.asarray(image_of(f), np.float32)
+            u = uv_ref[idx[grp]]
+            tpl[grp] = _sample(refs[f], u[:, 0:1] + patch.ox[None], u[:, 1:2] + patch.oy[None])
+        out[idx], ok[idx] = _align_batch(atlas, slot, tpl, uv_init[idx], scale[idx], patch, cfg)
     return out, ok
 
 
-def _align_chunk(a: np.ndarray, b: np.ndarray, gx: np.ndarray, gy: np.ndarray, uv_ref: np.ndarray,
-                 uv_init: np.ndarray, scale: np.ndarray, ox: np.ndarray, oy: np.ndarray, w: np.ndarray,
-                 cfg: AlignmentConfig) -> tuple[np.ndarray, np.ndarray]:
-    n = len(uv_ref)
-    tpl = _sample(a, uv_ref[:, 0:1] + ox[None], uv_ref[:, 1:2] + oy[None])  # (n, P)
+def _align_batch(atlas: np.ndarray, slot: np.ndarray, tpl: np.ndarray, uv_init: np.ndarray, scale: np.ndarray,
+                 patch: _Patch, cfg: AlignmentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton on an affine warp plus gain and bias for every template `tpl` (n, P) of one batch."""
+    import cv2
+
+    ox, oy, w = patch.ox, patch.oy, patch.w
+    n = len(tpl)
+    slot_h = atlas.shape[1] // (int(slot.max()) + 1) if n else 0
+    h_img, w_img = slot_h - 2 * _PAD_PX, atlas.shape[2] - 2 * _PAD_PX
+    y_slot = (slot * slot_h + _PAD_PX).astype(np.float64)[:, None]
+
+    def sample(xb: np.ndarray, yb: np.ndarray, rows: np.ndarray, channels: int = 3) -> list[np.ndarray]:
+        # Clipped to the frame's own padded slot (a patch that far out has diverged and is rejected).
+        xs = np.clip(xb, -_PAD_PX, w_img - 1 + _PAD_PX) + _PAD_PX
+        ys = np.clip(yb, -_PAD_PX, h_img - 1 + _PAD_PX) + y_slot[rows]
+        xs, ys = xs.astype(np.float32), ys.astype(np.float32)
+        return [cv2.remap(c, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for c in atlas[:channels]]
+
     m = np.zeros((n, 2, 2))
     m[:, 0, 0] = scale
     m[:, 1, 1] = scale
@@ -83,21 +207,36 @@ def _align_chunk(a: np.ndarray, b: np.ndarray, gx: np.ndarray, gy: np.ndarray, u
     gain = np.ones(n)
     bias = np.zeros(n)
     active = np.ones(n, bool)
+    tpl_const = np.stack([(w * tpl * tpl).sum(1), (w * tpl).sum(1), np.full(n, w.sum())], 1).astype(np.float64)
+    n_px = len(ox)
+    eye = 1e-6 * np.eye(8)
     for _ in range(cfg.iterations):
         idx = np.flatnonzero(active)
         if len(idx) == 0:
             break
+        k = len(idx)
         mi, ti, tp = m[idx], t[idx], tpl[idx]
         xb = ti[:, 0:1] + mi[:, 0, 0:1] * ox + mi[:, 0, 1:2] * oy
         yb = ti[:, 1:2] + mi[:, 1, 0:1] * ox + mi[:, 1, 1:2] * oy
-        ib, ix, iy = _sample(b, xb, yb), _sample(gx, xb, yb), _sample(gy, xb, yb)
-        r = ib - (gain[idx, None] * tp + bias[idx, None]).astype(np.float32)
-        jac = np.empty((len(idx), 8, len(ox)), np.float32)
-        jac[:, 0], jac[:, 1], jac[:, 2], jac[:, 3] = ix * ox, iy * ox, ix * oy, iy * oy
-        jac[:, 4], jac[:, 5], jac[:, 6], jac[:, 7] = ix, iy, -tp, -1.0
-        jw = jac * w
-        h = (jw @ jac.transpose(0, 2, 1)).astype(np.float64) + 1e-6 * np.eye(8)
-        g = (jw @ r[..., None])[..., 0].astype(np.float64)
+        ib, ix, iy = sample(xb, yb, idx)
+        q = np.empty((k, 11, n_px), np.float32)
+        np.multiply(ix, ix, out=q[:, 0])
+        np.multiply(ix, iy, out=q[:, 1])
+        np.multiply(iy, iy, out=q[:, 2])
+        np.multiply(ix, tp, out=q[:, 3])
+        np.multiply(iy, tp, out=q[:, 4])
+        q[:, 5] = ix
+        q[:, 6] = iy
+        r = q[:, 10]
+        np.subtract(ib, (gain[idx, None] * tp + bias[idx, None]).astype(np.float32), out=r)
+        np.multiply(ix, r, out=q[:, 7])
+        np.multiply(iy, r, out=q[:, 8])
+        np.multiply(tp, r, out=q[:, 9])
+        sums = np.empty((k, 69))
+        sums[:, :66] = (q.reshape(k * 11, n_px) @ patch.mono).reshape(k, 66)
+        sums[:, 66:] = tpl_const[idx]
+        h = (sums[:, patch.h_index] * patch.h_sign).reshape(k, 8, 8) + eye
+        g = sums[:, patch.g_index] * patch.g_sign
         try:
             d = -np.linalg.solve(h, g[..., None])[..., 0]
         except np.linalg.LinAlgError:
@@ -114,12 +253,11 @@ def _align_chunk(a: np.ndarray, b: np.ndarray, gx: np.ndarray, gy: np.ndarray, u
                        & (np.linalg.norm(t[idx] - uv_init[idx], axis=1) <= 2 * cfg.max_shift_px))
     xb = t[:, 0:1] + m[:, 0, 0:1] * ox + m[:, 0, 1:2] * oy
     yb = t[:, 1:2] + m[:, 1, 0:1] * ox + m[:, 1, 1:2] * oy
-    ib = _sample(b, xb, yb)
+    ib = sample(xb, yb, np.arange(n), 1)[0]
     im = ib - (w * ib).sum(1, keepdims=True) / w.sum()
     tm = tpl - (w * tpl).sum(1, keepdims=True) / w.sum()
     ncc = (w * im * tm).sum(1) / np.sqrt((w * im**2).sum(1) * (w * tm**2).sum(1) + 1e-9)
     det = np.linalg.det(m)
-    h_img, w_img = b.shape
     inside = (t[:, 0] >= 0) & (t[:, 1] >= 0) & (t[:, 0] <= w_img - 1) & (t[:, 1] <= h_img - 1)
     ok = (np.all(np.isfinite(t), axis=1) & inside & (np.linalg.norm(t - uv_init, axis=1) <= cfg.max_shift_px)
           & (det > 0.1) & (det < 10.0) & (ncc >= cfg.min_ncc))
@@ -153,22 +291,8 @@ def refine_track_observations(image_of: Callable[[int], np.ndarray], obs_point: 
         return uv, keep
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where((depth[todo] > 0) & (depth[ref[todo]] > 0), depth[ref[todo]] / depth[todo], 1.0)
-    pair_key = obs_frame[ref[todo]] * (int(obs_frame.max()) + 1) + obs_frame[todo]
-    grp_order = np.argsort(pair_key, kind="stable")
-    bounds = np.flatnonzero(np.diff(pair_key[grp_order])) + 1
-    cache: dict[int, np.ndarray] = {}
-
-    def img(f: int) -> np.ndarray:
-        if f not in cache:
-            if len(cache) > 64:
-                cache.clear()
-            cache[f] = image_of(f)
-        return cache[f]
-
-    for grp in np.split(grp_order, bounds):
-        obs = todo[grp]
-        fr, fo = int(obs_frame[ref[obs[0]]]), int(obs_frame[obs[0]])
-        new_uv, ok = align_patches(img(fr), img(fo), uv[ref[obs]], uv[obs], scale[grp], config)
-        uv[obs] = new_uv
-        keep[obs] = ok
+    new_uv, ok = align_patches_many(image_of, obs_frame[ref[todo]], obs_frame[todo], uv[ref[todo]], uv[todo], scale,
+                                    config)
+    uv[todo] = new_uv
+    keep[todo] = ok
     return uv, keep
