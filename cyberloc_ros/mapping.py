@@ -403,26 +403,28 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
             kp = feats[k].keypoints
             gidx = offsets[k] + np.arange(len(kp))
             joined = np.full(len(kp), -1, np.int64)
+            nn = np.full(len(kp), -1, np.int64)
             if len(active_uv) and len(kp):
-                d = np.linalg.norm(kp[:, None, :] - active_uv[None, :, :], axis=2)
-                nn = d.argmin(axis=1)
-                close = d[np.arange(len(kp)), nn] < cfg.slam_merge_radius_px
+                from scipy.spatial import cKDTree
+
+                dist, near = cKDTree(active_uv).query(kp, distance_upper_bound=2 * cfg.slam_merge_radius_px)
+                close = np.flatnonzero(np.isfinite(dist))
+                near = near[close]
+                dist = np.linalg.norm(kp[close] - active_uv[near], axis=1)  # as float32, like the pixels
+                within = dist < cfg.slam_merge_radius_px
+                close, near, dist = close[within], near[within], dist[within]
                 # One keypoint per track: the nearest wins.
-                order = np.argsort(d[np.arange(len(kp)), nn])
-                taken: set[int] = set()
-                for i in order:
-                    if close[i] and int(nn[i]) not in taken:
-                        taken.add(int(nn[i]))
-                        joined[i] = active_id[nn[i]]
-            # The keyframe's observation of a joined track is its (detected) keypoint.
+                by_dist = np.argsort(dist, kind="stable")
+                _, first = np.unique(near[by_dist], return_index=True)
+                win = by_dist[first]
+                nn[close[win]] = near[win]
+                joined[close[win]] = active_id[near[win]]
+            # The keyframe's observation of a joined track is its (detected) keypoint (the tracked
+            # observations of this frame are the active tracks, in order).
             if obs_t and len(obs_t[-1]) and obs_f[-1][0] == f:
-                last_t, last_key = obs_t[-1], obs_key_kp[-1]
-                pos = {int(t): i for i, t in enumerate(last_t)}
-                for i in np.flatnonzero(joined >= 0):
-                    j = pos.get(int(joined[i]))
-                    if j is not None:
-                        obs_uv[-1][j] = kp[i]
-                        last_key[j] = gidx[i]
+                j = np.flatnonzero(joined >= 0)
+                obs_uv[-1][nn[j]] = kp[j]
+                obs_key_kp[-1][nn[j]] = gidx[j]
             new = np.flatnonzero(joined < 0)
             room = max(0, cfg.slam_max_tracks - len(active_id))
             new = new[:room]

@@ -5,11 +5,17 @@ physical point disagree by about half a pixel from view to view, mostly because 
 changes fast under forward motion. Along the epipolar line that disagreement is invisible to the
 reprojection error yet becomes depth error. Aligning the patch around each track's reference
 observation (its first view) with every other view under an affine warp with gain and bias
-(Lucas-Kanade, Gauss-Newton, batched per frame pair) makes all observations of a track refer to
+(inverse-compositional Lucas-Kanade, Gauss-Newton) makes all observations of a track refer to
 the reference pixel's surface point, to about 0.2 px on the synthetic renders.
+
+A map build aligns millions of observations, so the work is batched across frame pairs: the
+observations are sorted by target frame, a batch samples all its target frames through one
+atlas image (one remap call per iteration), and the inverse-compositional form keeps the normal
+equations on the template, fixed per observation (one (8, P) product per iteration).
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Callable
 
@@ -26,78 +32,56 @@ class AlignmentConfig:
     iterations: int = 15
     max_shift_px: float = 3.0  # a refined position farther than this from the detection is rejected
     min_ncc: float = 0.7  # Gaussian-weighted normalised cross-correlation after alignment (0.8 loses night views)
-    chunk: int = 4000  # observations aligned in one batch
+    chunk: int = 1024  # observations aligned in one batch (its (8, P) operators stay in cache)
     atlas_frames: int = 16  # ... of at most this many target frames
 
 
-_PAD_PX = 48  # border of every frame in a batch's atlas: a patch may reach this far outside its image
+_PAD_PX = 48  # border of every target frame in an atlas; a patch reaching farther out has diverged
+_REF_CACHE = 128  # reference frames (float32, 1.3 MB each at 800 x 400) kept between batches
 
 
-def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def _padded(img: np.ndarray) -> np.ndarray:
+    """(H+2p, W+2p) float32 intensities, border-reflected by `_PAD_PX`: sampling inside the border gives
+    what sampling the unpadded image with BORDER_REFLECT gives, so frames can share one atlas."""
     import cv2
 
-    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REFLECT)
+    return cv2.copyMakeBorder(np.asarray(img, np.float32), _PAD_PX, _PAD_PX, _PAD_PX, _PAD_PX, cv2.BORDER_REFLECT)
 
 
-def _padded_channels(img: np.ndarray) -> np.ndarray:
-    """(3, H+2p, W+2p) float32: intensity and central-difference gradients, border-reflected by `_PAD_PX`.
+def _templates(img: np.ndarray, uv: np.ndarray, patch: "_Patch") -> np.ndarray:
+    """(3, N, P) float32: intensities and central-difference gradients (x, y) of the patches around `uv` (N, 2).
 
-    Sampling it inside the border gives what sampling the unpadded image and its gradient images
-    with BORDER_REFLECT gives, so frames can share one atlas (one remap call per iteration)."""
+    One bilinear sample of the patch grid grown by a pixel; the differences of neighbouring samples
+    are the bilinear samples of the image's central differences."""
     import cv2
 
-    b = np.asarray(img, np.float32)
-    gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=1) * 0.5  # central differences
-    gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=1) * 0.5
-    return np.stack([cv2.copyMakeBorder(c, _PAD_PX, _PAD_PX, _PAD_PX, _PAD_PX, cv2.BORDER_REFLECT) for c in (b, gx, gy)])
+    h = patch.half_size_px + 1
+    o = np.arange(-h, h + 1, dtype=np.float32)
+    xs = (uv[:, 0:1] + o).astype(np.float32)
+    ys = (uv[:, 1:2] + o).astype(np.float32)
+    n, side = len(uv), len(o)
+    grid_x = np.ascontiguousarray(np.broadcast_to(xs[:, None, :], (n, side, side))).reshape(n, -1)
+    grid_y = np.ascontiguousarray(np.broadcast_to(ys[:, :, None], (n, side, side))).reshape(n, -1)
+    grid = cv2.remap(img, grid_x, grid_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).reshape(n, side, side)
+    out = np.empty((3, n, side - 2, side - 2), np.float32)
+    out[0] = grid[:, 1:-1, 1:-1]
+    np.subtract(grid[:, 1:-1, 2:], grid[:, 1:-1, :-2], out=out[1])
+    np.subtract(grid[:, 2:, 1:-1], grid[:, :-2, 1:-1], out=out[2])
+    out[1:] *= 0.5
+    return out.reshape(3, n, -1)
 
 
 class _Patch:
-    """The (2h+1)^2 pixel offsets of a patch, their Gaussian weights, and index tables of the normal equations.
-
-    The Jacobian row of parameter a (warp m00, m10, m01, m11, tx, ty, gain, bias) at a pixel is
-    f_a * m_a, f in (Ix, Iy, -T, -1), m in (1, ox, oy). Every entry of J^T W J and J^T W r is
-    then one weighted pixel sum of a product of two f (or f and the residual) times a monomial in
-    (ox, oy): one (n*11, P) x (P, 6) matrix product per iteration instead of n (8, P) x (P, 8) ones.
-    """
-
-    # (f, m) of the 8 parameters; f: 0 Ix, 1 Iy, 2 -T, 3 -1; m: 0 one, 1 ox, 2 oy.
-    _F = (0, 1, 0, 1, 0, 1, 2, 3)
-    _M = (1, 1, 2, 2, 0, 0, 0, 0)
+    """The (2h+1)^2 pixel offsets of a patch and their Gaussian weights."""
 
     def __init__(self, half_size_px: int) -> None:
         o = np.arange(-half_size_px, half_size_px + 1, dtype=np.float32)
         self.ox, self.oy = (g.ravel() for g in np.meshgrid(o, o))
         sigma = half_size_px / 1.5
         self.w = np.exp(-(self.ox**2 + self.oy**2) / (2 * sigma**2)).astype(np.float32)
-        ox, oy = self.ox, self.oy
-        # Weighted monomials: 1, ox, oy, ox^2, ox*oy, oy^2.
-        self.mono = np.ascontiguousarray(np.stack([np.ones_like(ox), ox, oy, ox * ox, ox * oy, oy * oy], 1)
-                                         * self.w[:, None], np.float32)
-        mono_of = {(0, 0): 0, (0, 1): 1, (0, 2): 2, (1, 1): 3, (1, 2): 4, (2, 2): 5}
-        # Products sampled per pixel (rows of the per-iteration stack): Ix^2, IxIy, Iy^2, IxT, IyT, Ix, Iy,
-        # then Ix r, Iy r, T r, r. Products of the template with itself (T^2, T, 1) are fixed per patch and
-        # come after the 11 x 6 sums as three constant columns (66, 67, 68).
-        prod_of = {(0, 0): (0, 1.0), (0, 1): (1, 1.0), (1, 1): (2, 1.0), (0, 2): (3, -1.0), (1, 2): (4, -1.0),
-                   (0, 3): (5, -1.0), (1, 3): (6, -1.0)}
-        const_of = {(2, 2): 66, (2, 3): 67, (3, 3): 68}
-        self.h_index = np.zeros(64, np.int64)
-        self.h_sign = np.zeros(64, np.float64)
-        for a in range(8):
-            for b in range(8):
-                fa, fb = sorted((self._F[a], self._F[b]))
-                k = a * 8 + b
-                if (fa, fb) in const_of:
-                    self.h_index[k], self.h_sign[k] = const_of[(fa, fb)], 1.0
-                else:
-                    row, sign = prod_of[(fa, fb)]
-                    self.h_index[k] = row * 6 + mono_of[tuple(sorted((self._M[a], self._M[b])))]
-                    self.h_sign[k] = sign
-        g_row = (7, 8, 9, 10)
-        g_sign = (1.0, 1.0, -1.0, -1.0)
-        self.g_index = np.array([g_row[self._F[a]] * 6 + self._M[a] for a in range(8)], np.int64)
-        self.g_sign = np.array([g_sign[self._F[a]] for a in range(8)], np.float64)
+        self.sqrt_w = np.sqrt(self.w)
+        self.basis = np.stack([np.ones_like(self.ox), self.ox, self.oy])  # (3, P): patch positions by one product
+        self.half_size_px = half_size_px
 
 
 def align_patches(img_ref: np.ndarray, img: np.ndarray, uv_ref: np.ndarray, uv_init: np.ndarray,
@@ -122,11 +106,12 @@ def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndar
                        config: AlignmentConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """`align_patches` for many frame pairs at once: patch `uv_ref[i]` of frame `ref_frame[i]` found in `frame[i]`.
 
-    `image_of(f)` returns frame f's (H, W) uint8 image (all of one size). The observations are
-    aligned in batches of about `config.chunk`, sorted by target frame; each batch samples all its
-    target frames through one atlas, so the cost does not grow with the number of frame pairs.
-    Returns positions (N, 2) and an ok mask (N,), as `align_patches`.
+    `image_of(f)` returns frame f's (H, W) uint8 image (all frames of one size). Observations are
+    aligned in batches of `config.chunk`, sorted by target frame, each batch sampling its (at most
+    `config.atlas_frames`) target frames through one atlas. Returns positions (N, 2) and an ok mask (N,).
     """
+    import cv2
+
     cfg = config or AlignmentConfig()
     uv_ref = np.asarray(uv_ref, np.float64)
     uv_init = np.asarray(uv_init, np.float64)
@@ -144,122 +129,142 @@ def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndar
     scale = np.ones(n) if scale_init is None else np.clip(np.asarray(scale_init, np.float64), 0.25, 4.0)
     patch = _Patch(cfg.half_size_px)
     order = np.lexsort((ref_frame, frame))
-    max_slots = max(1, cfg.atlas_frames)
-    refs: dict[int, np.ndarray] = {}  # float32 reference images, a bounded cache
-    padded: dict[int, np.ndarray] = {}
+    refs: OrderedDict[int, np.ndarray] = OrderedDict()  # least recently used last out
+    targets: dict[int, np.ndarray] = {}
     pos = 0
     while pos < n:
-        # One batch: up to `chunk` observations of at most `atlas_frames` consecutive target frames.
-        stop = min(n, pos + cfg.chunk)
+        stop = min(n, pos + max(1, cfg.chunk))
         fr_sorted = frame[order[pos:stop]]
         uniq = np.unique(fr_sorted)
-        if len(uniq) > max_slots:
-            stop = pos + int(np.searchsorted(fr_sorted, uniq[max_slots]))
-            uniq = uniq[:max_slots]
+        if len(uniq) > max(1, cfg.atlas_frames):
+            uniq = uniq[:max(1, cfg.atlas_frames)]
+            stop = pos + int(np.searchsorted(fr_sorted, uniq[-1], side="right"))
         idx = order[pos:stop]
         pos = stop
-        for f in list(padded):
-            if f not in uniq:
-                del padded[f]
-        for f in uniq:
-            if int(f) not in padded:
-                padded[int(f)] = _padded_channels(image_of(int(f)))
-        atlas = padded[int(uniq[0])] if len(uniq) == 1 else np.concatenate([padded[int(f)] for f in uniq], axis=1)
+        targets = {int(f): targets[int(f)] if int(f) in targets else _padded(image_of(int(f))) for f in uniq}
+        atlas = targets[int(uniq[0])] if len(uniq) == 1 else np.concatenate([targets[int(f)] for f in uniq])
         slot = np.searchsorted(uniq, frame[idx])
-        tpl = np.empty((len(idx), len(patch.ox)), np.float32)
+        tpl = np.empty((3, len(idx), len(patch.ox)), np.float32)  # template intensities and gradients
         rf = ref_frame[idx]
         grp_order = np.argsort(rf, kind="stable")
-        bounds = np.flatnonzero(np.diff(rf[grp_order])) + 1
-        for grp in np.split(grp_order, bounds):
+        for grp in np.split(grp_order, np.flatnonzero(np.diff(rf[grp_order])) + 1):
             f = int(rf[grp[0]])
-            if f not in refs:
-                if len(refs) >= 64:
-                    refs.clear()
+            if f in refs:
+                refs.move_to_end(f)
+            else:
                 refs[f] = np.asarray(image_of(f), np.float32)
-            u = uv_ref[idx[grp]]
-            tpl[grp] = _sample(refs[f], u[:, 0:1] + patch.ox[None], u[:, 1:2] + patch.oy[None])
+                if len(refs) > _REF_CACHE:
+                    refs.popitem(last=False)
+            tpl[:, grp] = _templates(refs[f], uv_ref[idx[grp]], patch)
         out[idx], ok[idx] = _align_batch(atlas, slot, tpl, uv_init[idx], scale[idx], patch, cfg)
     return out, ok
 
 
 def _align_batch(atlas: np.ndarray, slot: np.ndarray, tpl: np.ndarray, uv_init: np.ndarray, scale: np.ndarray,
                  patch: _Patch, cfg: AlignmentConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss-Newton on an affine warp plus gain and bias for every template `tpl` (n, P) of one batch."""
+    """Inverse-compositional Gauss-Newton on an affine warp plus gain and bias, for one batch.
+
+    `tpl` (3, n, P) holds the templates' intensities and gradients; `atlas` stacks the padded
+    target frames, `slot` (n,) says whose. The target patch at template offset o is t + M o; the
+    residual r = I(t + M o) - gain T(o) - bias. The Jacobian J = [gain dT/dW, T, 1] lives on the
+    template, so (J^T W J)^-1 is fixed per observation but for the gain, which only scales the
+    warp block: dW = (H0^-1 J0^T W r)_warp / gain, with J0 the Jacobian at gain 1. The update is
+    composed inversely: M <- M (I + dA)^-1, t <- t - M dt.
+    """
     import cv2
 
+    n, n_px = tpl.shape[1], len(patch.ox)
     ox, oy, w = patch.ox, patch.oy, patch.w
-    n = len(tpl)
-    slot_h = atlas.shape[1] // (int(slot.max()) + 1) if n else 0
-    h_img, w_img = slot_h - 2 * _PAD_PX, atlas.shape[2] - 2 * _PAD_PX
-    y_slot = (slot * slot_h + _PAD_PX).astype(np.float64)[:, None]
-
-    def sample(xb: np.ndarray, yb: np.ndarray, rows: np.ndarray, channels: int = 3) -> list[np.ndarray]:
-        # Clipped to the frame's own padded slot (a patch that far out has diverged and is rejected).
-        xs = np.clip(xb, -_PAD_PX, w_img - 1 + _PAD_PX) + _PAD_PX
-        ys = np.clip(yb, -_PAD_PX, h_img - 1 + _PAD_PX) + y_slot[rows]
-        xs, ys = xs.astype(np.float32), ys.astype(np.float32)
-        return [cv2.remap(c, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) for c in atlas[:channels]]
-
+    slot_h = atlas.shape[0] // (int(slot.max()) + 1)
+    h_img, w_img = slot_h - 2 * _PAD_PX, atlas.shape[1] - 2 * _PAD_PX
+    y_off = slot * slot_h + _PAD_PX
+    t_int, t_x, t_y = tpl
+    js = np.empty((n, 8, n_px), np.float32)  # J0 * sqrt(w)
+    js[:, 0], js[:, 1], js[:, 2], js[:, 3] = t_x * ox, t_y * ox, t_x * oy, t_y * oy
+    js[:, 4], js[:, 5], js[:, 6], js[:, 7] = t_x, t_y, t_int, 1.0
+    js *= patch.sqrt_w
+    hess = (js @ js.transpose(0, 2, 1)).astype(np.float64) + 1e-6 * np.eye(8)
+    js *= patch.sqrt_w  # now J0 * w: g = jw @ I(t + M o) - gain * (jw @ T) - bias * (jw @ 1)
+    jw = js
+    del js
+    try:
+        hinv = np.linalg.inv(hess)
+    except np.linalg.LinAlgError:
+        hinv = np.linalg.pinv(hess)
+    g_tpl = (jw @ t_int[..., None])[..., 0].astype(np.float64)
+    g_one = jw.sum(axis=2, dtype=np.float64)
     m = np.zeros((n, 2, 2))
     m[:, 0, 0] = scale
     m[:, 1, 1] = scale
     t = uv_init.copy()
     gain = np.ones(n)
     bias = np.zeros(n)
-    active = np.ones(n, bool)
-    tpl_const = np.stack([(w * tpl * tpl).sum(1), (w * tpl).sum(1), np.full(n, w.sum())], 1).astype(np.float64)
-    n_px = len(ox)
-    eye = 1e-6 * np.eye(8)
+    reach = patch.half_size_px
+    lo, hi = np.array([-_PAD_PX, -_PAD_PX]), np.array([w_img - 1 + _PAD_PX, h_img - 1 + _PAD_PX])
+
+    def sample(rows: np.ndarray) -> np.ndarray:
+        """Target patches (len(rows), P) at t + M o: x then y rows of one (2k, 3) x (3, P) product."""
+        k = len(rows)
+        coef = np.empty((2 * k, 3), np.float32)
+        coef[:k, 0] = t[rows, 0] + _PAD_PX
+        coef[k:, 0] = t[rows, 1] + y_off[rows]
+        coef[:k, 1], coef[:k, 2] = m[rows, 0, 0], m[rows, 0, 1]
+        coef[k:, 1], coef[k:, 2] = m[rows, 1, 0], m[rows, 1, 1]
+        xy = coef @ patch.basis
+        return cv2.remap(atlas, xy[:k], xy[k:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+    def in_slot(rows: np.ndarray) -> np.ndarray:
+        """The whole patch stays within its frame's padded slot of the atlas."""
+        ext = np.abs(m[rows]).sum(axis=2) * reach  # (k, 2) half extent in x, y
+        return np.all((t[rows] - ext >= lo) & (t[rows] + ext <= hi), axis=1) & np.all(np.isfinite(t[rows]), axis=1)
+
+    diverged = np.zeros(n, bool)
+    # Rows whose operators are in the working arrays, and which of them still iterate. Rows that stop are
+    # computed along (and not updated) until a fifth of the working set has stopped; then it is compacted.
+    work = np.arange(n)
+    live = np.ones(n, bool)
+    w_jw, w_hinv, w_gt, w_g1 = jw, hinv, g_tpl, g_one
     for _ in range(cfg.iterations):
-        idx = np.flatnonzero(active)
-        if len(idx) == 0:
+        lr = np.flatnonzero(live)
+        fits = in_slot(work[lr])
+        diverged[work[lr[~fits]]] = True
+        live[lr[~fits]] = False
+        if not live.any():
             break
-        k = len(idx)
-        mi, ti, tp = m[idx], t[idx], tpl[idx]
-        xb = ti[:, 0:1] + mi[:, 0, 0:1] * ox + mi[:, 0, 1:2] * oy
-        yb = ti[:, 1:2] + mi[:, 1, 0:1] * ox + mi[:, 1, 1:2] * oy
-        ib, ix, iy = sample(xb, yb, idx)
-        q = np.empty((k, 11, n_px), np.float32)
-        np.multiply(ix, ix, out=q[:, 0])
-        np.multiply(ix, iy, out=q[:, 1])
-        np.multiply(iy, iy, out=q[:, 2])
-        np.multiply(ix, tp, out=q[:, 3])
-        np.multiply(iy, tp, out=q[:, 4])
-        q[:, 5] = ix
-        q[:, 6] = iy
-        r = q[:, 10]
-        np.subtract(ib, (gain[idx, None] * tp + bias[idx, None]).astype(np.float32), out=r)
-        np.multiply(ix, r, out=q[:, 7])
-        np.multiply(iy, r, out=q[:, 8])
-        np.multiply(tp, r, out=q[:, 9])
-        sums = np.empty((k, 69))
-        sums[:, :66] = (q.reshape(k * 11, n_px) @ patch.mono).reshape(k, 66)
-        sums[:, 66:] = tpl_const[idx]
-        h = (sums[:, patch.h_index] * patch.h_sign).reshape(k, 8, 8) + eye
-        g = sums[:, patch.g_index] * patch.g_sign
-        try:
-            d = -np.linalg.solve(h, g[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            d = -(np.linalg.pinv(h) @ g[..., None])[..., 0]
-        m[idx, 0, 0] += d[:, 0]
-        m[idx, 1, 0] += d[:, 1]
-        m[idx, 0, 1] += d[:, 2]
-        m[idx, 1, 1] += d[:, 3]
-        t[idx] += d[:, 4:6]
-        gain[idx] += d[:, 6]
-        bias[idx] += d[:, 7]
+        if live.sum() < 0.8 * len(work):
+            sel = np.flatnonzero(live)
+            work, live = work[sel], live[sel]
+            w_jw, w_hinv, w_gt, w_g1 = w_jw[sel], w_hinv[sel], w_gt[sel], w_g1[sel]
+        ib = sample(work)
+        g = (w_jw @ ib[..., None])[..., 0].astype(np.float64) - gain[work, None] * w_gt - bias[work, None] * w_g1
+        d = (w_hinv @ g[..., None])[..., 0]
+        d[:, :6] /= gain[work, None]
+        d[~live] = 0.0
+        # Inverse of the template-side increment I + dA, dA = [[d0, d2], [d1, d3]].
+        a, b, c, e = 1.0 + d[:, 0], d[:, 2], d[:, 1], 1.0 + d[:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            det = a * e - b * c
+            inv = np.stack([e, -b, -c, a], axis=1).reshape(-1, 2, 2) / det[:, None, None]
+        m_new = m[work] @ inv
+        step = -np.einsum("nij,nj->ni", m_new, d[:, 4:6])
+        m[work] = m_new
+        t[work] += step
+        gain[work] += d[:, 6]
+        bias[work] += d[:, 7]
         # Converged, or wandered so far that the shift test below rejects it anyway.
-        active[idx] = ((np.abs(d[:, 4:6]).max(axis=1) > 1e-3)
-                       & (np.linalg.norm(t[idx] - uv_init[idx], axis=1) <= 2 * cfg.max_shift_px))
-    xb = t[:, 0:1] + m[:, 0, 0:1] * ox + m[:, 0, 1:2] * oy
-    yb = t[:, 1:2] + m[:, 1, 0:1] * ox + m[:, 1, 1:2] * oy
-    ib = sample(xb, yb, np.arange(n), 1)[0]
+        moved = t[work] - uv_init[work]
+        live &= (np.abs(step).max(axis=1) > 1e-3) & ((moved**2).sum(axis=1) <= (2 * cfg.max_shift_px) ** 2)
+    fits = in_slot(np.arange(n)) & ~diverged
+    ib = np.zeros((n, n_px), np.float32)
+    rows = np.flatnonzero(fits)
+    if len(rows):
+        ib[rows] = sample(rows)
     im = ib - (w * ib).sum(1, keepdims=True) / w.sum()
-    tm = tpl - (w * tpl).sum(1, keepdims=True) / w.sum()
+    tm = t_int - (w * t_int).sum(1, keepdims=True) / w.sum()
     ncc = (w * im * tm).sum(1) / np.sqrt((w * im**2).sum(1) * (w * tm**2).sum(1) + 1e-9)
-    det = np.linalg.det(m)
+    det = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
     inside = (t[:, 0] >= 0) & (t[:, 1] >= 0) & (t[:, 0] <= w_img - 1) & (t[:, 1] <= h_img - 1)
-    ok = (np.all(np.isfinite(t), axis=1) & inside & (np.linalg.norm(t - uv_init, axis=1) <= cfg.max_shift_px)
+    ok = (fits & inside & (((t - uv_init) ** 2).sum(axis=1) <= cfg.max_shift_px**2)
           & (det > 0.1) & (det < 10.0) & (ncc >= cfg.min_ncc))
     return np.where(ok[:, None], t, uv_init), ok
 
