@@ -30,7 +30,7 @@ from cyberloc_ros.features import (
     preprocess,
 )
 from cyberloc_ros.mapstore import MapWriter
-from cyberloc_ros.patch_alignment import AlignmentConfig, align_patches, refine_track_observations
+from cyberloc_ros.patch_alignment import AlignmentConfig, align_patches, align_patches_many, refine_track_observations
 from cyberloc_ros.retrieval import RetrievalDatabase, learn_vocabulary, vlad
 from cyberloc_ros.session import SessionData
 from cyberloc_ros.triangulation import (
@@ -297,37 +297,32 @@ def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np
     cam_from_world = np.linalg.inv(poses)
     z_ref = np.einsum("ij,ij->i", cam_from_world[ref_frame, 2, :3], x[pts]) + cam_from_world[ref_frame, 2, 3]
     cos_max = np.cos(np.radians(cfg.pair_max_angle_deg))
+    # Frame pairs near enough to overlap (as in pair selection), then per frame only the points whose first
+    # view is near it are projected; the observed (point, frame) keys are sorted, so a lookup is a search.
+    near = ((np.linalg.norm(centers[:, None] - centers[None], axis=2) <= cfg.pair_max_distance_m)
+            & (axes @ axes.T >= cos_max))
     c_p, c_f, c_uv, c_scale = [], [], [], []
     for f in range(n_frames):
-        pc = x[pts] @ cam_from_world[f, :3, :3].T + cam_from_world[f, :3, 3]
+        sel = np.flatnonzero(near[ref_frame, f])
+        pc = x[pts[sel]] @ cam_from_world[f, :3, :3].T + cam_from_world[f, :3, 3]
         z = pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = np.c_[K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]]
-            scale = z_ref / z
-        cand = ((z >= cfg.track_filter.min_depth_m) & (z <= cfg.max_depth_m)
-                & (uv[:, 0] >= margin) & (uv[:, 0] < w - margin) & (uv[:, 1] >= margin) & (uv[:, 1] < bottom)
-                & (scale > 1 / cfg.extend_max_scale) & (scale < cfg.extend_max_scale)
-                & (np.linalg.norm(centers[ref_frame] - centers[f], axis=1) <= cfg.pair_max_distance_m)
-                & (axes[ref_frame] @ axes[f] >= cos_max)
-                & ~np.isin(pts * n_frames + f, observed))
-        c_p.append(pts[cand])
-        c_f.append(np.full(int(cand.sum()), f, np.int64))
+            scale = z_ref[sel] / z
+        cand = np.flatnonzero((z >= cfg.track_filter.min_depth_m) & (z <= cfg.max_depth_m)
+                              & (uv[:, 0] >= margin) & (uv[:, 0] < w - margin) & (uv[:, 1] >= margin)
+                              & (uv[:, 1] < bottom) & (scale > 1 / cfg.extend_max_scale)
+                              & (scale < cfg.extend_max_scale))
+        keys = pts[sel[cand]] * n_frames + f
+        at = np.minimum(np.searchsorted(observed, keys), len(observed) - 1)
+        cand = cand[observed[at] != keys]
+        c_p.append(pts[sel[cand]])
+        c_f.append(np.full(len(cand), f, np.int64))
         c_uv.append(uv[cand])
         c_scale.append(scale[cand])
     cp, cf, cuv, cs = (np.concatenate(a) for a in (c_p, c_f, c_uv, c_scale))
     np.add.at(predicted, cp, 1)
-    found = np.zeros(len(cp), bool)
-    out_uv = cuv.copy()
-    rf = obs_frame[first[cp]]
-    key = rf * n_frames + cf
-    order = np.argsort(key, kind="stable")
-    for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
-        if len(grp) == 0:
-            continue
-        uv_new, ok = align_patches(image_of(int(rf[grp[0]])), image_of(int(cf[grp[0]])), obs_uv[first[cp[grp]]],
-                                   cuv[grp], cs[grp], cfg.alignment)
-        out_uv[grp] = uv_new
-        found[grp] = ok
+    out_uv, found = align_patches_many(image_of, obs_frame[first[cp]], cf, obs_uv[first[cp]], cuv, cs, cfg.alignment)
     return cp[found], cf[found], out_uv[found], predicted
 
 

@@ -202,21 +202,29 @@ def _align_batch(atlas: np.ndarray, slot: np.ndarray, tpl: np.ndarray, uv_init: 
     reach = patch.half_size_px
     lo, hi = np.array([-_PAD_PX, -_PAD_PX]), np.array([w_img - 1 + _PAD_PX, h_img - 1 + _PAD_PX])
 
+    o = np.arange(-patch.half_size_px, patch.half_size_px + 1, dtype=np.float32)
+    side = len(o)
+
     def sample(rows: np.ndarray) -> np.ndarray:
-        """Target patches (len(rows), P) at t + M o: x then y rows of one (2k, 3) x (3, P) product."""
+        """Target patches (len(rows), P) at t + M o. The patch grid is separable: x at row i, column j is
+        (tx + m01 o_i) + m00 o_j, one broadcast sum of two (k, side) tables (likewise y)."""
         k = len(rows)
-        coef = np.empty((2 * k, 3), np.float32)
-        coef[:k, 0] = t[rows, 0] + _PAD_PX
-        coef[k:, 0] = t[rows, 1] + y_off[rows]
-        coef[:k, 1], coef[:k, 2] = m[rows, 0, 0], m[rows, 0, 1]
-        coef[k:, 1], coef[k:, 2] = m[rows, 1, 0], m[rows, 1, 1]
-        xy = coef @ patch.basis
-        return cv2.remap(atlas, xy[:k], xy[k:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        mr = m[rows].astype(np.float32)
+        tr = t[rows]
+        x_rows = (tr[:, 0] + _PAD_PX).astype(np.float32)[:, None] + mr[:, 0, 1:2] * o
+        y_rows = (tr[:, 1] + y_off[rows]).astype(np.float32)[:, None] + mr[:, 1, 1:2] * o
+        xs = (x_rows[:, :, None] + (mr[:, 0, 0:1] * o)[:, None, :]).reshape(k, side * side)
+        ys = (y_rows[:, :, None] + (mr[:, 1, 0:1] * o)[:, None, :]).reshape(k, side * side)
+        return cv2.remap(atlas, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
     def in_slot(rows: np.ndarray) -> np.ndarray:
         """The whole patch stays within its frame's padded slot of the atlas."""
-        ext = np.abs(m[rows]).sum(axis=2) * reach  # (k, 2) half extent in x, y
-        return np.all((t[rows] - ext >= lo) & (t[rows] + ext <= hi), axis=1) & np.all(np.isfinite(t[rows]), axis=1)
+        mr, tr = m[rows], t[rows]
+        ext_x = (np.abs(mr[:, 0, 0]) + np.abs(mr[:, 0, 1])) * reach
+        ext_y = (np.abs(mr[:, 1, 0]) + np.abs(mr[:, 1, 1])) * reach
+        with np.errstate(invalid="ignore"):
+            return ((tr[:, 0] - ext_x >= lo[0]) & (tr[:, 0] + ext_x <= hi[0])
+                    & (tr[:, 1] - ext_y >= lo[1]) & (tr[:, 1] + ext_y <= hi[1]))
 
     diverged = np.zeros(n, bool)
     # Rows whose operators are in the working arrays, and which of them still iterate. Rows that stop are
@@ -240,14 +248,18 @@ def _align_batch(atlas: np.ndarray, slot: np.ndarray, tpl: np.ndarray, uv_init: 
         d = (w_hinv @ g[..., None])[..., 0]
         d[:, :6] /= gain[work, None]
         d[~live] = 0.0
-        # Inverse of the template-side increment I + dA, dA = [[d0, d2], [d1, d3]].
+        # M <- M (I + dA)^-1 with dA = [[d0, d2], [d1, d3]]; t <- t - M dt (the new M).
         a, b, c, e = 1.0 + d[:, 0], d[:, 2], d[:, 1], 1.0 + d[:, 3]
+        mw = m[work]
         with np.errstate(divide="ignore", invalid="ignore"):
             det = a * e - b * c
-            inv = np.stack([e, -b, -c, a], axis=1).reshape(-1, 2, 2) / det[:, None, None]
-        m_new = m[work] @ inv
-        step = -np.einsum("nij,nj->ni", m_new, d[:, 4:6])
-        m[work] = m_new
+            ia, ib_, ic, ie = e / det, -b / det, -c / det, a / det
+        m00 = mw[:, 0, 0] * ia + mw[:, 0, 1] * ic
+        m01 = mw[:, 0, 0] * ib_ + mw[:, 0, 1] * ie
+        m10 = mw[:, 1, 0] * ia + mw[:, 1, 1] * ic
+        m11 = mw[:, 1, 0] * ib_ + mw[:, 1, 1] * ie
+        step = -np.stack([m00 * d[:, 4] + m01 * d[:, 5], m10 * d[:, 4] + m11 * d[:, 5]], axis=1)
+        m[work, 0, 0], m[work, 0, 1], m[work, 1, 0], m[work, 1, 1] = m00, m01, m10, m11
         t[work] += step
         gain[work] += d[:, 6]
         bias[work] += d[:, 7]
