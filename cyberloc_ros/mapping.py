@@ -14,6 +14,7 @@ keypoints, P a kind's points; every kind's points are in the map's ENU frame):
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -30,7 +31,13 @@ from cyberloc_ros.features import (
     preprocess,
 )
 from cyberloc_ros.mapstore import MapWriter
-from cyberloc_ros.patch_alignment import AlignmentConfig, align_patches, align_patches_many, refine_track_observations
+from cyberloc_ros.patch_alignment import (
+    AlignmentConfig,
+    AlignmentPool,
+    align_patches,
+    align_patches_many,
+    refine_track_observations,
+)
 from cyberloc_ros.retrieval import RetrievalDatabase, learn_vocabulary, vlad
 from cyberloc_ros.session import SessionData
 from cyberloc_ros.triangulation import (
@@ -193,13 +200,13 @@ def _select_pairs(db: RetrievalDatabase, poses: np.ndarray, cfg: MappingConfig) 
 
 
 def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingConfig,  # noqa: N803
-                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None, extend: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None, extend: bool = False,
+                 pool: AlignmentPool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """DLT, coarse filter, patch alignment, DLT + structure-only BA, track extension, filter.
 
     With `extend`, every point is also looked for (by patch alignment) in the frames of `poses`
-    that do not observe it. Returns (points (P,3), point_of_track (T,) or -1, views (P,),
-    kept observations (M,) bool).
+    that do not observe it; `pool` runs the alignments in worker processes. Returns (points (P,3),
+    point_of_track (T,) or -1, views (P,), kept observations (M,) bool).
     """
     flt = replace(cfg.track_filter, min_observations=min_views, max_depth_m=cfg.max_depth_m)
     if tracks.num_points == 0:
@@ -213,7 +220,8 @@ def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingC
     if refine:
         o = np.flatnonzero(keep_o)
         _, z = reprojection_errors(poses, K, np.where(keep_p[:, None], x, 0.0), obs_point[o], obs_frame[o], obs_uv[o])
-        uv_ref, ok = refine_track_observations(image_of, obs_point[o], obs_frame[o], obs_uv[o], z, cfg.alignment)
+        uv_ref, ok = refine_track_observations(image_of, obs_point[o], obs_frame[o], obs_uv[o], z, cfg.alignment,
+                                               pool=pool)
         obs_uv = obs_uv.copy()
         obs_uv[o] = uv_ref
         aligned[o[ok]] = True
@@ -231,7 +239,7 @@ def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingC
     unverified = np.zeros(tracks.num_points, bool)
     if refine and extend and cfg.extend_tracks:
         keep_p, _ = filter_tracks(poses, K, x, m_p, m_f, m_uv, flt)
-        new_p, new_f, new_uv, predicted = _extend_tracks(poses, K, x, keep_p, m_p, m_f, m_uv, image_of, cfg)
+        new_p, new_f, new_uv, predicted = _extend_tracks(poses, K, x, keep_p, m_p, m_f, m_uv, image_of, cfg, pool)
         verified = np.bincount(new_p, minlength=tracks.num_points)
         unverified = keep_p & (predicted >= 2) & (verified == 0)
         m_p, m_f, m_uv = np.concatenate([m_p, new_p]), np.concatenate([m_f, new_f]), np.concatenate([m_uv, new_uv])
@@ -269,7 +277,7 @@ def _refine_and_gate(poses: np.ndarray, K: np.ndarray, x: np.ndarray, obs_point:
 
 def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np.ndarray,  # noqa: N803
                    obs_point: np.ndarray, obs_frame: np.ndarray, obs_uv: np.ndarray,
-                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig
+                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig, pool: AlignmentPool | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Guided matching: each point's first observation patch-aligned at its projection in every frame without one.
 
@@ -322,7 +330,8 @@ def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np
         c_scale.append(scale[cand])
     cp, cf, cuv, cs = (np.concatenate(a) for a in (c_p, c_f, c_uv, c_scale))
     np.add.at(predicted, cp, 1)
-    out_uv, found = align_patches_many(image_of, obs_frame[first[cp]], cf, obs_uv[first[cp]], cuv, cs, cfg.alignment)
+    out_uv, found = align_patches_many(image_of, obs_frame[first[cp]], cf, obs_uv[first[cp]], cuv, cs, cfg.alignment,
+                                       pool=pool)
     return cp[found], cf[found], out_uv[found], predicted
 
 
@@ -342,7 +351,7 @@ def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: n
 
 
 def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: np.ndarray,  # noqa: N803
-               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray]
+               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray], pool: AlignmentPool | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     matches = []
     for a, b in _progress(pairs, "sfm: match pairs", cfg):
@@ -354,12 +363,13 @@ def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: n
         matches.append(m)
     tracks = build_tracks(np.diff(offsets), pairs, matches, [f.keypoints for f in feats])
     pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
-                                         extend=True)
+                                         extend=True, pool=pool)
     return pts, _kp_point_from_tracks(tracks, pot, offsets, kept), views
 
 
 def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features], offsets: np.ndarray,
-                K: np.ndarray, cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: N803
+                K: np.ndarray, cfg: MappingConfig, pool: AlignmentPool | None = None  # noqa: N803
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sequential KLT tracking over every frame; keyframe keypoints seed and join tracks."""
     import cv2
 
@@ -438,7 +448,7 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
     tracks = Tracks(obs_point=t, obs_frame=np.concatenate(obs_f).astype(np.int64), obs_kp=np.zeros(len(t), np.int64),
                     obs_uv=np.concatenate(obs_uv).astype(np.float64), num_points=next_id)
     pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=3,
-                                         image_of=lambda i: session.images0[frames[i]])
+                                         image_of=lambda i: session.images0[frames[i]], pool=pool)
     key_kp = np.concatenate(obs_key_kp)
     kp_point = np.full(int(offsets[-1]), -1, np.int32)
     has = (key_kp >= 0) & (pot[t] >= 0) & kept
@@ -481,7 +491,8 @@ def _dense_flow_matches(img_a: np.ndarray, img_b: np.ndarray, cfg: MappingConfig
 
 
 def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pairs: np.ndarray,  # noqa: N803
-                 cfg: MappingConfig) -> tuple[list[Features], np.ndarray, np.ndarray, np.ndarray]:
+                 cfg: MappingConfig, pool: AlignmentPool | None = None
+                 ) -> tuple[list[Features], np.ndarray, np.ndarray, np.ndarray]:
     """Grid keypoints matched by a dense matcher over near pairs, triangulated; keypoints get RootSIFT."""
     import cv2
 
@@ -521,7 +532,7 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
     tracks = build_tracks(np.full(len(images), n_nodes), np.array(pair_list, np.int64).reshape(-1, 2), match_list,
                           [node_uv.astype(np.float64)] * len(images))
     pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
-                                         extend=True)
+                                         extend=True, pool=pool)
     # Keep only grid nodes that carry a point; describe them with upright RootSIFT.
     used_nodes: list[np.ndarray] = [np.zeros(0, np.int64)] * len(images)
     node_point: list[np.ndarray] = [np.zeros(0, np.int32)] * len(images)
@@ -681,27 +692,31 @@ def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig |
     pairs = _select_pairs(db, poses, cfg)
     report.counts["pairs"] = len(pairs)
 
-    builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
-        "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets, images),
-        "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg),
-        "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg),
-    }
-    for kind in cfg.kinds:
-        t0 = time.perf_counter()
-        if kind == "dense":
-            dfeats, pts, kp_point, views = _build_dense(images, poses, K, pairs, cfg)
-            d_off, d_uv, d_desc = _stack_features(dfeats, "uint8")
-            writer.add("dense/offsets", d_off)
-            writer.add("dense/uv", d_uv)
-            writer.add("dense/desc", d_desc)
-        else:
-            pts, kp_point, views = builders[kind]()
-        writer.add(f"{kind}/points", pts)
-        writer.add(f"{kind}/kp_point", kp_point)
-        writer.add(f"{kind}/point_views", views)
-        report.counts[f"{kind}_points"] = len(pts)
-        report.counts[f"{kind}_keypoints_with_point"] = int((kp_point >= 0).sum())
-        report.timings_s[kind] = time.perf_counter() - t0
+    # One pool of alignment workers for the whole build (each start costs about a second per worker).
+    with contextlib.ExitStack() as stack:
+        pool = (stack.enter_context(AlignmentPool(cfg.workers)) if cfg.refine_observations and cfg.workers > 1
+                else None)
+        builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
+            "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets, images, pool),
+            "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg, pool),
+            "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg),
+        }
+        for kind in cfg.kinds:
+            t0 = time.perf_counter()
+            if kind == "dense":
+                dfeats, pts, kp_point, views = _build_dense(images, poses, K, pairs, cfg, pool)
+                d_off, d_uv, d_desc = _stack_features(dfeats, "uint8")
+                writer.add("dense/offsets", d_off)
+                writer.add("dense/uv", d_uv)
+                writer.add("dense/desc", d_desc)
+            else:
+                pts, kp_point, views = builders[kind]()
+            writer.add(f"{kind}/points", pts)
+            writer.add(f"{kind}/kp_point", kp_point)
+            writer.add(f"{kind}/point_views", views)
+            report.counts[f"{kind}_points"] = len(pts)
+            report.counts[f"{kind}_keypoints_with_point"] = int((kp_point >= 0).sum())
+            report.timings_s[kind] = time.perf_counter() - t0
     report.counts["frames"] = len(key_ns)
     report.counts["keypoints"] = int(offsets[-1])
     writer.finish(session=session.name, anchor=session.anchor, rig=rig, kinds=cfg.kinds, counts=report.counts,

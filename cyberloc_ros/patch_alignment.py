@@ -17,11 +17,14 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-__all__ = ["AlignmentConfig", "align_patches", "align_patches_many", "refine_track_observations"]
+if TYPE_CHECKING:
+    from multiprocessing.pool import AsyncResult, Pool
+
+__all__ = ["AlignmentConfig", "AlignmentPool", "align_patches", "align_patches_many", "refine_track_observations"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -103,15 +106,16 @@ def align_patches(img_ref: np.ndarray, img: np.ndarray, uv_ref: np.ndarray, uv_i
 
 def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndarray, frame: np.ndarray,
                        uv_ref: np.ndarray, uv_init: np.ndarray, scale_init: np.ndarray | None = None,
-                       config: AlignmentConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+                       config: AlignmentConfig | None = None, *, pool: AlignmentPool | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """`align_patches` for many frame pairs at once: patch `uv_ref[i]` of frame `ref_frame[i]` found in `frame[i]`.
 
     `image_of(f)` returns frame f's (H, W) uint8 image (all frames of one size). Observations are
     aligned in batches of `config.chunk`, sorted by target frame, each batch sampling its (at most
-    `config.atlas_frames`) target frames through one atlas. Returns positions (N, 2) and an ok mask (N,).
+    `config.atlas_frames`) target frames through one atlas. With a `pool` and enough observations,
+    runs of batches go to its processes, each with the images it needs (the batches, and so the
+    results, are the same). Returns positions (N, 2) and an ok mask (N,).
     """
-    import cv2
-
     cfg = config or AlignmentConfig()
     uv_ref = np.asarray(uv_ref, np.float64)
     uv_init = np.asarray(uv_init, np.float64)
@@ -127,25 +131,118 @@ def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndar
     if n == 0:
         return out, ok
     scale = np.ones(n) if scale_init is None else np.clip(np.asarray(scale_init, np.float64), 0.25, 4.0)
-    patch = _Patch(cfg.half_size_px)
     order = np.lexsort((ref_frame, frame))
-    refs: OrderedDict[int, np.ndarray] = OrderedDict()  # least recently used last out
-    targets: dict[int, np.ndarray] = {}
+    rf, fr, u_ref, u_init, sc = ref_frame[order], frame[order], uv_ref[order], uv_init[order], scale[order]
+    bounds = _batch_bounds(fr, cfg)
+    if pool is None or n < _PARALLEL_MIN_OBS:
+        out[order], ok[order] = _align_sorted(image_of, rf, fr, u_ref, u_init, sc, bounds, cfg)
+        return out, ok
+    # Tasks: runs of whole batches of about _TASK_OBS observations, at most 2 per worker in flight.
+    cuts = [0]
+    for k in range(1, len(bounds)):
+        if bounds[k] - bounds[cuts[-1]] >= _TASK_OBS or k == len(bounds) - 1:
+            cuts.append(k)
+    from collections import deque
+
+    def payload(k0: int, k1: int) -> tuple[Any, ...]:
+        s0, s1 = int(bounds[k0]), int(bounds[k1])
+        need = np.union1d(rf[s0:s1], fr[s0:s1])
+        return ({int(f): np.asarray(image_of(int(f)), np.uint8) for f in need}, rf[s0:s1], fr[s0:s1],
+                u_ref[s0:s1], u_init[s0:s1], sc[s0:s1], bounds[k0:k1 + 1] - s0, cfg)
+
+    res_uv, res_ok = np.empty_like(u_init), np.zeros(n, bool)
+    pending: deque[tuple[int, int, AsyncResult[Any]]] = deque()
+    for k0, k1 in zip(cuts[:-1], cuts[1:]):
+        pending.append((k0, k1, pool.apply_async(_align_task, (payload(k0, k1),))))
+        while len(pending) > 2 * pool.workers or (pending and k1 == cuts[-1]):
+            j0, j1, job = pending.popleft()
+            sl = slice(int(bounds[j0]), int(bounds[j1]))
+            res_uv[sl], res_ok[sl] = job.get()
+    out[order], ok[order] = res_uv, res_ok
+    return out, ok
+
+
+_PARALLEL_MIN_OBS = 20_000  # fewer observations are aligned in-process
+_TASK_OBS = 16_384  # observations per task sent to a worker (with the frames they need, a few tens of MB)
+
+
+class AlignmentPool:
+    """Worker processes for `align_patches_many`, started on first use and shared by every call (a map build).
+
+    Use as a context manager; the processes end with it.
+    """
+
+    def __init__(self, workers: int) -> None:
+        if workers < 2:
+            raise ValueError(f"AlignmentPool({workers=}): a pool needs at least 2 workers (else align in-process)")
+        self.workers = workers
+        self._pool: Pool | None = None
+
+    def apply_async(self, fn: Callable[..., Any], args: tuple[Any, ...]) -> AsyncResult[Any]:
+        """Submit `fn(*args)` to a worker, starting the workers if needed."""
+        if self._pool is None:
+            import multiprocessing as mp
+
+            # spawn, not fork: forking a process that already runs OpenCV/BLAS threads can deadlock the children.
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_align_worker)
+        return self._pool.apply_async(fn, args)
+
+    def __enter__(self) -> "AlignmentPool":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+
+def _init_align_worker() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _align_task(args: tuple[Any, ...]) -> tuple[np.ndarray, np.ndarray]:
+    images, rf, fr, u_ref, u_init, sc, bounds, cfg = args
+    return _align_sorted(images.__getitem__, rf, fr, u_ref, u_init, sc, bounds, cfg)
+
+
+def _batch_bounds(frame_sorted: np.ndarray, cfg: AlignmentConfig) -> np.ndarray:
+    """Batch starts (B+1,) over observations sorted by target frame: `chunk` observations, `atlas_frames` frames."""
+    n = len(frame_sorted)
+    starts = np.flatnonzero(np.r_[True, frame_sorted[1:] != frame_sorted[:-1]])  # first row of each frame
+    bounds = [0]
     pos = 0
+    chunk, max_frames = max(1, cfg.chunk), max(1, cfg.atlas_frames)
     while pos < n:
-        stop = min(n, pos + max(1, cfg.chunk))
-        fr_sorted = frame[order[pos:stop]]
-        uniq = np.unique(fr_sorted)
-        if len(uniq) > max(1, cfg.atlas_frames):
-            uniq = uniq[:max(1, cfg.atlas_frames)]
-            stop = pos + int(np.searchsorted(fr_sorted, uniq[-1], side="right"))
-        idx = order[pos:stop]
+        stop = min(n, pos + chunk)
+        # The frame of row pos is starts[i]; a batch may not reach into frame i + max_frames.
+        i = int(np.searchsorted(starts, pos, side="right")) - 1
+        if i + max_frames < len(starts):
+            stop = min(stop, int(starts[i + max_frames]))
+        bounds.append(stop)
         pos = stop
+    return np.asarray(bounds, np.int64)
+
+
+def _align_sorted(image_of: Callable[[int], np.ndarray], ref_frame: np.ndarray, frame: np.ndarray,
+                  uv_ref: np.ndarray, uv_init: np.ndarray, scale: np.ndarray, bounds: np.ndarray,
+                  cfg: AlignmentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Every batch [bounds[k], bounds[k+1]) of observations sorted by target frame; (positions, ok)."""
+    out = uv_init.copy()
+    ok = np.zeros(len(uv_init), bool)
+    patch = _Patch(cfg.half_size_px)
+    refs: OrderedDict[int, np.ndarray] = OrderedDict()  # float32 reference frames, least recently used out
+    targets: dict[int, np.ndarray] = {}
+    for s0, s1 in zip(bounds[:-1], bounds[1:]):
+        sl = slice(int(s0), int(s1))
+        fr = frame[sl]
+        uniq = np.unique(fr)
         targets = {int(f): targets[int(f)] if int(f) in targets else _padded(image_of(int(f))) for f in uniq}
         atlas = targets[int(uniq[0])] if len(uniq) == 1 else np.concatenate([targets[int(f)] for f in uniq])
-        slot = np.searchsorted(uniq, frame[idx])
-        tpl = np.empty((3, len(idx), len(patch.ox)), np.float32)  # template intensities and gradients
-        rf = ref_frame[idx]
+        tpl = np.empty((3, len(fr), len(patch.ox)), np.float32)  # template intensities and gradients
+        rf = ref_frame[sl]
         grp_order = np.argsort(rf, kind="stable")
         for grp in np.split(grp_order, np.flatnonzero(np.diff(rf[grp_order])) + 1):
             f = int(rf[grp[0]])
@@ -155,8 +252,8 @@ def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndar
                 refs[f] = np.asarray(image_of(f), np.float32)
                 if len(refs) > _REF_CACHE:
                     refs.popitem(last=False)
-            tpl[:, grp] = _templates(refs[f], uv_ref[idx[grp]], patch)
-        out[idx], ok[idx] = _align_batch(atlas, slot, tpl, uv_init[idx], scale[idx], patch, cfg)
+            tpl[:, grp] = _templates(refs[f], uv_ref[sl][grp], patch)
+        out[sl], ok[sl] = _align_batch(atlas, np.searchsorted(uniq, fr), tpl, uv_init[sl], scale[sl], patch, cfg)
     return out, ok
 
 
@@ -282,8 +379,8 @@ def _align_batch(atlas: np.ndarray, slot: np.ndarray, tpl: np.ndarray, uv_init: 
 
 
 def refine_track_observations(image_of: Callable[[int], np.ndarray], obs_point: np.ndarray, obs_frame: np.ndarray,
-                              obs_uv: np.ndarray, depth: np.ndarray, config: AlignmentConfig | None = None
-                              ) -> tuple[np.ndarray, np.ndarray]:
+                              obs_uv: np.ndarray, depth: np.ndarray, config: AlignmentConfig | None = None, *,
+                              pool: AlignmentPool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refined (M, 2) observations and a keep mask (M,): each track's first observation is its reference.
 
     `image_of(frame)` returns that frame's (H, W) uint8 image in the observations' pixels; `depth`
@@ -309,7 +406,7 @@ def refine_track_observations(image_of: Callable[[int], np.ndarray], obs_point: 
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where((depth[todo] > 0) & (depth[ref[todo]] > 0), depth[ref[todo]] / depth[todo], 1.0)
     new_uv, ok = align_patches_many(image_of, obs_frame[ref[todo]], obs_frame[todo], uv[ref[todo]], uv[todo], scale,
-                                    config)
+                                    config, pool=pool)
     uv[todo] = new_uv
     keep[todo] = ok
     return uv, keep

@@ -4,7 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cyberloc_ros.patch_alignment import AlignmentConfig, align_patches, refine_track_observations
+from cyberloc_ros.patch_alignment import (
+    AlignmentConfig,
+    AlignmentPool,
+    align_patches,
+    align_patches_many,
+    refine_track_observations,
+)
 
 
 class _Texture:
@@ -116,3 +122,54 @@ def test_keypoint_disparities_are_refined_to_a_fraction_of_a_pixel(rng: np.rando
     assert np.isnan(refined[:5]).all()
     assert np.isfinite(refined[5:]).all()
     np.testing.assert_allclose(refined[5:], disparity, atol=0.06)
+
+
+def _shifted_frames(rng: np.random.Generator, shifts: list[np.ndarray]) -> list[np.ndarray]:
+    tex = _Texture(rng)
+    return [tex.render(np.eye(2), -s) for s in shifts]
+
+
+def test_many_frame_pairs_at_once_match_one_pair_at_a_time(rng: np.random.Generator) -> None:
+    shifts = [np.zeros(2), np.array([2.3, -1.1]), np.array([-1.7, 0.6]), np.array([0.4, 2.2])]
+    frames = _shifted_frames(rng, shifts)
+    n = 300
+    ref_frame = rng.integers(0, 4, n)
+    frame = (ref_frame + rng.integers(1, 4, n)) % 4
+    uv_ref = _interior_points(rng, n, frames[0].shape)
+    truth = uv_ref - np.stack(shifts)[ref_frame] + np.stack(shifts)[frame]
+    init = truth + rng.uniform(-0.8, 0.8, truth.shape)
+    # Small batches over few atlas frames: observations of one pair end up in several batches.
+    cfg = AlignmentConfig(chunk=64, atlas_frames=2)
+    uv, ok = align_patches_many(frames.__getitem__, ref_frame, frame, uv_ref, init, config=cfg)
+    assert ok.all()
+    np.testing.assert_allclose(uv, truth, atol=0.06)
+    for a in range(4):
+        for b in range(4):
+            sel = (ref_frame == a) & (frame == b)
+            if sel.any():
+                uv_pair, ok_pair = align_patches(frames[a], frames[b], uv_ref[sel], init[sel])
+                np.testing.assert_array_equal(ok_pair, ok[sel])
+                # The atlas row offset changes float32 rounding of the sample positions, nothing more.
+                np.testing.assert_allclose(uv_pair, uv[sel], atol=1e-3)
+
+
+def test_worker_processes_give_the_in_process_result(rng: np.random.Generator,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import cyberloc_ros.patch_alignment as pa
+
+    monkeypatch.setattr(pa, "_PARALLEL_MIN_OBS", 100)
+    monkeypatch.setattr(pa, "_TASK_OBS", 150)  # several tasks, more than the workers hold in flight
+    shifts = [np.zeros(2), np.array([1.3, 0.4]), np.array([-0.9, 1.8])]
+    frames = _shifted_frames(rng, shifts)
+    n = 900
+    ref_frame = np.zeros(n, np.int64)
+    frame = rng.integers(1, 3, n)
+    uv_ref = _interior_points(rng, n, frames[0].shape)
+    init = uv_ref + np.stack(shifts)[frame] + rng.uniform(-0.7, 0.7, uv_ref.shape)
+    cfg = AlignmentConfig(chunk=100)
+    alone = align_patches_many(frames.__getitem__, ref_frame, frame, uv_ref, init, config=cfg)
+    with AlignmentPool(2) as pool:
+        pooled = align_patches_many(frames.__getitem__, ref_frame, frame, uv_ref, init, config=cfg, pool=pool)
+    np.testing.assert_array_equal(pooled[0], alone[0])
+    np.testing.assert_array_equal(pooled[1], alone[1])
+    assert alone[1].mean() > 0.95
