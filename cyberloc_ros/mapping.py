@@ -97,7 +97,7 @@ class MappingConfig:
     stereo_lr_threshold_px: float = 1.0
     stereo_row_tolerance_px: float = 0.3  # rectified pair: an aligned patch must stay on its row
     max_depth_m: float = 80.0
-    workers: int = 2
+    workers: int = 2  # processes for feature extraction and (refine_observations) patch alignment
     seed: int = 0
     progress: bool = True
 
@@ -372,6 +372,7 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sequential KLT tracking over every frame; keyframe keypoints seed and join tracks."""
     import cv2
+    from scipy.spatial import cKDTree
 
     all_poses = session.interpolated_ground_truth()
     frames = [int(ns) for ns in session.frame_ns if int(ns) in all_poses]
@@ -410,8 +411,6 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
             joined = np.full(len(kp), -1, np.int64)
             nn = np.full(len(kp), -1, np.int64)
             if len(active_uv) and len(kp):
-                from scipy.spatial import cKDTree
-
                 dist, near = cKDTree(active_uv).query(kp, distance_upper_bound=2 * cfg.slam_merge_radius_px)
                 close = np.flatnonzero(np.isfinite(dist))
                 near = near[close]

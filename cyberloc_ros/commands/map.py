@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated map kinds (default: all four)")
     parser.add_argument("--preset", default="default", help="fast | default | precise (sub-pixel patch-aligned points, 2-4x smaller errors, 2-4x slower) | accurate (precise + 40 pairs, 4000 features)")
     parser.add_argument("--pairs", type=int, metavar="K", help="retrieved pairs per frame (paper: 40)")
-    parser.add_argument("--workers", type=int, help="feature extraction processes (default 2)")
+    parser.add_argument("--workers", type=int, help="feature extraction and patch alignment processes (default 2)")
     parser.add_argument("--dense-matcher-onnx", metavar="FILE", help="pairwise ONNX matcher for the dense map")
     parser.add_argument("--stereo-onnx", metavar="FILE", help="ONNX stereo model for the disparity map")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map at --out")
