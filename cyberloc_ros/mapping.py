@@ -33,7 +33,7 @@ from cyberloc_ros.features import (
 from cyberloc_ros.mapstore import MapWriter
 from cyberloc_ros.patch_alignment import (
     AlignmentConfig,
-    AlignmentPool,
+    WorkerPool,
     align_patches,
     align_patches_many,
     refine_track_observations,
@@ -201,7 +201,7 @@ def _select_pairs(db: RetrievalDatabase, poses: np.ndarray, cfg: MappingConfig) 
 
 def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingConfig,  # noqa: N803
                  min_views: int, image_of: Callable[[int], np.ndarray] | None = None, extend: bool = False,
-                 pool: AlignmentPool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 pool: WorkerPool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """DLT, coarse filter, patch alignment, DLT + structure-only BA, track extension, filter.
 
     With `extend`, every point is also looked for (by patch alignment) in the frames of `poses`
@@ -277,7 +277,7 @@ def _refine_and_gate(poses: np.ndarray, K: np.ndarray, x: np.ndarray, obs_point:
 
 def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np.ndarray,  # noqa: N803
                    obs_point: np.ndarray, obs_frame: np.ndarray, obs_uv: np.ndarray,
-                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig, pool: AlignmentPool | None = None
+                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig, pool: WorkerPool | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Guided matching: each point's first observation patch-aligned at its projection in every frame without one.
 
@@ -351,7 +351,7 @@ def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: n
 
 
 def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: np.ndarray,  # noqa: N803
-               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray], pool: AlignmentPool | None = None
+               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray], pool: WorkerPool | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     matches = []
     for a, b in _progress(pairs, "sfm: match pairs", cfg):
@@ -368,7 +368,7 @@ def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: n
 
 
 def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features], offsets: np.ndarray,
-                K: np.ndarray, cfg: MappingConfig, pool: AlignmentPool | None = None  # noqa: N803
+                K: np.ndarray, cfg: MappingConfig, pool: WorkerPool | None = None  # noqa: N803
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sequential KLT tracking over every frame; keyframe keypoints seed and join tracks."""
     import cv2
@@ -490,7 +490,7 @@ def _dense_flow_matches(img_a: np.ndarray, img_b: np.ndarray, cfg: MappingConfig
 
 
 def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pairs: np.ndarray,  # noqa: N803
-                 cfg: MappingConfig, pool: AlignmentPool | None = None
+                 cfg: MappingConfig, pool: WorkerPool | None = None
                  ) -> tuple[list[Features], np.ndarray, np.ndarray, np.ndarray]:
     """Grid keypoints matched by a dense matcher over near pairs, triangulated; keypoints get RootSIFT."""
     import cv2
@@ -509,6 +509,9 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
         matcher = OnnxPairMatcher(cfg.dense_matcher_onnx)
     pre = [preprocess(im, cfg.features.preprocess).local for im in images]
     pair_list, match_list = [], []
+    # Optical flow is single-threaded per pair: with a pool, the pairs' flows run in its workers (in order).
+    flows = (pool.map_ordered(_dense_flow_matches, ((pre[a], pre[b], cfg, hood) for a, b in near_pairs))
+             if matcher is None and pool is not None else None)
     for a, b in _progress(near_pairs, "dense: match pairs", cfg):
         if matcher is not None:
             res = matcher.match(images[a], images[b])
@@ -519,7 +522,7 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
             ia = (ua[ok, 1] * cols + ua[ok, 0]).astype(np.int64)
             ib = (ub[ok, 1] * cols + ub[ok, 0]).astype(np.int64)
         else:
-            ia, ib = _dense_flow_matches(pre[a], pre[b], cfg, hood)
+            ia, ib = next(flows) if flows is not None else _dense_flow_matches(pre[a], pre[b], cfg, hood)
         if len(ia):
             rel = relative_pose(poses[a], poses[b])
             err = sampson_errors_px(rel, node_uv[ia].astype(np.float64), node_uv[ib].astype(np.float64), K, K)
@@ -605,8 +608,34 @@ def _refine_disparity(img0: np.ndarray, img1: np.ndarray, uv: np.ndarray, dispar
     return out
 
 
+def _keypoint_disparity(img0: np.ndarray, img1: np.ndarray, uv: np.ndarray, cfg: MappingConfig,
+                        stereo_model: Any = None) -> np.ndarray:
+    """Disparity (N,) at keypoints `uv` (N, 2) of a rectified pair: bilinear where the 2x2 neighbourhood
+    agrees, then (refine_observations) patch-aligned in the right image; NaN where invalid."""
+    disp = _stereo_depth(img0, img1, cfg, stereo_model)
+    x0 = np.floor(uv[:, 0]).astype(int)
+    y0 = np.floor(uv[:, 1]).astype(int)
+    h, w = disp.shape
+    inb = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+    d = np.full(len(uv), np.nan)
+    if inb.any():
+        xa, ya = x0[inb], y0[inb]
+        ax, ay = uv[inb, 0] - xa, uv[inb, 1] - ya
+        q = np.stack([disp[ya, xa], disp[ya, xa + 1], disp[ya + 1, xa], disp[ya + 1, xa + 1]], axis=1)
+        # Only where the 2x2 neighbourhood agrees (no interpolation across depth edges).
+        finite = np.all(np.isfinite(q), axis=1)
+        qf = np.where(finite[:, None], q, 0.0)
+        ok = finite & (qf.max(axis=1) - qf.min(axis=1) < 1.0)
+        wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
+        val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
+        d[inb] = val
+    if cfg.refine_observations:
+        d = _refine_disparity(img0, img1, uv, d, cfg)
+    return d
+
+
 def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray, feats: list[Features],
-                     cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     cfg: MappingConfig, pool: WorkerPool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A 3D point for every database keypoint with a valid stereo disparity (bilinear, consistent)."""
     from cyberloc_ros.features import _OnnxModel
 
@@ -616,27 +645,13 @@ def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray
     model = _OnnxModel(cfg.stereo_onnx, "stereo") if cfg.stereo_onnx else None
     pts_list, kp_list = [], []
     count = 0
-    for k, ns in enumerate(_progress(key_ns, "disparity: stereo", cfg)):
-        disp = _stereo_depth(session.images0[int(ns)], session.images1[int(ns)], cfg, model)
+    args = ((session.images0[int(ns)], session.images1[int(ns)], feats[k].keypoints, cfg)
+            for k, ns in enumerate(key_ns))
+    # SGBM is single-threaded: with a pool (and no ONNX model), the keyframes run in its workers (in order).
+    disparities = (pool.map_ordered(_keypoint_disparity, args) if pool is not None and model is None
+                   else (_keypoint_disparity(*a, model) for a in args))
+    for k, d in enumerate(_progress(disparities, "disparity: stereo", cfg, total=len(key_ns))):
         uv = feats[k].keypoints
-        x0 = np.floor(uv[:, 0]).astype(int)
-        y0 = np.floor(uv[:, 1]).astype(int)
-        h, w = disp.shape
-        inb = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
-        d = np.full(len(uv), np.nan)
-        if inb.any():
-            xa, ya = x0[inb], y0[inb]
-            ax, ay = uv[inb, 0] - xa, uv[inb, 1] - ya
-            q = np.stack([disp[ya, xa], disp[ya, xa + 1], disp[ya + 1, xa], disp[ya + 1, xa + 1]], axis=1)
-            # Only where the 2x2 neighbourhood agrees (no interpolation across depth edges).
-            finite = np.all(np.isfinite(q), axis=1)
-            qf = np.where(finite[:, None], q, 0.0)
-            ok = finite & (qf.max(axis=1) - qf.min(axis=1) < 1.0)
-            wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
-            val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
-            d[inb] = val
-        if cfg.refine_observations:
-            d = _refine_disparity(session.images0[int(ns)], session.images1[int(ns)], uv, d, cfg)
         z = fx * baseline / d
         valid = np.isfinite(z) & (z > 0) & (z <= cfg.max_depth_m)
         pc = np.stack([(uv[valid, 0] - cx) / fx * z[valid], (uv[valid, 1] - cy) / fy * z[valid], z[valid]], axis=1)
@@ -691,14 +706,13 @@ def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig |
     pairs = _select_pairs(db, poses, cfg)
     report.counts["pairs"] = len(pairs)
 
-    # One pool of alignment workers for the whole build (each start costs about a second per worker).
+    # One pool of workers for the whole build, started on first use (each start costs about a second per worker).
     with contextlib.ExitStack() as stack:
-        pool = (stack.enter_context(AlignmentPool(cfg.workers)) if cfg.refine_observations and cfg.workers > 1
-                else None)
+        pool = stack.enter_context(WorkerPool(cfg.workers)) if cfg.workers > 1 else None
         builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
             "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets, images, pool),
             "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg, pool),
-            "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg),
+            "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg, pool),
         }
         for kind in cfg.kinds:
             t0 = time.perf_counter()

@@ -15,16 +15,16 @@ equations on the template, fixed per observation (one (8, P) product per iterati
 """
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator
 
 import numpy as np
 
 if TYPE_CHECKING:
     from multiprocessing.pool import AsyncResult, Pool
 
-__all__ = ["AlignmentConfig", "AlignmentPool", "align_patches", "align_patches_many", "refine_track_observations"]
+__all__ = ["AlignmentConfig", "WorkerPool", "align_patches", "align_patches_many", "refine_track_observations"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,7 +106,7 @@ def align_patches(img_ref: np.ndarray, img: np.ndarray, uv_ref: np.ndarray, uv_i
 
 def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndarray, frame: np.ndarray,
                        uv_ref: np.ndarray, uv_init: np.ndarray, scale_init: np.ndarray | None = None,
-                       config: AlignmentConfig | None = None, *, pool: AlignmentPool | None = None
+                       config: AlignmentConfig | None = None, *, pool: WorkerPool | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
     """`align_patches` for many frame pairs at once: patch `uv_ref[i]` of frame `ref_frame[i]` found in `frame[i]`.
 
@@ -142,7 +142,6 @@ def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndar
     for k in range(1, len(bounds)):
         if bounds[k] - bounds[cuts[-1]] >= _TASK_OBS or k == len(bounds) - 1:
             cuts.append(k)
-    from collections import deque
 
     def payload(k0: int, k1: int) -> tuple[Any, ...]:
         s0, s1 = int(bounds[k0]), int(bounds[k1])
@@ -151,13 +150,10 @@ def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndar
                 u_ref[s0:s1], u_init[s0:s1], sc[s0:s1], bounds[k0:k1 + 1] - s0, cfg)
 
     res_uv, res_ok = np.empty_like(u_init), np.zeros(n, bool)
-    pending: deque[tuple[int, int, AsyncResult[Any]]] = deque()
-    for k0, k1 in zip(cuts[:-1], cuts[1:]):
-        pending.append((k0, k1, pool.apply_async(_align_task, (payload(k0, k1),))))
-        while len(pending) > 2 * pool.workers or (pending and k1 == cuts[-1]):
-            j0, j1, job = pending.popleft()
-            sl = slice(int(bounds[j0]), int(bounds[j1]))
-            res_uv[sl], res_ok[sl] = job.get()
+    runs = list(zip(cuts[:-1], cuts[1:]))
+    for (k0, k1), (uv_t, ok_t) in zip(runs, pool.map_ordered(_align_task, ((payload(k0, k1),) for k0, k1 in runs))):
+        sl = slice(int(bounds[k0]), int(bounds[k1]))
+        res_uv[sl], res_ok[sl] = uv_t, ok_t
     out[order], ok[order] = res_uv, res_ok
     return out, ok
 
@@ -166,28 +162,35 @@ _PARALLEL_MIN_OBS = 20_000  # fewer observations are aligned in-process
 _TASK_OBS = 16_384  # observations per task sent to a worker (with the frames they need, a few tens of MB)
 
 
-class AlignmentPool:
-    """Worker processes for `align_patches_many`, started on first use and shared by every call (a map build).
+class WorkerPool:
+    """Spawned worker processes (single-threaded OpenCV), started on first use and shared by every call of a
+    map build: patch alignment (`align_patches_many`) and other per-frame work of mapping.
 
     Use as a context manager; the processes end with it.
     """
 
     def __init__(self, workers: int) -> None:
         if workers < 2:
-            raise ValueError(f"AlignmentPool({workers=}): a pool needs at least 2 workers (else align in-process)")
+            raise ValueError(f"WorkerPool({workers=}): a pool needs at least 2 workers (else work in-process)")
         self.workers = workers
         self._pool: Pool | None = None
 
-    def apply_async(self, fn: Callable[..., Any], args: tuple[Any, ...]) -> AsyncResult[Any]:
-        """Submit `fn(*args)` to a worker, starting the workers if needed."""
+    def map_ordered(self, fn: Callable[..., Any], args: Iterable[tuple[Any, ...]]) -> Iterator[Any]:
+        """`fn(*a)` for every `a` of `args`, in order; at most two tasks per worker in flight (bounded memory)."""
         if self._pool is None:
             import multiprocessing as mp
 
             # spawn, not fork: forking a process that already runs OpenCV/BLAS threads can deadlock the children.
             self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_align_worker)
-        return self._pool.apply_async(fn, args)
+        pending: deque[AsyncResult[Any]] = deque()
+        for a in args:
+            pending.append(self._pool.apply_async(fn, a))
+            if len(pending) > 2 * self.workers:
+                yield pending.popleft().get()
+        while pending:
+            yield pending.popleft().get()
 
-    def __enter__(self) -> "AlignmentPool":
+    def __enter__(self) -> "WorkerPool":
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -380,7 +383,7 @@ def _align_batch(atlas: np.ndarray, slot: np.ndarray, tpl: np.ndarray, uv_init: 
 
 def refine_track_observations(image_of: Callable[[int], np.ndarray], obs_point: np.ndarray, obs_frame: np.ndarray,
                               obs_uv: np.ndarray, depth: np.ndarray, config: AlignmentConfig | None = None, *,
-                              pool: AlignmentPool | None = None) -> tuple[np.ndarray, np.ndarray]:
+                              pool: WorkerPool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refined (M, 2) observations and a keep mask (M,): each track's first observation is its reference.
 
     `image_of(frame)` returns that frame's (H, W) uint8 image in the observations' pixels; `depth`

@@ -6,7 +6,7 @@ import pytest
 
 from cyberloc_ros.patch_alignment import (
     AlignmentConfig,
-    AlignmentPool,
+    WorkerPool,
     align_patches,
     align_patches_many,
     refine_track_observations,
@@ -168,7 +168,7 @@ def test_worker_processes_give_the_in_process_result(rng: np.random.Generator,
     init = uv_ref + np.stack(shifts)[frame] + rng.uniform(-0.7, 0.7, uv_ref.shape)
     cfg = AlignmentConfig(chunk=100)
     alone = align_patches_many(frames.__getitem__, ref_frame, frame, uv_ref, init, config=cfg)
-    with AlignmentPool(2) as pool:
+    with WorkerPool(2) as pool:
         pooled = align_patches_many(frames.__getitem__, ref_frame, frame, uv_ref, init, config=cfg, pool=pool)
     np.testing.assert_array_equal(pooled[0], alone[0])
     np.testing.assert_array_equal(pooled[1], alone[1])
