@@ -158,7 +158,7 @@ def align_patches_many(image_of: Callable[[int], np.ndarray], ref_frame: np.ndar
     return out, ok
 
 
-_PARALLEL_MIN_OBS = 20_000  # fewer observations are aligned in-process
+_PARALLEL_MIN_OBS = 20_000  # fewer observations are aligned in-process (shipping frames costs more)
 _TASK_OBS = 16_384  # observations per task sent to a worker (with the frames they need, a few tens of MB)
 
 
@@ -181,7 +181,7 @@ class WorkerPool:
             import multiprocessing as mp
 
             # spawn, not fork: forking a process that already runs OpenCV/BLAS threads can deadlock the children.
-            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_align_worker)
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker)
         pending: deque[AsyncResult[Any]] = deque()
         for a in args:
             pending.append(self._pool.apply_async(fn, a))
@@ -200,7 +200,7 @@ class WorkerPool:
             self._pool = None
 
 
-def _init_align_worker() -> None:
+def _init_worker() -> None:
     import cv2
 
     cv2.setNumThreads(1)
