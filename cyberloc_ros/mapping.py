@@ -14,6 +14,7 @@ keypoints, P a kind's points; every kind's points are in the map's ENU frame):
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -30,7 +31,13 @@ from cyberloc_ros.features import (
     preprocess,
 )
 from cyberloc_ros.mapstore import MapWriter
-from cyberloc_ros.patch_alignment import AlignmentConfig, align_patches, refine_track_observations
+from cyberloc_ros.patch_alignment import (
+    AlignmentConfig,
+    WorkerPool,
+    align_patches,
+    align_patches_many,
+    refine_track_observations,
+)
 from cyberloc_ros.retrieval import RetrievalDatabase, learn_vocabulary, vlad
 from cyberloc_ros.session import SessionData
 from cyberloc_ros.triangulation import (
@@ -90,7 +97,7 @@ class MappingConfig:
     stereo_lr_threshold_px: float = 1.0
     stereo_row_tolerance_px: float = 0.3  # rectified pair: an aligned patch must stay on its row
     max_depth_m: float = 80.0
-    workers: int = 2
+    workers: int = 2  # processes for feature extraction and (refine_observations) patch alignment
     seed: int = 0
     progress: bool = True
 
@@ -193,13 +200,13 @@ def _select_pairs(db: RetrievalDatabase, poses: np.ndarray, cfg: MappingConfig) 
 
 
 def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingConfig,  # noqa: N803
-                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None, extend: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 min_views: int, image_of: Callable[[int], np.ndarray] | None = None, extend: bool = False,
+                 pool: WorkerPool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """DLT, coarse filter, patch alignment, DLT + structure-only BA, track extension, filter.
 
     With `extend`, every point is also looked for (by patch alignment) in the frames of `poses`
-    that do not observe it. Returns (points (P,3), point_of_track (T,) or -1, views (P,),
-    kept observations (M,) bool).
+    that do not observe it; `pool` runs the alignments in worker processes. Returns (points (P,3),
+    point_of_track (T,) or -1, views (P,), kept observations (M,) bool).
     """
     flt = replace(cfg.track_filter, min_observations=min_views, max_depth_m=cfg.max_depth_m)
     if tracks.num_points == 0:
@@ -213,7 +220,8 @@ def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingC
     if refine:
         o = np.flatnonzero(keep_o)
         _, z = reprojection_errors(poses, K, np.where(keep_p[:, None], x, 0.0), obs_point[o], obs_frame[o], obs_uv[o])
-        uv_ref, ok = refine_track_observations(image_of, obs_point[o], obs_frame[o], obs_uv[o], z, cfg.alignment)
+        uv_ref, ok = refine_track_observations(image_of, obs_point[o], obs_frame[o], obs_uv[o], z, cfg.alignment,
+                                               pool=pool)
         obs_uv = obs_uv.copy()
         obs_uv[o] = uv_ref
         aligned[o[ok]] = True
@@ -231,7 +239,7 @@ def _triangulate(poses: np.ndarray, K: np.ndarray, tracks: Tracks, cfg: MappingC
     unverified = np.zeros(tracks.num_points, bool)
     if refine and extend and cfg.extend_tracks:
         keep_p, _ = filter_tracks(poses, K, x, m_p, m_f, m_uv, flt)
-        new_p, new_f, new_uv, predicted = _extend_tracks(poses, K, x, keep_p, m_p, m_f, m_uv, image_of, cfg)
+        new_p, new_f, new_uv, predicted = _extend_tracks(poses, K, x, keep_p, m_p, m_f, m_uv, image_of, cfg, pool)
         verified = np.bincount(new_p, minlength=tracks.num_points)
         unverified = keep_p & (predicted >= 2) & (verified == 0)
         m_p, m_f, m_uv = np.concatenate([m_p, new_p]), np.concatenate([m_f, new_f]), np.concatenate([m_uv, new_uv])
@@ -269,7 +277,7 @@ def _refine_and_gate(poses: np.ndarray, K: np.ndarray, x: np.ndarray, obs_point:
 
 def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np.ndarray,  # noqa: N803
                    obs_point: np.ndarray, obs_frame: np.ndarray, obs_uv: np.ndarray,
-                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig
+                   image_of: Callable[[int], np.ndarray], cfg: MappingConfig, pool: WorkerPool | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Guided matching: each point's first observation patch-aligned at its projection in every frame without one.
 
@@ -297,37 +305,33 @@ def _extend_tracks(poses: np.ndarray, K: np.ndarray, x: np.ndarray, point_ok: np
     cam_from_world = np.linalg.inv(poses)
     z_ref = np.einsum("ij,ij->i", cam_from_world[ref_frame, 2, :3], x[pts]) + cam_from_world[ref_frame, 2, 3]
     cos_max = np.cos(np.radians(cfg.pair_max_angle_deg))
+    # Frame pairs near enough to overlap (as in pair selection), then per frame only the points whose first
+    # view is near it are projected; the observed (point, frame) keys are sorted, so a lookup is a search.
+    near = ((np.linalg.norm(centers[:, None] - centers[None], axis=2) <= cfg.pair_max_distance_m)
+            & (axes @ axes.T >= cos_max))
     c_p, c_f, c_uv, c_scale = [], [], [], []
     for f in range(n_frames):
-        pc = x[pts] @ cam_from_world[f, :3, :3].T + cam_from_world[f, :3, 3]
+        sel = np.flatnonzero(near[ref_frame, f])
+        pc = x[pts[sel]] @ cam_from_world[f, :3, :3].T + cam_from_world[f, :3, 3]
         z = pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = np.c_[K[0, 0] * pc[:, 0] / z + K[0, 2], K[1, 1] * pc[:, 1] / z + K[1, 2]]
-            scale = z_ref / z
-        cand = ((z >= cfg.track_filter.min_depth_m) & (z <= cfg.max_depth_m)
-                & (uv[:, 0] >= margin) & (uv[:, 0] < w - margin) & (uv[:, 1] >= margin) & (uv[:, 1] < bottom)
-                & (scale > 1 / cfg.extend_max_scale) & (scale < cfg.extend_max_scale)
-                & (np.linalg.norm(centers[ref_frame] - centers[f], axis=1) <= cfg.pair_max_distance_m)
-                & (axes[ref_frame] @ axes[f] >= cos_max)
-                & ~np.isin(pts * n_frames + f, observed))
-        c_p.append(pts[cand])
-        c_f.append(np.full(int(cand.sum()), f, np.int64))
+            scale = z_ref[sel] / z
+        cand = np.flatnonzero((z >= cfg.track_filter.min_depth_m) & (z <= cfg.max_depth_m)
+                              & (uv[:, 0] >= margin) & (uv[:, 0] < w - margin) & (uv[:, 1] >= margin)
+                              & (uv[:, 1] < bottom) & (scale > 1 / cfg.extend_max_scale)
+                              & (scale < cfg.extend_max_scale))
+        keys = pts[sel[cand]] * n_frames + f
+        at = np.minimum(np.searchsorted(observed, keys), len(observed) - 1)
+        cand = cand[observed[at] != keys]
+        c_p.append(pts[sel[cand]])
+        c_f.append(np.full(len(cand), f, np.int64))
         c_uv.append(uv[cand])
         c_scale.append(scale[cand])
     cp, cf, cuv, cs = (np.concatenate(a) for a in (c_p, c_f, c_uv, c_scale))
     np.add.at(predicted, cp, 1)
-    found = np.zeros(len(cp), bool)
-    out_uv = cuv.copy()
-    rf = obs_frame[first[cp]]
-    key = rf * n_frames + cf
-    order = np.argsort(key, kind="stable")
-    for grp in np.split(order, np.flatnonzero(np.diff(key[order])) + 1):
-        if len(grp) == 0:
-            continue
-        uv_new, ok = align_patches(image_of(int(rf[grp[0]])), image_of(int(cf[grp[0]])), obs_uv[first[cp[grp]]],
-                                   cuv[grp], cs[grp], cfg.alignment)
-        out_uv[grp] = uv_new
-        found[grp] = ok
+    out_uv, found = align_patches_many(image_of, obs_frame[first[cp]], cf, obs_uv[first[cp]], cuv, cs, cfg.alignment,
+                                       pool=pool)
     return cp[found], cf[found], out_uv[found], predicted
 
 
@@ -347,7 +351,7 @@ def _kp_point_from_tracks(tracks: Tracks, point_of_track: np.ndarray, offsets: n
 
 
 def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: np.ndarray,  # noqa: N803
-               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray]
+               cfg: MappingConfig, offsets: np.ndarray, images: list[np.ndarray], pool: WorkerPool | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     matches = []
     for a, b in _progress(pairs, "sfm: match pairs", cfg):
@@ -359,14 +363,16 @@ def _build_sfm(poses: np.ndarray, K: np.ndarray, feats: list[Features], pairs: n
         matches.append(m)
     tracks = build_tracks(np.diff(offsets), pairs, matches, [f.keypoints for f in feats])
     pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
-                                         extend=True)
+                                         extend=True, pool=pool)
     return pts, _kp_point_from_tracks(tracks, pot, offsets, kept), views
 
 
 def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features], offsets: np.ndarray,
-                K: np.ndarray, cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: N803
+                K: np.ndarray, cfg: MappingConfig, pool: WorkerPool | None = None  # noqa: N803
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sequential KLT tracking over every frame; keyframe keypoints seed and join tracks."""
     import cv2
+    from scipy.spatial import cKDTree
 
     all_poses = session.interpolated_ground_truth()
     frames = [int(ns) for ns in session.frame_ns if int(ns) in all_poses]
@@ -403,26 +409,26 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
             kp = feats[k].keypoints
             gidx = offsets[k] + np.arange(len(kp))
             joined = np.full(len(kp), -1, np.int64)
+            nn = np.full(len(kp), -1, np.int64)
             if len(active_uv) and len(kp):
-                d = np.linalg.norm(kp[:, None, :] - active_uv[None, :, :], axis=2)
-                nn = d.argmin(axis=1)
-                close = d[np.arange(len(kp)), nn] < cfg.slam_merge_radius_px
+                dist, near = cKDTree(active_uv).query(kp, distance_upper_bound=2 * cfg.slam_merge_radius_px)
+                close = np.flatnonzero(np.isfinite(dist))
+                near = near[close]
+                dist = np.linalg.norm(kp[close] - active_uv[near], axis=1)  # as float32, like the pixels
+                within = dist < cfg.slam_merge_radius_px
+                close, near, dist = close[within], near[within], dist[within]
                 # One keypoint per track: the nearest wins.
-                order = np.argsort(d[np.arange(len(kp)), nn])
-                taken: set[int] = set()
-                for i in order:
-                    if close[i] and int(nn[i]) not in taken:
-                        taken.add(int(nn[i]))
-                        joined[i] = active_id[nn[i]]
-            # The keyframe's observation of a joined track is its (detected) keypoint.
+                by_dist = np.argsort(dist, kind="stable")
+                _, first = np.unique(near[by_dist], return_index=True)
+                win = by_dist[first]
+                nn[close[win]] = near[win]
+                joined[close[win]] = active_id[near[win]]
+            # The keyframe's observation of a joined track is its (detected) keypoint (the tracked
+            # observations of this frame are the active tracks, in order).
             if obs_t and len(obs_t[-1]) and obs_f[-1][0] == f:
-                last_t, last_key = obs_t[-1], obs_key_kp[-1]
-                pos = {int(t): i for i, t in enumerate(last_t)}
-                for i in np.flatnonzero(joined >= 0):
-                    j = pos.get(int(joined[i]))
-                    if j is not None:
-                        obs_uv[-1][j] = kp[i]
-                        last_key[j] = gidx[i]
+                j = np.flatnonzero(joined >= 0)
+                obs_uv[-1][nn[j]] = kp[j]
+                obs_key_kp[-1][nn[j]] = gidx[j]
             new = np.flatnonzero(joined < 0)
             room = max(0, cfg.slam_max_tracks - len(active_id))
             new = new[:room]
@@ -441,7 +447,7 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
     tracks = Tracks(obs_point=t, obs_frame=np.concatenate(obs_f).astype(np.int64), obs_kp=np.zeros(len(t), np.int64),
                     obs_uv=np.concatenate(obs_uv).astype(np.float64), num_points=next_id)
     pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=3,
-                                         image_of=lambda i: session.images0[frames[i]])
+                                         image_of=lambda i: session.images0[frames[i]], pool=pool)
     key_kp = np.concatenate(obs_key_kp)
     kp_point = np.full(int(offsets[-1]), -1, np.int32)
     has = (key_kp >= 0) & (pot[t] >= 0) & kept
@@ -484,7 +490,8 @@ def _dense_flow_matches(img_a: np.ndarray, img_b: np.ndarray, cfg: MappingConfig
 
 
 def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pairs: np.ndarray,  # noqa: N803
-                 cfg: MappingConfig) -> tuple[list[Features], np.ndarray, np.ndarray, np.ndarray]:
+                 cfg: MappingConfig, pool: WorkerPool | None = None
+                 ) -> tuple[list[Features], np.ndarray, np.ndarray, np.ndarray]:
     """Grid keypoints matched by a dense matcher over near pairs, triangulated; keypoints get RootSIFT."""
     import cv2
 
@@ -502,6 +509,9 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
         matcher = OnnxPairMatcher(cfg.dense_matcher_onnx)
     pre = [preprocess(im, cfg.features.preprocess).local for im in images]
     pair_list, match_list = [], []
+    # Optical flow is single-threaded per pair: with a pool, the pairs' flows run in its workers (in order).
+    flows = (pool.map_ordered(_dense_flow_matches, ((pre[a], pre[b], cfg, hood) for a, b in near_pairs))
+             if matcher is None and pool is not None else None)
     for a, b in _progress(near_pairs, "dense: match pairs", cfg):
         if matcher is not None:
             res = matcher.match(images[a], images[b])
@@ -512,7 +522,7 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
             ia = (ua[ok, 1] * cols + ua[ok, 0]).astype(np.int64)
             ib = (ub[ok, 1] * cols + ub[ok, 0]).astype(np.int64)
         else:
-            ia, ib = _dense_flow_matches(pre[a], pre[b], cfg, hood)
+            ia, ib = next(flows) if flows is not None else _dense_flow_matches(pre[a], pre[b], cfg, hood)
         if len(ia):
             rel = relative_pose(poses[a], poses[b])
             err = sampson_errors_px(rel, node_uv[ia].astype(np.float64), node_uv[ib].astype(np.float64), K, K)
@@ -524,7 +534,7 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
     tracks = build_tracks(np.full(len(images), n_nodes), np.array(pair_list, np.int64).reshape(-1, 2), match_list,
                           [node_uv.astype(np.float64)] * len(images))
     pts, pot, views, kept = _triangulate(poses, K, tracks, cfg, min_views=2, image_of=images.__getitem__,
-                                         extend=True)
+                                         extend=True, pool=pool)
     # Keep only grid nodes that carry a point; describe them with upright RootSIFT.
     used_nodes: list[np.ndarray] = [np.zeros(0, np.int64)] * len(images)
     node_point: list[np.ndarray] = [np.zeros(0, np.int32)] * len(images)
@@ -598,8 +608,34 @@ def _refine_disparity(img0: np.ndarray, img1: np.ndarray, uv: np.ndarray, dispar
     return out
 
 
+def _keypoint_disparity(img0: np.ndarray, img1: np.ndarray, uv: np.ndarray, cfg: MappingConfig,
+                        stereo_model: Any = None) -> np.ndarray:
+    """Disparity (N,) at keypoints `uv` (N, 2) of a rectified pair: bilinear where the 2x2 neighbourhood
+    agrees, then (refine_observations) patch-aligned in the right image; NaN where invalid."""
+    disp = _stereo_depth(img0, img1, cfg, stereo_model)
+    x0 = np.floor(uv[:, 0]).astype(int)
+    y0 = np.floor(uv[:, 1]).astype(int)
+    h, w = disp.shape
+    inb = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+    d = np.full(len(uv), np.nan)
+    if inb.any():
+        xa, ya = x0[inb], y0[inb]
+        ax, ay = uv[inb, 0] - xa, uv[inb, 1] - ya
+        q = np.stack([disp[ya, xa], disp[ya, xa + 1], disp[ya + 1, xa], disp[ya + 1, xa + 1]], axis=1)
+        # Only where the 2x2 neighbourhood agrees (no interpolation across depth edges).
+        finite = np.all(np.isfinite(q), axis=1)
+        qf = np.where(finite[:, None], q, 0.0)
+        ok = finite & (qf.max(axis=1) - qf.min(axis=1) < 1.0)
+        wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
+        val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
+        d[inb] = val
+    if cfg.refine_observations:
+        d = _refine_disparity(img0, img1, uv, d, cfg)
+    return d
+
+
 def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray, feats: list[Features],
-                     cfg: MappingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     cfg: MappingConfig, pool: WorkerPool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A 3D point for every database keypoint with a valid stereo disparity (bilinear, consistent)."""
     from cyberloc_ros.features import _OnnxModel
 
@@ -609,27 +645,13 @@ def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray
     model = _OnnxModel(cfg.stereo_onnx, "stereo") if cfg.stereo_onnx else None
     pts_list, kp_list = [], []
     count = 0
-    for k, ns in enumerate(_progress(key_ns, "disparity: stereo", cfg)):
-        disp = _stereo_depth(session.images0[int(ns)], session.images1[int(ns)], cfg, model)
+    args = ((session.images0[int(ns)], session.images1[int(ns)], feats[k].keypoints, cfg)
+            for k, ns in enumerate(key_ns))
+    # SGBM is single-threaded: with a pool (and no ONNX model), the keyframes run in its workers (in order).
+    disparities = (pool.map_ordered(_keypoint_disparity, args) if pool is not None and model is None
+                   else (_keypoint_disparity(*a, model) for a in args))
+    for k, d in enumerate(_progress(disparities, "disparity: stereo", cfg, total=len(key_ns))):
         uv = feats[k].keypoints
-        x0 = np.floor(uv[:, 0]).astype(int)
-        y0 = np.floor(uv[:, 1]).astype(int)
-        h, w = disp.shape
-        inb = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
-        d = np.full(len(uv), np.nan)
-        if inb.any():
-            xa, ya = x0[inb], y0[inb]
-            ax, ay = uv[inb, 0] - xa, uv[inb, 1] - ya
-            q = np.stack([disp[ya, xa], disp[ya, xa + 1], disp[ya + 1, xa], disp[ya + 1, xa + 1]], axis=1)
-            # Only where the 2x2 neighbourhood agrees (no interpolation across depth edges).
-            finite = np.all(np.isfinite(q), axis=1)
-            qf = np.where(finite[:, None], q, 0.0)
-            ok = finite & (qf.max(axis=1) - qf.min(axis=1) < 1.0)
-            wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
-            val = np.where(ok, (np.nan_to_num(q) * wts).sum(axis=1), np.nan)
-            d[inb] = val
-        if cfg.refine_observations:
-            d = _refine_disparity(session.images0[int(ns)], session.images1[int(ns)], uv, d, cfg)
         z = fx * baseline / d
         valid = np.isfinite(z) & (z > 0) & (z <= cfg.max_depth_m)
         pc = np.stack([(uv[valid, 0] - cx) / fx * z[valid], (uv[valid, 1] - cy) / fy * z[valid], z[valid]], axis=1)
@@ -684,27 +706,30 @@ def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig |
     pairs = _select_pairs(db, poses, cfg)
     report.counts["pairs"] = len(pairs)
 
-    builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
-        "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets, images),
-        "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg),
-        "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg),
-    }
-    for kind in cfg.kinds:
-        t0 = time.perf_counter()
-        if kind == "dense":
-            dfeats, pts, kp_point, views = _build_dense(images, poses, K, pairs, cfg)
-            d_off, d_uv, d_desc = _stack_features(dfeats, "uint8")
-            writer.add("dense/offsets", d_off)
-            writer.add("dense/uv", d_uv)
-            writer.add("dense/desc", d_desc)
-        else:
-            pts, kp_point, views = builders[kind]()
-        writer.add(f"{kind}/points", pts)
-        writer.add(f"{kind}/kp_point", kp_point)
-        writer.add(f"{kind}/point_views", views)
-        report.counts[f"{kind}_points"] = len(pts)
-        report.counts[f"{kind}_keypoints_with_point"] = int((kp_point >= 0).sum())
-        report.timings_s[kind] = time.perf_counter() - t0
+    # One pool of workers for the whole build, started on first use (each start costs about a second per worker).
+    with contextlib.ExitStack() as stack:
+        pool = stack.enter_context(WorkerPool(cfg.workers)) if cfg.workers > 1 else None
+        builders: dict[str, Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
+            "sfm": lambda: _build_sfm(poses, K, feats, pairs, cfg, offsets, images, pool),
+            "slam": lambda: _build_slam(session, key_ns, feats, offsets, K, cfg, pool),
+            "disparity": lambda: _build_disparity(session, key_ns, poses, feats, cfg, pool),
+        }
+        for kind in cfg.kinds:
+            t0 = time.perf_counter()
+            if kind == "dense":
+                dfeats, pts, kp_point, views = _build_dense(images, poses, K, pairs, cfg, pool)
+                d_off, d_uv, d_desc = _stack_features(dfeats, "uint8")
+                writer.add("dense/offsets", d_off)
+                writer.add("dense/uv", d_uv)
+                writer.add("dense/desc", d_desc)
+            else:
+                pts, kp_point, views = builders[kind]()
+            writer.add(f"{kind}/points", pts)
+            writer.add(f"{kind}/kp_point", kp_point)
+            writer.add(f"{kind}/point_views", views)
+            report.counts[f"{kind}_points"] = len(pts)
+            report.counts[f"{kind}_keypoints_with_point"] = int((kp_point >= 0).sum())
+            report.timings_s[kind] = time.perf_counter() - t0
     report.counts["frames"] = len(key_ns)
     report.counts["keypoints"] = int(offsets[-1])
     writer.finish(session=session.name, anchor=session.anchor, rig=rig, kinds=cfg.kinds, counts=report.counts,
