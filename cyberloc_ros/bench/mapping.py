@@ -61,8 +61,13 @@ def _child_peak_rss_mb(cmd: list[str], interval_s: float = 0.2) -> tuple[float, 
     return wall, peak, out
 
 
-def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False) -> dict[str, Any]:
-    """Run the mapping benchmark; returns (and writes) the results."""
+def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False,
+                          map_preset: str = "default") -> dict[str, Any]:
+    """Run the mapping benchmark with `cyberloc map --preset map_preset`; returns (and writes) the results."""
+    from cyberloc_ros.mapping import PRESETS as MAP_PRESETS
+
+    if map_preset not in MAP_PRESETS:
+        raise ValueError(f"map preset {map_preset!r}; choose from {', '.join(MAP_PRESETS)}")
     from cyberloc_ros.bench.mapping_accuracy import point_errors, summarize_errors
     from cyberloc_ros.datasets.convert import ConvertConfig, convert_recording
     from cyberloc_ros.datasets.synth import PRESETS, generate, load_scene
@@ -74,7 +79,8 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
     if not (scene_dir / "scene.json").is_file():
         generate(replace(PRESETS[preset], progress=False), scene_dir, overwrite=True)
     scene = load_scene(scene_dir)
-    results: dict[str, Any] = {"preset": preset, "host": platform.node(), "python": platform.python_version(),
+    results: dict[str, Any] = {"preset": preset, "map_preset": map_preset, "host": platform.node(),
+                               "python": platform.python_version(),
                                "sessions": []}
     map_dirs = []
     # The reference sessions cover stretches of the route; the benchmark preset's query session covers all of
@@ -86,9 +92,10 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
         if not (bag / "metadata.yaml").is_file():
             convert_recording(scene_dir / plan.name, scene_dir / "calibration", bag,
                               ConvertConfig(progress=False, overwrite=True))
-        map_dir = data_dir / "maps_bench" / preset / plan.name
+        folder = preset if map_preset == "default" else f"{preset}_{map_preset}"
+        map_dir = data_dir / "maps_bench" / folder / plan.name
         wall, peak_mb, _ = _child_peak_rss_mb([sys.executable, "-m", "cyberloc_ros.cli", "map", str(bag), "--out",
-                                               str(map_dir), "--overwrite", "--quiet"])
+                                               str(map_dir), "--overwrite", "--quiet", "--preset", map_preset])
         store = MapStore.open(map_dir)
         acc = summarize_errors(point_errors(store, scene, plan.name))
         entry = {"session": plan.name, "role": plan.role, "condition": plan.condition, "frames": plan.num_frames,
@@ -120,7 +127,7 @@ def target_checks(r: dict[str, Any]) -> dict[str, bool]:
 
 def _table(r: dict[str, Any]) -> str:
     kinds = ("sfm", "slam", "dense", "disparity")
-    lines = [f"## Mapping benchmark ({r['preset']} preset)", "",
+    lines = [f"## Mapping benchmark ({r['preset']} scene, {r.get('map_preset', 'default')} map preset)", "",
              "| session | role | condition | frames | db frames | wall s | peak RSS MB | "
              + " | ".join(f"{k} s" for k in kinds) + " | " + " | ".join(f"{k} pts" for k in kinds) + " | "
              + " | ".join(f"{k} median err m" for k in kinds) + " |",

@@ -23,6 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="faults: run only these groups of the matrix")
     parser.add_argument("--rate", type=float, default=1.0,
                         help="graph: replay rate (1.0 recorded speed, the target; 0 every frame, deterministic)")
+    parser.add_argument("--map-preset", default="default", metavar="PRESET",
+                        help="mapping: the `cyberloc map --preset` to build with (fast | default | precise | accurate)")
     parser.add_argument("--no-tracking", action="store_true",
                         help="graph: localize every frame fully instead of keyframes + map tracking")
 
@@ -73,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
 
-        run_mapping_benchmark(args.out / "mapping.json", data_dir=data_dir, quick=args.quick)
+        run_mapping_benchmark(args.out / "mapping.json", data_dir=data_dir, quick=args.quick,
+                              map_preset=args.map_preset)
         return 0
     print(f"cyberloc bench: unknown benchmark {args.bench}", file=sys.stderr)
     return 2
