@@ -79,6 +79,8 @@ class BatchResult:
     refined_weights: dict[str, dict[int, float]] = field(default_factory=dict)
     refined_covariances: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)
     polished_consensus: dict[int, Candidate | None] = field(default_factory=dict)
+    # Tracked mode with keyframe_delay_frames: (frame index the result came before, keyframe stamp, its candidates)
+    late_keyframes: list[tuple[int, int, tuple[Candidate, ...]]] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
     anchor: Any = None
     camera: Any = None
@@ -180,6 +182,7 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
         image0, image1 = session.images0.pop(ns), session.images1.pop(ns)
         if i in pending:  # a late result comes in before this frame is tracked
             k_ns, corr, full, tracked_k = pending.pop(i)
+            res.late_keyframes.append((i, k_ns, tuple(full)))
             merged = merge_keyframe(full, tracked_k)
             carry = anchor.update(k_ns, merged, odom.get(k_ns))
             kf_anchor.update(k_ns, merged, odom.get(k_ns))
@@ -232,23 +235,32 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     res.timings_s["keyframe_localization"] = (t_loc - t_track) / max(keyframes, 1)
 
 
-def stream_poses(res: BatchResult, config: BatchConfig) -> dict[int, np.ndarray]:
+def stream_poses(res: BatchResult, config: BatchConfig, *, late_keyframes: bool = True) -> dict[int, np.ndarray]:
     """What the graph streams on /cyberloc/pose for these candidates: each frame's pose at once, from the
-    online consensus window and the fixed-lag refiner fed frame by frame (with the SLAM odometry)."""
+    online consensus window and the fixed-lag refiner fed frame by frame (with the SLAM odometry).
+
+    With `late_keyframes`, each late keyframe result (``res.late_keyframes``) reaches the refiner
+    just before the frame it came before, as the refiner node takes ``/cyberloc/keyframe_candidates``."""
     from cyberloc_ros.consensus import ConsensusWindow
     from cyberloc_ros.online_refiner import OnlineRefiner
 
     window = ConsensusWindow(config.consensus, camera=res.camera)
     refiner = OnlineRefiner(res.camera)
     tracks = dict(zip(res.stamps, res.tracks))
+    late: dict[int, list[tuple[int, tuple[Candidate, ...]]]] = {}
+    for i, k_ns, full in (res.late_keyframes if late_keyframes else ()):
+        late.setdefault(i, []).append((k_ns, full))
     out: dict[int, np.ndarray] = {}
-    for frame, tr in zip(res.frames, res.tracks):
+    for i, (frame, tr) in enumerate(zip(res.frames, res.tracks)):
+        for k_ns, full in late.get(i, ()):
+            refiner.add_late_global(k_ns, full)
         if frame.stamp_ns in res.odom_from_cam0:
             refiner.add_odometry(frame.stamp_ns, res.odom_from_cam0[frame.stamp_ns])
         for d in window.push(frame, tr):
-            pose = refiner.add_frame(d.stamp_ns, d.candidate, tracks.get(d.stamp_ns)).pose
-            if pose.world_from_cam0 is not None:
-                out[d.stamp_ns] = pose.world_from_cam0
+            result = refiner.add_frame(d.stamp_ns, d.candidate, tracks.get(d.stamp_ns))
+            for pose in (*result.backfill, result.pose):
+                if pose.world_from_cam0 is not None:
+                    out[pose.stamp_ns] = pose.world_from_cam0
     return out
 
 

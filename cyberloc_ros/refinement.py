@@ -868,8 +868,13 @@ class FixedLagRefiner:
             fkeys = frozenset(gtsam.Symbol(key).index() for key in f.keys())
             self._marginals.append((fkeys, gtsam.LinearContainerFactor(f, lin_point)))
 
-    def push(self, frame: RefineFrame) -> RefinedPose:
-        """Add the next frame, update the window and return the newest frame's refined pose."""
+    def push(self, frame: RefineFrame, earlier: Sequence[int] = ()) -> RefinedPose:
+        """Add the next frame, update the window and return the newest frame's refined pose.
+
+        `earlier` are stamps of frames in the window whose poses (with covariances) are wanted too:
+        they are in :attr:`last_earlier` afterwards (those with an estimate).
+        """
+        self.last_earlier: list[RefinedPose] = []
         cfg = self.config
         if self._stamps and frame.stamp_ns <= self._stamps[-1]:
             raise RefineError(f"push: stamp {frame.stamp_ns} not after the previous {self._stamps[-1]}")
@@ -904,19 +909,51 @@ class FixedLagRefiner:
         if b not in self._poses:
             return RefinedPose(stamp_ns=frame.stamp_ns, world_from_cam0=None,
                                failure="not connected by odometry to any global pose yet")
+        extra = [k for k in (self._index_of.get(int(s_)) for s_ in earlier) if k is not None and k in self._poses
+                 and k != b]
         cov = None
+        covs: dict[int, np.ndarray] = {}
         if self.compute_covariance:
             graph, values, groups = self._grouped_window_graph(active)
             terms = None
             if self.config.covariance == "calibrated":
                 terms = self._map_error_term(b)
-            covs, cstats = pose_covariances(graph, values, groups, active, [b], self.config.covariance, terms)
+            covs, cstats = pose_covariances(graph, values, groups, active, [b, *extra], self.config.covariance,
+                                            terms)
             if terms is not None:
                 cstats["map_error_share"] = self._map_share.value
             self.last_variance_factors = cstats
             cov = ros_covariance_from_gtsam(self._poses[b], covs[b])
+        self.last_earlier = [RefinedPose(stamp_ns=self._stamps[k], world_from_cam0=self._poses[k].copy(),
+                                         weight=self._weights.get(k, float("nan")),
+                                         covariance_ros=(ros_covariance_from_gtsam(self._poses[k], covs[k])
+                                                         if k in covs else None)) for k in extra]
         return RefinedPose(stamp_ns=frame.stamp_ns, world_from_cam0=self._poses[b].copy(),
                            weight=self._weights.get(b, float("nan")), covariance_ros=cov)
+
+    def estimate(self, stamp_ns: int) -> np.ndarray | None:
+        """Current estimate of a frame still in the window (None: not in it, or not observable yet)."""
+        k = self._index_of.get(int(stamp_ns))
+        return None if k is None or k not in self._poses else self._poses[k].copy()
+
+    def update_global(self, stamp_ns: int, world_from_cam0: np.ndarray, uv_inliers: np.ndarray,
+                      points_in_world: np.ndarray, num_inliers: int | None = None) -> bool:
+        """Replace the global pose (and its 2D-3D inliers) of a frame still in the window: a late measurement.
+
+        The real-time graph's keyframe results come several frames after their own frame; this puts
+        one where it belongs, and the next :meth:`push` optimises the window with it. A frame no
+        longer in the window (marginalised, or never pushed) is left alone: returns False.
+        """
+        k = self._index_of.get(int(stamp_ns))
+        if k is None or k < self._start or self._frames[k] is None:
+            return False
+        new = replace(self._frames[k], world_from_cam0=world_from_cam0, uv_inliers=uv_inliers,
+                      points_in_world=points_in_world, num_inliers=num_inliers)
+        self._frames[k] = new
+        self._reproj[k] = _reprojection_function(new, k, self.config, cache=True)
+        self._weights.pop(k, None)
+        self.stats["late_globals"] = self.stats.get("late_globals", 0.0) + 1
+        return True
 
     def _map_error_term(self, b: int) -> dict[int, np.ndarray]:
         """The newest frame's map-error covariance; the (b-1, b) residuals update the running map share."""

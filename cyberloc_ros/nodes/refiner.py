@@ -6,7 +6,17 @@ stamp), ``/slam/odometry`` and ``/cam0/camera_info``. Publishes, for every frame
 RELIABLE, ROS-order covariance: parameter ``covariance``, README), ``/cyberloc/odometry``
 (nav_msgs/Odometry), ``/cyberloc/path`` (nav_msgs/Path); for every frame ``/cyberloc/frame_done``
 (std_msgs/Header, frame_id "ok" or "no_pose: <reason>": the replay's back-pressure ack); and
-``/diagnostics``. The body frame is ``cam0`` by default, or ``base_link`` (any name) through the
+``/diagnostics``. Frames refined before their segment's first global pose (the drive's first
+second, until the first keyframe's result) get their poses, chained back from it by the odometry,
+as soon as it exists: published then on ``/cyberloc/pose`` and ``/cyberloc/path`` with their own
+stamps, oldest first, before the current frame's (parameter ``backfill``; counted as
+``backfilled``; no ``/tf``). The odometry's scale error is estimated from global poses at least
+15 m apart and corrected (parameter ``estimate_odometry_scale``; diagnostics
+``odometry_scale``). In the real-time graph it also takes each keyframe's full result
+(``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``), which comes several frames
+after its own: the candidate with the most inliers within ``late_keyframe_gate_m`` of that frame's
+estimate becomes its global pose in the window (parameter ``late_keyframes``; counted as
+``late_keyframes_used``), so the next frames' poses are refined with it. The body frame is ``cam0`` by default, or ``base_link`` (any name) through the
 static ``base_from_cam0`` extrinsic. With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
 goes on ``/tf`` as robot_localization / AMCL do.
 """
@@ -37,7 +47,10 @@ from cyberloc_ros.sync import SyncGroup
 from cyberloc_ros.tables import (
     FRAME_DONE,
     INFO0,
+    CANDIDATE_DTYPE,
     INLIER_DTYPE,
+    KEYFRAME_CANDIDATES,
+    KEYFRAME_INLIERS,
     ODOMETRY,
     POSE,
     SELECTED,
@@ -45,6 +58,7 @@ from cyberloc_ros.tables import (
     SELECTED_INLIERS,
     TRACK_DTYPE,
     TRACKS,
+    candidates_from_tables,
     selected_from_tables,
     tracks_from_table,
 )
@@ -98,8 +112,19 @@ class RefinerNode(Node):
             self.base_from_cam0 = check_transform(np.asarray(extr, np.float64).reshape(4, 4), "base_from_cam0")
         except ValueError as err:
             raise NodeConfigError(f"parameter 'base_from_cam0': {err}") from err
+        backfill = declare_parameter(self, "backfill", True,
+                                     "publish the frames before a segment's first global pose once it exists "
+                                     "(older stamps, once; their latency counts from their own image)")
+        scale = declare_parameter(self, "estimate_odometry_scale", True,
+                                  "correct the odometry's scale by map / odometry chords between distant global poses")
+        late = declare_parameter(self, "late_keyframes", True,
+                                 "use each keyframe's full result (it comes frames late in real time) as its "
+                                 "frame's global pose in the window")
+        gate = declare_parameter(self, "late_keyframe_gate_m", OnlineRefinerConfig().late_global_gate_m,
+                                 "a late keyframe candidate farther than this from its frame's estimate is not used")
         self.config = OnlineRefinerConfig(refine=replace(REFINE_PRESETS[presets[variant]], covariance=covariance),
-                                          window=int(window))
+                                          window=int(window), late_global_gate_m=float(gate),
+                                          backfill=bool(backfill), estimate_odometry_scale=bool(scale))
         qos = declare_input_qos(self)
         self.diag = Diagnostics(self)
         self.refiner: OnlineRefiner | None = None
@@ -119,6 +144,12 @@ class RefinerNode(Node):
         self.create_subscription(Odometry, ODOMETRY, self._on_odometry, qos.image)
         for key, topic in (("selected", SELECTED), ("inliers", SELECTED_INLIERS), ("tracks", TRACKS)):
             self.create_subscription(PointCloud2, topic, lambda m, k=key: self._on_table(k, m), qos.table)
+        if late:
+            self.keyframes = StampSync(self, ("candidates", "inliers"), self._on_keyframe, self.diag,
+                                       label="sync_keyframe", timeout_param="keyframe_sync_timeout_s")
+            for key, topic in (("candidates", KEYFRAME_CANDIDATES), ("inliers", KEYFRAME_INLIERS)):
+                self.create_subscription(PointCloud2, topic, lambda m, k=key: self.keyframes.add_message(k, m),
+                                         qos.table)
 
     def _make_tf_publisher(self) -> object | None:
         try:
@@ -131,6 +162,8 @@ class RefinerNode(Node):
     def _diag_values(self) -> dict[str, str]:
         out = {"last_weight": f"{self._last_weight:.3f}"}
         if self.refiner is not None:
+            out["odometry_scale"] = f"{self.refiner.scale.value:.5f}"
+            out["odometry_scale_samples"] = str(self.refiner.scale.samples)
             out.update({k: f"{v:.4g}" for k, v in self.refiner.variance_factors.items()})
         return out
 
@@ -176,6 +209,23 @@ class RefinerNode(Node):
                else np.zeros(0, INLIER_DTYPE))
         return selected_from_tables(row, inl)
 
+    def _on_keyframe(self, group: SyncGroup) -> None:
+        """A keyframe's full result, frames after its own: its frame's global pose in the window, if still there."""
+        try:
+            if self.refiner is None:
+                return
+            if "candidates" not in group.items or "inliers" not in group.items:
+                raise ValueError(f"keyframe {group.stamp_ns}: {KEYFRAME_CANDIDATES} or {KEYFRAME_INLIERS} missing "
+                                 f"({group.reason})")
+            rows = decode_table(group.items["candidates"], CANDIDATE_DTYPE, KEYFRAME_CANDIDATES)
+            inl = decode_table(group.items["inliers"], INLIER_DTYPE, KEYFRAME_INLIERS)
+            n = int(rows["map"].max()) + 1 if len(rows) else 0
+            cands = candidates_from_tables(rows, inl, [f"map{i}" for i in range(n)])
+            used = self.refiner.add_late_global(group.stamp_ns, cands)
+            self.diag.count("late_keyframes_used" if used is not None else "late_keyframes_unused")
+        except (*PIPELINE_ERRORS, ValueError) as err:
+            self.diag.error("keyframe", err)
+
     def _on_group(self, group: SyncGroup) -> None:
         stamp = group.stamp_ns
         status = "ok"
@@ -192,6 +242,10 @@ class RefinerNode(Node):
             self.diag.count("with_global_pose", int(result.had_global_pose))
             self.diag.count("resets", int(result.reset))
             pose = result.pose
+            for early in result.backfill:  # frames before this segment's first global pose, oldest first
+                if early.world_from_cam0 is not None:
+                    self._publish(early.stamp_ns, early.world_from_cam0, early.covariance_ros, tf=False)
+                    self.diag.count("backfilled")
             if pose.world_from_cam0 is None:
                 status = f"no_pose: {pose.failure or 'not observable'}"
                 self.diag.count("no_pose")
@@ -206,7 +260,7 @@ class RefinerNode(Node):
         done.frame_id = status
         self.pub_done.publish(done)
 
-    def _publish(self, stamp: int, map_from_cam0: np.ndarray, cov: np.ndarray | None) -> None:
+    def _publish(self, stamp: int, map_from_cam0: np.ndarray, cov: np.ndarray | None, *, tf: bool = True) -> None:
         from geometry_msgs.msg import PoseStamped
 
         from msg_bridges import (
@@ -233,7 +287,7 @@ class RefinerNode(Node):
         from nav_msgs.msg import Path
 
         self.pub_path.publish(Path(header=make_header(stamp, MAP_FRAME), poses=self._path))
-        if self._tf_pub is not None and self.refiner is not None:
+        if tf and self._tf_pub is not None and self.refiner is not None:
             odo = self.refiner.odometry_at(stamp)
             if odo is not None:
                 self._publish_tf(stamp, map_from_cam0 @ invert_transform(odo))

@@ -348,6 +348,66 @@ def test_fixed_lag_refiner_back_fills_frames_pushed_before_the_first_global_pose
     assert np.isfinite(err).all() and err.max() < 0.2
 
 
+def _without_pose(f):
+    return replace(f, world_from_cam0=None, uv_inliers=np.zeros((0, 2)), points_in_world=np.zeros((0, 3)),
+                   num_inliers=None)
+
+
+def test_a_late_global_pose_put_into_the_window_pulls_the_next_frames_onto_it():
+    prob = make_synthetic_problem(30, np.random.default_rng(11), no_pose_fraction=0.0, outlier_fraction=0.0,
+                                  odom_trans_sigma_m=0.002, odom_scale_bias=0.001, odom_rot_sigma_rad=0.0002)
+    truth = prob.world_from_cam0_true
+    frames = [_without_pose(f) if 2 <= k else f for k, f in enumerate(prob.frames)]
+    # Frames 0-1 have global poses 40 cm off, the others none; frame 8's comes in after frame 12.
+    off = np.eye(4)
+    off[:3, 3] = [0.4, 0.0, 0.0]
+    frames[0] = replace(frames[0], world_from_cam0=off @ frames[0].world_from_cam0,
+                        points_in_world=frames[0].points_in_world + off[:3, 3])
+    frames[1] = replace(frames[1], world_from_cam0=off @ frames[1].world_from_cam0,
+                        points_in_world=frames[1].points_in_world + off[:3, 3])
+    refiner = FixedLagRefiner(PRESETS["pgba_online"], window=10)
+    before = [refiner.push(f) for f in frames[:13]]
+    err_before = np.linalg.norm(before[12].world_from_cam0[:3, 3] - truth[12][:3, 3])
+    assert err_before > 0.3
+    f8 = prob.frames[8]
+    assert refiner.estimate(f8.stamp_ns) is not None
+    assert refiner.update_global(f8.stamp_ns, f8.world_from_cam0, f8.uv_inliers, f8.points_in_world)
+    after = refiner.push(frames[13])
+    # Two frames 40 cm off against one right: least squares ends halfway (about 0.2 m after a few pushes).
+    assert np.linalg.norm(after.world_from_cam0[:3, 3] - truth[13][:3, 3]) < 0.7 * err_before
+    assert refiner.stats["late_globals"] == 1
+    # A frame that left the window (or never came) is not changed.
+    assert not refiner.update_global(frames[0].stamp_ns, f8.world_from_cam0, f8.uv_inliers, f8.points_in_world)
+    assert not refiner.update_global(10**18, f8.world_from_cam0, f8.uv_inliers, f8.points_in_world)
+    assert refiner.estimate(frames[0].stamp_ns) is None
+
+
+def test_online_refiner_takes_the_late_candidate_nearest_its_frame_and_only_for_past_frames():
+    from cyberloc_ros.online_refiner import OnlineRefiner
+
+    prob = make_synthetic_problem(12, np.random.default_rng(12), no_pose_fraction=0.0, outlier_fraction=0.0)
+    refiner = OnlineRefiner(CAM)
+    odom = np.eye(4)
+    for k, f in enumerate(prob.frames):
+        if k:
+            odom = odom @ f.cam_prev_from_cam
+        refiner.add_odometry(f.stamp_ns, odom)
+    cand = [Candidate(map_id="a", world_from_cam0=f.world_from_cam0, num_inliers=len(f.uv_inliers),
+                      uv_inliers=f.uv_inliers, points_in_world=f.points_in_world) for f in prob.frames]
+    for k in range(6):
+        refiner.add_frame(prob.frames[k].stamp_ns, cand[k] if k == 0 else None, None)
+    f3 = prob.frames[3]
+    far = np.eye(4)
+    far[:3, 3] = [3.0, 0.0, 0.0]
+    wrong = Candidate(map_id="b", world_from_cam0=far @ f3.world_from_cam0, num_inliers=500,
+                      uv_inliers=f3.uv_inliers, points_in_world=f3.points_in_world + far[:3, 3])
+    failed = Candidate(map_id="c", world_from_cam0=None, failure="too few 2D-3D matches")
+    used = refiner.add_late_global(f3.stamp_ns, [wrong, cand[3], failed])
+    assert used is cand[3]  # the 500-inlier candidate is 3 m from the frame's estimate
+    assert refiner.add_late_global(prob.frames[5].stamp_ns, [cand[5]]) is None  # the newest: not late
+    assert refiner.add_late_global(prob.frames[3].stamp_ns, [wrong]) is None
+
+
 def test_fixed_lag_refiner_rejects_out_of_order_stamps(problem):
     refiner = FixedLagRefiner(PRESETS["pgo"], window=5)
     refiner.push(problem.frames[1])
