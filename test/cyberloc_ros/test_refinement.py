@@ -408,6 +408,50 @@ def test_online_refiner_takes_the_late_candidate_nearest_its_frame_and_only_for_
     assert refiner.add_late_global(prob.frames[3].stamp_ns, [wrong]) is None
 
 
+def test_odometry_scale_is_estimated_from_distant_global_poses_and_ignores_a_wrong_one():
+    from cyberloc_ros.online_refiner import OdometryScale
+
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 120.0, 0.75)
+    path = np.column_stack([t, 20 * np.sin(t / 40), np.zeros_like(t)])  # a curved road, 0.75 m per frame
+    odom = 0.994 * path  # the VIO is 0.6 % short
+    est = OdometryScale()
+    for k, (o, m) in enumerate(zip(odom, path)):
+        if k < 10:
+            assert est.value == 1.0  # nothing 15 m apart yet
+        est.add_fix(o, m + rng.normal(0, 0.04, 3) + (np.array([6.0, 0, 0]) if k == 60 else 0.0))
+    assert abs(est.value * 0.994 - 1.0) < 0.001, est.value
+    assert est.rejected >= 1 and est.samples > 50
+    with pytest.raises(RefineError, match="odometry scale"):
+        OdometryScale(min_baseline_m=0.0)
+
+
+def test_online_refiner_backfills_the_frames_before_the_first_global_pose_once_and_in_order():
+    from cyberloc_ros.online_refiner import OnlineRefiner
+
+    prob = make_synthetic_problem(12, np.random.default_rng(13), no_pose_fraction=0.0, outlier_fraction=0.0)
+    truth = prob.world_from_cam0_true
+    refiner = OnlineRefiner(CAM)
+    odom = np.eye(4)
+    for k, f in enumerate(prob.frames):
+        if k:
+            odom = odom @ f.cam_prev_from_cam
+        refiner.add_odometry(f.stamp_ns, odom)
+    results = []
+    for k, f in enumerate(prob.frames):
+        cand = None if k < 5 else Candidate(map_id="a", world_from_cam0=f.world_from_cam0,
+                                            num_inliers=len(f.uv_inliers), uv_inliers=f.uv_inliers,
+                                            points_in_world=f.points_in_world)
+        results.append(refiner.add_frame(f.stamp_ns, cand, None))
+    assert all(r.pose.world_from_cam0 is None and not r.backfill for r in results[:5])
+    back = results[5].backfill
+    assert [p.stamp_ns for p in back] == [f.stamp_ns for f in prob.frames[:5]]
+    for p, k in zip(back, range(5)):
+        assert np.linalg.norm(p.world_from_cam0[:3, 3] - truth[k][:3, 3]) < 0.3
+        assert p.covariance_ros.shape == (6, 6)
+    assert not any(r.backfill for r in results[6:])
+
+
 def test_fixed_lag_refiner_rejects_out_of_order_stamps(problem):
     refiner = FixedLagRefiner(PRESETS["pgo"], window=5)
     refiner.push(problem.frames[1])

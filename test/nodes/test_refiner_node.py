@@ -144,3 +144,66 @@ def test_base_link_body_frame_applies_the_static_extrinsic(ros_context: Any, exe
     assert got["pose"][-1].header.frame_id == "map"
     expected = truth[2] @ invert_transform(base_from_cam0)
     assert np.linalg.norm(rec.parent_from_child[:3, 3] - expected[:3, 3]) < 0.05
+
+
+@pytest.mark.parametrize("backfill", [True, False])
+def test_frames_before_the_first_global_pose_are_published_once_it_exists_in_stamp_order(
+        ros_context: Any, executor: Any, spin: Any, rng: np.random.Generator, backfill: bool) -> None:
+    from rclpy.parameter import Parameter
+
+    from msg_bridges import header_stamp_ns, pose_with_covariance_stamped_to_record
+
+    refiner, src, got = _make_nodes(ros_context, [Parameter("backfill", value=backfill)])
+    executor.add_node(refiner)
+    executor.add_node(src)
+    truth = _drive(executor, spin, src, got, 8, rng, missing={0, 1, 2})
+    assert all(d.frame_id.startswith("no_pose") for d in got["done"][:3])  # no pose when they were done
+    want = 8 if backfill else 5
+    assert spin(executor, lambda: len(got["pose"]) >= want, 10.0)
+    stamps = [header_stamp_ns(m.header) for m in got["pose"]]
+    assert stamps == sorted(stamps) and len(stamps) == want
+    assert stamps[0] == T0 + (0 if backfill else 3) * DT
+    for msg in got["pose"]:
+        rec = pose_with_covariance_stamped_to_record(msg, "cam0")
+        k = (rec.stamp_ns - T0) // DT
+        assert np.linalg.norm(rec.parent_from_child[:3, 3] - truth[k][:3, 3]) < 0.1
+    assert refiner.diag.counts["backfilled"] == (3 if backfill else 0)
+
+
+def test_a_late_keyframe_result_becomes_its_frames_global_pose_in_the_window(
+        ros_context: Any, executor: Any, spin: Any, rng: np.random.Generator) -> None:
+    from cyberloc_ros.tables import CANDIDATE_DTYPE
+    from msg_bridges import structured_to_pointcloud2
+
+    refiner, src, got = _make_nodes(ros_context, [])
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    kf_c = src.create_publisher(PointCloud2, "/cyberloc/keyframe_candidates", qos)
+    kf_i = src.create_publisher(PointCloud2, "/cyberloc/keyframe_inliers", qos)
+    executor.add_node(refiner)
+    executor.add_node(src)
+    truth = _drive(executor, spin, src, got, 6, rng, missing={3, 4, 5})
+    assert spin(executor, lambda: kf_c.get_subscription_count() > 0 and kf_i.get_subscription_count() > 0, 10.0)
+
+    def send(k: int, offset: float) -> None:
+        pts = np.c_[rng.uniform(-10, 10, 300), rng.uniform(-3, 1, 300), rng.uniform(5, 70, 300)]
+        pose = truth[k] @ make_transform(np.eye(3), [offset, 0.0, 0.0])
+        sel, inl = _selected(pose, rng, pts)
+        rows = np.zeros(2, CANDIDATE_DTYPE)
+        rows["map"] = [0, 1]
+        rows[0]["ok"], rows[0]["num_inliers"] = 1, len(inl)
+        for f in ("tx", "ty", "tz", "qx", "qy", "qz", "qw"):
+            rows[0][f] = sel[0][f]
+        rows[1]["failure"] = 1
+        inl["map"] = 0
+        kf_c.publish(structured_to_pointcloud2(rows, T0 + k * DT, "cam0"))
+        kf_i.publish(structured_to_pointcloud2(inl, T0 + k * DT, "cam0"))
+
+    send(4, 0.0)   # frame 4's full result, two frames late: used
+    send(3, 3.0)   # 3 m from frame 3's estimate: not used
+    assert spin(executor, lambda: refiner.diag.counts["late_keyframes_used"] + refiner.diag.counts[
+        "late_keyframes_unused"] >= 2, 10.0)
+    assert refiner.diag.counts["late_keyframes_used"] == 1
+    assert refiner.diag.counts["late_keyframes_unused"] == 1
