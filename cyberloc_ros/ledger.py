@@ -26,6 +26,7 @@ class FrameEntry:
     map_from_cam0: np.ndarray | None = None
     covariance_ros: np.ndarray | None = None
     failure: str | None = None
+    backfilled: bool = False  # its pose came after the graph had finished it without one (refiner backfill)
 
 
 @dataclass
@@ -60,6 +61,8 @@ class FrameLedger:
     def pose(self, stamp_ns: int, wall_s: float, map_from_cam0: np.ndarray, covariance_ros: np.ndarray | None) -> None:
         """A pose was published for `stamp_ns`."""
         e = self._entry(stamp_ns)
+        if e.done_wall_s is not None and e.failure is not None and e.map_from_cam0 is None:
+            e.backfilled = True
         e.pose_wall_s = wall_s
         e.map_from_cam0 = map_from_cam0
         e.covariance_ros = covariance_ros
@@ -121,6 +124,8 @@ class FrameLedger:
         """Counts, latency p50/p95, throughput and the per-frame ledger (JSON-ready)."""
         lat = np.array([e.pose_wall_s - e.image_wall_s for e in self.entries.values()
                         if e.pose_wall_s is not None and e.image_wall_s is not None])
+        live = np.array([e.pose_wall_s - e.image_wall_s for e in self.entries.values()
+                         if e.pose_wall_s is not None and e.image_wall_s is not None and not e.backfilled])
         imgs = sorted(e.image_wall_s for e in self.entries.values() if e.image_wall_s is not None)
         ends = [e.done_wall_s or e.pose_wall_s for e in self.entries.values() if (e.done_wall_s or e.pose_wall_s)]
         span = (max(ends) - imgs[0]) if imgs and ends else 0.0
@@ -131,7 +136,8 @@ class FrameLedger:
                       "lost" if e.image_wall_s is not None else "unknown")
             frames.append({"stamp_ns": k, "status": status, "failure": e.failure if status != "localized" else None,
                            "latency_s": (round(e.pose_wall_s - e.image_wall_s, 4)
-                                         if e.pose_wall_s is not None and e.image_wall_s is not None else None)})
+                                         if e.pose_wall_s is not None and e.image_wall_s is not None else None),
+                           "backfilled": e.backfilled})
         counts = {s: sum(1 for f in frames if f["status"] == s) for s in ("localized", "failed", "lost", "unknown")}
 
         def pct(a: list[float] | np.ndarray, q: float) -> float | None:
@@ -146,6 +152,9 @@ class FrameLedger:
             "frames_rejected": len(self.rejected),
             "frames_lost": counts["lost"] + max(0, (frames_published or 0) - len(self.entries) - len(self.rejected)),
             "latency_s": {"p50": pct(lat, 50), "p95": pct(lat, 95), "max": float(lat.max()) if len(lat) else None},
+            # the same over the poses published with their frame (not backfilled ones)
+            "latency_live_s": {"p50": pct(live, 50), "p95": pct(live, 95)},
+            "frames_backfilled": sum(1 for e in self.entries.values() if e.backfilled),
             "throughput_fps": (self.finished / span) if span > 0 else None,
             "stage_time_s": {k: {"p50": pct(v, 50), "p95": pct(v, 95)} for k, v in self.stage_times_s.items()},
             "diagnostics": self.counters_total(),

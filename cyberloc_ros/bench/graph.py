@@ -85,7 +85,8 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         "frames_localized": rep.get("frames_localized"), "frames_failed": rep.get("frames_failed"),
         "frames_lost": rep.get("frames_lost"),
         "sustained_fps": rep.get("throughput_fps"),
-        "latency_s": rep.get("latency_s"), "stage_time_s": rep.get("stage_time_s"),
+        "latency_s": rep.get("latency_s"), "latency_live_s": rep.get("latency_live_s"),
+        "frames_backfilled": rep.get("frames_backfilled"), "stage_time_s": rep.get("stage_time_s"),
         "peak_rss_mb": rep.get("peak_rss_mb"), "graph_ready_s": rep.get("graph_ready_s"), "run_s": rep.get("run_s"),
         "rss_with_three_1000_frame_maps_mb": None,  # not measured: the 1,000-frame preset is not built here
         "streamed": streamed.to_dict(), "evaluated_frames": len(gt),
@@ -171,6 +172,9 @@ def format_markdown(r: dict[str, Any]) -> str:
              f"| sustained fps (frames finished / time) | {fmt(r.get('sustained_fps'))} |",
              f"| latency image-to-pose p50 / p95 / max (s) | {fmt(lat.get('p50'))} / {fmt(lat.get('p95'))} / "
              f"{fmt(lat.get('max'))} |",
+             f"| latency p50 / p95 (s) of the poses published with their frame; frames backfilled later | "
+             f"{fmt((r.get('latency_live_s') or {}).get('p50'))} / {fmt((r.get('latency_live_s') or {}).get('p95'))}"
+             f"; {r.get('frames_backfilled')} |",
              f"| peak RSS total (MB) | {fmt(rss.get('total'), '.0f')} |",
              "| peak RSS per process (MB) | " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(rss.items())
                                                        if k != "total") + " |",

@@ -115,12 +115,18 @@ def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
     assert all(c.stats.get("tracked") or "odometry_carried_s" in c.stats for f in res.frames for c in f.candidates
                if c.ok)
     assert res.timings_s["keyframes"] >= 3
+    applied, kf_ns, _ = res.late_keyframes[0]
+    assert applied == res.stamps.index(kf_ns) + 3
     streamed = stream_poses(res, cfg)
-    assert set(streamed) <= set(res.stamps) and min(streamed) >= res.stamps[first]
+    # The first keyframe's result, 3 frames late, goes into the refiner at its own frame, and the frames
+    # from there on are backfilled.
+    assert set(streamed) <= set(res.stamps) and min(streamed) <= kf_ns < res.stamps[first]
     gt = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
-    gt = {k: v for k, v in gt.items() if k in set(res.stamps[first:])}
+    gt = {k: v for k, v in gt.items() if k in set(res.stamps)}
     rec = evaluate_poses("streamed", streamed, gt)
-    assert rec.recall[0.1] >= 0.85 and rec.recall[0.2] == 1.0  # measured: 100 % at 0.1 m on 9 frames
+    assert rec.recall[0.1] >= 0.85 and rec.recall[0.2] == 1.0
+    # Without the late results in the refiner, the backfill starts from the first result's carried pose.
+    assert min(stream_poses(res, cfg, late_keyframes=False)) <= res.stamps[first]
     with pytest.raises(TrackingError, match="keyframe_delay_frames"):
         localize_sequence(list(tiny_maps.values()), bag, BatchConfig(tracking=TrackingConfig(), progress=False,
                                                                      keyframe_delay_frames=-1))

@@ -75,6 +75,21 @@ def test_ledger_counts_a_frame_finished_before_its_image_was_seen_as_not_lost() 
     assert rep["frames_lost"] == 2  # frame 2 seen but unfinished, and the third never seen (not 3)
 
 
+def test_ledger_marks_a_pose_that_came_after_its_frame_was_finished_without_one_as_backfilled() -> None:
+    ledger = FrameLedger()
+    ledger.image(1 * S, 0.0)
+    ledger.image(2 * S, 0.1)
+    ledger.done(1 * S, 0.2, "not connected by odometry to any global pose yet")
+    ledger.pose(2 * S, 0.3, np.eye(4), None)
+    ledger.done(2 * S, 0.3)
+    ledger.pose(1 * S, 0.3, np.eye(4), None)  # backfilled once frame 2 had the first global pose
+    rep = ledger.summary(frames_published=2)
+    assert rep["frames_localized"] == 2 and rep["frames_backfilled"] == 1
+    assert [f["backfilled"] for f in rep["frames"]] == [True, False]
+    assert rep["frames"][0]["latency_s"] == pytest.approx(0.3) and rep["frames"][0]["failure"] is None
+    assert rep["latency_s"]["p95"] > 0.2 and rep["latency_live_s"]["p95"] == pytest.approx(0.2)
+
+
 def test_ledger_sums_node_counters_over_process_restarts() -> None:
     ledger = FrameLedger()
     ledger.counters("cyberloc_pnp", {"pid": "10", "errors": "2", "frames_out": "7"})
