@@ -516,3 +516,39 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None, *,
                 on_exit(node)
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def warm_up(node: Node, maps: Sequence[LoadedMap], config: LocalizationConfig, diagnostics: Diagnostics, *,
+            extractor: Any = None, match: bool = False) -> None:
+    """Run the node's stages once on a synthetic image before it subscribes (parameter ``warm_up``).
+
+    The first call of each stage pays for lazy imports, allocations and the first reads of the
+    memory-mapped maps (about 0.3 s on this machine); without a warm-up the drive's first keyframe
+    pays it, and the first pose comes that much later. Never fatal: a failure is logged.
+    """
+    if not declare_parameter(node, "warm_up", True, "run the stages once on a synthetic image at start-up "
+                                                    "(the first keyframe then does not pay the first-call costs)"):
+        return
+    import cv2
+
+    from cyberloc_ros.localization import (QueryFrame, extract_query_features, match_to_maps, retrieve,
+                                           solve_candidates)
+
+    t0 = time.perf_counter()
+    try:
+        rig = maps[0].store.rig
+        rng = np.random.default_rng(0)
+        image = rng.integers(0, 256, (rig.cam0.height, rig.cam0.width), dtype=np.uint8)
+        image = cv2.GaussianBlur(image, (0, 0), 2.0)  # blobs at several scales: keypoints like a real image's
+        image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX)
+        qf = extract_query_features(QueryFrame(stamp_ns=1, image0=image), maps, config, extractor=extractor,
+                                    keyframe=True)
+        ret = retrieve(qf, maps, config)
+        if match:
+            corr = match_to_maps(qf, ret, maps, config)
+            solve_candidates(corr, rig, maps, config, retrieval=ret)
+    except (*PIPELINE_ERRORS, ValueError, RuntimeError, cv2.error) as err:  # never stops the node
+        diagnostics.error("warm_up", err)
+        return
+    diagnostics.add_time("warm_up", time.perf_counter() - t0)
+    node.get_logger().info(f"warmed up in {time.perf_counter() - t0:.2f} s")

@@ -52,6 +52,7 @@ from cyberloc_ros.nodes.common import (
     publish_table,
     retrieval_from_table,
     run_node,
+    warm_up,
 )
 from cyberloc_ros.sync import SyncGroup
 from cyberloc_ros.sync import StampGate
@@ -103,6 +104,7 @@ class MatcherNode(PipelineNode):
         self._correspondences_pub = self.create_publisher(PointCloud2, CORRESPONDENCES, qos.table)
         self._tracks_pub = None if self.tracking else self.create_publisher(PointCloud2, TRACKS, qos.table)
         self.rigs = RigFromInfos(self.diagnostics, self._stereo)
+        warm_up(self, self.maps, self.config, self.diagnostics, extractor=self._extractor, match=True)
         if self.tracking:
             self.create_subscription(PointCloud2, KEYFRAMES, lambda m: self._add("keyframe", m), qos.table)
             self.create_subscription(CameraInfo, INFO1, lambda m: self.rigs.on_info(1, m), qos.image)

@@ -42,6 +42,7 @@ from cyberloc_ros.nodes.common import (
     retrieval_to_table,
     NodeInputError,
     run_node,
+    warm_up,
 )
 from cyberloc_ros.sync import StampGate, SyncGroup
 from cyberloc_ros.tables import FEATURES, IMAGE0, INFO0, KEYFRAMES, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
@@ -69,6 +70,7 @@ class RetrievalNode(PipelineNode):
         self._gate = StampGate()
         self._image_size: tuple[int, int] | None = None  # (width, height) of the latest /cam0/camera_info
         self.tracking = declare_tracking(self) is not None
+        warm_up(self, self.maps, self.config, self.diagnostics, extractor=self._extractor)  # before subscribing
         if self.tracking:  # images wait (by stamp) for the pnp node's keyframe requests
             self.sync = StampSync(self, ("image", "keyframe"), self._on_keyframe_group, self.diagnostics)
             self.create_subscription(PointCloud2, KEYFRAMES, lambda m: self.sync.add_message("keyframe", m), qos.table)
