@@ -88,9 +88,13 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         "latency_s": rep.get("latency_s"), "latency_live_s": rep.get("latency_live_s"),
         "frames_backfilled": rep.get("frames_backfilled"), "stage_time_s": rep.get("stage_time_s"),
         "peak_rss_mb": rep.get("peak_rss_mb"), "graph_ready_s": rep.get("graph_ready_s"), "run_s": rep.get("run_s"),
-        "rss_with_three_1000_frame_maps_mb": None,  # not measured: the 1,000-frame preset is not built here
+        "maps_source_images": _map_source_images(map_dirs),
+        "rss_with_three_1000_frame_maps_mb": None,
         "streamed": streamed.to_dict(), "evaluated_frames": len(gt),
     }
+    src = [n for n in result["maps_source_images"].values()]
+    if len(src) >= 3 and all(n is not None and n >= 1000 for n in src):  # maps of 1,000-image recordings
+        result["rss_with_three_1000_frame_maps_mb"] = (result.get("peak_rss_mb") or {}).get("total")
     if batch and gt:
         t0 = time.perf_counter()
         if tracking:  # the same keyframes-and-tracking pipeline, over the frames the graph was given
@@ -131,6 +135,24 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     return result
 
 
+def _map_source_images(map_dirs: Sequence[Path]) -> dict[str, int | None]:
+    """cam0 images of each map's source recording (None when its bag is not there any more)."""
+    from cyberloc_ros.bagio import BagError, bag_summary
+    from cyberloc_ros.mapstore import MapError, MapStore
+
+    out: dict[str, int | None] = {}
+    for m in map_dirs:
+        n = None
+        try:
+            src = MapStore.open(m, verify_checksums=False).manifest.get("meta", {}).get("source_bag")
+            if src and Path(src).is_dir():
+                n = next((t.count for t in bag_summary(Path(src)).topics if t.name == "/cam0/image_rect"), None)
+        except (MapError, BagError, OSError):
+            n = None
+        out[str(m)] = n
+    return out
+
+
 def _check_targets(r: dict[str, Any]) -> dict[str, Any]:
     """Each target with its measured value and whether it is met (None: not measured)."""
     rss = (r.get("peak_rss_mb") or {}).get("total")
@@ -143,7 +165,10 @@ def _check_targets(r: dict[str, Any]) -> dict[str, Any]:
         "latency p95 <= 0.5 s": {"value": p95, "met": None if p95 is None else p95 <= TARGETS["latency_p95_s_max"]},
         "total RSS <= 3 GB (these maps)": {"value": rss, "met": None if rss is None
                                            else rss <= TARGETS["rss_total_mb_max"]},
-        "total RSS <= 3 GB (three 1,000-frame maps)": {"value": None, "met": None},
+        "total RSS <= 3 GB (three 1,000-frame maps)": {
+            "value": r.get("rss_with_three_1000_frame_maps_mb"),
+            "met": None if r.get("rss_with_three_1000_frame_maps_mb") is None
+            else r["rss_with_three_1000_frame_maps_mb"] <= TARGETS["rss_total_mb_max"]},
     }
     for th, want in TARGETS["recall_min"].items():
         v = rec.get(f"{th}m")

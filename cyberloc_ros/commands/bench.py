@@ -27,6 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="mapping: the `cyberloc map --preset` to build with (fast | default | precise | accurate)")
     parser.add_argument("--no-tracking", action="store_true",
                         help="graph: localize every frame fully instead of keyframes + map tracking")
+    parser.add_argument("--maps", nargs="+", type=Path, metavar="MAP_DIR",
+                        help="graph: run on these maps (with --bag) instead of the synthetic benchmark's, e.g. the "
+                             "three 1,000-frame maps `bench mapping` builds")
+    parser.add_argument("--bag", type=Path, metavar="QUERY_BAG", help="graph: the query bag for --maps")
+    parser.add_argument("--no-batch", action="store_true",
+                        help="graph: skip the offline batch references (long drives: full per-frame localization "
+                             "of 1,000 frames takes about half an hour here)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,9 +75,17 @@ def run(args: argparse.Namespace) -> int:
         from cyberloc_ros.bench.data import prepare_synthetic
         from cyberloc_ros.bench.graph import run_graph_benchmark
 
-        data = prepare_synthetic(data_dir, preset)
-        run_graph_benchmark(data.maps, data.bags[data.query], args.out, rate=args.rate,
-                            tracking=not args.no_tracking)
+        if bool(args.maps) != bool(args.bag):
+            print("cyberloc bench graph: --maps and --bag go together (the maps, and the query bag to localize)",
+                  file=sys.stderr)
+            return 2
+        if args.maps:
+            maps, bag = list(args.maps), args.bag
+        else:
+            data = prepare_synthetic(data_dir, preset)
+            maps, bag = data.maps, data.bags[data.query]
+        run_graph_benchmark(maps, bag, args.out, rate=args.rate, tracking=not args.no_tracking,
+                            batch=not args.no_batch)
         return 0
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
