@@ -42,6 +42,14 @@ class OnlineRefinerConfig:
     # (OnlineResult.backfill), while still in the window.
     backfill: bool = True
 
+    def __post_init__(self) -> None:
+        if not (self.window >= 2 and self.late_global_gate_m > 0 and self.scale_max_correction > 0
+                and 0 < self.scale_min_baseline_m < self.scale_max_baseline_m):
+            raise RefineError(f"invalid online refiner settings: window {self.window} (>= 2), late_global_gate_m "
+                              f"{self.late_global_gate_m} (> 0), scale baselines {self.scale_min_baseline_m}-"
+                              f"{self.scale_max_baseline_m} m (0 < min < max), scale_max_correction "
+                              f"{self.scale_max_correction} (> 0)")
+
 
 @dataclass(frozen=True, kw_only=True)
 class OnlineResult:

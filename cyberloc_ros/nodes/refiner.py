@@ -41,7 +41,7 @@ from cyberloc_ros.nodes.common import (
 )
 from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
 from cyberloc_ros.records import Candidate
-from cyberloc_ros.refinement import COVARIANCE_METHODS, RefineConfig
+from cyberloc_ros.refinement import COVARIANCE_METHODS, RefineConfig, RefineError
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.sync import SyncGroup
 from cyberloc_ros.tables import (
@@ -122,9 +122,12 @@ class RefinerNode(Node):
                                  "frame's global pose in the window")
         gate = declare_parameter(self, "late_keyframe_gate_m", OnlineRefinerConfig().late_global_gate_m,
                                  "a late keyframe candidate farther than this from its frame's estimate is not used")
-        self.config = OnlineRefinerConfig(refine=replace(REFINE_PRESETS[presets[variant]], covariance=covariance),
-                                          window=int(window), late_global_gate_m=float(gate),
-                                          backfill=bool(backfill), estimate_odometry_scale=bool(scale))
+        try:
+            self.config = OnlineRefinerConfig(refine=replace(REFINE_PRESETS[presets[variant]], covariance=covariance),
+                                              window=int(window), late_global_gate_m=float(gate),
+                                              backfill=bool(backfill), estimate_odometry_scale=bool(scale))
+        except RefineError as err:
+            raise NodeConfigError(f"refiner parameters: {err}") from err
         qos = declare_input_qos(self)
         self.diag = Diagnostics(self)
         self.refiner: OnlineRefiner | None = None
