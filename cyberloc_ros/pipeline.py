@@ -35,7 +35,7 @@ from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, re
 from cyberloc_ros.session import SessionError, load_session
 from cyberloc_ros.tracking import (KeyframeSchedule, MapTracker, OdometryAnchor, TrackDrift, TrackingConfig,
                                    TrackingError, check_against_keyframe, keyframe_seeds, merge_keyframe,
-                                   tracking_lost, tracking_prior)
+                                   tracking_lost, tracking_prior, withhold_tracked)
 
 __all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_inputs", "refine_sequence", "run_batch",
            "stream_poses"]
@@ -222,10 +222,13 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
                     cands = merge_keyframe(full, cands)  # a map the keyframe could not solve stays tracked
         if delay == 0:
             anchor.update(ns, cands, o)
-        elif carry:
-            carry = False
-            carried = anchor.carried(ns, o)
-            cands = [c if c.world_from_cam0 is not None else carried.get(c.map_id, c) for c in cands]
+        else:
+            if not tcfg.real_time_tracked_poses:
+                cands = withhold_tracked(cands)
+            if carry:
+                carry = False
+                carried = anchor.carried(ns, o)
+                cands = [c if c.world_from_cam0 is not None else carried.get(c.map_id, c) for c in cands]
         res.frames.append(FrameCandidates(stamp_ns=ns, candidates=tuple(cands)))
         res.tracks.append(tracked.consecutive)
         t_loc += time.perf_counter() - t0

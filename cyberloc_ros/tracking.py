@@ -83,6 +83,12 @@ class TrackingConfig:
     # own error); the bound grows by `drift_per_m` per metre driven since the seeds' first frame.
     max_drift_m: float | None = 0.04
     drift_per_m: float = 0.005
+    # Real time only: tracked poses are published as the frame's global pose candidates. Off by default:
+    # seeds chained through a late result's buffered frames slide, and tracked poses 5 to 30 cm off pulled
+    # the streamed pose away from what the late keyframe results and the odometry give (demo, results 9
+    # frames late: 67 % at 0.05 m with them, 95 % without). They still give the keyframes' priors and
+    # the checks; held keyframes (--rate 0, the batch pipeline) always publish them.
+    real_time_tracked_poses: bool = False
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:
@@ -127,6 +133,14 @@ class KeyframeSchedule:
 def tracking_lost(candidates: Sequence[Candidate]) -> bool:
     """No map has a tracked pose: the next keyframe should not wait for the schedule."""
     return not any(c.world_from_cam0 is not None for c in candidates)
+
+
+def withhold_tracked(candidates: Sequence[Candidate]) -> list[Candidate]:
+    """Real time without ``real_time_tracked_poses``: each tracked pose as a failed candidate (stats kept)."""
+    return [Candidate(map_id=c.map_id, world_from_cam0=None, num_inliers=c.num_inliers,
+                      stats={**c.stats, "withheld_tracked": 1.0},
+                      failure="tracked pose not published at a real rate (real_time_tracked_poses is off)")
+            if c.world_from_cam0 is not None else c for c in candidates]
 
 
 class OdometryAnchor:

@@ -36,6 +36,9 @@ the tracks. Tracking never stops for a keyframe.
   tracks are dropped (:func:`~cyberloc_ros.tracking.check_against_keyframe`); so does one whose
   offset from that prediction changed by more than ``max_track_drift_m`` (+ 0.5 % of the distance
   driven) since its tracks were seeded (:class:`~cyberloc_ros.tracking.TrackDrift`).
+  Tracked poses are not published at a real rate unless ``publish_tracked_poses`` is true (their
+  frames' rows fail, "tracked pose not published"): chained seeds slide, and the refiner does better
+  with the late keyframe results and the odometry alone. They still give the keyframes' priors.
 
 A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
@@ -120,6 +123,7 @@ from cyberloc_ros.tracking import (
     merge_keyframe,
     tracking_lost,
     tracking_prior,
+    withhold_tracked,
 )
 from msg_bridges import BridgeError, image_to_numpy, odometry_to_record
 
@@ -271,8 +275,13 @@ class PnPNode(PipelineNode):
             "real time: a tracked pose whose offset from the last keyframe moved by the odometry changed by more "
             "than this (plus 0.5 % of the distance driven) since its tracks were seeded fails and its tracks are "
             "dropped; <= 0 disables the check"))
+        publish_tracked = bool(declare_parameter(
+            self, "publish_tracked_poses", cfg.real_time_tracked_poses,
+            "real time: publish tracked poses as candidates (off: they still give the keyframe priors and the "
+            "checks, and the candidates are the keyframe results' poses; --rate 0 always publishes them)"))
         cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None,
-                                          max_drift_m=drift if drift > 0 else None)
+                                          max_drift_m=drift if drift > 0 else None,
+                                          real_time_tracked_poses=publish_tracked)
         self._drift = TrackDrift(cfg)
         self._anchor = OdometryAnchor(cfg.min_inliers)
         self._keyframe_anchor = OdometryAnchor(cfg.min_inliers)  # keyframe results only: checks tracked poses
@@ -484,6 +493,8 @@ class PnPNode(PipelineNode):
                 self._keyframe_owed = True
                 self.diagnostics.count("keyframes_skipped_busy")
         candidates = tracked.candidates
+        if not self._wait and not self.track_config.real_time_tracked_poses:
+            candidates = withhold_tracked(candidates)
         if self._carry_pending:
             # A late keyframe result whose tracks did not survive reaches the graph as its pose moved here by
             # the odometry (maps tracked on this frame keep their own candidate).

@@ -16,8 +16,8 @@ stamps, oldest first, before the current frame's (parameter ``backfill``; counte
 (``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``), which comes several frames
 after its own: the candidate with the most inliers within ``late_keyframe_gate_m`` of that frame's
 estimate becomes its global pose in the window (parameter ``late_keyframes``; counted as
-``late_keyframes_used``), so the next frames' poses are refined with it. The body frame is ``cam0`` by default, or ``base_link`` (any name) through the
-static ``base_from_cam0`` extrinsic. With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
+``late_keyframes_used``), so the next frames' poses are refined with it. The body frame is
+``cam0`` by default, or ``base_link`` (any name) through the static ``base_from_cam0`` extrinsic. With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
 goes on ``/tf`` as robot_localization / AMCL do.
 """
 from __future__ import annotations

@@ -111,9 +111,10 @@ def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
     res = localize_sequence(list(tiny_maps.values()), bag, cfg)
     first = next(i for i, f in enumerate(res.frames) if any(c.ok for c in f.candidates))
     assert first >= 3  # nothing before the first keyframe's result comes in, 3 frames after it was asked
-    # Every candidate is tracked or carried by the odometry: no frame gets its own full localization.
-    assert all(c.stats.get("tracked") or "odometry_carried_s" in c.stats for f in res.frames for c in f.candidates
-               if c.ok)
+    # Every candidate is carried by the odometry: no frame gets its own full localization, and tracked poses
+    # are withheld (real_time_tracked_poses is off).
+    assert all("odometry_carried_s" in c.stats for f in res.frames for c in f.candidates if c.ok)
+    assert any(c.stats.get("withheld_tracked") for f in res.frames for c in f.candidates)
     assert res.timings_s["keyframes"] >= 3
     applied, kf_ns, _ = res.late_keyframes[0]
     assert applied == res.stamps.index(kf_ns) + 3

@@ -323,12 +323,24 @@ def test_real_time_tracking_publishes_at_once_and_a_late_keyframe_result_reseeds
     # The tiny scene's map points are tens of centimetres off, so its tracked pose moves by decimetres against
     # the keyframe's as tracks drop out: the drift check (next test) is off here.
     node, harness, (_, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
-                                                      max_track_drift_m=0.0)
+                                                      max_track_drift_m=0.0, publish_tracked_poses=True)
     assert node.diagnostics.counts["keyframe_frames_carried"] == 1  # s0's seeds moved onto s1
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
     assert len(harness.got[CANDIDATE_INLIERS][s2]) > 0  # tracked: this frame's own inliers
     assert _error_m(harness.got[CANDIDATES][s2], harness.got[CANDIDATE_INLIERS][s2], frame, s2) < 0.2
+
+
+def test_real_time_tracked_poses_are_not_published_by_default_but_still_tracked(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (_, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
+                                                      max_track_drift_m=0.0)
+    harness.images(frame["session"], s2)
+    assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
+    assert node._tracker.num_tracks(frame["maps"][0].map_id) > 0
+    assert node.diagnostics.counts["candidates_tracked"] > 0
+    assert not harness.got[CANDIDATES][s2]["ok"].any() and len(harness.got[CANDIDATE_INLIERS][s2]) == 0
 
 
 def test_real_time_a_keyframe_due_while_one_is_outstanding_is_asked_on_the_first_frame_after_its_result(
