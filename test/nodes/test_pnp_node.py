@@ -340,7 +340,11 @@ def test_real_time_tracked_poses_are_not_published_by_default_but_still_tracked(
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
     assert node._tracker.num_tracks(frame["maps"][0].map_id) > 0
     assert node.diagnostics.counts["candidates_tracked"] > 0
-    assert not harness.got[CANDIDATES][s2]["ok"].any() and len(harness.got[CANDIDATE_INLIERS][s2]) == 0
+    # No tracked pose goes out (none with this frame's own inliers): s2's only poses are s0's result moved by
+    # the odometry (s0 anchored it: nothing was tracked on s1).
+    rows = harness.got[CANDIDATES][s2]
+    assert len(harness.got[CANDIDATE_INLIERS][s2]) == 0
+    assert rows["ok"].sum() == node.diagnostics.counts["keyframe_poses_carried_by_odometry"]
 
 
 def test_real_time_a_keyframe_due_while_one_is_outstanding_is_asked_on_the_first_frame_after_its_result(
