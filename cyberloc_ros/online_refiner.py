@@ -14,7 +14,8 @@ import numpy as np
 from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.geometry import invert_transform
 from cyberloc_ros.records import Candidate, TwoViewMatches
-from cyberloc_ros.refinement import PRESETS, FixedLagRefiner, RefineConfig, RefinedPose, RefineError, RefineFrame
+from cyberloc_ros.refinement import (PRESETS, FixedLagRefiner, FrameLink, RefineConfig, RefinedPose, RefineError,
+                                     RefineFrame)
 
 __all__ = ["OnlineRefiner", "OnlineRefinerConfig", "OnlineResult"]
 
@@ -139,6 +140,7 @@ class OnlineRefiner:
         c = self.config
         self.scale = OdometryScale(c.scale_min_baseline_m, c.scale_max_baseline_m, c.scale_max_correction)
         self._waiting: list[int] = []  # stamps of this segment refined without a pose so far
+        self._last_odom: tuple[int, np.ndarray] | None = None  # the newest refined frame with odometry
 
     def _new_refiner(self) -> FixedLagRefiner:
         return FixedLagRefiner(self.config.refine, window=self.config.window,
@@ -171,8 +173,16 @@ class OnlineRefiner:
         self._refiner = self._new_refiner()
         self._prev_stamp = None
         self._prev_odom = None
+        self._last_odom = None
         self._waiting = []
         self.resets += 1
+
+    def _odometry_step(self, odom_a: np.ndarray, odom_b: np.ndarray) -> np.ndarray:
+        """cam_a_from_cam_b from two odometry poses, its translation corrected by the estimated scale."""
+        rel = invert_transform(odom_a) @ odom_b
+        if self.config.estimate_odometry_scale:
+            rel[:3, 3] *= self.scale.value
+        return rel
 
     def add_late_global(self, stamp_ns: int, candidates: Sequence[Candidate]) -> Candidate | None:
         """A frame's full localization that came after the frame was refined (a real-time keyframe result).
@@ -208,16 +218,20 @@ class OnlineRefiner:
             did_reset = True
         odo = self.odometry_at(stamp_ns)
         rel = None
+        skips: tuple[FrameLink, ...] = ()
         if odo is not None and self._prev_odom is not None:
-            rel = invert_transform(self._prev_odom) @ odo
-            if self.config.estimate_odometry_scale:
-                rel[:3, 3] *= self.scale.value
+            rel = self._odometry_step(self._prev_odom, odo)
+        elif odo is not None and self._last_odom is not None and self._prev_stamp is not None:
+            # The previous frame had no odometry (a VIO gap of a frame or two): link to the last frame that had,
+            # so the chain from the last global pose goes on instead of starting an unconnected segment.
+            skips = (FrameLink(stamp_a_ns=self._last_odom[0],
+                               cam_a_from_cam_b=self._odometry_step(self._last_odom[1], odo)),)
         if odo is not None and selected is not None and selected.ok:
             self.scale.add_fix(odo[:3, 3], selected.world_from_cam0[:3, 3])
         matches = tracks if (tracks is not None and self._prev_stamp is not None
                              and tracks.stamp_a_ns == self._prev_stamp and tracks.stamp_b_ns == stamp_ns) else None
         frame = RefineFrame.from_candidate(stamp_ns, selected, self.camera, cam_prev_from_cam=rel,
-                                           matches_prev=matches)
+                                           matches_prev=matches, skips=skips)
         waiting = self._waiting[-self.config.window:] if self.config.backfill else []
         try:
             pose = self._refiner.push(frame, earlier=waiting)
@@ -235,5 +249,7 @@ class OnlineRefiner:
             self._waiting.append(int(stamp_ns))
         self._prev_stamp = stamp_ns
         self._prev_odom = odo
+        if odo is not None:
+            self._last_odom = (int(stamp_ns), odo)
         return OnlineResult(pose=pose, had_global_pose=bool(selected is not None and selected.ok),
                             had_odometry=odo is not None, reset=did_reset, backfill=backfill)

@@ -452,6 +452,30 @@ def test_online_refiner_backfills_the_frames_before_the_first_global_pose_once_a
     assert not any(r.backfill for r in results[6:])
 
 
+def test_a_frame_without_odometry_does_not_cut_the_chain_of_the_next_frames():
+    from cyberloc_ros.online_refiner import OnlineRefiner
+
+    prob = make_synthetic_problem(12, np.random.default_rng(14), no_pose_fraction=0.0, outlier_fraction=0.0)
+    truth = prob.world_from_cam0_true
+    refiner = OnlineRefiner(CAM)
+    odom = np.eye(4)
+    for k, f in enumerate(prob.frames):
+        if k:
+            odom = odom @ f.cam_prev_from_cam
+        if k != 6:  # the VIO has no pose for frame 6
+            refiner.add_odometry(f.stamp_ns, odom)
+    out = []
+    for k, f in enumerate(prob.frames):
+        cand = None if k > 2 else Candidate(map_id="a", world_from_cam0=f.world_from_cam0,
+                                            num_inliers=len(f.uv_inliers), uv_inliers=f.uv_inliers,
+                                            points_in_world=f.points_in_world)
+        out.append(refiner.add_frame(f.stamp_ns, cand, None).pose)
+    assert out[6].world_from_cam0 is None  # nothing links it: no odometry, no global pose
+    for k in range(7, 12):  # chained from frame 5 across the gap
+        assert out[k].world_from_cam0 is not None
+        assert np.linalg.norm(out[k].world_from_cam0[:3, 3] - truth[k][:3, 3]) < 0.5
+
+
 def test_fixed_lag_refiner_rejects_out_of_order_stamps(problem):
     refiner = FixedLagRefiner(PRESETS["pgo"], window=5)
     refiner.push(problem.frames[1])
