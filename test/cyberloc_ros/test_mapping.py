@@ -62,9 +62,9 @@ def test_the_precise_preset_is_centimetre_level_against_the_renderer_geometry(
         precise_map: tuple[MapStore, Any]) -> None:
     store, scene = precise_map
     acc = summarize_errors(point_errors(store, scene, store.session, max_range_m=30.0))
-    # About 1.5x the medians / p90s measured on this tiny scene with patch-aligned observations,
-    # guided track extension and sub-pixel disparities (measured: sfm 0.067 / 0.45 m, slam
-    # 0.084 / 0.59, dense 0.090 / 0.55, disparity 0.039 / 0.51).
+    # 1.5 to 1.7x the medians (and above the p90s) measured on this tiny scene with patch-aligned
+    # observations, guided track extension and sub-pixel disparities (median / p90 measured with the
+    # batched alignment: sfm 0.060 / 0.29 m, slam 0.070 / 0.49, dense 0.092 / 0.48, disparity 0.041 / 0.51).
     assert acc["sfm"]["median_m"] < 0.10 and acc["sfm"]["p90_m"] < 0.70
     assert acc["slam"]["median_m"] < 0.12 and acc["slam"]["p90_m"] < 0.90
     assert acc["dense"]["median_m"] < 0.135 and acc["dense"]["p90_m"] < 0.85
