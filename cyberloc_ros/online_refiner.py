@@ -17,7 +17,7 @@ from cyberloc_ros.records import Candidate, TwoViewMatches
 from cyberloc_ros.refinement import (PRESETS, FixedLagRefiner, FrameLink, RefineConfig, RefinedPose, RefineError,
                                      RefineFrame)
 
-__all__ = ["OnlineRefiner", "OnlineRefinerConfig", "OnlineResult"]
+__all__ = ["OdometryScale", "OnlineRefiner", "OnlineRefinerConfig", "OnlineResult"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -72,8 +72,8 @@ class OdometryScale:
     fixes whose odometry chord to it is within [min_baseline_m, max_baseline_m]; the median of
     its ratios is one sample (dropped when farther than `max_correction` from 1: a wrong global
     pose). :attr:`value` is the median of the last `samples` samples once there are
-    `min_samples`, else 1. With 3 to 5 cm global poses and 30 m chords one sample is good to
-    about 0.2 %; the median of many to about 0.05 %.
+    `min_samples`, else 1. With 3 to 5 cm global poses and 15 m chords one sample is good to
+    about 0.3 % (the median over many pairs: better); the median of many samples to about 0.05 %.
     """
 
     def __init__(self, min_baseline_m: float = 15.0, max_baseline_m: float = 150.0, max_correction: float = 0.03,
