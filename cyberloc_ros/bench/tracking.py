@@ -58,6 +58,12 @@ def _one(map_dirs: Sequence[Path], bag: Path, tracking: Any, gt_all: dict[int, A
     streamed = stream_poses(res, cfg)
     for method, poses in (("consensus", res.poses_of("consensus")), ("PGBA", res.poses_of("PGBA")),
                           ("streamed", streamed)):
+        if delay and method != "streamed":
+            # Real time: the frames' candidates are what the graph publishes (tracked poses withheld, keyframe
+            # results reach the refiner on their own), so a batch over them alone measures nothing the graph does.
+            out["recall"][method] = None
+            out["median_rotation_error_deg"][method] = None
+            continue
         r = evaluate_poses(method, poses, gt)
         out["recall"][method] = {f"{t:g}": v for t, v in r.recall.items()}
         out["median_rotation_error_deg"][method] = r.to_dict().get("rotation_error_deg", {}).get("median")
@@ -88,11 +94,15 @@ def format_markdown(result: dict[str, Any]) -> str:
     thresholds = list(modes[0]["recall"]["PGBA"])
     for method in ("consensus", "PGBA", "streamed"):
         lines += ["", f"{method} recall over {modes[0]['evaluated_frames']} ground-truth frames "
-                  "(gap to full localization in points)", "",
+                  "(gap to full localization in points; '-': not measured in the real-time modes, whose "
+                  "candidates alone are not what the graph refines)", "",
                   "| threshold | " + " | ".join(name(m) for m in modes) + " |", "|---|" + "---|" * len(modes)]
         for t in thresholds:
             cells = []
             for m in modes:
+                if m["recall"][method] is None:
+                    cells.append("-")
+                    continue
                 v = m["recall"][method][t]
                 gap = "" if full is None or m is full else f" ({100 * (v - full['recall'][method][t]):+.1f})"
                 cells.append(f"{100 * v:.1f}%{gap}")
@@ -127,8 +137,10 @@ def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "dem
         modes.append(_one(maps, bag, tracking, gt_all, delay, cam0))
         if echo:
             m = modes[-1]
-            echo(f"{'full' if interval is None else f'keyframe {interval:g} s, delay {delay}'}: CPU {m['localization_cpu_s_per_frame']:.3f}"
-                 f" s/frame, PGBA @0.05/0.1 m {m['recall']['PGBA']['0.05']:.3f}/{m['recall']['PGBA']['0.1']:.3f}")
+            what = "PGBA" if m["recall"]["PGBA"] is not None else "streamed"
+            echo(f"{'full' if interval is None else f'keyframe {interval:g} s, delay {delay}'}: "
+                 f"CPU {m['localization_cpu_s_per_frame']:.3f} s/frame, {what} @0.05/0.1 m "
+                 f"{m['recall'][what]['0.05']:.3f}/{m['recall'][what]['0.1']:.3f}")
     result = {"query_bag": str(bag), "maps": [str(m) for m in maps], "preset": preset, "modes": modes,
               "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())}}
     out_json.parent.mkdir(parents=True, exist_ok=True)
