@@ -382,18 +382,30 @@ def test_a_late_global_pose_put_into_the_window_pulls_the_next_frames_onto_it():
     assert refiner.estimate(frames[0].stamp_ns) is None
 
 
-def test_online_refiner_takes_the_late_candidate_nearest_its_frame_and_only_for_past_frames():
+def _online_refiner(prob, missing_odometry=()):
+    """An OnlineRefiner fed the problem's odometry (chained relative poses), except for the given frames."""
     from cyberloc_ros.online_refiner import OnlineRefiner
 
-    prob = make_synthetic_problem(12, np.random.default_rng(12), no_pose_fraction=0.0, outlier_fraction=0.0)
     refiner = OnlineRefiner(CAM)
     odom = np.eye(4)
     for k, f in enumerate(prob.frames):
         if k:
             odom = odom @ f.cam_prev_from_cam
-        refiner.add_odometry(f.stamp_ns, odom)
-    cand = [Candidate(map_id="a", world_from_cam0=f.world_from_cam0, num_inliers=len(f.uv_inliers),
-                      uv_inliers=f.uv_inliers, points_in_world=f.points_in_world) for f in prob.frames]
+        if k not in missing_odometry:
+            refiner.add_odometry(f.stamp_ns, odom)
+    return refiner
+
+
+def _candidate(f, map_id="a"):
+    """The problem frame's global pose and 2D-3D inliers as a map candidate."""
+    return Candidate(map_id=map_id, world_from_cam0=f.world_from_cam0, num_inliers=len(f.uv_inliers),
+                     uv_inliers=f.uv_inliers, points_in_world=f.points_in_world)
+
+
+def test_online_refiner_takes_the_late_candidate_nearest_its_frame_and_only_for_past_frames():
+    prob = make_synthetic_problem(12, np.random.default_rng(12), no_pose_fraction=0.0, outlier_fraction=0.0)
+    refiner = _online_refiner(prob)
+    cand = [_candidate(f) for f in prob.frames]
     for k in range(6):
         refiner.add_frame(prob.frames[k].stamp_ns, cand[k] if k == 0 else None, None)
     f3 = prob.frames[3]
@@ -427,22 +439,11 @@ def test_odometry_scale_is_estimated_from_distant_global_poses_and_ignores_a_wro
 
 
 def test_online_refiner_backfills_the_frames_before_the_first_global_pose_once_and_in_order():
-    from cyberloc_ros.online_refiner import OnlineRefiner
-
     prob = make_synthetic_problem(12, np.random.default_rng(13), no_pose_fraction=0.0, outlier_fraction=0.0)
     truth = prob.world_from_cam0_true
-    refiner = OnlineRefiner(CAM)
-    odom = np.eye(4)
-    for k, f in enumerate(prob.frames):
-        if k:
-            odom = odom @ f.cam_prev_from_cam
-        refiner.add_odometry(f.stamp_ns, odom)
-    results = []
-    for k, f in enumerate(prob.frames):
-        cand = None if k < 5 else Candidate(map_id="a", world_from_cam0=f.world_from_cam0,
-                                            num_inliers=len(f.uv_inliers), uv_inliers=f.uv_inliers,
-                                            points_in_world=f.points_in_world)
-        results.append(refiner.add_frame(f.stamp_ns, cand, None))
+    refiner = _online_refiner(prob)
+    results = [refiner.add_frame(f.stamp_ns, None if k < 5 else _candidate(f), None)
+               for k, f in enumerate(prob.frames)]
     assert all(r.pose.world_from_cam0 is None and not r.backfill for r in results[:5])
     back = results[5].backfill
     assert [p.stamp_ns for p in back] == [f.stamp_ns for f in prob.frames[:5]]
@@ -453,23 +454,11 @@ def test_online_refiner_backfills_the_frames_before_the_first_global_pose_once_a
 
 
 def test_a_frame_without_odometry_does_not_cut_the_chain_of_the_next_frames():
-    from cyberloc_ros.online_refiner import OnlineRefiner
-
     prob = make_synthetic_problem(12, np.random.default_rng(14), no_pose_fraction=0.0, outlier_fraction=0.0)
     truth = prob.world_from_cam0_true
-    refiner = OnlineRefiner(CAM)
-    odom = np.eye(4)
-    for k, f in enumerate(prob.frames):
-        if k:
-            odom = odom @ f.cam_prev_from_cam
-        if k != 6:  # the VIO has no pose for frame 6
-            refiner.add_odometry(f.stamp_ns, odom)
-    out = []
-    for k, f in enumerate(prob.frames):
-        cand = None if k > 2 else Candidate(map_id="a", world_from_cam0=f.world_from_cam0,
-                                            num_inliers=len(f.uv_inliers), uv_inliers=f.uv_inliers,
-                                            points_in_world=f.points_in_world)
-        out.append(refiner.add_frame(f.stamp_ns, cand, None).pose)
+    refiner = _online_refiner(prob, missing_odometry={6})  # the VIO has no pose for frame 6
+    out = [refiner.add_frame(f.stamp_ns, None if k > 2 else _candidate(f), None).pose
+           for k, f in enumerate(prob.frames)]
     assert out[6].world_from_cam0 is None  # nothing links it: no odometry, no global pose
     for k in range(7, 12):  # chained from frame 5 across the gap
         assert out[k].world_from_cam0 is not None
