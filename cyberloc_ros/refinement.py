@@ -784,6 +784,7 @@ class FixedLagRefiner:
         self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(config.odom_sigmas)
         self.stats = {"pushes": 0.0, "dropped_skips": 0.0, "lm_iterations": 0.0, "marginalised": 0.0}
         self.last_variance_factors: dict[str, float] = {}   # of the newest covariance (calibrated method)
+        self.last_earlier: list[RefinedPose] = []            # the `earlier` frames of the last push
         self._map_share = MapErrorShare()                    # running over the whole stream (calibrated method)
 
     def _window_graph(self, active: Sequence[int]) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -874,7 +875,7 @@ class FixedLagRefiner:
         `earlier` are stamps of frames in the window whose poses (with covariances) are wanted too:
         they are in :attr:`last_earlier` afterwards (those with an estimate).
         """
-        self.last_earlier: list[RefinedPose] = []
+        self.last_earlier = []
         cfg = self.config
         if self._stamps and frame.stamp_ns <= self._stamps[-1]:
             raise RefineError(f"push: stamp {frame.stamp_ns} not after the previous {self._stamps[-1]}")

@@ -84,10 +84,11 @@ class TrackingConfig:
     max_drift_m: float | None = 0.04
     drift_per_m: float = 0.005
     # Real time only: tracked poses are published as the frame's global pose candidates. Off by default:
-    # seeds chained through a late result's buffered frames slide, and tracked poses 5 to 30 cm off pulled
-    # the streamed pose away from what the late keyframe results and the odometry give (demo, results 9
-    # frames late: 67 % at 0.05 m with them, 95 % without). They still give the keyframes' priors and
-    # the checks; held keyframes (--rate 0, the batch pipeline) always publish them.
+    # seeds chained through a late result's buffered frames slide, and even the tracked poses that pass the
+    # checks (3 to 11 cm off on the demo) pulled the streamed pose away from what the late keyframe results
+    # and the odometry give (without them, `cyberloc bench tracking` streams 96 % at 0.05 m with results 9
+    # frames late). They still give the keyframes' priors and the checks; held keyframes (--rate 0, the
+    # batch pipeline) always publish them.
     real_time_tracked_poses: bool = False
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 

@@ -92,7 +92,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         "rss_with_three_1000_frame_maps_mb": None,
         "streamed": streamed.to_dict(), "evaluated_frames": len(gt),
     }
-    src = [n for n in result["maps_source_images"].values()]
+    src = list(result["maps_source_images"].values())
     if len(src) >= 3 and all(n is not None and n >= 1000 for n in src):  # maps of 1,000-image recordings
         result["rss_with_three_1000_frame_maps_mb"] = (result.get("peak_rss_mb") or {}).get("total")
     if batch and gt:

@@ -497,7 +497,7 @@ class PnPNode(PipelineNode):
             candidates = withhold_tracked(candidates)
         if self._carry_pending:
             # A late keyframe result whose tracks did not survive reaches the graph as its pose moved here by
-            # the odometry (maps tracked on this frame keep their own candidate).
+            # the odometry (maps with a published tracked pose on this frame keep it).
             self._carry_pending = False
             carried = self._anchor.carried(stamp, odom)
             candidates = [c if c.world_from_cam0 is not None else carried.get(c.map_id, c) for c in candidates]

@@ -7,7 +7,7 @@ RELIABLE, ROS-order covariance: parameter ``covariance``, README), ``/cyberloc/o
 (nav_msgs/Odometry), ``/cyberloc/path`` (nav_msgs/Path); for every frame ``/cyberloc/frame_done``
 (std_msgs/Header, frame_id "ok" or "no_pose: <reason>": the replay's back-pressure ack); and
 ``/diagnostics``. Frames refined before their segment's first global pose (the drive's first
-second, until the first keyframe's result) get their poses, chained back from it by the odometry,
+seconds, until the first keyframe's result) get their poses, chained back from it by the odometry,
 as soon as it exists: published then on ``/cyberloc/pose`` and ``/cyberloc/path`` with their own
 stamps, oldest first, before the current frame's (parameter ``backfill``; counted as
 ``backfilled``; no ``/tf``). The odometry's scale error is estimated from global poses at least
@@ -17,7 +17,8 @@ stamps, oldest first, before the current frame's (parameter ``backfill``; counte
 after its own: the candidate with the most inliers within ``late_keyframe_gate_m`` of that frame's
 estimate becomes its global pose in the window (parameter ``late_keyframes``; counted as
 ``late_keyframes_used``), so the next frames' poses are refined with it. The body frame is
-``cam0`` by default, or ``base_link`` (any name) through the static ``base_from_cam0`` extrinsic. With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
+``cam0`` by default, or ``base_link`` (any name) through the static ``base_from_cam0`` extrinsic.
+With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
 goes on ``/tf`` as robot_localization / AMCL do.
 """
 from __future__ import annotations

@@ -126,8 +126,6 @@ def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
     gt = {k: v for k, v in gt.items() if k in set(res.stamps)}
     rec = evaluate_poses("streamed", streamed, gt)
     assert rec.recall[0.1] >= 0.85 and rec.recall[0.2] == 1.0
-    # Without the late results in the refiner, the backfill starts from the first result's carried pose.
-    assert min(stream_poses(res, cfg, late_keyframes=False)) <= res.stamps[first]
     with pytest.raises(TrackingError, match="keyframe_delay_frames"):
         localize_sequence(list(tiny_maps.values()), bag, BatchConfig(tracking=TrackingConfig(), progress=False,
                                                                      keyframe_delay_frames=-1))

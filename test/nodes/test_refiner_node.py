@@ -172,13 +172,13 @@ def test_frames_before_the_first_global_pose_are_published_once_it_exists_in_sta
 
 def test_a_late_keyframe_result_becomes_its_frames_global_pose_in_the_window(
         ros_context: Any, executor: Any, spin: Any, rng: np.random.Generator) -> None:
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
     from cyberloc_ros.tables import CANDIDATE_DTYPE
     from msg_bridges import structured_to_pointcloud2
 
     refiner, src, got = _make_nodes(ros_context, [])
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import PointCloud2
-
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     kf_c = src.create_publisher(PointCloud2, "/cyberloc/keyframe_candidates", qos)
     kf_i = src.create_publisher(PointCloud2, "/cyberloc/keyframe_inliers", qos)
