@@ -419,8 +419,10 @@ def match_descriptor_groups_guided(desc_a: np.ndarray, uv_a: np.ndarray, desc_b:
     bi = vis[np.asarray(pairs["j"], np.int64)]
     a = np.asarray(desc_a, np.float32)
     b = np.asarray(desc_b, np.float32)
-    d2 = np.maximum(np.einsum("ij,ij->i", a[ai], a[ai]) + np.einsum("ij,ij->i", b[bi], b[bi])
-                    - 2.0 * np.einsum("ij,ij->i", a[ai], b[bi]), 0.0)
+    # Squared norms once per descriptor, one gathered dot product per pair.
+    na = np.einsum("ij,ij->i", a, a)
+    nb = np.einsum("ij,ij->i", b, b)
+    d2 = np.maximum(na[ai] + nb[bi] - 2.0 * np.einsum("ij,ij->i", a[ai], b[bi]), 0.0)
     group = np.searchsorted(off, bi, side="right") - 1
     # Per (a, group): nearest and second-nearest b among the pairs.
     order = np.lexsort((d2, group, ai))

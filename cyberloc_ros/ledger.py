@@ -38,6 +38,8 @@ class FrameLedger:
     # node name -> the latest counters of its /diagnostics (errors_*, sync_*, frames_*, ...); a restarted
     # node starts from zero, so `node_counters_before_restart` keeps what the earlier instances counted.
     node_counters: dict[str, dict[str, str]] = field(default_factory=dict)
+    # node name -> {topic: subscriptions its publisher of that topic has matched} (latest /diagnostics)
+    node_matched: dict[str, dict[str, int]] = field(default_factory=dict)
     # images the graph's entry rejects by stamp (the retrieval node applies the same StampGate)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     gate: StampGate = field(default_factory=StampGate)

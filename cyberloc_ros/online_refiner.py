@@ -36,7 +36,7 @@ class OnlineRefinerConfig:
     # Between fixes the newest pose is chained by the odometry, so a VIO 0.5 % off in scale is 4 cm off
     # after 10 frames at 7.5 m/s.
     estimate_odometry_scale: bool = True
-    scale_min_baseline_m: float = 15.0
+    scale_min_baseline_m: float = 5.0
     scale_max_baseline_m: float = 150.0
     scale_max_correction: float = 0.03  # ratios farther from 1 are not used (a wrong global pose)
     # Frames that had no pose yet (before a segment's first global pose) get theirs as soon as it exists
@@ -65,65 +65,95 @@ class OnlineResult:
     backfill: tuple[RefinedPose, ...] = ()
 
 
+# A new odometry scale estimate re-scales the window's odometry links when it moved by more than this.
+SCALE_UPDATE_TOLERANCE = 1e-4
+
+
 class OdometryScale:
-    """Running estimate of the odometry's scale error: map chord / odometry chord between distant global poses.
+    """Running estimate of the odometry's scale error: map chord / odometry chord between global poses.
 
     Each new fix (a frame's odometry position and its global position) is paired with the kept
-    fixes whose odometry chord to it is within [min_baseline_m, max_baseline_m]; the median of
-    its ratios is one sample (dropped when farther than `max_correction` from 1: a wrong global
-    pose). :attr:`value` is the median of the last `samples` samples once there are
-    `min_samples`, else 1. With 3 to 5 cm global poses and 15 m chords one sample is good to
-    about 0.3 % (the median over many pairs: better); the median of many samples to about 0.05 %.
+    fixes whose odometry chord to it is within [min_baseline_m, max_baseline_m]; a pair's ratio
+    farther than `max_correction` from 1 is dropped (a wrong global pose). :attr:`value` is the
+    weighted median of the kept pairs' ratios, each weighted by its chord squared (a chord's error
+    is about that of the two global poses, whatever its length, so a ratio's variance falls with
+    the chord squared), once the weights sum to ``min_weight_m`` squared (e.g. one 10 m chord),
+    else 1. Fixes (and their pairs) older than `max_baseline_m` of odometry chord from the newest
+    are dropped, so the estimate follows a scale error that changes along the drive.
+
+    With 1-2 cm global poses (keyframe results) one 10 m chord is good to about 0.2 %; a VIO
+    0.35 % off in scale is 4 cm off 1.5 s (11 m) after the last global pose, so the estimate is
+    used from the second keyframe result of a drive on.
     """
 
-    def __init__(self, min_baseline_m: float = 15.0, max_baseline_m: float = 150.0, max_correction: float = 0.03,
-                 min_samples: int = 3, samples: int = 100, spacing_m: float = 1.0) -> None:
-        if not (0 < min_baseline_m < max_baseline_m and 0 < max_correction < 1 and min_samples >= 1):
+    def __init__(self, min_baseline_m: float = 5.0, max_baseline_m: float = 150.0, max_correction: float = 0.03,
+                 min_weight_m: float = 10.0, spacing_m: float = 1.0) -> None:
+        if not (0 < min_baseline_m < max_baseline_m and 0 < max_correction < 1 and min_weight_m > 0):
             raise RefineError(f"invalid odometry scale settings: baselines {min_baseline_m}-{max_baseline_m} m, "
-                              f"max_correction {max_correction}, min_samples {min_samples}")
+                              f"max_correction {max_correction}, min_weight_m {min_weight_m}")
         self.min_baseline_m, self.max_baseline_m = float(min_baseline_m), float(max_baseline_m)
-        self.max_correction, self.min_samples, self.spacing_m = float(max_correction), int(min_samples), spacing_m
-        self._samples: deque[float] = deque(maxlen=int(samples))
-        self._fixes: deque[tuple[np.ndarray, np.ndarray]] = deque()
+        self.max_correction, self.min_weight_m, self.spacing_m = float(max_correction), float(min_weight_m), spacing_m
+        self._fixes: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (id, odometry xyz, map xyz)
+        self._pairs: deque[tuple[int, float, float]] = deque()            # (older fix id, ratio, weight)
+        self._next_id = 0
+        self._value = 1.0
         self.rejected = 0
 
     def reset(self) -> None:
-        """Forget every fix and sample (a new odometry)."""
-        self._samples.clear()
+        """Forget every fix and pair (a new odometry)."""
         self._fixes.clear()
+        self._pairs.clear()
+        self._value = 1.0
 
     def add_fix(self, odom_xyz: np.ndarray, map_xyz: np.ndarray) -> None:
         """One frame's odometry position and global (map) position."""
         o, m = np.asarray(odom_xyz, np.float64), np.asarray(map_xyz, np.float64)
         if self._fixes:
-            fo = np.array([f[0] for f in self._fixes])
-            fm = np.array([f[1] for f in self._fixes])
-            do = np.linalg.norm(fo - o, axis=1)
-            use = (do >= self.min_baseline_m) & (do <= self.max_baseline_m)
-            if use.any():
-                r = float(np.median(np.linalg.norm(fm[use] - m, axis=1) / do[use]))
-                if abs(r - 1.0) <= self.max_correction:
-                    self._samples.append(r)
-                else:
-                    self.rejected += 1
-            # Fixes beyond the longest baseline are of no further use (the drive goes on).
-            while self._fixes and np.linalg.norm(self._fixes[0][0] - o) > self.max_baseline_m:
+            # Fixes beyond the longest baseline are of no further use (the drive goes on): drop them and their pairs.
+            while self._fixes and np.linalg.norm(self._fixes[0][1] - o) > self.max_baseline_m:
                 self._fixes.popleft()
-            if self._fixes and np.linalg.norm(self._fixes[-1][0] - o) < self.spacing_m:
-                return  # fixes are kept about a metre apart
-        self._fixes.append((o, m))
+            oldest = self._fixes[0][0] if self._fixes else self._next_id
+            while self._pairs and self._pairs[0][0] < oldest:
+                self._pairs.popleft()
+            if self._fixes:
+                fo = np.array([f[1] for f in self._fixes])
+                fm = np.array([f[2] for f in self._fixes])
+                do = np.linalg.norm(fo - o, axis=1)
+                use = np.flatnonzero((do >= self.min_baseline_m) & (do <= self.max_baseline_m))
+                ratio = np.linalg.norm(fm[use] - m, axis=1) / do[use]
+                good = np.abs(ratio - 1.0) <= self.max_correction
+                self.rejected += int((~good).sum())
+                new = sorted(zip((self._fixes[i][0] for i in use[good]), ratio[good], do[use][good] ** 2))
+                self._pairs.extend((int(i), float(r), float(w)) for i, r, w in new)
+                self._pairs = deque(sorted(self._pairs))  # by older fix id, so dropping from the left works
+                self._update()
+                if np.linalg.norm(self._fixes[-1][1] - o) < self.spacing_m:
+                    return  # fixes are kept about a metre apart
+        self._fixes.append((self._next_id, o, m))
+        self._next_id += 1
+
+    def _update(self) -> None:
+        if not self._pairs:
+            self._value = 1.0
+            return
+        r = np.array([p[1] for p in self._pairs])
+        w = np.array([p[2] for p in self._pairs])
+        if w.sum() < self.min_weight_m ** 2:
+            self._value = 1.0
+            return
+        order = np.argsort(r)
+        c = np.cumsum(w[order])
+        self._value = float(r[order][np.searchsorted(c, 0.5 * c[-1])])
 
     @property
     def value(self) -> float:
-        """Factor for the odometry's translations (1 until there are enough samples)."""
-        if len(self._samples) < self.min_samples:
-            return 1.0
-        return float(np.median(self._samples))
+        """Factor for the odometry's translations (1 until the pairs weigh enough)."""
+        return self._value
 
     @property
     def samples(self) -> int:
-        """Samples behind :attr:`value`."""
-        return len(self._samples)
+        """Chord pairs behind :attr:`value`."""
+        return len(self._pairs)
 
 
 class OnlineRefiner:
@@ -139,6 +169,7 @@ class OnlineRefiner:
         self.resets = 0
         c = self.config
         self.scale = OdometryScale(c.scale_min_baseline_m, c.scale_max_baseline_m, c.scale_max_correction)
+        self._applied_scale = 1.0  # the scale the window's odometry links carry (see _apply_scale)
         self._waiting: list[int] = []  # stamps of this segment refined without a pose so far
         self._last_odom: tuple[int, np.ndarray] | None = None  # the newest refined frame with odometry
 
@@ -175,7 +206,18 @@ class OnlineRefiner:
         self._prev_odom = None
         self._last_odom = None
         self._waiting = []
+        self._applied_scale = self.scale.value if self.config.estimate_odometry_scale else 1.0
         self.resets += 1
+
+    def _apply_scale(self) -> None:
+        """Bring the window's odometry links to the current scale estimate (it moves most early in a drive,
+        while the frames since the last global pose are chained by the earlier one)."""
+        if not self.config.estimate_odometry_scale:
+            return
+        value = self.scale.value
+        if abs(value / self._applied_scale - 1.0) > SCALE_UPDATE_TOLERANCE:
+            self._refiner.scale_odometry(value / self._applied_scale)
+            self._applied_scale = value
 
     def _odometry_step(self, odom_a: np.ndarray, odom_b: np.ndarray) -> np.ndarray:
         """cam_a_from_cam_b from two odometry poses, its translation corrected by the estimated scale."""
@@ -216,6 +258,7 @@ class OnlineRefiner:
         if self._prev_stamp is not None and stamp_ns <= self._prev_stamp:
             self.reset()
             did_reset = True
+        self._apply_scale()
         odo = self.odometry_at(stamp_ns)
         rel = None
         skips: tuple[FrameLink, ...] = ()

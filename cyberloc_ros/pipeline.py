@@ -184,7 +184,7 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
             k_ns, corr, full, tracked_k = pending.pop(i)
             res.late_keyframes.append((i, k_ns, tuple(full)))
             merged = merge_keyframe(full, tracked_k)
-            carry = anchor.update(k_ns, merged, odom.get(k_ns))
+            carry = anchor.update(k_ns, merged, odom.get(k_ns)) and tcfg.carry_keyframe_poses
             kf_anchor.update(k_ns, merged, odom.get(k_ns))
             newest = tracker.latest_stamp_ns
             predicted = {}

@@ -932,6 +932,34 @@ class FixedLagRefiner:
         return RefinedPose(stamp_ns=frame.stamp_ns, world_from_cam0=self._poses[b].copy(),
                            weight=self._weights.get(b, float("nan")), covariance_ros=cov)
 
+    def scale_odometry(self, factor: float) -> int:
+        """Multiply the translations of the odometry links in the window by `factor` (a new estimate of
+        the odometry's scale error); links already marginalised keep theirs. Returns the links changed.
+
+        The online refiner chains each frame by the odometry as it comes, with the scale estimated
+        then; early in a drive that estimate is still 1 and then moves, and without this the frames
+        since the last global pose stay chained with the old scale (a VIO 0.4 % off: 4 cm after 10 m).
+        """
+        if not (math.isfinite(factor) and factor > 0):
+            raise RefineError(f"scale_odometry factor {factor}; expected a positive number")
+        changed = 0
+        for b in range(self._start, len(self._frames)):
+            edges = self._edges.get(b)
+            if not edges:
+                continue
+            new = []
+            for e in edges:
+                if e.cam_a_from_cam_b is None or e.between is None:
+                    new.append(e)
+                    continue
+                z = np.array(e.cam_a_from_cam_b, np.float64)
+                z[:3, 3] *= factor
+                new.append(replace(e, cam_a_from_cam_b=z,
+                                   between=gtsam.BetweenFactorPose3(X(e.a), X(e.b), gtsam.Pose3(z), self._odom_noise)))
+                changed += 1
+            self._edges[b] = new
+        return changed
+
     def estimate(self, stamp_ns: int) -> np.ndarray | None:
         """Current estimate of a frame still in the window (None: not in it, or not observable yet)."""
         k = self._index_of.get(int(stamp_ns))

@@ -90,6 +90,12 @@ class TrackingConfig:
     # frames late). They still give the keyframes' priors and the checks; held keyframes (--rate 0, the
     # batch pipeline) always publish them.
     real_time_tracked_poses: bool = False
+    # Real time only: a late keyframe result is also published on the next frame, as its pose moved there by
+    # the odometry, for the maps without a tracked pose. Off by default: the refiner takes each late result
+    # at its own frame (OnlineRefiner.add_late_global), and the carried copy counted it twice, moved by the
+    # raw odometry (unscaled) from an anchor the tracked poses also move: on the demo such copies were 3 to
+    # 12 cm off along the road and pulled the streamed pose. On for a refiner without late keyframes.
+    carry_keyframe_poses: bool = False
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:

@@ -2,9 +2,10 @@
 
 By default the five nodes run as separate processes (supervised: a crashed node is restarted,
 see :mod:`cyberloc_ros.orchestrator`), the replay as a sixth; ``--single-process`` runs them all
-in this process. The run waits until the graph is ready (every node subscribed), replays, waits
-until every published frame is accounted for (or a stall timeout), and shuts down cleanly. The
-localizer never reads the query's ground truth.
+in this process. The run waits until the graph is ready (every node subscribed, and every node's own
+publishers matched to those subscriptions, from its /diagnostics: discovery alone lost the first
+frames of some runs), replays, waits until every published frame is accounted for (or a stall
+timeout), and shuts down cleanly. The localizer never reads the query's ground truth.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 __all__ = ["add_arguments", "run"]
 
@@ -108,19 +109,52 @@ def _ready_subscriptions(args: argparse.Namespace) -> dict[str, int]:
     return READY_SUBSCRIPTIONS_TRACKING if _tracking(args) else READY_SUBSCRIPTIONS
 
 
-def _wait_ready(node: Any, graph: Any, timeout_s: float, ready: dict[str, int] | None = None) -> dict[str, int]:
+def _unmatched(ledger: Any, nodes: Sequence[str], ready: dict[str, int]) -> dict[str, Any]:
+    """Per node: the topics of `ready` its publishers have not matched enough subscriptions of yet
+    (``"no /diagnostics yet"`` for a node not heard from); {} when every publisher is matched."""
+    out: dict[str, Any] = {}
+    for n in nodes:
+        m = ledger.node_matched.get(n)
+        if m is None:
+            out[n] = "no /diagnostics yet"
+            continue
+        short = {t: c for t, c in m.items() if t in ready and c < ready[t]}
+        if short:
+            out[n] = short
+    return out
+
+
+def _wait_ready(node: Any, graph: Any, timeout_s: float, ready: dict[str, int] | None = None, *,
+                ledger: Any = None, nodes: Sequence[str] = (), match_timeout_s: float = 20.0) -> dict[str, int]:
+    """Wait until every topic of `ready` has its subscribers in the graph and then, with a `ledger`,
+    until each of `nodes` reports (``matched:<topic>`` on /diagnostics) that its own publishers have
+    matched them: discovery by the collector does not mean the publishing node has matched yet, and
+    a message published before the match is lost (the first frames of a run). A node that does not
+    report within `match_timeout_s` only gets a warning (the run goes on as before)."""
     ready = READY_SUBSCRIPTIONS if ready is None else ready
     deadline = time.monotonic() + timeout_s
     while True:
         counts = {t: node.count_subscribers(t) for t in ready}
         missing = {t: c for t, c in counts.items() if c < ready[t]}
         if not missing:
-            return counts
+            break
         if graph is not None:
             graph.supervise()
         if time.monotonic() > deadline:
             raise TimeoutError(f"graph not ready after {timeout_s:.0f} s; topics without subscribers: {missing}")
         time.sleep(0.2)
+    if ledger is None or not nodes:
+        return counts
+    match_deadline = min(deadline, time.monotonic() + match_timeout_s)
+    while (short := _unmatched(ledger, nodes, ready)):
+        if graph is not None:
+            graph.supervise()
+        if time.monotonic() > match_deadline:
+            print(f"warning: publishers not matched after {match_timeout_s:.0f} s ({short}); replaying anyway, "
+                  "the first frames may be lost", file=sys.stderr, flush=True)
+            break
+        time.sleep(0.1)
+    return counts
 
 
 def run(args: argparse.Namespace) -> int:
@@ -212,7 +246,8 @@ def run(args: argparse.Namespace) -> int:
         spin = threading.Thread(target=executor.spin, daemon=True)
         spin.start()
         ready_subs = _ready_subscriptions(args)
-        ready = _wait_ready(collector, graph, args.ready_timeout, ready_subs)
+        ready = _wait_ready(collector, graph, args.ready_timeout, ready_subs, ledger=ledger,
+                            nodes=[f"cyberloc_{name}" for name, _ in GRAPH_NODES])
         t_ready = time.monotonic()
         print(f"graph ready in {t_ready - t_start:.1f} s ({len(ready)} topics subscribed); replaying {args.bag}",
               flush=True)

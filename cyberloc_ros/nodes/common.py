@@ -264,6 +264,10 @@ class _Timing:
         self.last_s = seconds
 
 
+MATCHED_PREFIX = "matched:"  # /diagnostics keys: subscriptions matched per publisher (Diagnostics.matched)
+MATCH_IGNORED_TOPICS = frozenset({"/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static"})
+
+
 class Diagnostics:
     """One node's counters, per-stage timings and last error, published as a DiagnosticArray."""
 
@@ -307,12 +311,29 @@ class Diagnostics:
         """Add values (e.g. a synchroniser's counters) read at every publish."""
         self._sources.append(source)
 
+    def matched(self) -> dict[str, str]:
+        """``matched:<topic>``: subscriptions matched by each of the node's publishers (its own DDS view).
+
+        The run waits on these, not only on the graph's discovery, before replaying: a subscription
+        another participant already sees may not yet be matched by this node's publisher, and a
+        RELIABLE VOLATILE message published before that match is lost to it.
+        """
+        out: dict[str, str] = {}
+        for pub in self._node.publishers:
+            topic = pub.topic_name
+            if topic in MATCH_IGNORED_TOPICS:
+                continue
+            key = f"{MATCHED_PREFIX}{topic}"
+            out[key] = str(min(int(out.get(key, 1 << 30)), int(pub.get_subscription_count())))
+        return out
+
     def status(self) -> DiagnosticStatus:
         """The current status: WARN when errors happened since the last publish, else OK."""
         values = {k: str(v) for k, v in sorted(self.counts.items())}
         values["pid"] = str(os.getpid())  # tells a restarted process's counters from the earlier one's
         for source in self._sources:
             values.update({k: str(v) for k, v in source().items()})
+        values.update(self.matched())
         for name, t in sorted(self.timings.items()):
             values[f"time_{name}_ms_last"] = f"{1e3 * t.last_s:.2f}"
             values[f"time_{name}_ms_mean"] = f"{1e3 * t.total_s / max(t.count, 1):.2f}"

@@ -27,9 +27,10 @@ the tracks. Tracking never stops for a keyframe.
   result, when it comes, re-seeds the tracks through the buffered images (at most
   ``max_carry_frames``; an older result only anchors the odometry prior). At most one keyframe
   is outstanding; one that comes due meanwhile is asked on the first frame after the result
-  (``keyframes_asked_late``). A map whose tracks did not survive the delay gets, on the next frame, the
-  keyframe's pose moved there by the odometry (once per result, no inliers of that frame): a late
-  measurement reaches the pose graph, which chains the following frames by the odometry.
+  (``keyframes_asked_late``). The refiner takes each full result at its own frame
+  (``/cyberloc/keyframe_candidates``); with ``carry_keyframe_poses`` (off by default) a map whose
+  tracks did not survive the delay also gets, on the next frame, the keyframe's pose moved there
+  by the odometry (once per result, no inliers of that frame), for a refiner without late keyframes.
   A late result's seeds are moved through the buffered images frame by frame (up to the tracking
   config's ``chain_frames``). A tracked pose farther than ``max_track_deviation_m`` (+ 2 % of the
   distance driven) from the last keyframe's result moved by the odometry fails, and that map's
@@ -279,9 +280,14 @@ class PnPNode(PipelineNode):
             self, "publish_tracked_poses", cfg.real_time_tracked_poses,
             "real time: publish tracked poses as candidates (off: they still give the keyframe priors and the "
             "checks, and the candidates are the keyframe results' poses; --rate 0 always publishes them)"))
+        carry = bool(declare_parameter(
+            self, "carry_keyframe_poses", cfg.carry_keyframe_poses,
+            "real time: also publish each late keyframe result on the next frame, moved there by the odometry "
+            "(off: the refiner takes the late results at their own frames on /cyberloc/keyframe_candidates; on "
+            "for a refiner without late_keyframes)"))
         cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None,
                                           max_drift_m=drift if drift > 0 else None,
-                                          real_time_tracked_poses=publish_tracked)
+                                          real_time_tracked_poses=publish_tracked, carry_keyframe_poses=carry)
         self._drift = TrackDrift(cfg)
         self._anchor = OdometryAnchor(cfg.min_inliers)
         self._keyframe_anchor = OdometryAnchor(cfg.min_inliers)  # keyframe results only: checks tracked poses
@@ -546,7 +552,7 @@ class PnPNode(PipelineNode):
             merged = merge_keyframe(full, req.tracked.candidates)
             anchored = self._anchor.update(stamp, merged, self.odometry_at(stamp))
             self._keyframe_anchor.update(stamp, merged, self.odometry_at(stamp))
-            self._carry_pending = anchored and not req.hold
+            self._carry_pending = anchored and not req.hold and self.track_config.carry_keyframe_poses
             seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px)
             predicted = self._predicted_newest(stamp, full)
             late = self._frames_since(stamp)

@@ -11,7 +11,7 @@ seconds, until the first keyframe's result) get their poses, chained back from i
 as soon as it exists: published then on ``/cyberloc/pose`` and ``/cyberloc/path`` with their own
 stamps, oldest first, before the current frame's (parameter ``backfill``; counted as
 ``backfilled``; no ``/tf``). The odometry's scale error is estimated from global poses at least
-15 m apart and corrected (parameter ``estimate_odometry_scale``; diagnostics
+5 m apart and corrected, in the window's links too (parameter ``estimate_odometry_scale``; diagnostics
 ``odometry_scale``). In the real-time graph it also takes each keyframe's full result
 (``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``), which comes several frames
 after its own: the candidate with the most inliers within ``late_keyframe_gate_m`` of that frame's

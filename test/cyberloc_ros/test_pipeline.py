@@ -109,11 +109,10 @@ def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
     cfg = BatchConfig(tracking=TrackingConfig(keyframe_interval_s=1.0), progress=False, variants=("PGBA",),
                       merged_baseline=False, keyframe_delay_frames=3)
     res = localize_sequence(list(tiny_maps.values()), bag, cfg)
-    first = next(i for i, f in enumerate(res.frames) if any(c.ok for c in f.candidates))
-    assert first >= 3  # nothing before the first keyframe's result comes in, 3 frames after it was asked
-    # Every candidate is carried by the odometry: no frame gets its own full localization, and tracked poses
-    # are withheld (real_time_tracked_poses is off).
-    assert all("odometry_carried_s" in c.stats for f in res.frames for c in f.candidates if c.ok)
+    # No frame's own candidate is a pose: tracked poses are withheld (real_time_tracked_poses is off) and the
+    # late results are not carried to a later frame (carry_keyframe_poses is off); they reach the refiner
+    # at their own frames (res.late_keyframes).
+    assert not any(c.ok for f in res.frames for c in f.candidates)
     assert any(c.stats.get("withheld_tracked") for f in res.frames for c in f.candidates)
     assert res.timings_s["keyframes"] >= 3
     applied, kf_ns, _ = res.late_keyframes[0]
@@ -121,7 +120,7 @@ def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
     streamed = stream_poses(res, cfg)
     # The first keyframe's result, 3 frames late, goes into the refiner at its own frame, and the frames
     # from there on are backfilled.
-    assert set(streamed) <= set(res.stamps) and min(streamed) <= kf_ns < res.stamps[first]
+    assert set(streamed) <= set(res.stamps) and min(streamed) <= kf_ns
     gt = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
     gt = {k: v for k, v in gt.items() if k in set(res.stamps)}
     rec = evaluate_poses("streamed", streamed, gt)

@@ -429,13 +429,64 @@ def test_odometry_scale_is_estimated_from_distant_global_poses_and_ignores_a_wro
     odom = 0.994 * path  # the VIO is 0.6 % short
     est = OdometryScale()
     for k, (o, m) in enumerate(zip(odom, path)):
-        if k < 10:
-            assert est.value == 1.0  # nothing 15 m apart yet
+        if k < 9:
+            assert est.value == 1.0  # the chords (5 m and longer) do not weigh one 10 m chord yet
         est.add_fix(o, m + rng.normal(0, 0.04, 3) + (np.array([6.0, 0, 0]) if k == 60 else 0.0))
     assert abs(est.value * 0.994 - 1.0) < 0.001, est.value
     assert est.rejected >= 1 and est.samples > 50
     with pytest.raises(RefineError, match="odometry scale"):
         OdometryScale(min_baseline_m=0.0)
+
+
+def test_a_new_scale_estimate_rescales_the_odometry_links_still_in_the_window(monkeypatch):
+    import cyberloc_ros.online_refiner as online
+
+    prob = make_synthetic_problem(40, np.random.default_rng(15), no_pose_fraction=0.0, outlier_fraction=0.0,
+                                  odom_scale_bias=0.0, odom_trans_sigma_m=0.0005, odom_rot_sigma_rad=1e-4,
+                                  map_offset_sigma_m=0.005, map_rot_sigma_rad=2e-4)
+    truth = prob.world_from_cam0_true
+
+    def newest_error(estimate: bool, rescale: bool) -> float:
+        monkeypatch.setattr(online, "SCALE_UPDATE_TOLERANCE", 1e-4 if rescale else np.inf)
+        refiner = online.OnlineRefiner(CAM, online.OnlineRefinerConfig(estimate_odometry_scale=estimate))
+        odom = np.eye(4)
+        for k, f in enumerate(prob.frames):
+            if k:
+                step = f.cam_prev_from_cam.copy()
+                step[:3, 3] *= 0.99  # the VIO is 1 % short
+                odom = odom @ step
+            refiner.add_odometry(f.stamp_ns, odom)
+        # Global poses at frames 0 and 12 only; frame 12's comes late (when frame 20 is the newest), as a
+        # real-time keyframe result: frames 13-20 were chained before any scale estimate existed.
+        exact = {k: replace(_candidate(prob.frames[k]), world_from_cam0=truth[k]) for k in (0, 12)}
+        for k, f in enumerate(prob.frames[:30]):
+            if k == 21:
+                assert refiner.add_late_global(prob.frames[12].stamp_ns, [exact[12]]) is not None
+            pose = refiner.add_frame(f.stamp_ns, exact[0] if k == 0 else None, None).pose
+        if estimate:
+            assert abs(refiner.scale.value * 0.99 - 1.0) < 1e-3, refiner.scale.value
+        return float(np.linalg.norm(pose.world_from_cam0[:3, 3] - truth[29][:3, 3]))
+
+    raw, new_links_only, rescaled = newest_error(False, False), newest_error(True, False), newest_error(True, True)
+    # 17 m after frame 12 at 1 % short: about 17 cm off on the raw odometry; scaling only the links pushed
+    # after the estimate leaves the 8 before it; rescaling those too takes the rest.
+    assert raw > 0.12, (raw, new_links_only, rescaled)
+    assert rescaled < new_links_only - 0.04 and rescaled < 0.45 * raw, (raw, new_links_only, rescaled)
+
+
+def test_fixed_lag_refiner_scale_odometry_scales_only_the_links_in_the_window():
+    prob = make_synthetic_problem(10, np.random.default_rng(16), no_pose_fraction=0.0, outlier_fraction=0.0)
+    refiner = FixedLagRefiner(PRESETS["pgo"], window=4)
+    for f in prob.frames[:8]:
+        refiner.push(f)
+    before = {b: [e.cam_a_from_cam_b.copy() for e in es] for b, es in refiner._edges.items()}
+    assert refiner.scale_odometry(1.02) == sum(len(v) for v in before.values()) > 0
+    for b, es in refiner._edges.items():
+        for e, z in zip(es, before[b]):
+            np.testing.assert_allclose(e.cam_a_from_cam_b[:3, 3], 1.02 * z[:3, 3])
+            np.testing.assert_allclose(e.cam_a_from_cam_b[:3, :3], z[:3, :3])
+    with pytest.raises(RefineError, match="positive"):
+        refiner.scale_odometry(0.0)
 
 
 def test_online_refiner_backfills_the_frames_before_the_first_global_pose_once_and_in_order():

@@ -335,7 +335,7 @@ def test_real_time_tracked_poses_are_not_published_by_default_but_still_tracked(
         ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
     frame = track_frame
     node, harness, (_, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
-                                                      max_track_drift_m=0.0)
+                                                      max_track_drift_m=0.0, carry_keyframe_poses=True)
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
     assert node._tracker.num_tracks(frame["maps"][0].map_id) > 0
@@ -368,7 +368,8 @@ def test_real_time_a_tracked_pose_that_drifted_from_its_seeds_fails_and_the_keyf
     # With the default bound: on the tiny scene s2's tracked pose moved 0.25 m against the keyframe's pose
     # carried by the odometry since its seeds (bound about 0.12 m): it fails, its tracks go, and the map's
     # candidate is the keyframe's result moved to s2 instead.
-    node, harness, (s0, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True)
+    node, harness, (s0, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
+                                                       carry_keyframe_poses=True)
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
     assert node.diagnostics.counts["tracked_poses_drifted"] == 1
@@ -385,11 +386,25 @@ def test_real_time_a_tracked_pose_that_drifted_from_its_seeds_fails_and_the_keyf
             np.testing.assert_allclose(got[e.map_id].world_from_cam0, moved, atol=1e-6)
 
 
+def test_real_time_a_late_keyframe_result_is_not_carried_to_the_next_frame_by_default(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    # Solved, but no track survives onto the newest frame: the refiner takes the result at its own frame
+    # (/cyberloc/keyframe_candidates), so s2 gets no copy of it moved by the odometry.
+    node, harness, (_, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=False)
+    harness.images(frame["session"], s2)
+    assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
+    assert not harness.got[CANDIDATES][s2]["ok"].any()
+    assert node.diagnostics.counts["keyframe_poses_carried_by_odometry"] == 0
+
+
 def test_real_time_a_late_keyframe_result_without_surviving_tracks_reaches_the_next_frame_by_odometry(
         ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
     frame = track_frame
-    # Solved, but no track survives onto the newest frame.
-    node, harness, (s0, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=False)
+    # Solved, but no track survives onto the newest frame; carry_keyframe_poses on (a refiner without late
+    # keyframes).
+    node, harness, (s0, _, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=False,
+                                                       carry_keyframe_poses=True)
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
     rows = harness.got[CANDIDATES][s2]
