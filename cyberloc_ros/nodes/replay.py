@@ -55,6 +55,7 @@ from cyberloc_ros.replay import (
 __all__ = ["ReplayNode", "build_arg_parser", "config_from_args", "main", "message_class", "parse_min_subscribers"]
 
 _WAIT_POLL_NS = 20_000_000
+_MATCH_SETTLE_NS = 300_000_000  # after every topic matched (this side), before the first message
 _NS = 1_000_000_000
 
 # ROS parameters cannot be None: these sentinels stand for it (documented per parameter).
@@ -195,9 +196,11 @@ class ReplayNode(Node):
         if cfg.publish_clock:
             self._clock_pub = self.create_publisher(
                 ClockMsg, cfg.clock_topic, QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        self._matched_ns: int | None = None  # when every waited-for topic was first seen matched
+        self._ack_sub = None
         if cfg.ack_topic is not None:
-            self.create_subscription(Header, cfg.ack_topic, self._on_ack,
-                                     QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            self._ack_sub = self.create_subscription(Header, cfg.ack_topic, self._on_ack,
+                                                     QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         self._stream = LoopedMessages(
             lambda: iter_raw_messages(cfg.bag, topics=self.plan.topic_names, start_ns=self.plan.start_ns,
                                       stop_ns=self.plan.stop_ns), self.plan)
@@ -222,7 +225,9 @@ class ReplayNode(Node):
         """Played topics without a subscriber, and the ack topic without a publisher."""
         need = dict(self.config.min_subscribers)
         pending = [t for t, p in self._publishers_by_topic.items() if p.get_subscription_count() < need.get(t, 1)]
-        if self.config.ack_topic is not None and self.count_publishers(self.config.ack_topic) == 0:
+        # The ack subscription's own matched publishers, not the graph's view: an ack published before the
+        # match is lost, and its frame holds an in-flight slot until the ack timeout.
+        if self._ack_sub is not None and self._ack_sub.get_publisher_count() == 0:
             pending.append(self.config.ack_topic)
         return pending
 
@@ -232,6 +237,13 @@ class ReplayNode(Node):
             if self.config.wait_for_subscribers:
                 pending = self._pending_topics()
                 if pending and now - self._created_ns < self.config.wait_timeout_s * _NS:
+                    self._matched_ns = None
+                    self._arm(_WAIT_POLL_NS)
+                    return
+                # Each side of a DDS match completes on its own: give the other side a moment too.
+                if not pending and self._matched_ns is None:
+                    self._matched_ns = now
+                if not pending and now - self._matched_ns < _MATCH_SETTLE_NS:
                     self._arm(_WAIT_POLL_NS)
                     return
                 if pending:
