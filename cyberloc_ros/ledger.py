@@ -139,7 +139,11 @@ class FrameLedger:
             frames.append({"stamp_ns": k, "status": status, "failure": e.failure if status != "localized" else None,
                            "latency_s": (round(e.pose_wall_s - e.image_wall_s, 4)
                                          if e.pose_wall_s is not None and e.image_wall_s is not None else None),
-                           "backfilled": e.backfilled})
+                           "backfilled": e.backfilled,
+                           # 1-sigma of the published translation (map frame x, y, z; the covariance's diagonal)
+                           "sigma_xyz_m": ([round(float(v), 5) for v in np.sqrt(np.maximum(
+                               np.diag(np.asarray(e.covariance_ros, np.float64))[:3], 0.0))]
+                               if status == "localized" and e.covariance_ros is not None else None)})
         counts = {s: sum(1 for f in frames if f["status"] == s) for s in ("localized", "failed", "lost", "unknown")}
 
         def pct(a: list[float] | np.ndarray, q: float) -> float | None:

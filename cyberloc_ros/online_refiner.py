@@ -5,8 +5,9 @@ frame; it returns the refined pose of the newest frame at once (REP-105: a map p
 """
 from __future__ import annotations
 
+import math
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -17,7 +18,7 @@ from cyberloc_ros.records import Candidate, TwoViewMatches
 from cyberloc_ros.refinement import (PRESETS, FixedLagRefiner, FrameLink, RefineConfig, RefinedPose, RefineError,
                                      RefineFrame)
 
-__all__ = ["OdometryScale", "OnlineRefiner", "OnlineRefinerConfig", "OnlineResult"]
+__all__ = ["CovarianceScale", "OdometryScale", "OnlineRefiner", "OnlineRefinerConfig", "OnlineResult"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,6 +43,9 @@ class OnlineRefinerConfig:
     # Frames that had no pose yet (before a segment's first global pose) get theirs as soon as it exists
     # (OnlineResult.backfill), while still in the window.
     backfill: bool = True
+    # The published covariances are scaled by the factor the late global poses' innovations give
+    # (CovarianceScale); False = the refiner's marginals as they are.
+    calibrate_covariance: bool = True
 
     def __post_init__(self) -> None:
         if not (self.window >= 2 and self.late_global_gate_m > 0 and self.scale_max_correction > 0
@@ -67,6 +71,68 @@ class OnlineResult:
 
 # A new odometry scale estimate re-scales the window's odometry links when it moved by more than this.
 SCALE_UPDATE_TOLERANCE = 1e-4
+CHI2_1_MEDIAN = 0.454936  # median of a chi-square variable with 1 degree of freedom
+
+
+class CovarianceScale:
+    """Innovation-based factors for the published covariances (an adaptive filter's covariance matching).
+
+    A late global pose of frame k (a keyframe result, 1-2 s after the frame was published) is an
+    independent check of what was published for k. Per camera axis (x right, y down, z forward:
+    across, vertical, along the road, whose errors differ) the innovation ``e_i`` of the translation
+    and its published variance ``C_ii`` give ``e_i^2 / C_ii``, a chi-square variable with 1 degree of
+    freedom if ``C`` is right. :attr:`factors` are the medians of the last `samples` of them over
+    that of the chi-square (0.455), once there are `min_samples` (else 1), clipped to `limits`:
+    the variance factors along each axis that make the published covariances consistent with what
+    the keyframe results show. The global pose's own error is in ``e`` too, so they err on the
+    large side.
+    """
+
+    def __init__(self, min_samples: int = 5, samples: int = 50, limits: tuple[float, float] = (1e-3, 1e3)) -> None:
+        if min_samples < 1 or samples < min_samples or not 0 < limits[0] < limits[1]:
+            raise RefineError(f"invalid covariance scale settings: min_samples {min_samples}, samples {samples}, "
+                              f"limits {limits}")
+        self.min_samples, self.limits = int(min_samples), (float(limits[0]), float(limits[1]))
+        self._ratios: deque[np.ndarray] = deque(maxlen=int(samples))
+
+    def reset(self) -> None:
+        """Forget every sample."""
+        self._ratios.clear()
+
+    def add(self, error_cam: np.ndarray, covariance_cam: np.ndarray) -> None:
+        """One innovation (3,) and the published translation covariance (3, 3) it is checked against, both in
+        the camera axes of the published pose."""
+        e = np.asarray(error_cam, np.float64).reshape(3)
+        var = np.diag(np.asarray(covariance_cam, np.float64).reshape(3, 3))
+        if np.all(np.isfinite(e)) and np.all(var > 0):
+            self._ratios.append(e ** 2 / var)
+
+    @property
+    def factors(self) -> np.ndarray:
+        """Variance factors along the camera's x, y, z (ones until there are enough samples)."""
+        if len(self._ratios) < self.min_samples:
+            return np.ones(3)
+        return np.clip(np.median(np.array(self._ratios), axis=0) / CHI2_1_MEDIAN, *self.limits)
+
+    @property
+    def value(self) -> float:
+        """The factors' geometric mean (applied to the rotation block)."""
+        return float(np.exp(np.mean(np.log(self.factors))))
+
+    @property
+    def samples(self) -> int:
+        """Innovations behind :attr:`factors`."""
+        return len(self._ratios)
+
+    def apply(self, pose: RefinedPose) -> RefinedPose:
+        """`pose` with its ROS covariance scaled: translation along the camera axes, rotation by :attr:`value`."""
+        if pose.covariance_ros is None or pose.world_from_cam0 is None or self.samples < self.min_samples:
+            return pose
+        r = pose.world_from_cam0[:3, :3]
+        j = np.zeros((6, 6))
+        j[:3, :3] = r @ np.diag(np.sqrt(self.factors)) @ r.T
+        j[3:, 3:] = math.sqrt(self.value) * np.eye(3)
+        return replace(pose, covariance_ros=j @ pose.covariance_ros @ j.T)
 
 
 class OdometryScale:
@@ -170,6 +236,9 @@ class OnlineRefiner:
         c = self.config
         self.scale = OdometryScale(c.scale_min_baseline_m, c.scale_max_baseline_m, c.scale_max_correction)
         self._applied_scale = 1.0  # the scale the window's odometry links carry (see _apply_scale)
+        self.covariance_scale = CovarianceScale()
+        # stamp -> (published translation, its unscaled translation covariance), for the innovations
+        self._published: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._waiting: list[int] = []  # stamps of this segment refined without a pose so far
         self._last_odom: tuple[int, np.ndarray] | None = None  # the newest refined frame with odometry
 
@@ -206,6 +275,7 @@ class OnlineRefiner:
         self._prev_odom = None
         self._last_odom = None
         self._waiting = []
+        self._published.clear()
         self._applied_scale = self.scale.value if self.config.estimate_odometry_scale else 1.0
         self.resets += 1
 
@@ -245,6 +315,10 @@ class OnlineRefiner:
         if not ok:
             return None
         best = max(ok, key=lambda c: max(c.num_inliers, len(c.uv_inliers)))
+        published = self._published.pop(int(stamp_ns), None)
+        if published is not None:
+            t, r, cov = published
+            self.covariance_scale.add(r.T @ (best.world_from_cam0[:3, 3] - t), r.T @ cov @ r)
         odo = self.odometry_at(stamp_ns)
         if odo is not None:
             self.scale.add_fix(odo[:3, 3], best.world_from_cam0[:3, 3])
@@ -294,5 +368,14 @@ class OnlineRefiner:
         self._prev_odom = odo
         if odo is not None:
             self._last_odom = (int(stamp_ns), odo)
-        return OnlineResult(pose=pose, had_global_pose=bool(selected is not None and selected.ok),
-                            had_odometry=odo is not None, reset=did_reset, backfill=backfill)
+        had_global = bool(selected is not None and selected.ok)
+        if pose.world_from_cam0 is not None and pose.covariance_ros is not None and not had_global:
+            self._published[int(stamp_ns)] = (pose.world_from_cam0[:3, 3].copy(), pose.world_from_cam0[:3, :3].copy(),
+                                              pose.covariance_ros[:3, :3].copy())
+            while len(self._published) > 4 * self.config.window:
+                self._published.popitem(last=False)
+        if self.config.calibrate_covariance:
+            pose = self.covariance_scale.apply(pose)
+            backfill = tuple(self.covariance_scale.apply(p) for p in backfill)
+        return OnlineResult(pose=pose, had_global_pose=had_global, had_odometry=odo is not None, reset=did_reset,
+                            backfill=backfill)

@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+import numpy as np
+
 __all__ = ["TARGETS", "format_markdown", "run_graph_benchmark"]
 
 # The issue's "done when" figures.
@@ -91,6 +93,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         "maps_source_images": _map_source_images(map_dirs),
         "rss_with_three_1000_frame_maps_mb": None,
         "streamed": streamed.to_dict(), "evaluated_frames": len(gt),
+        "streamed_1sigma_coverage": streamed_sigma_coverage(rep.get("frames", []), read_tum(run_dir / "poses.tum"), gt),
     }
     src = list(result["maps_source_images"].values())
     if len(src) >= 3 and all(n is not None and n >= 1000 for n in src):  # maps of 1,000-image recordings
@@ -133,6 +136,24 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         echo(text)
         echo(f"\nwrote {out_dir / 'graph.json'} and {out_dir / 'graph.md'}")
     return result
+
+
+def streamed_sigma_coverage(frames: Sequence[dict[str, Any]], poses: dict[int, np.ndarray],
+                            gt: dict[int, np.ndarray]) -> dict[str, Any] | None:
+    """How often the published 1-sigma bound (report.json ``sigma_xyz_m``, map axes) holds the true
+    translation error, over the ground-truth frames with a pose and a covariance: all axes and per axis
+    (a Gaussian: 68.3 %), with the median sigma and the median absolute error per axis."""
+    sig = {int(f["stamp_ns"]): np.asarray(f["sigma_xyz_m"], np.float64) for f in frames
+           if f.get("sigma_xyz_m") is not None}
+    keys = [k for k in sorted(gt) if k in poses and k in sig]
+    if not keys:
+        return None
+    err = np.abs(np.array([poses[k][:3, 3] - gt[k][:3, 3] for k in keys]))
+    s = np.array([sig[k] for k in keys])
+    inside = err <= s
+    return {"frames": len(keys), "all_axes": float(inside.mean()), "per_axis_xyz": inside.mean(axis=0).tolist(),
+            "median_sigma_xyz_m": np.median(s, axis=0).tolist(),
+            "median_abs_error_xyz_m": np.median(err, axis=0).tolist()}
 
 
 def _map_source_images(map_dirs: Sequence[Path]) -> dict[str, int | None]:
@@ -226,6 +247,13 @@ def format_markdown(r: dict[str, Any]) -> str:
         if "batch" in r:
             row += f" | {r['streamed_minus_batch_points'][th.rstrip('m')]:+.1f}"
         lines.append(row + " |")
+    cov = r.get("streamed_1sigma_coverage")
+    if cov:
+        lines += ["", f"Published covariance: the 1-sigma bound holds the true translation error on "
+                      f"{100 * cov['all_axes']:.1f}% of (frame, axis) pairs over {cov['frames']} frames (Gaussian: "
+                      f"68.3%); x / y / z {' / '.join(f'{100 * v:.0f}%' for v in cov['per_axis_xyz'])}, median sigma "
+                      f"{' / '.join(f'{100 * v:.1f}' for v in cov['median_sigma_xyz_m'])} cm, median |error| "
+                      f"{' / '.join(f'{100 * v:.1f}' for v in cov['median_abs_error_xyz_m'])} cm"]
     lines += ["", "| target | measured | met |", "|---|---|---|"]
     for name, t in r["targets"].items():
         v = t["value"]

@@ -123,10 +123,14 @@ class RefinerNode(Node):
                                  "frame's global pose in the window")
         gate = declare_parameter(self, "late_keyframe_gate_m", OnlineRefinerConfig().late_global_gate_m,
                                  "a late keyframe candidate farther than this from its frame's estimate is not used")
+        calibrate = declare_parameter(self, "calibrate_covariance", True,
+                                      "scale the published covariances by the factor the late keyframe results' "
+                                      "innovations give (diagnostics covariance_scale); false: the raw marginals")
         try:
             self.config = OnlineRefinerConfig(refine=replace(REFINE_PRESETS[presets[variant]], covariance=covariance),
                                               window=int(window), late_global_gate_m=float(gate),
-                                              backfill=bool(backfill), estimate_odometry_scale=bool(scale))
+                                              backfill=bool(backfill), estimate_odometry_scale=bool(scale),
+                                              calibrate_covariance=bool(calibrate))
         except RefineError as err:
             raise NodeConfigError(f"refiner parameters: {err}") from err
         qos = declare_input_qos(self)
@@ -168,6 +172,8 @@ class RefinerNode(Node):
         if self.refiner is not None:
             out["odometry_scale"] = f"{self.refiner.scale.value:.5f}"
             out["odometry_scale_samples"] = str(self.refiner.scale.samples)
+            out["covariance_scale_xyz"] = " ".join(f"{v:.4g}" for v in self.refiner.covariance_scale.factors)
+            out["covariance_scale_samples"] = str(self.refiner.covariance_scale.samples)
             out.update({k: f"{v:.4g}" for k, v in self.refiner.variance_factors.items()})
         return out
 

@@ -474,6 +474,57 @@ def test_a_new_scale_estimate_rescales_the_odometry_links_still_in_the_window(mo
     assert rescaled < new_links_only - 0.04 and rescaled < 0.45 * raw, (raw, new_links_only, rescaled)
 
 
+def test_covariance_scale_matches_the_published_covariance_to_the_innovations_per_camera_axis():
+    from cyberloc_ros.geometry import make_transform
+    from cyberloc_ros.online_refiner import CovarianceScale
+    from cyberloc_ros.refinement import RefinedPose
+
+    rng = np.random.default_rng(17)
+    scale = CovarianceScale(min_samples=5, samples=400)
+    design = np.diag([0.10, 0.10, 0.10]) ** 2  # published: 10 cm on every axis
+    true_sigma = np.array([0.02, 0.01, 0.04])  # the errors: 2 cm across, 1 cm vertical, 4 cm along the road
+    for _ in range(4):
+        scale.add(rng.normal(0.0, true_sigma), design)
+    assert np.all(scale.factors == 1.0)  # too few innovations yet
+    for _ in range(396):
+        scale.add(rng.normal(0.0, true_sigma), design)
+    np.testing.assert_allclose(np.sqrt(scale.factors) * 0.10, true_sigma, rtol=0.15)
+    # Applied to a pose looking along the map's y axis (camera z = map y, camera x = map -x, camera y = map -z).
+    r = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    pose = RefinedPose(stamp_ns=1, world_from_cam0=make_transform(r, [0.0, 0.0, 0.0]),
+                       covariance_ros=np.diag([0.01] * 3 + [1e-4] * 3))
+    sig = np.sqrt(np.diag(scale.apply(pose).covariance_ros))
+    np.testing.assert_allclose(sig[:3], np.array([true_sigma[0], true_sigma[2], true_sigma[1]]), rtol=0.15)
+    np.testing.assert_allclose(sig[3:], 0.01 * np.sqrt(scale.value))
+    with pytest.raises(RefineError, match="covariance scale"):
+        CovarianceScale(min_samples=0)
+
+
+def test_online_refiner_scales_its_published_covariance_by_the_late_global_poses_innovations():
+    from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
+
+    prob = make_synthetic_problem(60, np.random.default_rng(18), no_pose_fraction=0.0, outlier_fraction=0.0)
+    sigmas = {}
+    for calibrate in (True, False):
+        refiner = OnlineRefiner(CAM, OnlineRefinerConfig(calibrate_covariance=calibrate))
+        odom = np.eye(4)
+        for k, f in enumerate(prob.frames):
+            if k:
+                odom = odom @ f.cam_prev_from_cam
+            refiner.add_odometry(f.stamp_ns, odom)
+        out = []
+        for k, f in enumerate(prob.frames):
+            if k % 6 == 3 and k > 6:  # every 6th frame's global pose comes 3 frames late
+                refiner.add_late_global(prob.frames[k - 3].stamp_ns, [_candidate(prob.frames[k - 3])])
+            out.append(refiner.add_frame(f.stamp_ns, _candidate(f) if k == 0 else None, None).pose)
+        sigmas[calibrate] = np.sqrt(np.diag(out[-1].covariance_ros)[:3])
+        if calibrate:
+            assert refiner.covariance_scale.samples >= 5
+            factors = refiner.covariance_scale.factors
+    assert not np.allclose(sigmas[True], sigmas[False])
+    assert np.all(factors != 1.0)
+
+
 def test_fixed_lag_refiner_scale_odometry_scales_only_the_links_in_the_window():
     prob = make_synthetic_problem(10, np.random.default_rng(16), no_pose_fraction=0.0, outlier_fraction=0.0)
     refiner = FixedLagRefiner(PRESETS["pgo"], window=4)

@@ -90,6 +90,27 @@ def test_ledger_marks_a_pose_that_came_after_its_frame_was_finished_without_one_
     assert rep["latency_s"]["p95"] > 0.2 and rep["latency_live_s"]["p95"] == pytest.approx(0.2)
 
 
+def test_ledger_reports_each_poses_translation_sigma_and_the_graph_bench_its_coverage() -> None:
+    from cyberloc_ros.bench.graph import streamed_sigma_coverage
+
+    ledger = FrameLedger()
+    for k in (1, 2, 3):
+        ledger.image(k * S, 0.0)
+    cov = np.diag([0.02, 0.03, 0.01, 1e-4, 1e-4, 1e-4]) ** 2
+    ledger.pose(1 * S, 0.1, np.eye(4), cov)
+    ledger.pose(2 * S, 0.1, np.eye(4), None)  # no covariance: no sigma
+    ledger.done(3 * S, 0.1, "not connected by odometry to any global pose yet")
+    frames = ledger.summary(frames_published=3)["frames"]
+    assert frames[0]["sigma_xyz_m"] == pytest.approx([0.02, 0.03, 0.01])
+    assert frames[1]["sigma_xyz_m"] is None and frames[2]["sigma_xyz_m"] is None
+    truth = np.eye(4)
+    truth[:3, 3] = [0.01, 0.05, 0.0]  # inside on x and z, outside on y
+    cover = streamed_sigma_coverage(frames, {1 * S: np.eye(4), 2 * S: np.eye(4)},
+                                    {1 * S: truth, 2 * S: truth, 3 * S: truth})
+    assert cover["frames"] == 1 and cover["per_axis_xyz"] == [1.0, 0.0, 1.0]
+    assert cover["all_axes"] == pytest.approx(2 / 3)
+
+
 def test_ledger_sums_node_counters_over_process_restarts() -> None:
     ledger = FrameLedger()
     ledger.counters("cyberloc_pnp", {"pid": "10", "errors": "2", "frames_out": "7"})
