@@ -160,7 +160,7 @@ class OdometryScale:
         self.min_baseline_m, self.max_baseline_m = float(min_baseline_m), float(max_baseline_m)
         self.max_correction, self.min_weight_m, self.spacing_m = float(max_correction), float(min_weight_m), spacing_m
         self._fixes: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (id, odometry xyz, map xyz)
-        self._pairs: deque[tuple[int, float, float]] = deque()            # (older fix id, ratio, weight)
+        self._pairs: list[tuple[int, float, float]] = []                  # (older fix id, ratio, weight)
         self._next_id = 0
         self._value = 1.0
         self.rejected = 0
@@ -179,8 +179,8 @@ class OdometryScale:
             while self._fixes and np.linalg.norm(self._fixes[0][1] - o) > self.max_baseline_m:
                 self._fixes.popleft()
             oldest = self._fixes[0][0] if self._fixes else self._next_id
-            while self._pairs and self._pairs[0][0] < oldest:
-                self._pairs.popleft()
+            if self._pairs and min(p[0] for p in self._pairs) < oldest:
+                self._pairs = [p for p in self._pairs if p[0] >= oldest]
             if self._fixes:
                 fo = np.array([f[1] for f in self._fixes])
                 fm = np.array([f[2] for f in self._fixes])
@@ -189,9 +189,8 @@ class OdometryScale:
                 ratio = np.linalg.norm(fm[use] - m, axis=1) / do[use]
                 good = np.abs(ratio - 1.0) <= self.max_correction
                 self.rejected += int((~good).sum())
-                new = sorted(zip((self._fixes[i][0] for i in use[good]), ratio[good], do[use][good] ** 2))
-                self._pairs.extend((int(i), float(r), float(w)) for i, r, w in new)
-                self._pairs = deque(sorted(self._pairs))  # by older fix id, so dropping from the left works
+                self._pairs.extend((int(self._fixes[i][0]), float(r), float(w))
+                                   for i, r, w in zip(use[good], ratio[good], do[use][good] ** 2))
                 self._update()
                 if np.linalg.norm(self._fixes[-1][1] - o) < self.spacing_m:
                     return  # fixes are kept about a metre apart
