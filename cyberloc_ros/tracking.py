@@ -86,9 +86,9 @@ class TrackingConfig:
     # Real time only: tracked poses are published as the frame's global pose candidates. Off by default:
     # seeds chained through a late result's buffered frames slide, and even the tracked poses that pass the
     # checks (3 to 11 cm off on the demo) pulled the streamed pose away from what the late keyframe results
-    # and the odometry give (without them, `cyberloc bench tracking` streams 96 % at 0.05 m with results 9
-    # frames late). They still give the keyframes' priors and the checks; held keyframes (--rate 0, the
-    # batch pipeline) always publish them.
+    # and the odometry give (without them, and without carried copies, `cyberloc bench tracking` streams
+    # 100 % at 0.05 m with results 9 frames late on the demo). They still give the keyframes' priors and the
+    # checks; held keyframes (--rate 0, the batch pipeline) always publish them.
     real_time_tracked_poses: bool = False
     # Real time only: a late keyframe result is also published on the next frame, as its pose moved there by
     # the odometry, for the maps without a tracked pose. Off by default: the refiner takes each late result
