@@ -16,7 +16,10 @@ stamps, oldest first, before the current frame's (parameter ``backfill``; counte
 (``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``), which comes several frames
 after its own: the candidate with the most inliers within ``late_keyframe_gate_m`` of that frame's
 estimate becomes its global pose in the window (parameter ``late_keyframes``; counted as
-``late_keyframes_used``), so the next frames' poses are refined with it. The body frame is
+``late_keyframes_used``), so the next frames' poses are refined with it; each such result also
+checks the pose published for its frame, and the published covariances are scaled per camera axis
+by what those innovations show (parameter ``calibrate_covariance``; diagnostics
+``covariance_scale_xyz``, :class:`~cyberloc_ros.online_refiner.CovarianceScale`). The body frame is
 ``cam0`` by default, or ``base_link`` (any name) through the static ``base_from_cam0`` extrinsic.
 With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
 goes on ``/tf`` as robot_localization / AMCL do.
