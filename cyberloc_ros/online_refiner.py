@@ -160,7 +160,10 @@ class OdometryScale:
         self.min_baseline_m, self.max_baseline_m = float(min_baseline_m), float(max_baseline_m)
         self.max_correction, self.min_weight_m, self.spacing_m = float(max_correction), float(min_weight_m), spacing_m
         self._fixes: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (id, odometry xyz, map xyz)
-        self._pairs: list[tuple[int, float, float]] = []                  # (older fix id, ratio, weight)
+        # Kept pairs: the older fix's id, the chord ratio and its weight (chord squared).
+        self._pair_id = np.zeros(0, np.int64)
+        self._pair_ratio = np.zeros(0)
+        self._pair_weight = np.zeros(0)
         self._next_id = 0
         self._value = 1.0
         self.rejected = 0
@@ -168,7 +171,7 @@ class OdometryScale:
     def reset(self) -> None:
         """Forget every fix and pair (a new odometry)."""
         self._fixes.clear()
-        self._pairs.clear()
+        self._pair_id, self._pair_ratio, self._pair_weight = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
         self._value = 1.0
 
     def add_fix(self, odom_xyz: np.ndarray, map_xyz: np.ndarray) -> None:
@@ -178,10 +181,12 @@ class OdometryScale:
             # Fixes beyond the longest baseline are of no further use (the drive goes on): drop them and their pairs.
             while self._fixes and np.linalg.norm(self._fixes[0][1] - o) > self.max_baseline_m:
                 self._fixes.popleft()
-            oldest = self._fixes[0][0] if self._fixes else self._next_id
-            if self._pairs and min(p[0] for p in self._pairs) < oldest:
-                self._pairs = [p for p in self._pairs if p[0] >= oldest]
+            keep = self._pair_id >= (self._fixes[0][0] if self._fixes else self._next_id)
+            if not keep.all():
+                self._pair_id, self._pair_ratio, self._pair_weight = (
+                    self._pair_id[keep], self._pair_ratio[keep], self._pair_weight[keep])
             if self._fixes:
+                ids = np.array([f[0] for f in self._fixes], np.int64)
                 fo = np.array([f[1] for f in self._fixes])
                 fm = np.array([f[2] for f in self._fixes])
                 do = np.linalg.norm(fo - o, axis=1)
@@ -189,8 +194,9 @@ class OdometryScale:
                 ratio = np.linalg.norm(fm[use] - m, axis=1) / do[use]
                 good = np.abs(ratio - 1.0) <= self.max_correction
                 self.rejected += int((~good).sum())
-                self._pairs.extend((int(self._fixes[i][0]), float(r), float(w))
-                                   for i, r, w in zip(use[good], ratio[good], do[use][good] ** 2))
+                self._pair_id = np.concatenate([self._pair_id, ids[use[good]]])
+                self._pair_ratio = np.concatenate([self._pair_ratio, ratio[good]])
+                self._pair_weight = np.concatenate([self._pair_weight, do[use[good]] ** 2])
                 self._update()
                 if np.linalg.norm(self._fixes[-1][1] - o) < self.spacing_m:
                     return  # fixes are kept about a metre apart
@@ -198,12 +204,8 @@ class OdometryScale:
         self._next_id += 1
 
     def _update(self) -> None:
-        if not self._pairs:
-            self._value = 1.0
-            return
-        r = np.array([p[1] for p in self._pairs])
-        w = np.array([p[2] for p in self._pairs])
-        if w.sum() < self.min_weight_m ** 2:
+        r, w = self._pair_ratio, self._pair_weight
+        if not len(r) or w.sum() < self.min_weight_m ** 2:
             self._value = 1.0
             return
         order = np.argsort(r)
@@ -218,7 +220,7 @@ class OdometryScale:
     @property
     def samples(self) -> int:
         """Chord pairs behind :attr:`value`."""
-        return len(self._pairs)
+        return len(self._pair_ratio)
 
 
 class OnlineRefiner:
@@ -236,7 +238,7 @@ class OnlineRefiner:
         self.scale = OdometryScale(c.scale_min_baseline_m, c.scale_max_baseline_m, c.scale_max_correction)
         self._applied_scale = 1.0  # the scale the window's odometry links carry (see _apply_scale)
         self.covariance_scale = CovarianceScale()
-        # stamp -> (published translation, its unscaled translation covariance), for the innovations
+        # stamp -> (published translation, rotation, unscaled translation covariance), for the innovations
         self._published: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._waiting: list[int] = []  # stamps of this segment refined without a pose so far
         self._last_odom: tuple[int, np.ndarray] | None = None  # the newest refined frame with odometry

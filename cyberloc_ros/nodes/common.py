@@ -318,14 +318,12 @@ class Diagnostics:
         another participant already sees may not yet be matched by this node's publisher, and a
         RELIABLE VOLATILE message published before that match is lost to it.
         """
-        out: dict[str, str] = {}
+        counts: dict[str, int] = {}  # the fewest over a node's publishers of one topic
         for pub in self._node.publishers:
-            topic = pub.topic_name
-            if topic in MATCH_IGNORED_TOPICS:
-                continue
-            key = f"{MATCHED_PREFIX}{topic}"
-            out[key] = str(min(int(out.get(key, 1 << 30)), int(pub.get_subscription_count())))
-        return out
+            if pub.topic_name not in MATCH_IGNORED_TOPICS:
+                n = int(pub.get_subscription_count())
+                counts[pub.topic_name] = min(counts.get(pub.topic_name, n), n)
+        return {f"{MATCHED_PREFIX}{t}": str(n) for t, n in counts.items()}
 
     def status(self) -> DiagnosticStatus:
         """The current status: WARN when errors happened since the last publish, else OK."""

@@ -128,7 +128,7 @@ class RefinerNode(Node):
                                  "a late keyframe candidate farther than this from its frame's estimate is not used")
         calibrate = declare_parameter(self, "calibrate_covariance", True,
                                       "scale the published covariances by the factor the late keyframe results' "
-                                      "innovations give (diagnostics covariance_scale); false: the raw marginals")
+                                      "innovations give (diagnostics covariance_scale_xyz); false: the raw marginals")
         try:
             self.config = OnlineRefinerConfig(refine=replace(REFINE_PRESETS[presets[variant]], covariance=covariance),
                                               window=int(window), late_global_gate_m=float(gate),
