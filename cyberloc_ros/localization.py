@@ -108,6 +108,11 @@ class LocalizationConfig:
     guided_radius_px: float | None = 20.0
     prior_gate_px: float | None = 30.0
     prior_top_k: int = 4  # of the retrieved frames, match the ones nearest the prior
+    # A tracked keyframe without a prior (a drive's first, or after tracking and odometry were both lost)
+    # matches only its most similar retrieved frames per map (None: all top_k). On the demo that is 2.5x
+    # less matching and PnP CPU (0.5-0.66 s -> 0.2-0.27 s, one thread) for the same best-map pose, so the
+    # first keyframe result, which every pose of a drive's first seconds hangs on, comes back sooner.
+    unguided_keyframe_top_k: int | None = 4
     # Tracked mode's keyframes also extract and match cam1 (generalized camera); False: cam0 only, about
     # half a keyframe's CPU, so a real-rate graph's keyframes come back sooner. Frames localized one by
     # one (no tracking) always use the rig.
@@ -122,6 +127,9 @@ class LocalizationConfig:
         if self.top_k < 1 or not 0 < self.match_ratio <= 1 or not 0 < self.consecutive_ratio <= 1:
             raise LocalizationError(f"invalid localization config: top_k={self.top_k} must be >= 1 and the "
                                     f"ratios ({self.match_ratio}, {self.consecutive_ratio}) in (0, 1]")
+        if self.unguided_keyframe_top_k is not None and self.unguided_keyframe_top_k < 1:
+            raise LocalizationError(f"invalid unguided_keyframe_top_k={self.unguided_keyframe_top_k}: must be >= 1 "
+                                    "(or None: every retrieved frame)")
         if self.prior_top_k < 1 or any(v is not None and v <= 0 for v in (self.guided_radius_px, self.prior_gate_px)):
             raise LocalizationError(f"invalid prior settings: prior_top_k={self.prior_top_k} must be >= 1, "
                                     f"guided_radius_px={self.guided_radius_px} and prior_gate_px={self.prior_gate_px} "
@@ -459,6 +467,17 @@ def _predicted_uv(m: LoadedMap, kinds: Sequence[str], kp_db: np.ndarray, world_f
         uv[outside] = np.nan
         out.append(uv)
     return out
+
+
+def keyframe_retrieval(retrieval: Sequence[MapRetrieval], config: LocalizationConfig,
+                       prior_world_from_cam0: Mapping[str, np.ndarray] | None) -> list[MapRetrieval]:
+    """The retrieved frames a tracked keyframe matches: a map with a prior pose keeps them all (guided
+    matching takes the nearest), one without keeps its ``config.unguided_keyframe_top_k`` most similar."""
+    n, prior = config.unguided_keyframe_top_k, prior_world_from_cam0 or {}
+    if n is None:
+        return list(retrieval)
+    return [r if r.map_id in prior else replace(r, rows=r.rows[:n], frame_ns=r.frame_ns[:n], similarity=r.similarity[:n])
+            for r in retrieval]
 
 
 def _nearest_retrieved(m: LoadedMap, r: MapRetrieval, world_from_cam0: np.ndarray, top_k: int) -> MapRetrieval:

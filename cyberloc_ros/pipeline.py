@@ -22,6 +22,7 @@ from cyberloc_ros.localization import (
     LocalizationConfig,
     QueryFrame,
     extract_query_features,
+    keyframe_retrieval,
     load_maps,
     match_consecutive,
     match_to_maps,
@@ -157,8 +158,9 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     With ``keyframe_delay_frames`` D > 0 it follows the real-time pnp node: a keyframe's result is
     applied D frames later (re-seeding the tracks through the buffered frames, anchoring the
     odometry, carried to the next frame for maps whose tracks did not survive), one keyframe is
-    outstanding at a time (one due meanwhile is asked right after), and tracked poses are checked
-    against the last keyframe moved by the odometry (:func:`check_against_keyframe`, :class:`TrackDrift`).
+    outstanding at a time (one due meanwhile is asked for the newest frame as soon as the result is in),
+    and tracked poses are checked against the last keyframe moved by the odometry
+    (:func:`check_against_keyframe`, :class:`TrackDrift`).
     """
     tcfg = config.tracking
     assert tcfg is not None
@@ -177,6 +179,22 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     owed = carry = False
     t_loc = t_track = 0.0
     keyframes = 0
+    # The previous frame (real time, with odometry): an owed keyframe is asked for it as soon as a result comes in.
+    previous: tuple[int, np.ndarray, Any, list[Candidate], np.ndarray] | None = None
+
+    def solve_keyframe(k_ns: int, image0: np.ndarray, image1: Any, cands_k: Sequence[Candidate],
+                       o_k: np.ndarray | None) -> tuple[Any, list[Candidate]]:
+        qf = extract_query_features(QueryFrame(stamp_ns=k_ns, image0=image0, image1=image1), maps, lcfg,
+                                    keyframe=True)
+        ret = retrieve(qf, maps, lcfg)
+        prior = tracking_prior(cands_k, tcfg.min_inliers) or anchor.prior(k_ns, o_k)
+        ret = keyframe_retrieval(ret, lcfg, prior)
+        corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
+        full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
+        if config.merged_baseline:
+            res.merged[k_ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
+        return corr, full
+
     for i, ns in enumerate(_progress(stamps, "localize (tracked)", config.progress, len(stamps))):
         t0 = time.perf_counter()
         image0, image1 = session.images0.pop(ns), session.images1.pop(ns)
@@ -193,6 +211,14 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
                 predicted = {c.map_id: c.world_from_cam0 @ delta for c in full if c.world_from_cam0 is not None}
             tracker.reseed(k_ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px),
                            newest_world_from_cam0=predicted)
+            if owed and not pending and previous is not None and previous[0] > k_ns and delay > 1:
+                # As the pnp node: the owed keyframe is asked for the newest frame taken, at once (with D = 1
+                # the next frame asks it); its result comes D frames after that frame.
+                owed = False
+                keyframes += 1
+                p_ns, p_image0, p_image1, p_cands, p_odom = previous
+                pending[i - 1 + delay] = (p_ns, *solve_keyframe(p_ns, p_image0, p_image1, p_cands, p_odom),
+                                          list(p_cands))
         tracked = tracker.push(ns, image0, image1 if use_cam1 else None)
         t_track += time.perf_counter() - t0
         cands: Sequence[Candidate] = tracked.candidates
@@ -207,14 +233,7 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
             owed = bool(pending)
             if not pending:
                 keyframes += 1
-                qf = extract_query_features(QueryFrame(stamp_ns=ns, image0=image0, image1=image1), maps, lcfg,
-                                            keyframe=True)
-                ret = retrieve(qf, maps, lcfg)
-                prior = tracking_prior(cands, tcfg.min_inliers) or anchor.prior(ns, o)
-                corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
-                full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
-                if config.merged_baseline:
-                    res.merged[ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
+                corr, full = solve_keyframe(ns, image0, image1, cands, o)
                 if delay > 0:
                     pending[i + delay] = (ns, corr, full, list(cands))
                 else:
@@ -223,6 +242,7 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
         if delay == 0:
             anchor.update(ns, cands, o)
         else:
+            previous = (ns, image0, image1, list(cands), o) if eligible else None
             if not tcfg.real_time_tracked_poses:
                 cands = withhold_tracked(cands)
             if carry:

@@ -186,6 +186,10 @@ _LOCALIZATION_PARAMS: dict[str, tuple[Callable[[LocalizationConfig], Any],
     "consecutive_epipolar_px": (lambda c: float(c.consecutive_epipolar_px or 0.0),
                                 lambda c, v: replace(c, consecutive_epipolar_px=v if v > 0 else None),
                                 "epipolar filter of frame k-1 -> k matches (px); <= 0 disables it"),
+    "unguided_keyframe_top_k": (lambda c: int(c.unguided_keyframe_top_k or 0),
+                                lambda c, v: replace(c, unguided_keyframe_top_k=int(v) if v > 0 else None),
+                                "tracking mode: a map with no prior pose for a keyframe (a drive's first) matches "
+                                "only its this many most similar retrieved frames; <= 0: all top_k"),
 }
 
 

@@ -29,6 +29,7 @@ from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.features import make_extractor, preprocess
 from cyberloc_ros.localization import (
     QueryFeatures,
+    keyframe_retrieval,
     make_query_features,
     match_consecutive,
     match_to_maps,
@@ -89,7 +90,7 @@ class MatcherNode(PipelineNode):
         self.maps = declare_maps(self)
         self.config = declare_localization_config(
             self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "keyframe_stereo", "consecutive_ratio",
-                   "consecutive_epipolar_px", "min_inliers", "pnp_max_reprojection_error_px"))
+                   "consecutive_epipolar_px", "min_inliers", "pnp_max_reprojection_error_px", "unguided_keyframe_top_k"))
         qos = declare_input_qos(self)
         self.diagnostics = self.declare_diagnostics()
         self._stereo = self.config.use_stereo_generalized
@@ -162,6 +163,8 @@ class MatcherNode(PipelineNode):
                 self.diagnostics.count("keyframes_cam0_only")  # keyframe_stereo is off
             qf = make_query_features(stamp, cam0, cam1, self.maps)
             prior, rig = self._prior(group)
+            if self.tracking:
+                retrieval = keyframe_retrieval(retrieval, self.config, prior)
             with self.diagnostics.stage("matching"):
                 matches = match_to_maps(qf, retrieval, self.maps, self.config, prior_world_from_cam0=prior, rig=rig)
                 corr = correspondences_to_table(matches)

@@ -293,6 +293,9 @@ class PnPNode(PipelineNode):
         self._keyframe_anchor = OdometryAnchor(cfg.min_inliers)  # keyframe results only: checks tracked poses
         self._carry_pending = False   # a keyframe result anchored the odometry: carry it to the next frame
         self._keyframe_owed = False   # a keyframe came due while one was outstanding
+        # The newest frame taken (real time, with odometry where the drive has it): an owed keyframe is asked
+        # for it the moment the outstanding result comes in, not on the next frame.
+        self._newest: tuple[int, str, TrackedFrame, np.ndarray | None] | None = None
         self._odom: OrderedDict[int, np.ndarray] = OrderedDict()
         keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
         # A frame's images and odometry come from one source at one time: a short wait joins them.
@@ -486,6 +489,7 @@ class PnPNode(PipelineNode):
         # A keyframe due while one is outstanding is owed: asked on the first frame after that result (a
         # result slower than the interval would otherwise halve the keyframe rate).
         eligible = self._wait or odom is not None or not self._odom_expected
+        self._newest = (stamp, frame_id, tracked, odom) if eligible and not self._wait else None
         if (self._schedule.is_keyframe(stamp, lost=tracking_lost(tracked.candidates), eligible=eligible)
                 or (self._keyframe_owed and eligible)):
             if self._wait or not self._requests:
@@ -552,6 +556,7 @@ class PnPNode(PipelineNode):
             merged = merge_keyframe(full, req.tracked.candidates)
             anchored = self._anchor.update(stamp, merged, self.odometry_at(stamp))
             self._keyframe_anchor.update(stamp, merged, self.odometry_at(stamp))
+            self._ask_owed_now(stamp)
             self._carry_pending = anchored and not req.hold and self.track_config.carry_keyframe_poses
             seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px)
             predicted = self._predicted_newest(stamp, full)
@@ -571,6 +576,19 @@ class PnPNode(PipelineNode):
         if req.hold:
             cands = merge_keyframe(full, req.tracked.candidates) if full is not None else req.tracked.candidates
             self._release(req, cands)
+
+    def _ask_owed_now(self, result_stamp: int) -> None:
+        """Real time: a keyframe owed while this result was outstanding is asked at once, for the newest frame
+        taken (its tracked poses or the fresh result moved by the odometry as the prior), before the tracks
+        are re-seeded: the retrieval node starts on it about a re-seed plus a frame sooner (0.2-0.3 s on the
+        demo), so the keyframe results come more often."""
+        if not self._keyframe_owed or self._requests or self._newest is None or self._newest[0] <= result_stamp:
+            return
+        stamp, frame_id, tracked, odom = self._newest
+        self._keyframe_owed = False
+        self.diagnostics.count("keyframes_asked_late")
+        self.diagnostics.count("keyframes_asked_on_result")
+        self._ask(stamp, frame_id, tracked, time.perf_counter(), odom)
 
     def _predicted_newest(self, stamp: int, full: Sequence[Candidate]) -> dict[str, np.ndarray]:
         """Each solved map's keyframe pose moved to the newest tracked frame by the odometry ({} without it)."""

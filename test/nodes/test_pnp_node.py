@@ -347,19 +347,22 @@ def test_real_time_tracked_poses_are_not_published_by_default_but_still_tracked(
     assert rows["ok"].sum() == node.diagnostics.counts["keyframe_poses_carried_by_odometry"]
 
 
-def test_real_time_a_keyframe_due_while_one_is_outstanding_is_asked_on_the_first_frame_after_its_result(
+def test_real_time_a_keyframe_due_while_one_is_outstanding_is_asked_for_the_newest_frame_once_its_result_is_in(
         ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
     frame = track_frame
-    # s1 is due (nothing tracked yet) while s0 is outstanding; s2 is not due by the schedule (100 s interval)
-    # and is tracked, but it is the first frame after s0's result: it takes the owed keyframe.
-    node, harness, (_, s1, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
-                                                       max_track_drift_m=0.0)
+    # s1 is due (nothing tracked yet) while s0 is outstanding. s0's result comes in after s1 was taken: the owed
+    # keyframe is asked for s1 then and there, not on the next frame.
+    node, harness, (s0, s1, s2) = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True,
+                                                        max_track_drift_m=0.0)
     assert node.diagnostics.counts["keyframes_skipped_busy"] == 1
+    assert spin(executor, lambda: s1 in harness.got[KEYFRAMES], TIMEOUT_S)
+    assert node.diagnostics.counts["keyframes_asked_late"] == 1
+    assert node.diagnostics.counts["keyframes_asked_on_result"] == 1
+    assert len(harness.got[KEYFRAMES][s1]) > 0  # prior: s0's result moved by the odometry (nothing tracked on s1)
+    # s2 is tracked and not due by the schedule (100 s interval): no third keyframe.
     harness.images(frame["session"], s2)
     assert spin(executor, lambda: harness.done(s2), TIMEOUT_S)
-    assert spin(executor, lambda: s2 in harness.got[KEYFRAMES], TIMEOUT_S)
-    assert s1 not in harness.got[KEYFRAMES] and node.diagnostics.counts["keyframes_asked_late"] == 1
-    assert len(harness.got[KEYFRAMES][s2]) > 0  # with its tracked pose as the prior
+    assert sorted(harness.got[KEYFRAMES]) == [s0, s1]
 
 
 def test_real_time_a_tracked_pose_that_drifted_from_its_seeds_fails_and_the_keyframe_comes_by_odometry(
