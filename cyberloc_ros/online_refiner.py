@@ -15,6 +15,7 @@ import numpy as np
 from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.geometry import invert_transform
 from cyberloc_ros.records import Candidate, TwoViewMatches
+from cyberloc_ros.twoview import sampson_errors_px
 from cyberloc_ros.refinement import (PRESETS, FixedLagRefiner, FrameLink, RefineConfig, RefinedPose, RefineError,
                                      RefineFrame)
 
@@ -46,8 +47,20 @@ class OnlineRefinerConfig:
     # The published covariances are scaled by the factor the late global poses' innovations give
     # (CovarianceScale); False = the refiner's marginals as they are.
     calibrate_covariance: bool = True
+    # 2D-2D matches k-1 -> k farther than this Sampson distance (px) from the epipolar geometry of the
+    # odometry's own step are dropped before they enter the window (None = kept as they come). Over a short
+    # step VIO's rotation and direction of travel are far better than a pixel; the tracks' own
+    # essential-matrix check can settle on a wrong model instead. On the demo, across two dropped frames
+    # 12-21 % of the tracks it kept were 2-8 px off the true geometry in one stretch of road, and the stream
+    # followed them 3-5 cm off vertically until the next keyframe results.
+    odometry_epipolar_gate_px: float | None = 2.0
+    # Fewer matches than this left by the gate: the frame pair gets none (its step is the odometry's).
+    min_gated_matches: int = 8
 
     def __post_init__(self) -> None:
+        if self.odometry_epipolar_gate_px is not None and self.odometry_epipolar_gate_px <= 0:
+            raise RefineError(f"invalid odometry_epipolar_gate_px={self.odometry_epipolar_gate_px}: must be > 0 "
+                              "(or None: no gate)")
         if not (self.window >= 2 and self.late_global_gate_m > 0 and self.scale_max_correction > 0
                 and 0 < self.scale_min_baseline_m < self.scale_max_baseline_m):
             raise RefineError(f"invalid online refiner settings: window {self.window} (>= 2), late_global_gate_m "
@@ -242,6 +255,8 @@ class OnlineRefiner:
         self._published: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._waiting: list[int] = []  # stamps of this segment refined without a pose so far
         self._last_odom: tuple[int, np.ndarray] | None = None  # the newest refined frame with odometry
+        self.gated_matches = 0  # 2D-2D matches dropped by the odometry's epipolar gate
+        self.gated_pairs = 0    # frame pairs left with too few of them (no 2D-2D term)
 
     def _new_refiner(self) -> FixedLagRefiner:
         return FixedLagRefiner(self.config.refine, window=self.config.window,
@@ -297,6 +312,23 @@ class OnlineRefiner:
             rel[:3, 3] *= self.scale.value
         return rel
 
+    def _gate(self, matches: TwoViewMatches, cam_a_from_cam_b: np.ndarray) -> TwoViewMatches | None:
+        """The matches consistent with the odometry's step a -> b (``odometry_epipolar_gate_px``)."""
+        gate = self.config.odometry_epipolar_gate_px
+        if gate is None or not len(matches):
+            return matches
+        err = sampson_errors_px(invert_transform(cam_a_from_cam_b), matches.uv_a, matches.uv_b,
+                                self.camera, self.camera)
+        keep = err <= gate
+        self.gated_matches += int((~keep).sum())
+        if keep.all():
+            return matches
+        if keep.sum() < self.config.min_gated_matches:
+            self.gated_pairs += 1
+            return None
+        return TwoViewMatches(stamp_a_ns=matches.stamp_a_ns, stamp_b_ns=matches.stamp_b_ns,
+                              uv_a=matches.uv_a[keep], uv_b=matches.uv_b[keep])
+
     def add_late_global(self, stamp_ns: int, candidates: Sequence[Candidate]) -> Candidate | None:
         """A frame's full localization that came after the frame was refined (a real-time keyframe result).
 
@@ -348,6 +380,8 @@ class OnlineRefiner:
             self.scale.add_fix(odo[:3, 3], selected.world_from_cam0[:3, 3])
         matches = tracks if (tracks is not None and self._prev_stamp is not None
                              and tracks.stamp_a_ns == self._prev_stamp and tracks.stamp_b_ns == stamp_ns) else None
+        if matches is not None and rel is not None:
+            matches = self._gate(matches, rel)
         frame = RefineFrame.from_candidate(stamp_ns, selected, self.camera, cam_prev_from_cam=rel,
                                            matches_prev=matches, skips=skips)
         waiting = self._waiting[-self.config.window:] if self.config.backfill else []

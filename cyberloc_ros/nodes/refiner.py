@@ -19,7 +19,9 @@ estimate becomes its global pose in the window (parameter ``late_keyframes``; co
 ``late_keyframes_used``), so the next frames' poses are refined with it; each such result also
 checks the pose published for its frame, and the published covariances are scaled per camera axis
 by what those innovations show (parameter ``calibrate_covariance``; diagnostics
-``covariance_scale_xyz``, :class:`~cyberloc_ros.online_refiner.CovarianceScale`). The body frame is
+``covariance_scale_xyz``, :class:`~cyberloc_ros.online_refiner.CovarianceScale`). 2D-2D tracks that
+disagree with the odometry's own step (Sampson distance over ``odometry_epipolar_gate_px``) are
+dropped first (diagnostics ``tracks_gated_by_odometry``). The body frame is
 ``cam0`` by default, or ``base_link`` (any name) through the static ``base_from_cam0`` extrinsic.
 With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
 goes on ``/tf`` as robot_localization / AMCL do.
@@ -129,11 +131,15 @@ class RefinerNode(Node):
         calibrate = declare_parameter(self, "calibrate_covariance", True,
                                       "scale the published covariances by the factor the late keyframe results' "
                                       "innovations give (diagnostics covariance_scale_xyz); false: the raw marginals")
+        epipolar = declare_parameter(self, "odometry_epipolar_gate_px", OnlineRefinerConfig().odometry_epipolar_gate_px,
+                                     "drop 2D-2D tracks farther than this Sampson distance (px) from the odometry "
+                                     "step's epipolar geometry (diagnostics tracks_gated_by_odometry); <= 0: keep all")
         try:
             self.config = OnlineRefinerConfig(refine=replace(REFINE_PRESETS[presets[variant]], covariance=covariance),
                                               window=int(window), late_global_gate_m=float(gate),
                                               backfill=bool(backfill), estimate_odometry_scale=bool(scale),
-                                              calibrate_covariance=bool(calibrate))
+                                              calibrate_covariance=bool(calibrate),
+                                              odometry_epipolar_gate_px=float(epipolar) if epipolar > 0 else None)
         except RefineError as err:
             raise NodeConfigError(f"refiner parameters: {err}") from err
         qos = declare_input_qos(self)
@@ -177,6 +183,8 @@ class RefinerNode(Node):
             out["odometry_scale_samples"] = str(self.refiner.scale.samples)
             out["covariance_scale_xyz"] = " ".join(f"{v:.4g}" for v in self.refiner.covariance_scale.factors)
             out["covariance_scale_samples"] = str(self.refiner.covariance_scale.samples)
+            out["tracks_gated_by_odometry"] = str(self.refiner.gated_matches)
+            out["track_pairs_gated_out"] = str(self.refiner.gated_pairs)
             out.update({k: f"{v:.4g}" for k, v in self.refiner.variance_factors.items()})
         return out
 

@@ -14,7 +14,10 @@ from cyberloc_ros.localization import (
     KINDS,
     Correspondences,
     LocalizationConfig,
+    LocalizationError,
+    MapRetrieval,
     QueryFeatures,
+    keyframe_retrieval,
     load_maps,
     localize_frame,
     localize_merged,
@@ -353,7 +356,7 @@ def test_a_rendered_query_session_localizes_in_a_map_built_from_another_session(
 
 def test_a_prior_pose_guides_matching_and_gates_pnp_to_the_same_pose(tmp_path: Path, scene: Scene,
                                                                      rng: np.random.Generator) -> None:
-    from cyberloc_ros.localization import LocalizationError, prior_gate
+    from cyberloc_ros.localization import prior_gate
 
     maps = load_maps([write_map(tmp_path / "a", scene, rng)])
     qf = make_query_features(7, make_query(scene, rng)[0], None, maps)
@@ -373,3 +376,21 @@ def test_a_prior_pose_guides_matching_and_gates_pnp_to_the_same_pose(tmp_path: P
     assert t_err < 0.01 and r_err < 0.1
     with pytest.raises(LocalizationError, match="needs the rig"):
         match_to_maps(qf, ret, maps, cfg, prior_world_from_cam0={"ref": prior})
+
+
+def test_a_keyframe_without_a_prior_matches_only_its_most_similar_retrieved_frames_per_map() -> None:
+    def retrieved(map_id: str) -> MapRetrieval:
+        return MapRetrieval(map_id=map_id, rows=np.arange(10), frame_ns=np.arange(10) * 100,
+                            similarity=np.linspace(0.9, 0.5, 10))
+
+    ret = [retrieved("a"), retrieved("b")]
+    cfg = LocalizationConfig(unguided_keyframe_top_k=3)
+    got = keyframe_retrieval(ret, cfg, None)
+    assert [list(r.rows) for r in got] == [[0, 1, 2], [0, 1, 2]]  # best first: the three most similar
+    assert list(got[0].frame_ns) == [0, 100, 200] and len(got[0].similarity) == 3
+    # A map with a prior keeps all (guided matching takes the ones nearest the prior); one without is cut.
+    got = keyframe_retrieval(ret, cfg, {"a": np.eye(4)})
+    assert [len(r.rows) for r in got] == [10, 3]
+    assert keyframe_retrieval(ret, LocalizationConfig(unguided_keyframe_top_k=None), None) == ret
+    with pytest.raises(LocalizationError, match="unguided_keyframe_top_k"):
+        LocalizationConfig(unguided_keyframe_top_k=0)

@@ -619,3 +619,51 @@ def test_refine_frame_from_candidate_takes_the_pose_and_inliers_or_nothing_on_fa
     assert frame.has_pose and frame.num_inliers == 25 and len(frame.uv_inliers) == 20
     failed = RefineFrame.from_candidate(5, Candidate(map_id="m", world_from_cam0=None, failure="pnp"), CAM)
     assert not failed.has_pose and failed.num_inliers == 0 and failed.cam_prev_from_cam is None
+
+
+def _mistracks(matches: TwoViewMatches, step: np.ndarray, n: int) -> TwoViewMatches:
+    """`n` wrong pairings of the matches' pixels (each at least 4 px off the step's epipolar geometry)."""
+    from cyberloc_ros.twoview import sampson_errors_px
+
+    uv_b = np.roll(matches.uv_b, 7, axis=0)
+    far = np.flatnonzero(sampson_errors_px(np.linalg.inv(step), matches.uv_a, uv_b, CAM, CAM) > 4.0)[:n]
+    assert len(far) == n
+    return TwoViewMatches(stamp_a_ns=matches.stamp_a_ns, stamp_b_ns=matches.stamp_b_ns, uv_a=matches.uv_a[far],
+                          uv_b=uv_b[far])
+
+
+def test_online_refiner_drops_2d2d_matches_that_disagree_with_the_odometry_step():
+    """Tracks that a wrong essential matrix let through (far off the odometry step's epipolar geometry) never
+    reach the window; a pair left with too few matches gets none."""
+    from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
+
+    prob = make_synthetic_problem(6, np.random.default_rng(5), no_pose_fraction=0.0, outlier_fraction=0.0,
+                                  pixel_sigma=0.3, odom_rot_sigma_rad=1e-4, odom_trans_sigma_m=1e-3,
+                                  match_outlier_fraction=0.0)
+    f1, f2 = prob.frames[1], prob.frames[2]
+    good = f1.matches_prev
+    assert good is not None and len(good) >= 60
+    bad = _mistracks(good, f1.cam_prev_from_cam, 20)
+    mixed = TwoViewMatches(stamp_a_ns=good.stamp_a_ns, stamp_b_ns=good.stamp_b_ns,
+                           uv_a=np.vstack([good.uv_a, bad.uv_a]), uv_b=np.vstack([good.uv_b, bad.uv_b]))
+
+    def run(gate):
+        refiner = OnlineRefiner(CAM, OnlineRefinerConfig(odometry_epipolar_gate_px=gate))
+        odom = np.eye(4)
+        for k, f in enumerate(prob.frames[:3]):
+            if k:
+                odom = odom @ f.cam_prev_from_cam
+            refiner.add_odometry(f.stamp_ns, odom)
+        refiner.add_frame(prob.frames[0].stamp_ns, _candidate(prob.frames[0]), None)
+        refiner.add_frame(f1.stamp_ns, None, mixed)
+        return refiner
+
+    gated = run(2.0)
+    assert 20 <= gated.gated_matches <= 20 + len(good) // 10 and gated.gated_pairs == 0
+    assert run(None).gated_matches == 0
+    # Only mis-tracks: nothing is left for the pair.
+    refiner = run(2.0)
+    refiner.add_frame(f2.stamp_ns, None, _mistracks(f2.matches_prev, f2.cam_prev_from_cam, 20))
+    assert refiner.gated_pairs == 1
+    with pytest.raises(RefineError, match="odometry_epipolar_gate_px"):
+        OnlineRefinerConfig(odometry_epipolar_gate_px=0.0)
