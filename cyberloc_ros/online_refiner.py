@@ -47,6 +47,8 @@ class OnlineRefinerConfig:
     # The published covariances are scaled by the factor the late global poses' innovations give
     # (CovarianceScale); False = the refiner's marginals as they are.
     calibrate_covariance: bool = True
+    # ... less the late global poses' own error, which is in every innovation too (KeyframeScatter).
+    subtract_keyframe_noise: bool = True
     # 2D-2D matches k-1 -> k farther than this Sampson distance (px) from the epipolar geometry of the
     # odometry's own step are dropped before they enter the window (None = kept as they come). Over a short
     # step VIO's rotation and direction of travel are far better than a pixel; the tracks' own
@@ -87,6 +89,56 @@ SCALE_UPDATE_TOLERANCE = 1e-4
 CHI2_1_MEDIAN = 0.454936  # median of a chi-square variable with 1 degree of freedom
 
 
+class KeyframeScatter:
+    """The keyframe results' own error variance per camera axis, from how they scatter about the odometry.
+
+    Each late global pose (its translation, rotation and odometry pose) is a fix. Over the last
+    `fit_fixes` fixes, each older fix's position is compared with the newest one's carried to it by
+    the (scale-corrected) odometry, in the newest one's camera axes; the odometry's drift between
+    them is smooth in the distance D driven, so a quadratic in D is fitted per axis and the residual
+    variance (``SSR / (n - 3)``) is what the fixes scatter by themselves. The newest fix's own error
+    is common to every comparison and goes into the fit's constant. :attr:`variance` is the median of
+    the last `estimates` such values (None before `min_fixes` fixes). On the demo's keyframe results
+    it gives 1.3-1.9 / 0.5 / 1.6 cm across / vertical / along the road against a true 1.9 / 0.5 /
+    1.05 cm RMS.
+    """
+
+    def __init__(self, min_fixes: int = 8, fit_fixes: int = 12, estimates: int = 20) -> None:
+        if not 5 <= min_fixes <= fit_fixes or estimates < 1:
+            raise RefineError(f"invalid keyframe scatter settings: min_fixes {min_fixes} (>= 5), fit_fixes "
+                              f"{fit_fixes} (>= min_fixes), estimates {estimates}")
+        self.min_fixes = int(min_fixes)
+        self._fixes: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=int(fit_fixes))  # (map pose, odom pose)
+        self._estimates: deque[np.ndarray] = deque(maxlen=int(estimates))
+
+    def restart(self) -> None:
+        """Forget the fixes (a new odometry segment); the estimates, a property of the maps, stay."""
+        self._fixes.clear()
+
+    def add(self, world_from_cam0: np.ndarray, odom_from_cam0: np.ndarray, scale: float = 1.0) -> None:
+        """One keyframe result and its frame's odometry pose; `scale` corrects the odometry's translations."""
+        self._fixes.append((np.asarray(world_from_cam0, np.float64), np.asarray(odom_from_cam0, np.float64)))
+        if len(self._fixes) < self.min_fixes:
+            return
+        k_new, o_new = self._fixes[-1]
+        rows, dist = [], []
+        for k_old, o_old in list(self._fixes)[:-1]:
+            step = o_new[:3, :3].T @ (o_old[:3, 3] - o_new[:3, 3]) * scale  # newest -> old, newest's cam0 axes
+            carried = k_new[:3, 3] + k_new[:3, :3] @ step
+            rows.append(k_new[:3, :3].T @ (k_old[:3, 3] - carried))
+            dist.append(float(np.linalg.norm(step)))
+        d = np.asarray(dist)
+        design = np.c_[np.ones_like(d), d, d ** 2]
+        coef, *_ = np.linalg.lstsq(design, np.asarray(rows), rcond=None)
+        resid = np.asarray(rows) - design @ coef
+        self._estimates.append(np.sum(resid ** 2, axis=0) / (len(d) - design.shape[1]))
+
+    @property
+    def variance(self) -> np.ndarray | None:
+        """Per camera axis (x across, y down, z along) variance of a keyframe result (m^2), or None yet."""
+        return np.median(np.array(self._estimates), axis=0) if self._estimates else None
+
+
 class CovarianceScale:
     """Innovation-based factors for the published covariances (an adaptive filter's covariance matching).
 
@@ -97,20 +149,31 @@ class CovarianceScale:
     freedom if ``C`` is right. :attr:`factors` are the medians of the last `samples` of them over
     that of the chi-square (0.455), once there are `min_samples` (else 1), clipped to `limits`:
     the variance factors along each axis that make the published covariances consistent with what
-    the keyframe results show. The global pose's own error is in ``e`` too, so they err on the
-    large side.
+    the keyframe results show.
+
+    The keyframe result's own error is in ``e`` too: ``Var(e) = Var(published) + Var(keyframe)``.
+    Given that variance per axis (:meth:`set_keyframe_variance`, from :class:`KeyframeScatter`),
+    each factor is cut by the share of the innovations' variance (``median(e^2) / 0.455``) it
+    explains, to no less than `min_share` of it. Without it the factors err on the large side
+    (on the demo the bound held 80-95 % of the errors instead of 68 %).
     """
 
-    def __init__(self, min_samples: int = 5, samples: int = 50, limits: tuple[float, float] = (1e-3, 1e3)) -> None:
-        if min_samples < 1 or samples < min_samples or not 0 < limits[0] < limits[1]:
+    def __init__(self, min_samples: int = 5, samples: int = 50, limits: tuple[float, float] = (1e-3, 1e3),
+                 min_share: float = 0.25) -> None:
+        if min_samples < 1 or samples < min_samples or not 0 < limits[0] < limits[1] or not 0 < min_share <= 1:
             raise RefineError(f"invalid covariance scale settings: min_samples {min_samples}, samples {samples}, "
-                              f"limits {limits}")
+                              f"limits {limits}, min_share {min_share}")
         self.min_samples, self.limits = int(min_samples), (float(limits[0]), float(limits[1]))
+        self.min_share = float(min_share)
         self._ratios: deque[np.ndarray] = deque(maxlen=int(samples))
+        self._squares: deque[np.ndarray] = deque(maxlen=int(samples))
+        self._keyframe_variance: np.ndarray | None = None
 
     def reset(self) -> None:
         """Forget every sample."""
         self._ratios.clear()
+        self._squares.clear()
+        self._keyframe_variance = None
 
     def add(self, error_cam: np.ndarray, covariance_cam: np.ndarray) -> None:
         """One innovation (3,) and the published translation covariance (3, 3) it is checked against, both in
@@ -119,13 +182,29 @@ class CovarianceScale:
         var = np.diag(np.asarray(covariance_cam, np.float64).reshape(3, 3))
         if np.all(np.isfinite(e)) and np.all(var > 0):
             self._ratios.append(e ** 2 / var)
+            self._squares.append(e ** 2)
+
+    def set_keyframe_variance(self, variance_cam: np.ndarray | None) -> None:
+        """The global poses' own error variance per camera axis (m^2; None: not known, nothing subtracted)."""
+        v = None if variance_cam is None else np.asarray(variance_cam, np.float64).reshape(3)
+        self._keyframe_variance = v if v is not None and np.all(np.isfinite(v)) and np.all(v >= 0) else None
+
+    @property
+    def published_share(self) -> np.ndarray:
+        """Per axis, the share of the innovations' variance that is the published pose's (ones when unknown)."""
+        if self._keyframe_variance is None or len(self._squares) < self.min_samples:
+            return np.ones(3)
+        total = np.median(np.array(self._squares), axis=0) / CHI2_1_MEDIAN
+        share = 1.0 - np.divide(self._keyframe_variance, total, out=np.ones(3), where=total > 0)
+        return np.clip(share, self.min_share, 1.0)
 
     @property
     def factors(self) -> np.ndarray:
         """Variance factors along the camera's x, y, z (ones until there are enough samples)."""
         if len(self._ratios) < self.min_samples:
             return np.ones(3)
-        return np.clip(np.median(np.array(self._ratios), axis=0) / CHI2_1_MEDIAN, *self.limits)
+        raw = np.median(np.array(self._ratios), axis=0) / CHI2_1_MEDIAN
+        return np.clip(raw * self.published_share, *self.limits)
 
     @property
     def value(self) -> float:
@@ -251,6 +330,7 @@ class OnlineRefiner:
         self.scale = OdometryScale(c.scale_min_baseline_m, c.scale_max_baseline_m, c.scale_max_correction)
         self._applied_scale = 1.0  # the scale the window's odometry links carry (see _apply_scale)
         self.covariance_scale = CovarianceScale()
+        self.keyframe_scatter = KeyframeScatter()
         # stamp -> (published translation, rotation, unscaled translation covariance), for the innovations
         self._published: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._waiting: list[int] = []  # stamps of this segment refined without a pose so far
@@ -293,6 +373,7 @@ class OnlineRefiner:
         self._waiting = []
         self._published.clear()
         self._applied_scale = self.scale.value if self.config.estimate_odometry_scale else 1.0
+        self.keyframe_scatter.restart()
         self.resets += 1
 
     def _apply_scale(self) -> None:
@@ -355,6 +436,9 @@ class OnlineRefiner:
         odo = self.odometry_at(stamp_ns)
         if odo is not None:
             self.scale.add_fix(odo[:3, 3], best.world_from_cam0[:3, 3])
+            if self.config.subtract_keyframe_noise:
+                self.keyframe_scatter.add(best.world_from_cam0, odo, self.scale.value)
+                self.covariance_scale.set_keyframe_variance(self.keyframe_scatter.variance)
         done = self._refiner.update_global(stamp_ns, best.world_from_cam0, best.uv_inliers, best.points_in_world,
                                            max(best.num_inliers, len(best.uv_inliers)))
         return best if done else None

@@ -131,6 +131,9 @@ class RefinerNode(Node):
         calibrate = declare_parameter(self, "calibrate_covariance", True,
                                       "scale the published covariances by the factor the late keyframe results' "
                                       "innovations give (diagnostics covariance_scale_xyz); false: the raw marginals")
+        noise = declare_parameter(self, "subtract_keyframe_noise", True,
+                                  "calibrate_covariance: take the keyframe results' own scatter out of the "
+                                  "innovations (diagnostics keyframe_noise_sigma_xyz_m)")
         epipolar = declare_parameter(self, "odometry_epipolar_gate_px", OnlineRefinerConfig().odometry_epipolar_gate_px,
                                      "drop 2D-2D tracks farther than this Sampson distance (px) from the odometry "
                                      "step's epipolar geometry (diagnostics tracks_gated_by_odometry); <= 0: keep all")
@@ -139,6 +142,7 @@ class RefinerNode(Node):
                                               window=int(window), late_global_gate_m=float(gate),
                                               backfill=bool(backfill), estimate_odometry_scale=bool(scale),
                                               calibrate_covariance=bool(calibrate),
+                                              subtract_keyframe_noise=bool(noise),
                                               odometry_epipolar_gate_px=float(epipolar) if epipolar > 0 else None)
         except RefineError as err:
             raise NodeConfigError(f"refiner parameters: {err}") from err
@@ -183,6 +187,9 @@ class RefinerNode(Node):
             out["odometry_scale_samples"] = str(self.refiner.scale.samples)
             out["covariance_scale_xyz"] = " ".join(f"{v:.4g}" for v in self.refiner.covariance_scale.factors)
             out["covariance_scale_samples"] = str(self.refiner.covariance_scale.samples)
+            kf = self.refiner.keyframe_scatter.variance
+            if kf is not None:
+                out["keyframe_noise_sigma_xyz_m"] = " ".join(f"{v:.4g}" for v in np.sqrt(kf))
             out["tracks_gated_by_odometry"] = str(self.refiner.gated_matches)
             out["track_pairs_gated_out"] = str(self.refiner.gated_pairs)
             out.update({k: f"{v:.4g}" for k, v in self.refiner.variance_factors.items()})

@@ -667,3 +667,59 @@ def test_online_refiner_drops_2d2d_matches_that_disagree_with_the_odometry_step(
     assert refiner.gated_pairs == 1
     with pytest.raises(RefineError, match="odometry_epipolar_gate_px"):
         OnlineRefinerConfig(odometry_epipolar_gate_px=0.0)
+
+
+def test_covariance_scale_takes_the_global_poses_own_variance_out_of_the_innovations():
+    from cyberloc_ros.online_refiner import CovarianceScale
+
+    rng = np.random.default_rng(23)
+    design = np.diag([0.10, 0.10, 0.10]) ** 2
+    published = np.array([0.02, 0.01, 0.03])   # the published poses' true errors
+    keyframe = np.array([0.02, 0.005, 0.04])   # the keyframe results' own errors (also in every innovation)
+    scale = CovarianceScale(min_samples=5, samples=2000)
+    for _ in range(2000):
+        scale.add(rng.normal(0.0, published) + rng.normal(0.0, keyframe), design)
+    np.testing.assert_allclose(np.sqrt(scale.factors) * 0.10, np.hypot(published, keyframe), rtol=0.1)
+    scale.set_keyframe_variance(keyframe ** 2)
+    sigma = np.sqrt(scale.factors) * 0.10
+    np.testing.assert_allclose(sigma[:2], published[:2], rtol=0.12)
+    # Along z the keyframe results explain 64 % of the innovations: the share left is 0.36, above the floor.
+    np.testing.assert_allclose(sigma[2], published[2], rtol=0.12)
+    # A keyframe variance larger than the innovations' own (a bad estimate) cuts to no less than min_share.
+    scale.set_keyframe_variance(np.full(3, 1.0))
+    np.testing.assert_allclose(scale.published_share, np.full(3, scale.min_share))
+    scale.set_keyframe_variance(None)
+    np.testing.assert_allclose(scale.published_share, np.ones(3))
+
+
+def test_keyframe_scatter_recovers_the_global_poses_own_error_per_camera_axis_under_odometry_drift():
+    from cyberloc_ros.geometry import make_transform
+    from cyberloc_ros.online_refiner import KeyframeScatter
+
+    def cam(h):
+        """cam0 axes in the map for heading h: x right, y down, z forward (map (sin h, cos h, 0))."""
+        z = np.array([np.sin(h), np.cos(h), 0.0])
+        x = np.array([np.cos(h), -np.sin(h), 0.0])
+        return np.c_[x, np.cross(z, x), z]
+
+    rng = np.random.default_rng(31)
+    sigma = np.array([0.02, 0.005, 0.01])  # across, vertical, along the road (camera x, y, z)
+    scatter = KeyframeScatter()
+    assert scatter.variance is None
+    heading, pos, odo_pos, odo_heading = 0.0, np.zeros(3), np.zeros(3), 0.0
+    for k in range(60):
+        step = 7.0  # a keyframe result every 7 m, on a slowly turning road
+        turn = 0.02 * np.sin(k / 6.0)
+        heading += turn
+        pos = pos + step * np.array([np.sin(heading), np.cos(heading), 0.0])
+        # VIO: 0.4 % long, heading drifting 0.3 degrees per 100 m, height drifting 0.1 % of the distance
+        odo_heading += turn + np.radians(0.3) / 100.0 * step
+        odo_pos = odo_pos + 1.004 * step * np.array([np.sin(odo_heading), np.cos(odo_heading), 0.001])
+        r = cam(heading)
+        result = make_transform(r, pos + r @ rng.normal(0.0, sigma))
+        scatter.add(result, make_transform(cam(odo_heading), odo_pos), 1.0 / 1.004)
+    np.testing.assert_allclose(np.sqrt(scatter.variance), sigma, rtol=0.4)
+    scatter.restart()  # a new odometry: the fixes go, the estimate (a property of the maps) stays
+    assert scatter.variance is not None
+    with pytest.raises(RefineError, match="keyframe scatter"):
+        KeyframeScatter(min_fixes=3)
