@@ -476,8 +476,8 @@ def keyframe_retrieval(retrieval: Sequence[MapRetrieval], config: LocalizationCo
     n, prior = config.unguided_keyframe_top_k, prior_world_from_cam0 or {}
     if n is None:
         return list(retrieval)
-    return [r if r.map_id in prior else replace(r, rows=r.rows[:n], frame_ns=r.frame_ns[:n], similarity=r.similarity[:n])
-            for r in retrieval]
+    return [r if r.map_id in prior
+            else replace(r, rows=r.rows[:n], frame_ns=r.frame_ns[:n], similarity=r.similarity[:n]) for r in retrieval]
 
 
 def _nearest_retrieved(m: LoadedMap, r: MapRetrieval, world_from_cam0: np.ndarray, top_k: int) -> MapRetrieval:

@@ -99,8 +99,8 @@ class KeyframeScatter:
     variance (``SSR / (n - 3)``) is what the fixes scatter by themselves. The newest fix's own error
     is common to every comparison and goes into the fit's constant. :attr:`variance` is the median of
     the last `estimates` such values (None before `min_fixes` fixes). On the demo's keyframe results
-    it gives 1.3-1.9 / 0.5 / 1.6 cm across / vertical / along the road against a true 1.9 / 0.5 /
-    1.05 cm RMS.
+    (emulated 9 / 12 frames late) it gives 1.2 / 0.5 / 1.2 and 2.4 / 0.9 / 1.8 cm across / vertical /
+    along the road against their true standard deviations of 1.7 / 0.5 / 1.0 and 2.4 / 0.7 / 1.1 cm.
     """
 
     def __init__(self, min_fixes: int = 8, fit_fixes: int = 12, estimates: int = 20) -> None:

@@ -90,7 +90,8 @@ class MatcherNode(PipelineNode):
         self.maps = declare_maps(self)
         self.config = declare_localization_config(
             self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "keyframe_stereo", "consecutive_ratio",
-                   "consecutive_epipolar_px", "min_inliers", "pnp_max_reprojection_error_px", "unguided_keyframe_top_k"))
+                   "consecutive_epipolar_px", "min_inliers", "pnp_max_reprojection_error_px",
+                   "unguided_keyframe_top_k"))
         qos = declare_input_qos(self)
         self.diagnostics = self.declare_diagnostics()
         self._stereo = self.config.use_stereo_generalized

@@ -486,8 +486,9 @@ class PnPNode(PipelineNode):
         self._anchor.update(stamp, tracked.candidates, odom)
         # Real time, with odometry in the drive: a keyframe needs its own, since its late result must anchor
         # the odometry prior (held keyframes are solved at once, as in the batch pipeline: any frame will do).
-        # A keyframe due while one is outstanding is owed: asked on the first frame after that result (a
-        # result slower than the interval would otherwise halve the keyframe rate).
+        # A keyframe due while one is outstanding is owed: asked for the newest frame as soon as that result is
+        # in (_ask_owed_now), else on the next eligible frame (a result slower than the interval would otherwise
+        # halve the keyframe rate).
         eligible = self._wait or odom is not None or not self._odom_expected
         self._newest = (stamp, frame_id, tracked, odom) if eligible and not self._wait else None
         if (self._schedule.is_keyframe(stamp, lost=tracking_lost(tracked.candidates), eligible=eligible)
