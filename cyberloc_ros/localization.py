@@ -109,9 +109,9 @@ class LocalizationConfig:
     prior_gate_px: float | None = 30.0
     prior_top_k: int = 4  # of the retrieved frames, match the ones nearest the prior
     # A tracked keyframe without a prior (a drive's first, or after tracking and odometry were both lost)
-    # matches only its most similar retrieved frames per map (None: all top_k). On the demo that is 2.5x
-    # less matching and PnP CPU (0.5-0.66 s -> 0.2-0.27 s, one thread) for the same best-map pose, so the
-    # first keyframe result, which every pose of a drive's first seconds hangs on, comes back sooner.
+    # matches only its most similar retrieved frames per map (None: all top_k). On the demo that is about a
+    # third of the matching and PnP CPU (0.46-0.78 s -> 0.15-0.27 s, one thread) for as good a best-map pose,
+    # so the first keyframe result, which every pose of a drive's first seconds hangs on, comes back sooner.
     unguided_keyframe_top_k: int | None = 4
     # Tracked mode's keyframes also extract and match cam1 (generalized camera); False: cam0 only, about
     # half a keyframe's CPU, so a real-rate graph's keyframes come back sooner. Frames localized one by
