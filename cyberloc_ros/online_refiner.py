@@ -235,17 +235,19 @@ class OdometryScale:
     farther than `max_correction` from 1 is dropped (a wrong global pose). :attr:`value` is the
     weighted median of the kept pairs' ratios, each weighted by its chord squared (a chord's error
     is about that of the two global poses, whatever its length, so a ratio's variance falls with
-    the chord squared), once the weights sum to ``min_weight_m`` squared (e.g. one 10 m chord),
+    the chord squared), once the weights sum to ``min_weight_m`` squared (e.g. one 7 m chord),
     else 1. Fixes (and their pairs) older than `max_baseline_m` of odometry chord from the newest
     are dropped, so the estimate follows a scale error that changes along the drive.
 
-    With 1-2 cm global poses (keyframe results) one 10 m chord is good to about 0.2 %; a VIO
+    With 1-2 cm global poses (keyframe results) one 7 m chord is good to about 0.2-0.4 %; a VIO
     0.35 % off in scale is 4 cm off 1.5 s (11 m) after the last global pose, so the estimate is
-    used from the second keyframe result of a drive on.
+    used from the second keyframe result of a drive on. At the demo's 9 m/s the first two results
+    (about 0.9 s apart) are 8 m apart: with 10 m the estimate waited for the third, and the
+    drive's 0.05 m misses 2.6-4.0 s in went from 14 to 8 over six runs side by side.
     """
 
     def __init__(self, min_baseline_m: float = 5.0, max_baseline_m: float = 150.0, max_correction: float = 0.03,
-                 min_weight_m: float = 10.0, spacing_m: float = 1.0) -> None:
+                 min_weight_m: float = 7.0, spacing_m: float = 1.0) -> None:
         if not (0 < min_baseline_m < max_baseline_m and 0 < max_correction < 1 and min_weight_m > 0):
             raise RefineError(f"invalid odometry scale settings: baselines {min_baseline_m}-{max_baseline_m} m, "
                               f"max_correction {max_correction}, min_weight_m {min_weight_m}")

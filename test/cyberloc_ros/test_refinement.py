@@ -430,7 +430,7 @@ def test_odometry_scale_is_estimated_from_distant_global_poses_and_ignores_a_wro
     est = OdometryScale()
     for k, (o, m) in enumerate(zip(odom, path)):
         if k < 9:
-            assert est.value == 1.0  # the chords (5 m and longer) do not weigh one 10 m chord yet
+            assert est.value == 1.0  # the chords (5 m and longer) do not weigh one 7 m chord yet
         est.add_fix(o, m + rng.normal(0, 0.04, 3) + (np.array([6.0, 0, 0]) if k == 60 else 0.0))
     assert abs(est.value * 0.994 - 1.0) < 0.001, est.value
     assert est.rejected >= 1 and est.samples > 50
