@@ -155,7 +155,7 @@ class CovarianceScale:
     Given that variance per axis (:meth:`set_keyframe_variance`, from :class:`KeyframeScatter`),
     each factor is cut by the share of the innovations' variance (``median(e^2) / 0.455``) it
     explains, to no less than `min_share` of it. Without it the factors err on the large side
-    (on the demo the bound held 80-95 % of the errors instead of 68 %).
+    (on the demo the bound held 77-93 % of the errors instead of 68 %).
     """
 
     def __init__(self, min_samples: int = 5, samples: int = 50, limits: tuple[float, float] = (1e-3, 1e3),
@@ -243,7 +243,8 @@ class OdometryScale:
     0.35 % off in scale is 4 cm off 1.5 s (11 m) after the last global pose, so the estimate is
     used from the second keyframe result of a drive on. At the demo's 9 m/s the first two results
     (about 0.9 s apart) are 8 m apart: with 10 m the estimate waited for the third, and the
-    drive's 0.05 m misses 2.6-4.0 s in went from 14 to 8 over six runs side by side.
+    drive's 0.05 m misses 2.6-4.0 s in went from 14 to 8 over six runs side by side (under a
+    background load, where the keyframe results come late).
     """
 
     def __init__(self, min_baseline_m: float = 5.0, max_baseline_m: float = 150.0, max_correction: float = 0.03,
