@@ -19,7 +19,8 @@ from cyberloc_ros.twoview import sampson_errors_px
 from cyberloc_ros.refinement import (PRESETS, FixedLagRefiner, FrameLink, RefineConfig, RefinedPose, RefineError,
                                      RefineFrame)
 
-__all__ = ["CovarianceScale", "OdometryScale", "OnlineRefiner", "OnlineRefinerConfig", "OnlineResult"]
+__all__ = ["CovarianceScale", "KeyframeScatter", "OdometryScale", "OnlineRefiner", "OnlineRefinerConfig",
+           "OnlineResult"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,6 +88,10 @@ class OnlineResult:
 # A new odometry scale estimate re-scales the window's odometry links when it moved by more than this.
 SCALE_UPDATE_TOLERANCE = 1e-4
 CHI2_1_MEDIAN = 0.454936  # median of a chi-square variable with 1 degree of freedom
+
+
+def _geometric_mean(values: np.ndarray) -> float:
+    return float(np.exp(np.mean(np.log(values))))
 
 
 class KeyframeScatter:
@@ -169,12 +174,6 @@ class CovarianceScale:
         self._squares: deque[np.ndarray] = deque(maxlen=int(samples))
         self._keyframe_variance: np.ndarray | None = None
 
-    def reset(self) -> None:
-        """Forget every sample."""
-        self._ratios.clear()
-        self._squares.clear()
-        self._keyframe_variance = None
-
     def add(self, error_cam: np.ndarray, covariance_cam: np.ndarray) -> None:
         """One innovation (3,) and the published translation covariance (3, 3) it is checked against, both in
         the camera axes of the published pose."""
@@ -209,7 +208,7 @@ class CovarianceScale:
     @property
     def value(self) -> float:
         """The factors' geometric mean (applied to the rotation block)."""
-        return float(np.exp(np.mean(np.log(self.factors))))
+        return _geometric_mean(self.factors)
 
     @property
     def samples(self) -> int:
@@ -220,10 +219,11 @@ class CovarianceScale:
         """`pose` with its ROS covariance scaled: translation along the camera axes, rotation by :attr:`value`."""
         if pose.covariance_ros is None or pose.world_from_cam0 is None or self.samples < self.min_samples:
             return pose
+        factors = self.factors  # two medians over the samples: once per pose
         r = pose.world_from_cam0[:3, :3]
         j = np.zeros((6, 6))
-        j[:3, :3] = r @ np.diag(np.sqrt(self.factors)) @ r.T
-        j[3:, 3:] = math.sqrt(self.value) * np.eye(3)
+        j[:3, :3] = r @ np.diag(np.sqrt(factors)) @ r.T
+        j[3:, 3:] = math.sqrt(_geometric_mean(factors)) * np.eye(3)
         return replace(pose, covariance_ros=j @ pose.covariance_ros @ j.T)
 
 
