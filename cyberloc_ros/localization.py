@@ -15,6 +15,8 @@ The stages are functions, called in order by :func:`localize_frame` (and one by 
 
 :func:`localize_merged` is the report's "2D-3D merge" baseline: all maps' correspondences in
 one solve. :func:`match_consecutive` gives the query k-1 -> k matches of the tracks topic.
+:func:`localize_keyframe` runs stages 3 and 4 for a tracked mode's keyframe (guided by a prior
+pose, or unguided map by map until one is solved).
 """
 from __future__ import annotations
 
@@ -56,6 +58,7 @@ __all__ = [
     "MERGE_MODES",
     "PRESETS",
     "Correspondences",
+    "KeyframeSolve",
     "LoadedMap",
     "LocalizationConfig",
     "LocalizationError",
@@ -63,8 +66,10 @@ __all__ = [
     "QueryFeatures",
     "QueryFrame",
     "extract_query_features",
+    "keyframe_retrieval",
     "load_maps",
     "localize_frame",
+    "localize_keyframe",
     "localize_merged",
     "make_query_features",
     "match_consecutive",
@@ -113,6 +118,11 @@ class LocalizationConfig:
     # third of the matching and PnP CPU (0.46-0.78 s -> 0.15-0.27 s, one thread) for as good a best-map pose,
     # so the first keyframe result, which every pose of a drive's first seconds hangs on, comes back sooner.
     unguided_keyframe_top_k: int | None = 4
+    # ... and tries its maps one at a time, in the order of their best retrieval similarity, until one is
+    # solved with at least this many inliers (None: every map). Unguided, only the most similar map was solved
+    # on the demo (the others' poses were metres off, with at most 37 inliers against 237-359), so the first
+    # keyframe's result comes back without the other maps' matching and full RANSAC runs.
+    unguided_keyframe_stop_inliers: int | None = 100
     # Tracked mode's keyframes also extract and match cam1 (generalized camera); False: cam0 only, about
     # half a keyframe's CPU, so a real-rate graph's keyframes come back sooner. Frames localized one by
     # one (no tracking) always use the rig.
@@ -127,6 +137,9 @@ class LocalizationConfig:
         if self.top_k < 1 or not 0 < self.match_ratio <= 1 or not 0 < self.consecutive_ratio <= 1:
             raise LocalizationError(f"invalid localization config: top_k={self.top_k} must be >= 1 and the "
                                     f"ratios ({self.match_ratio}, {self.consecutive_ratio}) in (0, 1]")
+        if self.unguided_keyframe_stop_inliers is not None and self.unguided_keyframe_stop_inliers < 1:
+            raise LocalizationError(f"invalid unguided_keyframe_stop_inliers={self.unguided_keyframe_stop_inliers}: "
+                                    "must be >= 1 (or None: every map)")
         if self.unguided_keyframe_top_k is not None and self.unguided_keyframe_top_k < 1:
             raise LocalizationError(f"invalid unguided_keyframe_top_k={self.unguided_keyframe_top_k}: must be >= 1 "
                                     "(or None: every retrieved frame)")
@@ -292,8 +305,12 @@ class QueryFeatures:
 
 
 def make_query_features(stamp_ns: int, cam0: Features, cam1: Features | None, maps: Sequence[LoadedMap], *,
-                        timings_s: Mapping[str, float] | None = None) -> QueryFeatures:
-    """QueryFeatures from extracted local features: VLAD of cam0's descriptors in each map's vocabulary."""
+                        timings_s: Mapping[str, float] | None = None, with_vlad: bool = True) -> QueryFeatures:
+    """QueryFeatures from extracted local features: VLAD of cam0's descriptors in each map's vocabulary.
+
+    `with_vlad` False: the descriptors are checked against every vocabulary but no VLAD is computed
+    (a stage that matches against retrieval results computed elsewhere, as the matcher node; VLAD was
+    about 15 % of its CPU there)."""
     t0 = time.perf_counter()
     vecs = {}
     for m in maps:
@@ -302,9 +319,11 @@ def make_query_features(stamp_ns: int, cam0: Features, cam1: Features | None, ma
         if len(d) and d.shape[1] != voc.centroids.shape[1]:
             raise LocalizationError(f"query descriptors have {d.shape[1]} values, map {m.map_id}'s vocabulary "
                                     f"{voc.centroids.shape[1]}; localize with the extractor the map was built with")
-        vecs[m.map_id] = vlad(d, voc)
+        if with_vlad:
+            vecs[m.map_id] = vlad(d, voc)
     timings = dict(timings_s or {})
-    timings["vlad"] = time.perf_counter() - t0
+    if with_vlad:
+        timings["vlad"] = time.perf_counter() - t0
     return QueryFeatures(stamp_ns=int(stamp_ns), cam0=cam0, cam1=cam1, vlad_by_map=vecs, timings_s=timings)
 
 
@@ -717,6 +736,69 @@ def solve_candidates(correspondences: Correspondences, rig: StereoRig, maps: Seq
             c = replace(c, stats={**c.stats, "prior_gated_out": gated})
         out.append(c)
     return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class KeyframeSolve:
+    """A tracked keyframe's full localization: its retrieval, correspondences and one candidate per map."""
+
+    retrieval: list[MapRetrieval]
+    correspondences: Correspondences
+    candidates: list[Candidate]
+    matching_s: float
+    solving_s: float
+
+
+def localize_keyframe(query_features: QueryFeatures, retrieval: Sequence[MapRetrieval], maps: Sequence[LoadedMap],
+                      rig: StereoRig, config: LocalizationConfig,
+                      prior_world_from_cam0: Mapping[str, np.ndarray] | None = None) -> KeyframeSolve:
+    """Match and solve a tracked keyframe (the matcher node and the batch pipeline's tracked mode).
+
+    With a prior pose (any map), every map is matched (guided where it has one) and solved. Without
+    one (a drive's first keyframe, or after tracking and odometry were both lost), each map keeps its
+    ``unguided_keyframe_top_k`` most similar frames (:func:`keyframe_retrieval`) and, with
+    ``unguided_keyframe_stop_inliers``, the maps are tried one at a time, the most similar first (by
+    their best VLAD similarity), until one is solved with that many inliers; the maps not tried fail
+    with a reason that says so.
+    """
+    prior = dict(prior_world_from_cam0 or {})
+    ret = keyframe_retrieval(retrieval, config, prior)
+    stop = config.unguided_keyframe_stop_inliers
+    if prior or stop is None or len(maps) < 2:
+        t0 = time.perf_counter()
+        corr = match_to_maps(query_features, ret, maps, config, prior_world_from_cam0=prior, rig=rig)
+        t1 = time.perf_counter()
+        cands = solve_candidates(corr, rig, maps, config, retrieval=ret, prior_world_from_cam0=prior)
+        return KeyframeSolve(retrieval=ret, correspondences=corr, candidates=cands, matching_s=t1 - t0,
+                             solving_s=time.perf_counter() - t1)
+    ids = [m.map_id for m in maps]
+    best_sim = [float(r.similarity[0]) if len(r.similarity) else -np.inf for r in ret]
+    order = sorted(range(len(maps)), key=lambda i: -best_sim[i])
+    cands: list[Candidate | None] = [None] * len(maps)
+    parts: list[Correspondences] = []
+    times = [0.0] * len(maps)
+    match_s = solve_s = 0.0
+    solved_by: str | None = None
+    for i in order:
+        if solved_by is not None:
+            cands[i] = _failure(ids[i], f"not tried: map {solved_by} solved this unguided keyframe "
+                                        f"(unguided_keyframe_stop_inliers={stop})", {})
+            continue
+        t0 = time.perf_counter()
+        one = match_to_maps(query_features, [ret[i]], [maps[i]], config)
+        t1 = time.perf_counter()
+        c = solve_candidates(one, rig, [maps[i]], config, retrieval=[ret[i]])[0]
+        solve_s += time.perf_counter() - t1
+        match_s += t1 - t0
+        times[i] = t1 - t0
+        parts.append(replace(one, map_ids=tuple(ids), map_index=np.full(len(one), i, np.int64)))
+        cands[i] = c
+        if c.ok and c.num_inliers >= stop:
+            solved_by = ids[i]
+    corr = Correspondences.concatenate(ids, parts, times)
+    corr = corr.select(np.argsort(corr.map_index, kind="stable"))  # in map order, as match_to_maps gives
+    return KeyframeSolve(retrieval=ret, correspondences=corr, candidates=[c for c in cands if c is not None],
+                         matching_s=match_s, solving_s=solve_s)
 
 
 def _features_of(query: QueryFrame | QueryFeatures, maps: Sequence[LoadedMap], config: LocalizationConfig,

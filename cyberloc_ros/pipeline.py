@@ -22,8 +22,8 @@ from cyberloc_ros.localization import (
     LocalizationConfig,
     QueryFrame,
     extract_query_features,
-    keyframe_retrieval,
     load_maps,
+    localize_keyframe,
     match_consecutive,
     match_to_maps,
     retrieve,
@@ -186,14 +186,11 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
                        o_k: np.ndarray | None) -> tuple[Any, list[Candidate]]:
         qf = extract_query_features(QueryFrame(stamp_ns=k_ns, image0=image0, image1=image1), maps, lcfg,
                                     keyframe=True)
-        ret = retrieve(qf, maps, lcfg)
         prior = tracking_prior(cands_k, tcfg.min_inliers) or anchor.prior(k_ns, o_k)
-        ret = keyframe_retrieval(ret, lcfg, prior)
-        corr = match_to_maps(qf, ret, maps, lcfg, prior_world_from_cam0=prior, rig=session.rig)
-        full = solve_candidates(corr, session.rig, maps, lcfg, retrieval=ret, prior_world_from_cam0=prior)
+        solved = localize_keyframe(qf, retrieve(qf, maps, lcfg), maps, session.rig, lcfg, prior)
         if config.merged_baseline:
-            res.merged[k_ns] = solve_merged(corr, session.rig, lcfg, retrieval=ret)
-        return corr, full
+            res.merged[k_ns] = solve_merged(solved.correspondences, session.rig, lcfg, retrieval=solved.retrieval)
+        return solved.correspondences, solved.candidates
 
     for i, ns in enumerate(_progress(stamps, "localize (tracked)", config.progress, len(stamps))):
         t0 = time.perf_counter()

@@ -190,6 +190,11 @@ _LOCALIZATION_PARAMS: dict[str, tuple[Callable[[LocalizationConfig], Any],
                                 lambda c, v: replace(c, unguided_keyframe_top_k=int(v) if v > 0 else None),
                                 "tracking mode: a map with no prior pose for a keyframe (a drive's first) matches "
                                 "only its this many most similar retrieved frames; <= 0: all top_k"),
+    "unguided_keyframe_stop_inliers": (
+        lambda c: int(c.unguided_keyframe_stop_inliers or 0),
+        lambda c, v: replace(c, unguided_keyframe_stop_inliers=int(v) if v > 0 else None),
+        "tracking mode: a keyframe without any prior pose tries the maps one at a time, most similar first, until "
+        "one is solved with this many inliers; <= 0: every map"),
 }
 
 
@@ -547,15 +552,17 @@ def warm_up(node: Node, maps: Sequence[LoadedMap], config: LocalizationConfig, d
 
     The first call of each stage pays for lazy imports, allocations and the first reads of the
     memory-mapped maps (about 0.3 s on this machine); without a warm-up the drive's first keyframe
-    pays it, and the first pose comes that much later. Never fatal: a failure is logged.
+    pays it, and the first pose comes that much later. With `match`, matching and solving run
+    unguided and guided (by a map frame's pose), as a drive's first keyframe and the ones after it.
+    Never fatal: a failure is logged.
     """
     if not declare_parameter(node, "warm_up", True, "run the stages once on a synthetic image at start-up "
                                                     "(the first keyframe then does not pay the first-call costs)"):
         return
     import cv2
 
-    from cyberloc_ros.localization import (QueryFrame, extract_query_features, match_to_maps, retrieve,
-                                           solve_candidates)
+    from cyberloc_ros.localization import (QueryFrame, extract_query_features, localize_keyframe, match_to_maps,
+                                           retrieve, solve_candidates)
 
     t0 = time.perf_counter()
     try:
@@ -570,6 +577,12 @@ def warm_up(node: Node, maps: Sequence[LoadedMap], config: LocalizationConfig, d
         if match:
             corr = match_to_maps(qf, ret, maps, config)
             solve_candidates(corr, rig, maps, config, retrieval=ret)
+            # ... and guided by a prior pose (a map frame's own), as every keyframe after a drive's first: its
+            # first call imported scipy.spatial and took 0.8 s on the demo against 0.3-0.4 s for the next ones.
+            prior = {m.map_id: m.common_from_map @ np.asarray(m.store.array("frames/map_from_cam0")[0], np.float64)
+                     for m in maps if m.num_frames}
+            if prior:
+                localize_keyframe(qf, ret, maps, rig, config, prior)
     except (*PIPELINE_ERRORS, ValueError, RuntimeError, cv2.error) as err:  # never stops the node
         diagnostics.error("warm_up", err)
         return

@@ -29,11 +29,10 @@ from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.features import make_extractor, preprocess
 from cyberloc_ros.localization import (
     QueryFeatures,
-    keyframe_retrieval,
+    localize_keyframe,
     make_query_features,
     match_consecutive,
     match_to_maps,
-    solve_candidates,
     uses_cam1,
 )
 from cyberloc_ros.records import Candidate
@@ -91,7 +90,7 @@ class MatcherNode(PipelineNode):
         self.config = declare_localization_config(
             self, ("max_keypoints", "match_ratio", "use_stereo_generalized", "keyframe_stereo", "consecutive_ratio",
                    "consecutive_epipolar_px", "min_inliers", "pnp_max_reprojection_error_px",
-                   "unguided_keyframe_top_k"))
+                   "unguided_keyframe_top_k", "unguided_keyframe_stop_inliers"))
         qos = declare_input_qos(self)
         self.diagnostics = self.declare_diagnostics()
         self._stereo = self.config.use_stereo_generalized
@@ -162,17 +161,19 @@ class MatcherNode(PipelineNode):
                     cam1 = self._cam1_features(group)
             else:
                 self.diagnostics.count("keyframes_cam0_only")  # keyframe_stereo is off
-            qf = make_query_features(stamp, cam0, cam1, self.maps)
+            qf = make_query_features(stamp, cam0, cam1, self.maps, with_vlad=False)  # retrieval was done
             prior, rig = self._prior(group)
-            if self.tracking:
-                retrieval = keyframe_retrieval(retrieval, self.config, prior)
-            with self.diagnostics.stage("matching"):
-                matches = match_to_maps(qf, retrieval, self.maps, self.config, prior_world_from_cam0=prior, rig=rig)
-                corr = correspondences_to_table(matches)
-            if self.tracking:
-                with self.diagnostics.stage("pnp"):
-                    candidates = solve_candidates(matches, self.rigs.rig(), self.maps, self.config,
-                                                  retrieval=retrieval, prior_world_from_cam0=prior)
+            if self.tracking:  # a keyframe: matched and solved here (unguided, map by map until one is solved)
+                solved = localize_keyframe(qf, retrieval, self.maps, rig or self.rigs.rig(), self.config, prior)
+                self.diagnostics.add_time("matching", solved.matching_s)
+                self.diagnostics.add_time("pnp", solved.solving_s)
+                corr = correspondences_to_table(solved.correspondences)
+                candidates = solved.candidates
+            else:
+                with self.diagnostics.stage("matching"):
+                    matches = match_to_maps(qf, retrieval, self.maps, self.config, prior_world_from_cam0=prior,
+                                            rig=rig)
+                    corr = correspondences_to_table(matches)
         except PIPELINE_ERRORS as err:
             self.diagnostics.error("frame", err)
             candidates = [Candidate(map_id=m.map_id, world_from_cam0=None, failure=f"other: {err}") for m in self.maps]

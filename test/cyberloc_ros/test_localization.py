@@ -20,6 +20,7 @@ from cyberloc_ros.localization import (
     keyframe_retrieval,
     load_maps,
     localize_frame,
+    localize_keyframe,
     localize_merged,
     make_query_features,
     match_consecutive,
@@ -394,3 +395,52 @@ def test_a_keyframe_without_a_prior_matches_only_its_most_similar_retrieved_fram
     assert keyframe_retrieval(ret, LocalizationConfig(unguided_keyframe_top_k=None), None) == ret
     with pytest.raises(LocalizationError, match="unguided_keyframe_top_k"):
         LocalizationConfig(unguided_keyframe_top_k=0)
+
+
+def _favour(ret: list[MapRetrieval], map_id: str) -> list[MapRetrieval]:
+    """`ret` with `map_id`'s similarities raised above every other map's (the order maps are tried in)."""
+    return [replace(r, similarity=r.similarity + 1.0) if r.map_id == map_id else r for r in ret]
+
+
+def test_an_unguided_keyframe_tries_the_most_similar_map_first_and_stops_once_it_is_solved(
+        tmp_path: Path, scene: Scene, rng: np.random.Generator) -> None:
+    maps = load_maps([write_map(tmp_path / "a", scene, rng, session="a"), write_map(tmp_path / "b", scene, rng,
+                                                                                  session="b")])
+    qf = make_query_features(7, make_query(scene, rng)[0], None, maps)
+    ret = _favour(retrieve(qf, maps, CONFIG), "b")
+    cfg = replace(CONFIG, unguided_keyframe_stop_inliers=50)
+    got = localize_keyframe(qf, ret, maps, RIG, cfg, None)
+    a, b = got.candidates
+    assert [c.map_id for c in got.candidates] == ["a", "b"]  # in map order, whatever the order tried
+    assert b.ok and b.num_inliers >= 50 and _errors(b.world_from_cam0, TRUE)[0] < 0.01
+    assert not a.ok and a.failure.startswith("not tried: map b solved")
+    # Only the map tried has correspondences, and its pose is the one solving every map gives.
+    assert got.correspondences.map_ids == ("a", "b") and set(np.unique(got.correspondences.map_index)) == {1}
+    every = localize_keyframe(qf, ret, maps, RIG, replace(CONFIG, unguided_keyframe_stop_inliers=None), None)
+    assert all(c.ok for c in every.candidates)
+    np.testing.assert_allclose(every.candidates[1].world_from_cam0, b.world_from_cam0, atol=1e-9)
+    assert got.matching_s >= 0 and got.solving_s >= 0
+    # With a prior pose every map is matched (guided) and solved.
+    guided = localize_keyframe(qf, ret, maps, RIG, cfg, {"a": TRUE, "b": TRUE})
+    assert all(c.ok for c in guided.candidates)
+    with pytest.raises(LocalizationError, match="unguided_keyframe_stop_inliers"):
+        LocalizationConfig(unguided_keyframe_stop_inliers=0)
+
+
+def test_an_unguided_keyframe_goes_on_to_the_next_map_when_the_most_similar_one_is_not_solved_well_enough(
+        tmp_path: Path, scene: Scene, rng: np.random.Generator) -> None:
+    maps = load_maps([write_map(tmp_path / "good", scene, rng, session="good"),
+                      write_map(tmp_path / "sparse", scene, rng, kinds=("sfm",), only_points=6, session="sparse")])
+    qf = make_query_features(7, make_query(scene, rng)[0], None, maps)
+    got = localize_keyframe(qf, _favour(retrieve(qf, maps, CONFIG), "sparse"), maps, RIG,
+                            replace(CONFIG, unguided_keyframe_stop_inliers=50), None)
+    good, sparse = got.candidates
+    assert not sparse.ok and not sparse.failure.startswith("not tried")  # tried first, and failed on its own
+    assert good.ok and _errors(good.world_from_cam0, TRUE)[0] < 0.01
+    # A map solved with fewer inliers than the stop does not end the search either.
+    maps2 = load_maps([write_map(tmp_path / "a2", scene, rng, session="a2"),
+                       write_map(tmp_path / "b2", scene, rng, session="b2")])
+    qf2 = make_query_features(7, make_query(scene, rng)[0], None, maps2)
+    high = localize_keyframe(qf2, _favour(retrieve(qf2, maps2, CONFIG), "a2"), maps2, RIG,
+                             replace(CONFIG, unguided_keyframe_stop_inliers=100_000), None)
+    assert all(c.ok for c in high.candidates)
