@@ -34,8 +34,12 @@ READY_SUBSCRIPTIONS_TRACKING = READY_SUBSCRIPTIONS | {"/cam0/image_rect": 3, "/c
                                                       "/cyberloc/keyframe_candidates": 1,
                                                       "/cyberloc/keyframe_inliers": 1}
 MALLOC_MMAP_THRESHOLD = 256 * 1024  # bytes; node processes (see run())
-# Multi-process tracking mode: keyframe localization runs at a lower CPU priority than tracking.
-BACKGROUND_NICE = {"retrieval": 10, "matcher": 10}
+# Per-node CPU niceness in multi-process tracking mode: none, every node shares the CPU alike. Keyframe
+# localization (retrieval, matcher) used to run at nice 10; where the kernel groups each session's
+# processes (sched_autogroup, common, and on here: every node is a session of its own) that had no effect,
+# and where it did (the groups' nice set too, two demo runs) keyframe results came later (p50 0.94 against
+# 0.74-0.89 s), and so the first poses of a drive and the 0.05 m recall (97.4 and 100 % against 100 %).
+BACKGROUND_NICE: dict[str, int] = {}
 
 
 REPLAYED_TOPICS = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info", "/slam/odometry")

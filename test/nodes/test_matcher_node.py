@@ -169,6 +169,7 @@ def test_each_frame_gets_the_cores_correspondences_and_the_second_its_tracks_fro
                                 np.stack([tracks["u"], tracks["v"]], axis=1), rig.cam0, rig.cam0)
     assert np.median(sampson) < 1.0 and np.percentile(sampson, 90) < 3.0
     assert node.diagnostics.counts["frames_out"] == 2 and node.diagnostics.counts["errors"] == 0
+    assert "warm_up" in node.diagnostics.timings  # unguided and guided, without an error
 
 
 def test_a_frame_whose_features_never_come_gets_empty_tables_after_the_sync_timeout(
