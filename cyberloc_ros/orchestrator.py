@@ -8,7 +8,6 @@ No ROS imports here: the processes are plain subprocesses with ROS arguments.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -68,7 +67,6 @@ class NodeProcess:
     argv: list[str]
     log_path: Path
     env: dict[str, str]
-    nice: int = 0  # > 0: a lower CPU priority (background work, e.g. keyframe localization)
     proc: subprocess.Popen | None = None
     restarts: int = 0
     exits: list[int] = field(default_factory=list)
@@ -80,9 +78,11 @@ class NodeProcess:
         self._log = self.log_path.open("a")
         self._log.write(f"--- start {time.strftime('%H:%M:%S')} ---\n")
         self._log.flush()
+        # Every node at the same CPU priority. Keyframe localization (retrieval, matcher) used to run at nice 10:
+        # under the kernel's per-session autogroup scheduling (common; each node is a session of its own) that
+        # had no effect, and where it took effect (two demo runs) keyframe results came later (p50 0.94 against
+        # 0.74-0.89 s), and with them the first poses of a drive (0.05 m recall 97.4 and 100 % against 100 %).
         cmd = [sys.executable, "-m", self.module, *self.argv]
-        if self.nice > 0 and shutil.which("nice"):  # nice execs the command: same pid, every thread niced
-            cmd = ["nice", "-n", str(int(self.nice)), *cmd]
         self.proc = subprocess.Popen(cmd, env=self.env,
                                      stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      start_new_session=True)

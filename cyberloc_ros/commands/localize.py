@@ -34,13 +34,6 @@ READY_SUBSCRIPTIONS_TRACKING = READY_SUBSCRIPTIONS | {"/cam0/image_rect": 3, "/c
                                                       "/cyberloc/keyframe_candidates": 1,
                                                       "/cyberloc/keyframe_inliers": 1}
 MALLOC_MMAP_THRESHOLD = 256 * 1024  # bytes; node processes (see run())
-# Per-node CPU niceness in multi-process tracking mode: none, every node shares the CPU alike. Keyframe
-# localization (retrieval, matcher) used to run at nice 10; where the kernel groups each session's
-# processes (sched_autogroup, common, and on here: every node is a session of its own) that had no effect,
-# and where it did (the groups' nice set too, two demo runs) keyframe results came later (p50 0.94 against
-# 0.74-0.89 s), and so the first poses of a drive and the 0.05 m recall (97.4 and 100 % against 100 %).
-BACKGROUND_NICE: dict[str, int] = {}
-
 
 REPLAYED_TOPICS = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info", "/slam/odometry")
 
@@ -240,8 +233,7 @@ def run(args: argparse.Namespace) -> int:
                 executor.add_node(n)
         else:
             procs = [NodeProcess(name=name, module=module, env=env, log_path=out / "logs" / f"{name}.log",
-                                 argv=["--ros-args", "--params-file", str(params), "-r", f"__node:=cyberloc_{name}"],
-                                 nice=BACKGROUND_NICE.get(name, 0) if _tracking(args) else 0)
+                                 argv=["--ros-args", "--params-file", str(params), "-r", f"__node:=cyberloc_{name}"])
                      for name, module in GRAPH_NODES]
             graph = ProcessGraph(procs, RestartPolicy(max_restarts=args.max_restarts))
             graph.start()
