@@ -206,7 +206,8 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
             if newest is not None and odom.get(k_ns) is not None and odom.get(newest) is not None:
                 delta = np.linalg.solve(odom[k_ns], odom[newest])
                 predicted = {c.map_id: c.world_from_cam0 @ delta for c in full if c.world_from_cam0 is not None}
-            tracker.reseed(k_ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px),
+            tracker.reseed(k_ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px,
+                                                tcfg.real_time_max_seeds),
                            newest_world_from_cam0=predicted)
             if owed and not pending and previous is not None and previous[0] > k_ns and delay > 1:
                 # As the pnp node: the owed keyframe is asked for the newest frame taken, at once (with D = 1

@@ -64,9 +64,12 @@ def vlad(descriptors: np.ndarray, vocabulary: VladVocabulary) -> np.ndarray:
     if len(d):
         if d.ndim != 2 or d.shape[1] != c.shape[1]:
             raise RetrievalError(f"{d.shape=} but the vocabulary expects (N, {c.shape[1]})")
-        d2 = (d * d).sum(1)[:, None] + (c * c).sum(1)[None, :] - 2.0 * d @ c.T
-        assign = np.argmin(d2, axis=1)
-        np.add.at(out, assign, d - c[assign])
+        # Nearest centroid (|d|^2 is the same for every centroid of a row), then each centroid's residual sum
+        # as one product with the assignment matrix (np.add.at over rows was two thirds of the time).
+        assign = np.argmin((c * c).sum(1)[None, :] - 2.0 * d @ c.T, axis=1)
+        onehot = np.zeros((len(d), len(c)), np.float32)
+        onehot[np.arange(len(d)), assign] = 1.0
+        out = onehot.T @ d - onehot.sum(0)[:, None] * c
         norms = np.linalg.norm(out, axis=1, keepdims=True)
         out = np.where(norms > 0, out / np.maximum(norms, 1e-12), 0.0)
     v = out.reshape(-1)

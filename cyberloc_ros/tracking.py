@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 __all__ = ["KeyframeSchedule", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackDrift", "TrackingConfig",
            "TrackingError", "check_against_keyframe", "keyframe_seeds", "merge_keyframe", "seed_rows",
-           "tracking_lost", "tracking_prior"]
+           "spread_rows", "tracking_lost", "tracking_prior"]
 
 
 class TrackingError(ValueError):
@@ -96,6 +96,11 @@ class TrackingConfig:
     # raw odometry (unscaled) from an anchor the tracked poses also move: on the demo such copies were 3 to
     # 12 cm off along the road and pulled the streamed pose. On for a refiner without late keyframes.
     carry_keyframe_poses: bool = False
+    # Real time only: a keyframe result seeds at most this many tracks per map and camera, spread over the
+    # image (:func:`spread_rows`); None = every correspondence that fits the pose. At a real rate the tracked
+    # poses are not published, only the keyframe priors and the checks come from them, and the optical flow
+    # costs per track: the late results' seeds are moved through every buffered frame since their keyframe.
+    real_time_max_seeds: int | None = 150
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:
@@ -104,9 +109,11 @@ class TrackingConfig:
                 or self.min_inliers < MIN_CORRESPONDENCES or self.buffer_frames < 2 or self.corners < 0
                 or self.chain_frames < 0
                 or (self.max_deviation_m is not None and self.max_deviation_m <= 0) or self.deviation_per_m < 0
-                or (self.max_drift_m is not None and self.max_drift_m <= 0) or self.drift_per_m < 0):
+                or (self.max_drift_m is not None and self.max_drift_m <= 0) or self.drift_per_m < 0
+                or (self.real_time_max_seeds is not None and self.real_time_max_seeds < self.min_inliers)):
             raise TrackingError(f"invalid tracking config {self}: need keyframe_interval_s >= 0, window_px >= 5, "
-                                f"positive thresholds, min_inliers >= {MIN_CORRESPONDENCES}, buffer_frames >= 2")
+                                f"positive thresholds, min_inliers >= {MIN_CORRESPONDENCES}, buffer_frames >= 2, "
+                                "real_time_max_seeds >= min_inliers (or None)")
 
 
 class KeyframeSchedule:
@@ -662,9 +669,32 @@ class MapTracker:
                          num_inliers=res.num_inliers, uv_inliers=t.uv[0], points_in_world=t.points[0], stats=stats)
 
 
+def spread_rows(uv: np.ndarray, n: int, width: int, height: int, grid: tuple[int, int] = (4, 8)) -> np.ndarray:
+    """Indices (ascending) of at most `n` of the pixels `uv`, spread over the image: the cells of a
+    rows x cols `grid` take turns, each giving its pixels in their given order, so every cell that has
+    pixels keeps some (a pose from few tracks is conditioned by their spread, not their number)."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    if n < 0:
+        raise TrackingError(f"spread_rows: n={n}; expected >= 0")
+    if len(uv) <= n:
+        return np.arange(len(uv))
+    rows, cols = grid
+    r = np.clip((uv[:, 1] * rows / max(height, 1)).astype(np.int64), 0, rows - 1)
+    c = np.clip((uv[:, 0] * cols / max(width, 1)).astype(np.int64), 0, cols - 1)
+    cell = r * cols + c
+    order = np.argsort(cell, kind="stable")
+    sorted_cell = cell[order]
+    first = np.searchsorted(sorted_cell, sorted_cell, side="left")
+    rank = np.empty(len(uv), np.int64)
+    rank[order] = np.arange(len(uv)) - first  # position of each pixel within its cell
+    return np.sort(np.lexsort((cell, rank))[:n])
+
+
 def keyframe_seeds(correspondences: "Correspondences", candidates: Sequence[Candidate], rig: StereoRig,
-                   max_error_px: float) -> dict[str, tuple[list[np.ndarray], list[np.ndarray]]]:
-    """Per map with a keyframe pose: its correspondences that fit the pose, as tracker seeds (cam0, cam1)."""
+                   max_error_px: float, max_seeds: int | None = None
+                   ) -> dict[str, tuple[list[np.ndarray], list[np.ndarray]]]:
+    """Per map with a keyframe pose: its correspondences that fit the pose, as tracker seeds (cam0, cam1);
+    at most `max_seeds` per map and camera, spread over the image (:func:`spread_rows`)."""
     out: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     ids = list(correspondences.map_ids)
     for c in candidates:
@@ -673,5 +703,12 @@ def keyframe_seeds(correspondences: "Correspondences", candidates: Sequence[Cand
         t = correspondences.select(correspondences.map_index == ids.index(c.map_id))
         rows = seed_rows(t.uv, t.points_in_world, t.camera, t.query_kp, c.world_from_cam0, rig, max_error_px)
         cam = t.camera[rows]
-        out[c.map_id] = ([t.uv[rows[cam == k]] for k in (0, 1)], [t.points_in_world[rows[cam == k]] for k in (0, 1)])
+        uvs, pts = [], []
+        for k, camera in ((0, rig.cam0), (1, rig.cam1)):
+            rk = rows[cam == k]
+            if max_seeds is not None:
+                rk = rk[spread_rows(t.uv[rk], max_seeds, camera.width, camera.height)]
+            uvs.append(t.uv[rk])
+            pts.append(t.points_in_world[rk])
+        out[c.map_id] = (uvs, pts)
     return out

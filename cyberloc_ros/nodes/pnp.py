@@ -39,7 +39,9 @@ the tracks. Tracking never stops for a keyframe.
   driven) since its tracks were seeded (:class:`~cyberloc_ros.tracking.TrackDrift`).
   Tracked poses are not published at a real rate unless ``publish_tracked_poses`` is true (their
   frames' rows fail, "tracked pose not published"): chained seeds slide, and the refiner does better
-  with the late keyframe results and the odometry alone. They still give the keyframes' priors.
+  with the late keyframe results and the odometry alone. They still give the keyframes' priors, so a
+  late result seeds at most ``max_track_seeds`` tracks per map and camera (150, spread over the image;
+  the flow through the buffered images costs per track).
 
 A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
@@ -285,9 +287,14 @@ class PnPNode(PipelineNode):
             "real time: also publish each late keyframe result on the next frame, moved there by the odometry "
             "(off: the refiner takes the late results at their own frames on /cyberloc/keyframe_candidates; on "
             "for a refiner without late_keyframes)"))
+        max_seeds = int(declare_parameter(
+            self, "max_track_seeds", cfg.real_time_max_seeds or 0,
+            "real time: a keyframe result seeds at most this many tracks per map and camera, spread over the "
+            "image (the optical flow costs per track); <= 0: every correspondence that fits its pose"))
         cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None,
                                           max_drift_m=drift if drift > 0 else None,
-                                          real_time_tracked_poses=publish_tracked, carry_keyframe_poses=carry)
+                                          real_time_tracked_poses=publish_tracked, carry_keyframe_poses=carry,
+                                          real_time_max_seeds=max_seeds if max_seeds > 0 else None)
         self._drift = TrackDrift(cfg)
         self._anchor = OdometryAnchor(cfg.min_inliers)
         self._keyframe_anchor = OdometryAnchor(cfg.min_inliers)  # keyframe results only: checks tracked poses
@@ -559,7 +566,8 @@ class PnPNode(PipelineNode):
             self._keyframe_anchor.update(stamp, merged, self.odometry_at(stamp))
             self._ask_owed_now(stamp)
             self._carry_pending = anchored and not req.hold and self.track_config.carry_keyframe_poses
-            seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px)
+            seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px,
+                                   None if req.hold else self.track_config.real_time_max_seeds)
             predicted = self._predicted_newest(stamp, full)
             late = self._frames_since(stamp)
             if late > self._max_carry and not predicted:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from hypothesis import HealthCheck, given, settings
@@ -58,40 +60,43 @@ def _mutated(draw: st.DrawFn) -> str:
 _TEXT = st.lists(st.one_of(_LINE, _LINE_CSV, _mutated(), st.sampled_from(_REAL)), max_size=20).map("\n".join)
 
 
-def _write(text: str) -> Path:
-    d = Path(tempfile.mkdtemp())
-    p = d / "f.txt"
-    p.write_text(text)
-    return p
+@contextmanager
+def _written(text: str, name: str = "f.txt", encoding: str = "utf-8") -> Iterator[Path]:
+    """`text` in a file of a fresh directory, removed afterwards (hypothesis runs hundreds of examples)."""
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / name
+        p.write_text(text, encoding=encoding)
+        yield p
 
 
 @FAST
 @given(_TEXT)
 def test_4seasons_text_parsers_raise_only_fourseasons_errors(text: str) -> None:
-    p = _write(text)
-    for parse in (read_times, read_gnss_poses, read_transformations, read_imu):
-        try:
-            parse(p)
-        except FourSeasonsError:
-            pass
+    with _written(text) as p:
+        for parse in (read_times, read_gnss_poses, read_transformations, read_imu):
+            try:
+                parse(p)
+            except FourSeasonsError:
+                pass
 
 
 @FAST
 @given(_TEXT)
 def test_nmea_parser_skips_what_it_cannot_read(text: str) -> None:
-    fixes, skipped = read_nmea(_write(text), 1602074877.39)
+    with _written(text) as p:
+        fixes, skipped = read_nmea(p, 1602074877.39)
     assert skipped >= 0 and all(-90 <= f.lat_deg <= 90 for f in fixes)
 
 
 @FAST
 @given(_TEXT)
 def test_pairs_tum_and_mlad_readers_raise_only_evaluation_errors(text: str) -> None:
-    p = _write(text)
-    for parse in (read_pairs, read_tum, read_mlad):
-        try:
-            parse(p)
-        except EvaluationError:
-            pass
+    with _written(text) as p:
+        for parse in (read_pairs, read_tum, read_mlad):
+            try:
+                parse(p)
+            except EvaluationError:
+                pass
 
 
 _JSON = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan=False),
@@ -105,9 +110,8 @@ _JSON = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(), st.float
                  st.fixed_dictionaries({"format": st.just("cyberloc-map"), "schema_version": st.just(1),
                                         "geodetic_anchor": _JSON, "rig": _JSON, "arrays": _JSON}).map(json.dumps)))
 def test_map_manifests_fail_only_with_map_errors(text: str) -> None:
-    d = Path(tempfile.mkdtemp())
-    (d / MANIFEST).write_text(text, encoding="latin-1")
-    try:
-        MapStore.open(d)
-    except MapError:
-        pass
+    with _written(text, MANIFEST, "latin-1") as p:
+        try:
+            MapStore.open(p.parent)
+        except MapError:
+            pass

@@ -444,3 +444,20 @@ def test_an_unguided_keyframe_goes_on_to_the_next_map_when_the_most_similar_one_
     high = localize_keyframe(qf2, _favour(retrieve(qf2, maps2, CONFIG), "a2"), maps2, RIG,
                              replace(CONFIG, unguided_keyframe_stop_inliers=100_000), None)
     assert all(c.ok for c in high.candidates)
+
+
+def test_vlad_is_the_normalised_sum_of_residuals_to_the_nearest_centroid() -> None:
+    rng = np.random.default_rng(11)
+    centroids = rng.normal(size=(8, 16)).astype(np.float32)
+    d = rng.normal(size=(300, 16)).astype(np.float32)
+    out = np.zeros((8, 16))
+    for x in d:  # the definition, one descriptor at a time
+        k = int(np.argmin(((centroids - x) ** 2).sum(1)))
+        out[k] += x - centroids[k]
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+    v = np.sign(out.ravel()) * np.sqrt(np.abs(out.ravel()))
+    v /= np.linalg.norm(v)
+    got = vlad(d, VladVocabulary(centroids))
+    assert got.dtype == np.float32 and got.shape == (8 * 16,)
+    np.testing.assert_allclose(got, v, atol=1e-5)
+    assert not vlad(np.zeros((0, 16), np.float32), VladVocabulary(centroids)).any()

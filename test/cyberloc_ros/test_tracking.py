@@ -8,7 +8,7 @@ import pytest
 from cyberloc_ros.camera import PinholeCamera, StereoRig
 from cyberloc_ros.features import match_descriptor_groups, match_descriptor_groups_guided
 from cyberloc_ros.geometry import invert_transform
-from cyberloc_ros.tracking import KeyframeSchedule, MapTracker, TrackingConfig, TrackingError, seed_rows
+from cyberloc_ros.tracking import KeyframeSchedule, MapTracker, TrackingConfig, TrackingError, seed_rows, spread_rows
 
 W, H = 640, 360
 CAM = PinholeCamera(fx=400.0, fy=400.0, cx=320.0, cy=180.0, width=W, height=H)
@@ -153,6 +153,34 @@ def test_seed_rows_keep_one_row_per_query_keypoint_that_fits_the_pose() -> None:
     uv[3] = uv[1] + 0.5
     rows = seed_rows(uv, pts, camera, query_kp, np.eye(4), RIG, 3.0)
     assert rows.tolist() == [0, 1]
+
+
+def test_spread_rows_take_the_image_cells_in_turn_and_keep_the_order() -> None:
+    rng = np.random.default_rng(5)
+    crowd = np.c_[rng.uniform(0, 80, 200), rng.uniform(0, 45, 200)]  # one corner of the image, crowded
+    lone = np.array([[600.0, 300.0], [330.0, 20.0], [100.0, 340.0]])  # one pixel in each of three other cells
+    uv = np.r_[crowd, lone]
+    rows = spread_rows(uv, 20, W, H)
+    assert len(rows) == 20 and np.all(np.diff(rows) > 0)
+    assert {200, 201, 202} <= set(rows.tolist())  # every cell with pixels keeps some
+    assert rows[:17].tolist() == list(range(17))  # the crowded cell gives its first ones
+    assert spread_rows(uv, 500, W, H).tolist() == list(range(len(uv)))
+    assert len(spread_rows(np.zeros((0, 2)), 10, W, H)) == 0
+    with pytest.raises(TrackingError):
+        spread_rows(uv, -1, W, H)
+    with pytest.raises(TrackingError, match="real_time_max_seeds"):
+        TrackingConfig(real_time_max_seeds=5, min_inliers=15)
+
+
+def test_a_map_tracked_from_a_spread_subset_of_its_seeds_keeps_its_pose() -> None:
+    uvs, pts = _seeds(POSES[0], _frame(POSES[0])[0])
+    rows = [spread_rows(u, 40, W, H) for u in uvs]
+    tracker = MapTracker(["mapA"], RIG)
+    tracker.push(STAMPS[0], *_frame(POSES[0]))
+    tracker.reseed(STAMPS[0], {"mapA": ([u[r] for u, r in zip(uvs, rows)], [p[r] for p, r in zip(pts, rows)])})
+    c = tracker.push(STAMPS[1], *_frame(POSES[1])).candidates[0]
+    assert c.ok and 30 <= c.num_inliers <= 80
+    _assert_pose_close(c.world_from_cam0, POSES[1], metres=0.03, degrees=0.15)
 
 
 def test_guided_matching_with_an_unbounded_radius_equals_brute_force_matching() -> None:
