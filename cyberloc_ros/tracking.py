@@ -227,7 +227,8 @@ class OdometryAnchor:
 
 
 def check_against_keyframe(candidates: Sequence[Candidate], keyframe: OdometryAnchor, stamp_ns: int,
-                           odom_from_cam0: np.ndarray | None, config: TrackingConfig) -> tuple[list[Candidate], list[str]]:
+                           odom_from_cam0: np.ndarray | None, config: TrackingConfig
+                           ) -> tuple[list[Candidate], list[str]]:
     """(candidates, map ids whose tracks must go): a tracked pose that left `keyframe` (an anchor updated with
     keyframe results only) moved here by the odometry by more than ``max_deviation_m`` plus
     ``deviation_per_m`` per metre driven since then fails with the distance as its reason.
