@@ -205,6 +205,36 @@ def test_guided_matching_ignores_descriptor_matches_outside_the_radius() -> None
     assert m.tolist() == [[0, 0, 0], [2, 2, 0]]
 
 
+def test_guided_matching_over_many_image_cells_is_the_pairwise_definition() -> None:
+    rng = np.random.default_rng(21)
+    a = rng.random((400, 16)).astype(np.float32)
+    b = np.r_[a[:150] + rng.normal(0, 0.02, (150, 16)), rng.random((350, 16))].astype(np.float32)
+    b[7] = a[3]  # exact duplicate descriptors: d2 can be 0 (or -0)
+    uv_a = rng.uniform([0, 0], [W, H], (400, 2))
+    uv_b = np.r_[uv_a[:150] + rng.normal(0, 3, (150, 2)), rng.uniform([0, 0], [W, H], (350, 2))]
+    uv_b[rng.random(500) < 0.05] = np.nan
+    offsets, radius, ratio = np.array([0, 200, 500]), 25.0, 0.9
+    got = match_descriptor_groups_guided(a, uv_a, b, uv_b, offsets, radius, ratio, True)
+    group_of = np.searchsorted(offsets, np.arange(500), side="right") - 1
+    d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    near = np.linalg.norm(uv_a[:, None] - uv_b[None], axis=-1) <= radius  # NaN: never near
+    want = []
+    for i in range(400):
+        for g in range(2):
+            js = np.flatnonzero(near[i] & (group_of == g))
+            if not len(js):
+                continue
+            o = js[np.argsort(d2[i, js], kind="stable")]
+            if len(o) > 1 and not d2[i, o[0]] < ratio ** 2 * d2[i, o[1]] - 1e-6:
+                continue
+            j = o[0]
+            mates = np.flatnonzero(near[:, j])
+            if mates[np.argmin(d2[mates, j])] == i:
+                want.append([i, j, g])
+    want = sorted(want, key=lambda r: (r[2], r[0]))
+    assert len(want) > 100 and got.tolist() == want
+
+
 def test_keyframe_schedule_relocalizes_at_once_when_lost_and_skips_frames_without_odometry() -> None:
     sched = KeyframeSchedule(1.0)
     assert not sched.is_keyframe(100, eligible=False)  # the drive has odometry, this frame has none
