@@ -17,9 +17,9 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "node_environment", "run"]
 
 # Topic -> subscribers that must exist before replay starts (the collector adds one on images).
 READY_SUBSCRIPTIONS = {
@@ -33,7 +33,23 @@ READY_SUBSCRIPTIONS_TRACKING = READY_SUBSCRIPTIONS | {"/cam0/image_rect": 3, "/c
                                                       "/slam/odometry": 2, "/cyberloc/keyframes": 2,
                                                       "/cyberloc/keyframe_candidates": 1,
                                                       "/cyberloc/keyframe_inliers": 1}
-MALLOC_MMAP_THRESHOLD = 256 * 1024  # bytes; node processes (see run())
+MALLOC_MMAP_THRESHOLD = 256 * 1024  # bytes; node processes (see node_environment)
+
+
+def node_environment(base: Mapping[str, str]) -> dict[str, str]:
+    """The environment of the node (and replay) processes: `base` plus defaults the user's own settings override.
+
+    - ``MALLOC_MMAP_THRESHOLD_``: glibc raises its mmap threshold after freeing a large block, so later large
+      numpy temporaries (the matcher's distance matrices) stay on the heap and RSS ratchets up in steps; a
+      fixed threshold returns them to the OS at once.
+    - ``OPENBLAS_NUM_THREADS=1``: the graph's processes share the cores, and OpenBLAS's worker threads spin
+      while they wait for one (see the README's real-time figures).
+    """
+    env = dict(base)
+    env.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP_THRESHOLD))
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return env
+
 
 REPLAYED_TOPICS = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info", "/slam/odometry")
 
@@ -192,11 +208,7 @@ def run(args: argparse.Namespace) -> int:
     params = write_params_file(out / "params.yaml", _params(args))
     domain = _domain_id(args.domain_id)
     os.environ["ROS_DOMAIN_ID"] = str(domain)  # this process's context and every child use it
-    env = dict(os.environ)
-    # glibc raises its mmap threshold after freeing a large block, so later large numpy temporaries (the
-    # matcher's distance matrices) stay on the heap and RSS ratchets up in steps; a fixed threshold returns
-    # them to the OS at once. The user's own setting wins.
-    env.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP_THRESHOLD))
+    env = node_environment(os.environ)
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)
