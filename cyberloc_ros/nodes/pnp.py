@@ -71,6 +71,7 @@ from cyberloc_ros.localization import solve_candidates
 from cyberloc_ros.nodes.common import (
     PipelineNode,
     PIPELINE_ERRORS,
+    NodeConfigError,
     NodeInputError,
     RigFromInfos,
     StampSync,
@@ -291,6 +292,9 @@ class PnPNode(PipelineNode):
             self, "max_track_seeds", cfg.real_time_max_seeds or 0,
             "real time: a keyframe result seeds at most this many tracks per map and camera, spread over the "
             "image (the optical flow costs per track); <= 0: every correspondence that fits its pose"))
+        if 0 < max_seeds < cfg.min_inliers:
+            raise NodeConfigError(f"parameter 'max_track_seeds'={max_seeds}: a tracked pose needs {cfg.min_inliers} "
+                                  f"inliers; use at least {cfg.min_inliers}, or 0 to seed every correspondence")
         cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None,
                                           max_drift_m=drift if drift > 0 else None,
                                           real_time_tracked_poses=publish_tracked, carry_keyframe_poses=carry,

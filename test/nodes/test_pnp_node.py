@@ -25,7 +25,7 @@ from cyberloc_ros.localization import (  # noqa: E402
     match_to_maps,
     retrieve,
 )
-from cyberloc_ros.nodes.common import correspondences_to_table, retrieval_to_table  # noqa: E402
+from cyberloc_ros.nodes.common import NodeConfigError, correspondences_to_table, retrieval_to_table  # noqa: E402
 from cyberloc_ros.nodes.pnp import PnPNode  # noqa: E402
 from cyberloc_ros.session import load_session  # noqa: E402
 from cyberloc_ros.tables import (  # noqa: E402
@@ -345,6 +345,19 @@ def test_real_time_tracked_poses_are_not_published_by_default_but_still_tracked(
     rows = harness.got[CANDIDATES][s2]
     assert len(harness.got[CANDIDATE_INLIERS][s2]) == 0
     assert rows["ok"].sum() == node.diagnostics.counts["keyframe_poses_carried_by_odometry"]
+
+
+def test_real_time_a_late_keyframe_result_seeds_at_most_max_track_seeds_per_map_and_camera(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, _, _ = _late_keyframe_result(ros_context, executor, spin, frame, seeds=True, max_track_drift_m=0.0,
+                                       max_track_seeds=16)
+    counts = [node._tracker.num_tracks(m.map_id) for m in frame["maps"]]
+    assert 0 < max(counts) and all(n <= 2 * 16 for n in counts), counts  # cam0 + cam1, moved onto s1
+    with pytest.raises(NodeConfigError, match="max_track_seeds"):
+        PnPNode(context=ros_context, parameter_overrides=[Parameter("maps", value=frame["map_dirs"]),
+                                                          Parameter("tracking", value=True),
+                                                          Parameter("max_track_seeds", value=5)])
 
 
 def test_real_time_a_keyframe_due_while_one_is_outstanding_is_asked_for_the_newest_frame_once_its_result_is_in(
