@@ -384,29 +384,6 @@ def match_descriptor_groups(desc_a: np.ndarray, desc_b: np.ndarray, offsets: np.
     return np.concatenate(out).astype(np.int64) if out else empty
 
 
-def _pair_dots(a: np.ndarray, b: np.ndarray, ai: np.ndarray, bi: np.ndarray, uv_a: np.ndarray,
-               cell_px: float) -> np.ndarray:
-    """Dot products a[ai] . b[bi] of sparse pairs: the pairs of the a's in each `cell_px` square of the
-    image as one dense product of their distinct a's and b's (gathering two rows per pair moved more
-    memory than the arithmetic; on the demo's keyframes a cell four radii wide was 2-3x faster)."""
-    out = np.empty(len(ai), np.float32)
-    if not len(ai):
-        return out
-    if not np.isfinite(cell_px) or cell_px <= 0:
-        cell = np.zeros(len(ai), np.int64)
-    else:
-        c = np.floor(uv_a[ai] / cell_px).astype(np.int64)
-        c -= c.min(axis=0)
-        cell = c[:, 1] * (int(c[:, 0].max()) + 1) + c[:, 0]
-    order = np.argsort(cell, kind="stable")
-    bounds = np.flatnonzero(np.diff(cell[order])) + 1
-    for rows in np.split(order, bounds):
-        ua_, ia = np.unique(ai[rows], return_inverse=True)
-        ub_, ib = np.unique(bi[rows], return_inverse=True)
-        out[rows] = (a[ua_] @ b[ub_].T)[ia, ib]
-    return out
-
-
 def match_descriptor_groups_guided(desc_a: np.ndarray, uv_a: np.ndarray, desc_b: np.ndarray, uv_b: np.ndarray,
                                    offsets: np.ndarray, radius_px: float, ratio: float = 0.85,
                                    mutual: bool = True) -> np.ndarray:
@@ -442,10 +419,10 @@ def match_descriptor_groups_guided(desc_a: np.ndarray, uv_a: np.ndarray, desc_b:
     bi = vis[np.asarray(pairs["j"], np.int64)]
     a = np.asarray(desc_a, np.float32)
     b = np.asarray(desc_b, np.float32)
-    # Squared norms once per descriptor; the pairs' dot products from one small matrix product per image cell.
+    # Squared norms once per descriptor, one gathered dot product per pair.
     na = np.einsum("ij,ij->i", a, a)
     nb = np.einsum("ij,ij->i", b, b)
-    d2 = np.maximum(na[ai] + nb[bi] - 2.0 * _pair_dots(a, b, ai, bi, ua, 4.0 * float(radius_px)), 0.0)
+    d2 = np.maximum(na[ai] + nb[bi] - 2.0 * np.einsum("ij,ij->i", a[ai], b[bi]), 0.0)
     group = np.searchsorted(off, bi, side="right") - 1
     # Per (a, group): nearest and second-nearest b among the pairs, by one stable sort of an int64 key (as
     # np.lexsort, 3x faster): d2 >= 0, so its float bits (sign cleared for -0.0) sort as it does.
