@@ -39,12 +39,15 @@ MALLOC_MMAP_THRESHOLD = 256 * 1024  # bytes; node processes (see node_environmen
 def node_environment(base: Mapping[str, str]) -> dict[str, str]:
     """The environment of the node (and replay) processes: `base` plus defaults the user's own settings override.
 
-    ``MALLOC_MMAP_THRESHOLD_``: glibc raises its mmap threshold after freeing a large block, so later large
-    numpy temporaries (the matcher's distance matrices) stay on the heap and RSS ratchets up in steps; a fixed
-    threshold returns them to the OS at once.
+    - ``MALLOC_MMAP_THRESHOLD_``: glibc raises its mmap threshold after freeing a large block, so later large
+      numpy temporaries (the matcher's distance matrices) stay on the heap and RSS ratchets up in steps; a
+      fixed threshold returns them to the OS at once.
+    - ``OPENBLAS_NUM_THREADS=1``: the graph's processes share the cores, and OpenBLAS's worker threads spin
+      while they wait for one (the retrieval node's VLAD took 3 to 4 times as long with two; README).
     """
     env = dict(base)
     env.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP_THRESHOLD))
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
     return env
 
 

@@ -25,7 +25,8 @@ def test_rss_monitor_samples_every_process_at_the_instants_of_the_total() -> Non
     assert monitor.peak["total"] >= max(total for _, total in monitor.series) - 0.1
 
 
-def test_node_processes_get_a_fixed_mmap_threshold_unless_the_user_set_one() -> None:
-    assert node_environment({"PATH": "/bin"}) == {"PATH": "/bin", "MALLOC_MMAP_THRESHOLD_": str(MALLOC_MMAP_THRESHOLD)}
-    mine = {"MALLOC_MMAP_THRESHOLD_": "65536"}
-    assert node_environment(mine) == mine and mine == {"MALLOC_MMAP_THRESHOLD_": "65536"}  # a copy, not changed
+def test_node_processes_get_one_blas_thread_and_a_fixed_mmap_threshold_unless_the_user_set_them() -> None:
+    env = node_environment({"PATH": "/bin"})
+    assert env == {"PATH": "/bin", "OPENBLAS_NUM_THREADS": "1", "MALLOC_MMAP_THRESHOLD_": str(MALLOC_MMAP_THRESHOLD)}
+    mine = {"OPENBLAS_NUM_THREADS": "2", "MALLOC_MMAP_THRESHOLD_": "65536"}
+    assert node_environment(mine) == mine and mine == {"OPENBLAS_NUM_THREADS": "2", "MALLOC_MMAP_THRESHOLD_": "65536"}

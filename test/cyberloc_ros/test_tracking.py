@@ -205,7 +205,7 @@ def test_guided_matching_ignores_descriptor_matches_outside_the_radius() -> None
     assert m.tolist() == [[0, 0, 0], [2, 2, 0]]
 
 
-def test_guided_matching_over_many_image_cells_is_the_pairwise_definition() -> None:
+def test_guided_matching_is_the_pairwise_definition_over_groups_with_duplicate_descriptors() -> None:
     rng = np.random.default_rng(21)
     a = rng.random((400, 16)).astype(np.float32)
     b = np.r_[a[:150] + rng.normal(0, 0.02, (150, 16)), rng.random((350, 16))].astype(np.float32)
