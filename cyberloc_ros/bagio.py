@@ -21,6 +21,8 @@ from cyberloc_ros.geometry import GeodeticAnchor, GeometryError
 
 __all__ = [
     "ANCHOR_KEY",
+    "GEOREFERENCE_KEY",
+    "GROUND_TRUTH_TOPIC",
     "SOURCE_KEY",
     "SUPPORTED_STORAGE",
     "BagError",
@@ -30,6 +32,7 @@ __all__ = [
     "OpenBag",
     "TopicSummary",
     "bag_summary",
+    "decode_geodetic_anchor",
     "format_summary",
     "header_stamp_ns",
     "iter_raw_messages",
@@ -41,6 +44,10 @@ __all__ = [
 
 ANCHOR_KEY = "cyberloc.geodetic_anchor"
 SOURCE_KEY = "cyberloc.source"
+# JSON written by the converter for every bag: where the anchor came from ("recording", "given" or
+# null: a recording without GNSS has none of its own), the ground-truth pose count, the ECEF tie.
+GEOREFERENCE_KEY = "cyberloc.georeference"
+GROUND_TRUTH_TOPIC = "/ground_truth/pose"
 SUPPORTED_STORAGE: Mapping[str, str] = {"mcap": ".mcap", "sqlite3": ".db3"}
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _MCAP_OP_MESSAGE_INDEX = 0x07
@@ -100,7 +107,13 @@ class BagSummary:
     custom_data: Mapping[str, str] = field(default_factory=dict)
     geodetic_anchor: GeodeticAnchor | None = None
     source: Any = None
+    georeference: Any = None
     warnings: tuple[str, ...] = ()
+
+    @property
+    def ground_truth_poses(self) -> int:
+        """Messages on /ground_truth/pose (0 for a query converted from a recording without GNSS)."""
+        return next((t.count for t in self.topics if t.name == GROUND_TRUTH_TOPIC), 0)
 
     @property
     def duration_ns(self) -> int:
@@ -125,6 +138,7 @@ class BagSummary:
             "message_count": self.message_count, "topics": [t.to_dict() for t in self.topics],
             "custom_data": dict(self.custom_data),
             "geodetic_anchor": None if self.geodetic_anchor is None else self.geodetic_anchor.to_dict(),
+            "ground_truth_poses": self.ground_truth_poses, "georeference": self.georeference,
             "source": self.source, "warnings": list(self.warnings),
         }
 
@@ -418,22 +432,23 @@ def _scan_stats(bag: OpenBag) -> dict[str, list[int]]:
     return stats
 
 
-def _decode_custom(custom: Mapping[str, str], bag: Path) -> tuple[GeodeticAnchor | None, Any, list[str]]:
+def _decode_custom(custom: Mapping[str, str], bag: Path) -> tuple[GeodeticAnchor | None, Any, Any, list[str]]:
     warnings: list[str] = []
     anchor: GeodeticAnchor | None = None
-    source: Any = None
+    decoded: dict[str, Any] = {SOURCE_KEY: None, GEOREFERENCE_KEY: None}
     if ANCHOR_KEY in custom:
         try:
             anchor = _anchor_from_json(custom[ANCHOR_KEY], bag)
         except BagError as err:
             warnings.append(str(err))
-    if SOURCE_KEY in custom:
-        try:
-            source = json.loads(custom[SOURCE_KEY])
-        except json.JSONDecodeError:
-            source = custom[SOURCE_KEY]
-            warnings.append(f"custom_data {SOURCE_KEY} of {bag} is not JSON; shown as text")
-    return anchor, source, warnings
+    for key in decoded:
+        if key in custom:
+            try:
+                decoded[key] = json.loads(custom[key])
+            except json.JSONDecodeError:
+                decoded[key] = custom[key]
+                warnings.append(f"custom_data {key} of {bag} is not JSON; shown as text")
+    return anchor, decoded[SOURCE_KEY], decoded[GEOREFERENCE_KEY], warnings
 
 
 def _anchor_from_json(text: str, bag: Path) -> GeodeticAnchor:
@@ -444,6 +459,14 @@ def _anchor_from_json(text: str, bag: Path) -> GeodeticAnchor:
     except (json.JSONDecodeError, TypeError, KeyError, ValueError, GeometryError) as err:
         raise BagError(f"custom_data {ANCHOR_KEY} of {bag} is not a JSON object with finite lat_deg, "
                        f"lon_deg, height_m ({err!r}); {_CONVERT_HINT}") from err
+
+
+def decode_geodetic_anchor(custom_data: Mapping[str, str], bag: str | Path) -> GeodeticAnchor | None:
+    """The anchor in a bag's custom_data; None when the bag has none (a query without GNSS);
+    BagError naming `bag` when it is malformed."""
+    if ANCHOR_KEY not in custom_data:
+        return None
+    return _anchor_from_json(str(custom_data[ANCHOR_KEY]), Path(bag))
 
 
 def read_geodetic_anchor(path: str | Path) -> GeodeticAnchor:
@@ -487,7 +510,7 @@ def bag_summary(path: str | Path, *, use_index: bool = True) -> BagSummary:
             topics.append(TopicSummary(name=name, msgtype=bag.topics[name], count=n, first_ns=first, last_ns=last))
         firsts = [t.first_ns for t in topics if t.first_ns is not None]
         lasts = [t.last_ns for t in topics if t.last_ns is not None]
-        anchor, source, custom_warnings = _decode_custom(bag.custom_data, bag.path)
+        anchor, source, georeference, custom_warnings = _decode_custom(bag.custom_data, bag.path)
         compression = bag.info.get("compression_mode") or None
         if compression and bag.info.get("compression_format"):
             compression = f"{bag.info['compression_format']} ({compression})"
@@ -497,7 +520,7 @@ def bag_summary(path: str | Path, *, use_index: bool = True) -> BagSummary:
             compression=compression, start_ns=min(firsts) if firsts else None,
             end_ns=max(lasts) if lasts else None, message_count=sum(t.count for t in topics),
             topics=tuple(topics), custom_data=dict(bag.custom_data), geodetic_anchor=anchor, source=source,
-            warnings=tuple(warnings + custom_warnings))
+            georeference=georeference, warnings=tuple(warnings + custom_warnings))
 
 
 def _fmt_size(n: int) -> str:
@@ -539,8 +562,17 @@ def format_summary(summary: BagSummary) -> str:
     if summary.geodetic_anchor is not None:
         a = summary.geodetic_anchor
         lines.append(f"Geodetic anchor:   lat {a.lat_deg:.9f} deg, lon {a.lon_deg:.9f} deg, height {a.height_m:.3f} m")
+    elif ANCHOR_KEY not in summary.custom_data:
+        lines.append("Geodetic anchor:   none (the bag has no map frame of its own; the maps it is localized "
+                     "against define it)")
+    n_gt = summary.ground_truth_poses
+    lines.append(f"Ground truth:      {n_gt} poses on {GROUND_TRUTH_TOPIC}" if n_gt else
+                 f"Ground truth:      no ground truth (no {GROUND_TRUTH_TOPIC} poses); the bag can be localized, "
+                 "not evaluated")
     if summary.source is not None:
         lines.append(f"Source:            {json.dumps(summary.source, sort_keys=True)}")
+    if summary.georeference is not None:
+        lines.append(f"Georeference:      {json.dumps(summary.georeference, sort_keys=True)}")
     header = ("Topic", "Type", "Count", "First (s)", "Last (s)", "Hz")
     rows = [(t.name, t.msgtype, str(t.count),
              "-" if t.first_ns is None else f"{t.first_ns / 1e9:.6f}",
@@ -549,7 +581,7 @@ def format_summary(summary: BagSummary) -> str:
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     lines += ["", "Topic information:", "  " + _fmt_row(header, widths), "  " + "  ".join("-" * w for w in widths)]
     lines += ["  " + _fmt_row(r, widths) for r in rows]
-    other = {k: v for k, v in summary.custom_data.items() if k not in (ANCHOR_KEY, SOURCE_KEY)}
+    other = {k: v for k, v in summary.custom_data.items() if k not in (ANCHOR_KEY, SOURCE_KEY, GEOREFERENCE_KEY)}
     if other:
         lines += ["", "Custom data:"] + [f"  {k}: {v}" for k, v in sorted(other.items())]
     if summary.warnings:

@@ -672,6 +672,14 @@ def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig |
               overwrite: bool = False) -> MapBuildReport:
     """Build the retrieval database and the configured map kinds of one reference session."""
     cfg = config or MappingConfig()
+    if not session.has_ground_truth or session.anchor is None:
+        raise MappingError(f"session {session.name} (bag {session.bag_path}) has no ground-truth poses on "
+                           "/ground_truth/pose (a query converted from a recording without GNSS); a map needs "
+                           "them: build maps from bags converted from recordings whose GNSSPoses.txt has poses, and "
+                           "localize this bag against them with `cyberloc localize`")
+    if session.rig is None:
+        raise MappingError(f"session {session.name} (bag {session.bag_path}) was loaded without camera_info; "
+                           "a map needs the stereo images and their camera_info")
     key_ns = session.keyframes
     if len(key_ns) < 2:
         raise MappingError(f"session {session.name}: {len(key_ns)} keyframes with images and ground truth; "

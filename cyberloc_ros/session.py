@@ -2,16 +2,17 @@
 
 Used offline by mapping (reference sessions, with ground truth) and by the batch pipeline and
 evaluation. Images are decoded in one streaming pass; bad messages are skipped and counted.
+A query converted from a recording without GNSS has neither ground truth nor a geodetic anchor:
+it loads with an empty ``map_from_cam0_gt`` and ``anchor`` None (or the `anchor` asked for).
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cyberloc_ros.bagio import ANCHOR_KEY, open_bag
+from cyberloc_ros.bagio import GROUND_TRUTH_TOPIC, BagError, decode_geodetic_anchor, open_bag
 from cyberloc_ros.camera import StereoRig
 from cyberloc_ros.geometry import GeodeticAnchor, vio_interpolated_poses
 
@@ -20,7 +21,7 @@ __all__ = ["SessionData", "SessionError", "load_session"]
 IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
 INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
 ODOM_TOPIC = "/slam/odometry"
-GT_TOPIC = "/ground_truth/pose"
+GT_TOPIC = GROUND_TRUTH_TOPIC
 
 
 class SessionError(ValueError):
@@ -29,18 +30,27 @@ class SessionError(ValueError):
 
 @dataclass
 class SessionData:
-    """One session: per-frame stereo images, VIO (odom) and ground-truth (map) cam0 poses."""
+    """One session: per-frame stereo images, VIO (odom) and ground-truth (map) cam0 poses.
+
+    `anchor` is the map frame of the ground truth (None: a bag without GNSS, loaded without an
+    anchor); `rig` is None only when loaded without images from a bag without camera_info.
+    """
 
     name: str
     bag_path: Path
-    anchor: GeodeticAnchor
-    rig: StereoRig
+    anchor: GeodeticAnchor | None
+    rig: StereoRig | None
     frame_ns: np.ndarray  # (F,) frames with both images, ascending
     images0: dict[int, np.ndarray]
     images1: dict[int, np.ndarray]
     odom_from_cam0: dict[int, np.ndarray]
     map_from_cam0_gt: dict[int, np.ndarray]  # keyframes only
     skipped: list[tuple[str, int, str]] = field(default_factory=list)  # (topic, stamp, reason)
+
+    @property
+    def has_ground_truth(self) -> bool:
+        """True when the bag gave at least one ground-truth pose."""
+        return bool(self.map_from_cam0_gt)
 
     @property
     def keyframes(self) -> np.ndarray:
@@ -54,7 +64,11 @@ class SessionData:
 
 def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = True,
                  anchor: GeodeticAnchor | None = None) -> SessionData:
-    """Read a converted bag in one pass; `anchor` re-expresses ground truth in another map frame."""
+    """Read a converted bag in one pass; `anchor` re-expresses ground truth in another map frame.
+
+    A bag without a geodetic anchor loads when it has no ground truth to place (a query without
+    GNSS); ground-truth poses without an anchor are an error, since their map frame is unknown.
+    """
     from rosbags.typesys import Stores, get_typestore
 
     from msg_bridges import (
@@ -69,10 +83,13 @@ def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = T
     ts = get_typestore(Stores.ROS2_JAZZY)
     path = Path(bag)
     with open_bag(path) as b:
-        if ANCHOR_KEY not in b.custom_data:
-            raise SessionError(f"bag {path} has no {ANCHOR_KEY} in its metadata; convert it with `cyberloc convert`")
-        bag_anchor = GeodeticAnchor.from_dict(json.loads(b.custom_data[ANCHOR_KEY]))
-        wanted = [t for t in (*INFO_TOPICS, ODOM_TOPIC, GT_TOPIC, *(IMAGE_TOPICS if images else ())) if t in b.topics]
+        try:
+            bag_anchor = decode_geodetic_anchor(b.custom_data, path)
+        except BagError as exc:
+            raise SessionError(str(exc)) from exc
+        read_gt = ground_truth and GT_TOPIC in b.topics
+        wanted = [t for t in (*INFO_TOPICS, ODOM_TOPIC, *((GT_TOPIC,) if read_gt else ()),
+                              *(IMAGE_TOPICS if images else ())) if t in b.topics]
         if images and not all(t in b.topics for t in (*IMAGE_TOPICS, *INFO_TOPICS)):
             raise SessionError(f"bag {path} lacks stereo images or camera_info (has {sorted(b.topics)})")
         infos: dict[str, object] = {}
@@ -97,18 +114,23 @@ def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = T
                     im1[stamp] = np.array(image_to_numpy(m), copy=True)
                 elif msg.topic == ODOM_TOPIC:
                     odom[stamp] = odometry_to_record(m).parent_from_child
-                elif msg.topic == GT_TOPIC and ground_truth:
+                elif msg.topic == GT_TOPIC:
                     gt[stamp] = pose_to_transform(m.pose)
             except BridgeError as exc:
                 skipped.append((msg.topic, msg.log_time_ns, str(exc)))
     if not infos and images:
         raise SessionError(f"bag {path}: no camera_info message could be read")
-    try:
-        rig = camera_infos_to_stereo_rig(infos[INFO_TOPICS[0]], infos[INFO_TOPICS[1]])
-    except KeyError as exc:
-        raise SessionError(f"bag {path}: missing {exc.args[0]}") from exc
+    rig = None
+    if infos or images:
+        try:
+            rig = camera_infos_to_stereo_rig(infos[INFO_TOPICS[0]], infos[INFO_TOPICS[1]])
+        except KeyError as exc:
+            raise SessionError(f"bag {path}: missing {exc.args[0]}") from exc
     frames = np.array(sorted(set(im0) & set(im1)) if images else sorted(odom), np.int64)
-    if anchor is not None and anchor != bag_anchor:
+    if gt and bag_anchor is None:
+        raise SessionError(f"bag {path} has {len(gt)} {GT_TOPIC} poses but no cyberloc.geodetic_anchor in its "
+                           "metadata, so their map frame is unknown; re-create it with `cyberloc convert`")
+    if anchor is not None and bag_anchor is not None and anchor != bag_anchor:
         t = anchor.map_from_other(bag_anchor)
         gt = {k: t @ v for k, v in gt.items()}
     return SessionData(name=path.name, bag_path=path, anchor=anchor or bag_anchor, rig=rig, frame_ns=frames,

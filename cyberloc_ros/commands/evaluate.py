@@ -23,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the arguments of ``cyberloc evaluate``."""
     parser.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     parser.add_argument("--ground-truth", type=Path, required=True, metavar="QUERY_BAG",
-                        help="the query bag (its /ground_truth/pose keyframes are the reference)")
+                        help="the query bag, or a ground-truth bag of the query (`cyberloc convert --no-images` of "
+                             "a folder with its GNSSPoses.txt); its /ground_truth/pose keyframes are the reference")
 
 
 def write_run(run_dir: Path, result: Any, *, final: str = "PGBA", timings: dict[str, float] | None = None) -> None:
@@ -64,7 +65,14 @@ def write_run(run_dir: Path, result: Any, *, final: str = "PGBA", timings: dict[
 
 def evaluate_run(run_dir: Path, query_bag: Path) -> dict[str, Any]:
     """Recall tables of every method in `run_dir` against the query's ground truth; plots; returns the JSON."""
-    from cyberloc_ros.evaluation import evaluate_poses, format_recall_table, plot_errors, plot_trajectories, read_tum
+    from cyberloc_ros.evaluation import (
+        EvaluationError,
+        evaluate_poses,
+        format_recall_table,
+        plot_errors,
+        plot_trajectories,
+        read_tum,
+    )
     from cyberloc_ros.geometry import GeodeticAnchor
     from cyberloc_ros.session import load_session
 
@@ -72,11 +80,20 @@ def evaluate_run(run_dir: Path, query_bag: Path) -> dict[str, Any]:
     run_anchor = GeodeticAnchor.from_dict(report["geodetic_anchor"])
     gt_all = load_session(query_bag, images=False, anchor=run_anchor).map_from_cam0_gt
     if not gt_all:
-        raise ValueError(f"query bag {query_bag} has no /ground_truth/pose; it cannot be evaluated")
+        raise EvaluationError(
+            f"bag {query_bag} has no ground truth (no /ground_truth/pose poses: it was converted from a recording "
+            "without GNSS), so there is nothing to score the run against; pass --ground-truth a bag converted from "
+            "this query's recording with its GNSSPoses.txt poses (`cyberloc convert RECORDING --no-images --out "
+            "GT_BAG` works for a folder of times.txt, GNSSPoses.txt and Transformations.txt)")
     # Every frame the run was given counts (a frame without a pose is a miss); frames a run was
     # never given (--every N) are outside it.
     given = {int(f["stamp_ns"]) for f in report.get("frames", [])}
     gt = {k: v for k, v in gt_all.items() if not given or k in given}
+    if not gt:
+        raise EvaluationError(
+            f"none of the {len(given)} frames of {run_dir} has a ground-truth pose in {query_bag} (its "
+            f"{len(gt_all)} poses span stamps {min(gt_all)}..{max(gt_all)} ns), so there is nothing to score; pass "
+            "--ground-truth the ground-truth bag of the query this run localized")
     print(f"evaluated on {len(gt)} of {len(gt_all)} ground-truth frames (those the run was given)")
     methods: dict[str, dict[int, np.ndarray]] = {}
     mdir = run_dir / "methods"

@@ -49,11 +49,20 @@ def run(args: argparse.Namespace) -> int:
                                                    np.asarray(store.array("frames/map_from_cam0")))}
         else:
             ref = load_session(args.reference, images=False, anchor=anchor).map_from_cam0_gt
+            if not ref:
+                raise EvaluationError(f"reference bag {args.reference} has no /ground_truth/pose poses, so the "
+                                      "reference frames have no pose; pass --reference the reference session's map "
+                                      "or a bag converted from a recording with GNSSPoses.txt poses")
         est = mlad_relative_poses(pairs, ref, query)
         write_mlad(args.out, est)
         print(f"wrote {len(est)} of {len(pairs)} pairs to {args.out}")
         if args.ground_truth:
             gt = load_session(args.ground_truth, images=False, anchor=anchor).map_from_cam0_gt
+            if not gt:
+                raise EvaluationError(f"bag {args.ground_truth} has no ground truth (no /ground_truth/pose poses), so "
+                                      "there is nothing to score the export against; pass --ground-truth a bag "
+                                      "converted from the query's recording with its GNSSPoses.txt poses, or leave "
+                                      "--ground-truth out to export only")
             truth = mlad_relative_poses(pairs, ref, gt)
             metric = mlad_recall(est, truth)
             print(json.dumps({"pairs_scored": len(truth), "recall": metric}))

@@ -11,7 +11,13 @@ Topics (header stamps are the frame ids in ns; bag log time = header stamp):
 - ``/imu`` (sensor_msgs/Imu) and ``/gnss/fix`` (sensor_msgs/NavSatFix) when the inputs exist.
 
 The bag's ``metadata.yaml`` custom_data holds JSON under ``cyberloc.geodetic_anchor`` (the ENU
-origin of ``map``), ``cyberloc.ecef_from_odom`` and ``cyberloc.source``.
+origin of ``map``), ``cyberloc.ecef_from_odom``, ``cyberloc.georeference`` and ``cyberloc.source``.
+
+A recording without GNSS (header-only GNSSPoses.txt, no NMEA, identity or absent GNSS blocks in
+Transformations.txt; see ``datasets.fourseasons``) converts to a bag without ``/ground_truth/pose``,
+without ``cyberloc.geodetic_anchor`` and without ``cyberloc.ecef_from_odom`` (its odom frame is tied
+to nothing); ``cyberloc.georeference`` says so (``"geodetic_anchor": null``). Such a bag is a query:
+the maps it is localized against define the ``map`` frame. ``--anchor`` gives it an anchor anyway.
 """
 from __future__ import annotations
 
@@ -24,13 +30,14 @@ from typing import Any
 import numpy as np
 
 from cyberloc_ros import __version__
-from cyberloc_ros.bagio import ANCHOR_KEY, SOURCE_KEY
+from cyberloc_ros.bagio import ANCHOR_KEY, GEOREFERENCE_KEY, SOURCE_KEY
 from cyberloc_ros.datasets.fourseasons import FourSeasonsError, Recording, read_recording
 from cyberloc_ros.geometry import GeodeticAnchor
 
 __all__ = [
     "ANCHOR_KEY",
     "ECEF_FROM_ODOM_KEY",
+    "GEOREFERENCE_KEY",
     "SOURCE_KEY",
     "TOPICS",
     "ConvertConfig",
@@ -69,7 +76,7 @@ class ConvertConfig:
     duration_s: float | None = None
     images: bool = True
     interpolated_ground_truth: bool = False
-    anchor: GeodeticAnchor | None = None  # default: the recording's first ground-truth position
+    anchor: GeodeticAnchor | None = None  # default: the recording's first ground-truth position (none without GNSS)
     overwrite: bool = False
     progress: bool = True
 
@@ -81,16 +88,19 @@ class ConvertConfig:
 
 @dataclass(kw_only=True)
 class ConvertReport:
-    """What was written: per-topic counts, frames skipped with their reasons, the anchor."""
+    """What was written: per-topic counts, frames skipped with their reasons, the anchor (None: the
+    recording has no GNSS and none was given), and notes on what the recording lacks."""
 
     bag_path: Path
-    anchor: GeodeticAnchor
+    anchor: GeodeticAnchor | None
     counts: dict[str, int] = field(default_factory=dict)
     skipped_frames: list[tuple[int, str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
-        return {"bag": str(self.bag_path), "anchor": self.anchor.to_dict(), "counts": self.counts,
+        return {"bag": str(self.bag_path), "anchor": None if self.anchor is None else self.anchor.to_dict(),
+                "counts": self.counts, "notes": self.notes,
                 "skipped_frames": [{"frame_ns": ns, "reason": r} for ns, r in self.skipped_frames]}
 
 
@@ -124,7 +134,11 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
 
     cfg = config or ConvertConfig()
     out = Path(out_dir)
-    rec = read_recording(recording_dir, calibration_dir)
+    rec = read_recording(recording_dir, calibration_dir, require_sensors=cfg.images)
+    if not rec.has_ground_truth and (cfg.keyframes_only or cfg.interpolated_ground_truth):
+        flag = "--keyframes-only" if cfg.keyframes_only else "--interpolated-ground-truth"
+        raise ConvertError(f"{rec.path / 'GNSSPoses.txt'} has no poses, so {flag} has nothing to work from; "
+                           f"convert the recording without {flag}")
     frames = _select_frames(rec, cfg)
     if len(frames) == 0:
         raise ConvertError(f"{rec.path}: no frame in the window start={cfg.start_s} s duration={cfg.duration_s} s")
@@ -137,10 +151,19 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
     out.parent.mkdir(parents=True, exist_ok=True)
 
     anchor = cfg.anchor or rec.default_anchor()
-    map_from_odom = rec.map_from_world(anchor)
+    # Ground truth exists only with the tie to ECEF (read_recording checks it), hence with an anchor.
+    map_from_odom = rec.map_from_world(anchor) if anchor is not None and rec.ties_to_ecef else None
     typestore = get_typestore(Stores.ROS2_JAZZY)
     types = rosbags_types(typestore)
     report = ConvertReport(bag_path=out, anchor=anchor)
+    if not rec.has_ground_truth:
+        report.notes.append(f"{rec.path / 'GNSSPoses.txt'} has no poses: the bag has no /ground_truth/pose "
+                            "(it can be localized, not evaluated)")
+    if anchor is None:
+        report.notes.append("the recording has no GNSS (no tie to ECEF in Transformations.txt): the bag has no "
+                            "geodetic anchor; the maps it is localized against define the map frame")
+    if len(rec.vio) == 0:
+        report.notes.append(f"{rec.path / 'result.txt'} is absent or empty: the bag has no /slam/odometry")
     first, last = int(frames[0]), int(frames[-1])
 
     gt = rec.ground_truth
@@ -149,11 +172,13 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
     events: list[tuple[int, int, str, Any]] = []  # (stamp, order, topic, payload)
 
     for i in np.flatnonzero(gt_sel):
+        assert map_from_odom is not None  # ground truth implies the ECEF tie and an anchor
         events.append((int(gt.frame_ns[i]), 3, "/ground_truth/pose", map_from_odom @ gt.world_from_cam0[i]))
     if cfg.interpolated_ground_truth:
         all_gt, _ = rec.ground_truth_all_frames()
         sel = np.isin(all_gt.frame_ns, frames)
         for i in np.flatnonzero(sel):
+            assert map_from_odom is not None
             events.append((int(all_gt.frame_ns[i]), 4, "/ground_truth/pose_interpolated",
                            map_from_odom @ all_gt.world_from_cam0[i]))
     for ns in frames:
@@ -177,10 +202,20 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
         "keyframes_only": cfg.keyframes_only,
         "window_ns": [first, last],
         "odometry": "result.txt VIO of cam0 in the recording world frame (odom), metric (GNSS scale applied)",
-        "ground_truth": "GNSSPoses.txt keyframes (metric) in the map frame of cyberloc.geodetic_anchor",
+        "ground_truth": ("GNSSPoses.txt keyframes (metric) in the map frame of cyberloc.geodetic_anchor"
+                         if rec.has_ground_truth else None),
         "ground_truth_interpolated": ("every frame between keyframes: VIO motion from both neighbouring keyframes,"
                                       " blended by time" if cfg.interpolated_ground_truth else None),
-        "map_frame": "local ENU (x east, y north, z up) at the geodetic anchor",
+        "map_frame": ("local ENU (x east, y north, z up) at the geodetic anchor" if anchor is not None
+                      else "none of its own: the maps it is localized against define it"),
+    }
+    georeference = {
+        "geodetic_anchor": None if anchor is None else ("given" if cfg.anchor is not None else "recording"),
+        "ground_truth_poses": int(gt_sel.sum()),
+        "ecef_from_odom": rec.ties_to_ecef,
+        "gnss": {"gnss_poses": len(rec.ground_truth), "nmea_fixes": len(rec.gnss_fixes),
+                 "transformations_tie_to_ecef": rec.ties_to_ecef,
+                 "transformations_absent_blocks": list(rec.transformations.absent)},
     }
 
     used_topics = {e[2] for e in events}
@@ -206,8 +241,11 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
         raise AssertionError(topic)
 
     writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
-    writer.set_custom_data(ANCHOR_KEY, json.dumps(anchor.to_dict()))
-    writer.set_custom_data(ECEF_FROM_ODOM_KEY, json.dumps(rec.ecef_from_world.tolist()))
+    if anchor is not None:
+        writer.set_custom_data(ANCHOR_KEY, json.dumps(anchor.to_dict()))
+    if rec.ties_to_ecef:
+        writer.set_custom_data(ECEF_FROM_ODOM_KEY, json.dumps(rec.ecef_from_world.tolist()))
+    writer.set_custom_data(GEOREFERENCE_KEY, json.dumps(georeference))
     writer.set_custom_data(SOURCE_KEY, json.dumps(source))
     written_images = 0
     try:
@@ -233,6 +271,7 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
             except FourSeasonsError as exc:
                 report.skipped_frames.append((stamp, str(exc)))
                 continue
+            assert rec.rig is not None  # read_recording requires the calibration when images are converted
             infos = stereo_rig_to_camera_infos(rec.rig, stamp, CAMERA_FRAMES, types)
             for cam, img, info in zip(CAMERA_FRAMES, images, infos):
                 emit(f"/{cam}/image_rect", stamp, numpy_to_image(img, "mono8", stamp, cam, types))

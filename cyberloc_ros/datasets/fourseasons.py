@@ -10,6 +10,14 @@ Format facts (checked against real files, see the sample's PROVENANCE.md):
 - ``imu.txt`` (optional): ``timestamp_ns wx wy wz ax ay az`` (rad/s, m/s^2), ``#`` lines skipped.
 - ``septentrio.nmea`` (optional): NMEA 0183; ``$GPGGA`` fixes are used, sentences with a bad
   checksum are skipped and counted (the real file starts mid-sentence).
+
+A recording WITHOUT GNSS (a challenge query, a new drive without RTK) has a header-only
+``GNSSPoses.txt``, no ``septentrio.nmea`` and a ``Transformations.txt`` whose GNSS blocks are
+identity or absent. It reads with zero ground-truth poses and no tie to ECEF: it has no geodetic
+anchor of its own (the maps it is localized against define the ``map`` frame). The decisive test
+is geometric, not textual: the chain ``T_e_gpsw * inv(T_w_gpsw) * T_S_AS`` ties the world frame to
+ECEF only when it puts the world origin near the Earth's surface (identity blocks leave it at the
+Earth's centre). A recording with ground-truth poses must have that tie.
 """
 from __future__ import annotations
 
@@ -31,6 +39,7 @@ from cyberloc_ros.geometry import (
 
 __all__ = [
     "CAMERAS",
+    "GNSS_BLOCKS",
     "FourSeasonsError",
     "GnssFix",
     "ImuSamples",
@@ -48,6 +57,11 @@ IMAGE_WIDTH, IMAGE_HEIGHT = 800, 400
 # result.txt stamps carry 5 decimals (10 us); a VIO pose farther than this from a frame is no match.
 VIO_MATCH_TOLERANCE_NS = 2_000_000
 _TRANSFORM_NAMES = ("transform_S_AS", "TS_cam_imu", "transform_w_gpsw", "transform_gps_imu", "transform_e_gpsw")
+# Blocks that come from the GNSS alignment: a recording without GNSS may omit them (identity, scale 1).
+GNSS_BLOCKS = ("transform_S_AS", "transform_w_gpsw", "transform_gps_imu", "transform_e_gpsw", "GNSS scale")
+# The world origin of a georeferenced recording lies on the Earth's surface: between the polar radius
+# minus 500 km and the equatorial radius plus 500 km from its centre (any drive, any altitude).
+_EARTH_SHELL_M = (6_356_752.0 - 500_000.0, 6_378_137.0 + 500_000.0)
 
 
 class FourSeasonsError(ValueError):
@@ -76,12 +90,19 @@ class Transformations:
 
     transforms: dict[str, np.ndarray]
     gnss_scale: float
+    absent: tuple[str, ...] = ()  # GNSS_BLOCKS the file omits (read as identity / scale 1)
 
     @property
     def ecef_from_world(self) -> np.ndarray:
         """Rigid 4x4 transform from the recording's METRIC world frame (scale applied) to ECEF."""
         t = self.transforms
         return t["transform_e_gpsw"] @ invert_transform(t["transform_w_gpsw"]) @ t["transform_S_AS"]
+
+    @property
+    def ties_to_ecef(self) -> bool:
+        """True when the GNSS blocks put the world origin on the Earth's surface (identity blocks do not)."""
+        radius = float(np.linalg.norm(self.ecef_from_world[:3, 3]))
+        return _EARTH_SHELL_M[0] <= radius <= _EARTH_SHELL_M[1]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,7 +138,7 @@ class Recording:
 
     path: Path
     name: str
-    rig: StereoRig
+    rig: StereoRig | None  # None only for a ground-truth folder read with require_sensors=False
     frame_ns: np.ndarray  # (F,) int64, every frame of times.txt
     unix_time_s: np.ndarray  # (F,) float64
     exposure_ms: np.ndarray  # (F,) float64
@@ -134,8 +155,26 @@ class Recording:
         """4x4 transform from this recording's metric world frame to ECEF."""
         return self.transformations.ecef_from_world
 
-    def default_anchor(self) -> GeodeticAnchor:
-        """Geodetic anchor of a local ENU map frame: the first ground-truth cam0 position."""
+    @property
+    def has_ground_truth(self) -> bool:
+        """True when GNSSPoses.txt has at least one pose."""
+        return len(self.ground_truth) > 0
+
+    @property
+    def ties_to_ecef(self) -> bool:
+        """True when Transformations.txt ties the world frame to ECEF (see the module docstring)."""
+        return self.transformations.ties_to_ecef
+
+    @property
+    def has_gnss(self) -> bool:
+        """False for a recording without GNSS: no ground-truth pose, no NMEA fix and no tie to ECEF."""
+        return self.has_ground_truth or self.ties_to_ecef or bool(self.gnss_fixes)
+
+    def default_anchor(self) -> GeodeticAnchor | None:
+        """Geodetic anchor of a local ENU map frame: the first ground-truth cam0 position (the world
+        origin when GNSSPoses.txt is empty); None when the recording is not tied to ECEF."""
+        if not self.ties_to_ecef:
+            return None
         if len(self.ground_truth) == 0:
             origin = self.ecef_from_world[:3, 3]
         else:
@@ -206,9 +245,10 @@ def _int_token(path: Path, lineno: int, token: str) -> int:
     return int(token)
 
 
-def _pose(path: Path, lineno: int, t: list[float], q_xyzw: list[float], scale: float = 1.0) -> np.ndarray:
+def _pose(path: Path, lineno: int, t: list[float], q_xyzw: list[float], scale: float = 1.0, *,
+          normalize: bool = True) -> np.ndarray:
     try:
-        return transform_from_tq(np.asarray(t) * scale, np.asarray(q_xyzw), normalize=True)
+        return transform_from_tq(np.asarray(t) * scale, np.asarray(q_xyzw), normalize=normalize)
     except GeometryError as exc:
         raise FourSeasonsError(f"{path}:{lineno}: bad pose ({exc})") from exc
 
@@ -306,7 +346,12 @@ def read_vio(path: Path, frame_ns: np.ndarray, scale: float) -> KeyframePoses:
 
 
 def read_transformations(path: Path) -> Transformations:
-    """Parse ``Transformations.txt`` (all five transform blocks and the GNSS scale are required)."""
+    """Parse ``Transformations.txt``: five transform blocks and the GNSS scale.
+
+    ``TS_cam_imu`` is required; the GNSS_BLOCKS may be absent (a recording without GNSS) and then
+    read as identity and scale 1, listed in ``absent``. Quaternions must be unit (to the file's
+    6 digits): a block with a non-unit quaternion is malformed, not silently normalised.
+    """
     lines = _read_lines(path)
     blocks: dict[str, tuple[int, str]] = {}
     i = 0
@@ -324,19 +369,23 @@ def read_transformations(path: Path) -> Transformations:
         else:
             i += 1
     transforms: dict[str, np.ndarray] = {}
+    absent = tuple(name for name in GNSS_BLOCKS if name not in blocks)
     for name in _TRANSFORM_NAMES:
         if name not in blocks:
+            if name in GNSS_BLOCKS:
+                transforms[name] = np.eye(4)
+                continue
             raise FourSeasonsError(f"{path}: block '# {name}' is missing")
         lineno, text = blocks[name]
         vals = _floats(path, lineno, text, ",", 7)
-        transforms[name] = _pose(path, lineno, vals[:3], vals[3:])
-    if "GNSS scale" not in blocks:
-        raise FourSeasonsError(f"{path}: block '# GNSS scale' is missing")
-    lineno, text = blocks["GNSS scale"]
-    scale = _floats(path, lineno, text, ",", 1)[0]
-    if scale <= 0:
-        raise FourSeasonsError(f"{path}:{lineno}: GNSS scale must be positive, got {scale}")
-    return Transformations(transforms=transforms, gnss_scale=scale)
+        transforms[name] = _pose(path, lineno, vals[:3], vals[3:], normalize=False)
+    scale = 1.0
+    if "GNSS scale" in blocks:
+        lineno, text = blocks["GNSS scale"]
+        scale = _floats(path, lineno, text, ",", 1)[0]
+        if scale <= 0:
+            raise FourSeasonsError(f"{path}:{lineno}: GNSS scale must be positive, got {scale}")
+    return Transformations(transforms=transforms, gnss_scale=scale, absent=absent)
 
 
 def read_imu(path: Path) -> ImuSamples:
@@ -478,19 +527,51 @@ def find_calibration_dir(recording_dir: Path) -> Path | None:
     return None
 
 
-def read_recording(recording_dir: Path | str, calibration_dir: Path | str | None = None) -> Recording:
-    """Read every text and calibration file of one 4Seasons recording (images are loaded on demand)."""
+def _check_georeference(rdir: Path, transformations: Transformations, gt: KeyframePoses) -> None:
+    """Ground-truth poses are only usable through a tie to ECEF; refuse them without one."""
+    if len(gt) == 0:
+        return
+    tpath = rdir / "Transformations.txt"
+    if transformations.absent:
+        raise FourSeasonsError(
+            f"{tpath}: blocks {list(transformations.absent)} are missing, but {rdir / 'GNSSPoses.txt'} has "
+            f"{len(gt)} poses, which need them to reach ECEF; supply the recording's full Transformations.txt, or "
+            "blank GNSSPoses.txt to its header line to convert the recording as a query without ground truth")
+    if not transformations.ties_to_ecef:
+        radius = float(np.linalg.norm(transformations.ecef_from_world[:3, 3]))
+        raise FourSeasonsError(
+            f"{tpath}: the GNSS blocks (transform_e_gpsw, transform_w_gpsw, transform_S_AS) put the world origin "
+            f"{radius:.0f} m from the Earth's centre, so they do not tie the recording to ECEF (identity blocks?), "
+            f"but {rdir / 'GNSSPoses.txt'} has {len(gt)} poses; supply the recording's real Transformations.txt, or "
+            "blank GNSSPoses.txt to its header line to convert the recording as a query without ground truth")
+
+
+def read_recording(recording_dir: Path | str, calibration_dir: Path | str | None = None, *,
+                   require_sensors: bool = True) -> Recording:
+    """Read every text and calibration file of one 4Seasons recording (images are loaded on demand).
+
+    With ``require_sensors=False`` (a conversion without images, e.g. a ground-truth-only folder of
+    ``times.txt``, ``GNSSPoses.txt`` and ``Transformations.txt``) the calibration and ``result.txt``
+    may be absent: the recording then has no rig and no VIO.
+    """
     rdir = Path(recording_dir)
     if not rdir.is_dir():
         raise FourSeasonsError(f"{rdir}: recording folder does not exist")
     cdir = Path(calibration_dir) if calibration_dir is not None else find_calibration_dir(rdir)
-    if cdir is None:
+    if cdir is None and require_sensors:
         raise FourSeasonsError(f"{rdir}: no calibration folder found; pass --calibration CALIB_DIR")
-    rig = read_calibration(cdir)
+    rig = read_calibration(cdir) if cdir is not None else None
     frame_ns, unix, expo = read_times(rdir / "times.txt")
     transformations = read_transformations(rdir / "Transformations.txt")
-    gt = read_gnss_poses(rdir / "GNSSPoses.txt", transformations.gnss_scale)
-    vio = read_vio(rdir / "result.txt", frame_ns, transformations.gnss_scale)
+    # Without a GNSS scale block there is no scale to check the GNSSPoses lines against (and with
+    # poses, _check_georeference refuses the recording with the reason).
+    expected_scale = None if "GNSS scale" in transformations.absent else transformations.gnss_scale
+    gt = read_gnss_poses(rdir / "GNSSPoses.txt", expected_scale)
+    _check_georeference(rdir, transformations, gt)
+    if require_sensors or (rdir / "result.txt").exists():
+        vio = read_vio(rdir / "result.txt", frame_ns, transformations.gnss_scale)
+    else:
+        vio = KeyframePoses(frame_ns=np.zeros(0, np.int64), world_from_cam0=np.zeros((0, 4, 4)))
     missing = set(gt.frame_ns.tolist()) - set(frame_ns.tolist())
     if missing:
         raise FourSeasonsError(f"{rdir / 'GNSSPoses.txt'}: {len(missing)} keyframe stamps are not in times.txt "

@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from blindtools import identity_gnss_transforms, make_blind_recording
 from cyberloc_ros.datasets.fourseasons import (
+    GNSS_BLOCKS,
     FourSeasonsError,
     read_calibration,
     read_recording,
@@ -215,3 +217,85 @@ def test_world_to_map_transform_is_rigid(sample) -> None:
     t = sample.map_from_world(sample.default_anchor())
     np.testing.assert_allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-9)
     np.testing.assert_allclose(invert_transform(t) @ t, np.eye(4), atol=1e-9)
+
+
+def _blind_copy(fourseasons_sample: Path, tmp_path: Path) -> Path:
+    shutil.copytree(fourseasons_sample / "calibration", tmp_path / "calibration")
+    return make_blind_recording(fourseasons_sample / REC, tmp_path / REC)
+
+
+def _drop_blocks(path: Path, names: tuple[str, ...]) -> None:
+    """Remove the named '# name' blocks (header and value line) from a Transformations.txt."""
+    lines, out, skip = path.read_text().splitlines(), [], False
+    for line in lines:
+        if line.startswith("#"):
+            skip = line.lstrip("#").split(":")[0].strip() in names
+        if not skip:
+            out.append(line)
+    path.write_text("\n".join(out) + "\n")
+
+
+def test_a_recording_without_gnss_reads_with_no_ground_truth_no_tie_to_ecef_and_no_anchor(
+        fourseasons_sample: Path, tmp_path: Path) -> None:
+    rec = _blind_copy(fourseasons_sample, tmp_path)
+    r = read_recording(rec, tmp_path / "calibration")
+    assert len(r.ground_truth) == 0 and r.gnss_fixes == () and not r.has_ground_truth
+    assert not r.ties_to_ecef and not r.has_gnss
+    assert r.default_anchor() is None
+    # the sensors are untouched: every VIO pose, metric with the file's scale
+    full = read_recording(fourseasons_sample / REC, fourseasons_sample / "calibration")
+    np.testing.assert_array_equal(r.vio.frame_ns, full.vio.frame_ns)
+    np.testing.assert_array_equal(r.vio.world_from_cam0, full.vio.world_from_cam0)
+    assert full.has_gnss and full.ties_to_ecef and full.has_ground_truth
+
+
+def test_a_recording_without_gnss_may_omit_every_gnss_block(fourseasons_sample: Path, tmp_path: Path) -> None:
+    rec = _blind_copy(fourseasons_sample, tmp_path)
+    _drop_blocks(rec / "Transformations.txt", GNSS_BLOCKS)
+    r = read_recording(rec, tmp_path / "calibration")
+    assert r.transformations.absent == GNSS_BLOCKS and r.transformations.gnss_scale == 1.0
+    assert not r.ties_to_ecef and r.default_anchor() is None
+    first = [float(v) for v in (rec / "result.txt").read_text().splitlines()[0].split()]
+    np.testing.assert_allclose(r.vio.world_from_cam0[0, :3, 3], first[1:4], atol=1e-12)  # scale 1: the VIO's units
+
+
+def test_ground_truth_without_a_tie_to_ecef_is_refused_naming_transformations(fourseasons_sample: Path,
+                                                                               tmp_path: Path) -> None:
+    rec = _copy_recording(fourseasons_sample, tmp_path)
+    tfile = rec / "Transformations.txt"
+    real = tfile.read_text()
+    tfile.write_text(identity_gnss_transforms(real))
+    with pytest.raises(FourSeasonsError, match=r"Transformations\.txt: .* do not tie the recording to ECEF.*"
+                                               r"GNSSPoses\.txt has 2874 poses.*blank GNSSPoses\.txt"):
+        read_recording(rec, tmp_path / "calibration")
+    tfile.write_text(real)
+    _drop_blocks(tfile, ("transform_e_gpsw",))
+    with pytest.raises(FourSeasonsError, match=r"Transformations\.txt: blocks \['transform_e_gpsw'\] are missing"):
+        read_recording(rec, tmp_path / "calibration")
+    tfile.write_text(real)
+    _drop_blocks(tfile, ("TS_cam_imu",))  # not a GNSS block: required with or without GNSS
+    with pytest.raises(FourSeasonsError, match=r"block '# TS_cam_imu' is missing"):
+        read_recording(rec, tmp_path / "calibration")
+
+
+@pytest.mark.parametrize("gnss", [True, False], ids=["with-gnss", "without-gnss"])
+@pytest.mark.parametrize(
+    ("block_line", "values", "message"),
+    [
+        (2, "0,0,0,nan,0,0,1", r"Transformations\.txt:2: non-finite value"),
+        (8, "0,0,0,0,0,0.5,0.5", r"Transformations\.txt:8: bad pose .*norm 0\.707107, expected 1"),
+        (14, "0,0,0,0,0,0,0", r"Transformations\.txt:14: bad pose .*zero norm"),
+        (17, "nan", r"Transformations\.txt:17: non-finite value"),
+    ],
+    ids=["nan-translation", "non-unit-quaternion", "zero-quaternion", "nan-scale"],
+)
+def test_a_malformed_transformations_file_is_an_error_naming_file_and_line_with_or_without_gnss(
+        fourseasons_sample: Path, tmp_path: Path, gnss: bool, block_line: int, values: str, message: str) -> None:
+    rec = _copy_recording(fourseasons_sample, tmp_path) if gnss else _blind_copy(fourseasons_sample, tmp_path)
+    tfile = rec / "Transformations.txt"
+    lines = tfile.read_text().splitlines()
+    assert lines[block_line - 2].startswith("#")  # the value line of a block
+    lines[block_line - 1] = values
+    tfile.write_text("\n".join(lines) + "\n")
+    with pytest.raises(FourSeasonsError, match=message):
+        read_recording(rec, tmp_path / "calibration")
