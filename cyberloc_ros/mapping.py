@@ -674,7 +674,7 @@ def build_map(session: SessionData, out_dir: Path | str, config: MappingConfig |
     cfg = config or MappingConfig()
     if not session.has_ground_truth or session.anchor is None:
         raise MappingError(f"session {session.name} (bag {session.bag_path}) has no ground-truth poses on "
-                           "/ground_truth/pose (a query converted from a recording without GNSS); a map needs "
+                           "/ground_truth/pose (a query without GNSS, or loaded with ground_truth=False); a map needs "
                            "them: build maps from bags converted from recordings whose GNSSPoses.txt has poses, and "
                            "localize this bag against them with `cyberloc localize`")
     if session.rig is None:

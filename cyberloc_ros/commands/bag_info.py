@@ -1,4 +1,4 @@
-"""``cyberloc bag-info BAG [--json]``: what a bag holds (topics, counts, stamps, rates, anchor)."""
+"""``cyberloc bag-info BAG [--json]``: what a bag holds (topics, counts, stamps, rates, anchor, ground truth)."""
 from __future__ import annotations
 
 import argparse

@@ -137,6 +137,23 @@ def test_read_geodetic_anchor_decodes_the_converter_json(bag, tmp_path: Path) ->
         read_geodetic_anchor(tmp_path / "no_anchor")
 
 
+def test_summary_counts_ground_truth_poses_and_says_when_there_are_none_or_no_anchor(bag, tmp_path: Path) -> None:
+    s = bag_summary(bag.path)
+    assert s.ground_truth_poses == bag.counts()["/ground_truth/pose"] == 3
+    text = format_summary(s)
+    assert "Ground truth:      3 poses on /ground_truth/pose" in text and "Geodetic anchor:   lat" in text
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    records = [(m.topic, m.msgtype, m.log_time_ns, ts.deserialize_cdr(m.data, m.msgtype)) for m in bag.messages
+               if m.topic != "/ground_truth/pose"]
+    blind = write_bag(tmp_path / "blind", records, custom_data={})
+    s = bag_summary(blind.path)
+    assert s.ground_truth_poses == 0 and s.geodetic_anchor is None and s.to_dict()["ground_truth_poses"] == 0
+    text = format_summary(s)
+    assert "Ground truth:      no ground truth" in text and "Geodetic anchor:   none" in text
+
+
 def test_format_summary_shows_one_row_per_topic_with_count_and_rate(bag) -> None:
     text = format_summary(bag_summary(bag.path))
     assert "Storage id:        mcap" in text

@@ -9,7 +9,15 @@ import cv2
 import numpy as np
 import pytest
 
-from cyberloc_ros.datasets.convert import ANCHOR_KEY, ConvertConfig, ConvertError, convert_recording
+from blindtools import make_blind_recording
+from cyberloc_ros.datasets.convert import (
+    ANCHOR_KEY,
+    ECEF_FROM_ODOM_KEY,
+    GEOREFERENCE_KEY,
+    ConvertConfig,
+    ConvertError,
+    convert_recording,
+)
 from cyberloc_ros.datasets.fourseasons import read_recording
 from cyberloc_ros.geometry import GeodeticAnchor, transform_from_tq
 
@@ -209,3 +217,116 @@ def test_a_synthetic_recording_converts_and_reads_back_matching_its_inputs(synth
         q, t = msg.pose.orientation, msg.pose.position
         got = transform_from_tq([t.x, t.y, t.z], [q.x, q.y, q.z, q.w])
         np.testing.assert_allclose(got, map_from_scene @ truth[ns], atol=1e-5)
+
+
+def _raw_by_topic(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
+    from cyberloc_ros.bagio import iter_raw_messages
+
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    for m in iter_raw_messages(bag):
+        out.setdefault(m.topic, []).append((m.log_time_ns, m.data))
+    return out
+
+
+def test_a_recording_without_gnss_converts_its_sensors_without_ground_truth_or_anchor(mini: Path,
+                                                                                       tmp_path: Path) -> None:
+    blind = make_blind_recording(mini, tmp_path / "blind" / REC)
+    calib = mini.parent / "calibration"
+    report = convert_recording(blind, calib, tmp_path / "blind_bag", ConvertConfig(progress=False))
+    convert_recording(mini, calib, tmp_path / "gnss_bag", ConvertConfig(progress=False))
+    assert report.anchor is None and report.to_dict()["anchor"] is None
+    assert any("no /ground_truth/pose" in n for n in report.notes) and any("no geodetic anchor" in n
+                                                                             for n in report.notes)
+    msgs, types, custom = _read_rosbags(tmp_path / "blind_bag")
+    assert set(types) == {"/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info",
+                          "/slam/odometry"}
+    assert ANCHOR_KEY not in custom and ECEF_FROM_ODOM_KEY not in custom
+    geo = json.loads(custom[GEOREFERENCE_KEY])
+    assert geo["geodetic_anchor"] is None and geo["ground_truth_poses"] == 0 and geo["ecef_from_odom"] is False
+    assert geo["gnss"] == {"gnss_poses": 0, "nmea_fixes": 0, "transformations_tie_to_ecef": False,
+                           "transformations_absent_blocks": []}
+    # Every sensor message is byte for byte the one of the same recording with its GNSS.
+    blind_raw, gnss_raw = _raw_by_topic(tmp_path / "blind_bag"), _raw_by_topic(tmp_path / "gnss_bag")
+    assert set(gnss_raw) - set(blind_raw) == {"/ground_truth/pose", "/gnss/fix"}
+    for topic, messages in blind_raw.items():
+        assert messages == gnss_raw[topic], topic
+    assert len(blind_raw["/cam0/image_rect"]) == N_FRAMES
+    # The GNSS bag records where its anchor came from.
+    gnss_geo = json.loads(_read_rosbags(tmp_path / "gnss_bag")[2][GEOREFERENCE_KEY])
+    assert gnss_geo["geodetic_anchor"] == "recording" and gnss_geo["ecef_from_odom"] is True
+    assert gnss_geo["ground_truth_poses"] == len(read_recording(mini, calib).ground_truth) > 0
+
+
+def test_a_recording_without_gnss_takes_a_given_anchor_and_still_has_no_ground_truth(mini: Path,
+                                                                                     tmp_path: Path) -> None:
+    blind = make_blind_recording(mini, tmp_path / "blind" / REC)
+    given = GeodeticAnchor(lat_deg=48.19, lon_deg=11.6, height_m=520.0)
+    report = convert_recording(blind, mini.parent / "calibration", tmp_path / "bag",
+                               ConvertConfig(progress=False, anchor=given))
+    msgs, types, custom = _read_rosbags(tmp_path / "bag")
+    assert report.anchor == given == GeodeticAnchor.from_dict(json.loads(custom[ANCHOR_KEY]))
+    assert "/ground_truth/pose" not in types and ECEF_FROM_ODOM_KEY not in custom
+    assert json.loads(custom[GEOREFERENCE_KEY])["geodetic_anchor"] == "given"
+
+
+def test_ground_truth_options_on_a_recording_without_gnss_are_refused_naming_gnss_poses(mini: Path,
+                                                                                       tmp_path: Path) -> None:
+    blind = make_blind_recording(mini, tmp_path / "blind" / REC)
+    for cfg, flag in ((ConvertConfig(progress=False, keyframes_only=True), "--keyframes-only"),
+                      (ConvertConfig(progress=False, interpolated_ground_truth=True), "--interpolated-ground-truth")):
+        with pytest.raises(ConvertError, match=rf"GNSSPoses\.txt has no poses, so {flag} has nothing"):
+            convert_recording(blind, mini.parent / "calibration", tmp_path / "bag", cfg)
+        assert not (tmp_path / "bag").exists()
+
+
+def test_the_cli_converts_a_blind_recording_and_bag_info_says_it_has_no_ground_truth(
+        fourseasons_sample: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cyberloc_ros.cli import main
+
+    shutil.copytree(fourseasons_sample / "calibration", tmp_path / "calibration")
+    blind = make_blind_recording(fourseasons_sample / REC, tmp_path / REC)
+    assert main(["convert", str(blind), "--out", str(tmp_path / "bag"), "--no-images", "--quiet",
+                 "--duration", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "anchor none (no GNSS)" in out and "/ground_truth/pose" not in out.split("note:")[0]
+    assert main(["bag-info", str(tmp_path / "bag")]) == 0
+    info = capsys.readouterr().out
+    assert "Ground truth:      no ground truth" in info and "Geodetic anchor:   none" in info
+    assert main(["bag-info", str(tmp_path / "bag"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["ground_truth_poses"] == 0 and doc["geodetic_anchor"] is None
+    assert doc["georeference"]["geodetic_anchor"] is None
+    assert [t["name"] for t in doc["topics"]] == ["/slam/odometry"] and doc["topics"][0]["count"] > 80
+    # --anchor still works, and the GNSS sample itself says how much ground truth it has
+    assert main(["convert", str(blind), "--out", str(tmp_path / "anchored"), "--no-images", "--quiet",
+                 "--duration", "3", "--anchor", "48.19,11.6,520"]) == 0
+    assert '"lat_deg": 48.19' in capsys.readouterr().out
+    assert main(["convert", str(fourseasons_sample / REC), "--calibration", str(tmp_path / "calibration"),
+                 "--out", str(tmp_path / "gnss"), "--no-images", "--quiet", "--duration", "2"]) == 0
+    capsys.readouterr()
+    assert main(["bag-info", str(tmp_path / "gnss")]) == 0
+    assert "poses on /ground_truth/pose" in capsys.readouterr().out
+
+
+def test_a_ground_truth_only_folder_converts_without_images_calibration_or_odometry(
+        fourseasons_sample: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cyberloc_ros.cli import main
+
+    folder = tmp_path / "query_ground_truth"
+    folder.mkdir()
+    for name in ("times.txt", "GNSSPoses.txt", "Transformations.txt"):
+        shutil.copy(fourseasons_sample / REC / name, folder / name)
+    window = {"progress": False, "images": False, "duration_s": 3.0}
+    report = convert_recording(folder, None, tmp_path / "gt_bag", ConvertConfig(**window))
+    assert list(report.counts) == ["/ground_truth/pose"] and report.counts["/ground_truth/pose"] >= 10
+    assert report.anchor is not None
+    assert any("no /slam/odometry" in n for n in report.notes)
+    # the same poses as from the full recording
+    full = convert_recording(fourseasons_sample / REC, fourseasons_sample / "calibration", tmp_path / "full_bag",
+                             ConvertConfig(**window))
+    assert full.anchor == report.anchor
+    gt = _raw_by_topic(tmp_path / "gt_bag")["/ground_truth/pose"]
+    assert gt == _raw_by_topic(tmp_path / "full_bag")["/ground_truth/pose"]
+    # with images asked for, the missing calibration is the error
+    assert main(["convert", str(folder), "--out", str(tmp_path / "with_images"), "--quiet"]) == 2
+    assert "no calibration folder found" in capsys.readouterr().err

@@ -75,7 +75,7 @@ def test_the_precise_preset_is_centimetre_level_against_the_renderer_geometry(
 
 def test_a_bag_without_ground_truth_cannot_be_mapped(synthetic_tiny: dict[str, Any], tmp_path: Path) -> None:
     session = load_session(synthetic_tiny["bags"][synthetic_tiny["query"]], ground_truth=False)
-    with pytest.raises(MappingError, match="keyframes with images and ground truth"):
+    with pytest.raises(MappingError, match="has no ground-truth poses on /ground_truth/pose .* a map needs them"):
         build_map(session, tmp_path / "m", MappingConfig(progress=False))
 
 
