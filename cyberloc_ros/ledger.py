@@ -108,15 +108,17 @@ class FrameLedger:
             base = self.__dict__["_base"] = {}
         return base
 
+    # The collector's thread adds entries while the run's thread counts them: count over a copy of the
+    # values (one C-level step), so the dict never changes size under an iteration.
     @property
     def received(self) -> int:
         """Frames whose image was seen."""
-        return sum(1 for e in self.entries.values() if e.image_wall_s is not None)
+        return sum(1 for e in list(self.entries.values()) if e.image_wall_s is not None)
 
     @property
     def finished(self) -> int:
         """Frames the graph finished."""
-        return sum(1 for e in self.entries.values() if e.done_wall_s is not None or e.pose_wall_s is not None)
+        return sum(1 for e in list(self.entries.values()) if e.done_wall_s is not None or e.pose_wall_s is not None)
 
     def poses(self) -> dict[int, np.ndarray]:
         """map_from_cam0 of every localized frame."""

@@ -22,6 +22,8 @@ __all__ = [
     "CANDIDATE_INLIERS",
     "CORRESPONDENCES",
     "CORRESPONDENCE_DTYPE",
+    "DIAGNOSTICS",
+    "DIAGNOSTICS_QOS_DEPTH",
     "FAILURE_CODES",
     "FEATURES",
     "FRAME_DONE",
@@ -32,11 +34,14 @@ __all__ = [
     "KEYFRAME_DTYPE",
     "KIND_CODES",
     "POSE",
+    "POSE_ODOMETRY",
+    "POSE_PATH",
     "RETRIEVAL",
     "RETRIEVAL_DTYPE",
     "SELECTED",
     "SELECTED_DTYPE",
     "SELECTED_INLIERS",
+    "TABLE_QOS_DEPTH",
     "TRACKS",
     "TRACK_DTYPE",
     "TableError",
@@ -69,6 +74,14 @@ CANDIDATE_INLIERS = "/cyberloc/candidate_inliers"
 SELECTED = "/cyberloc/selected"
 SELECTED_INLIERS = "/cyberloc/selected_inliers"
 POSE = "/cyberloc/pose"
+# The refiner's other outputs for the user: the same poses as nav_msgs/Odometry and the drive's nav_msgs/Path
+POSE_ODOMETRY = "/cyberloc/odometry"
+POSE_PATH = "/cyberloc/path"
+DIAGNOSTICS = "/diagnostics"  # every node's diagnostic_msgs/DiagnosticArray
+# KEEP_LAST depths of the RELIABLE, VOLATILE topics: tables and the refiner's outputs (node parameter
+# table_qos_depth), and /diagnostics
+TABLE_QOS_DEPTH = 20
+DIAGNOSTICS_QOS_DEPTH = 10
 # Tracking mode: the pnp node asks for a frame's full localization, with its tracked prior pose per map
 KEYFRAMES = "/cyberloc/keyframes"
 # ... and the matcher answers with the keyframe's full candidates (tables as /cyberloc/candidates)

@@ -32,7 +32,7 @@ def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
     run = tmp_path / "run"
     code = main(["localize", "--maps", *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(run),
-                 "--single-process", *{"tracking": [], "no-tracking": ["--no-tracking"],
+                 "--single-process", "--isolated", *{"tracking": [], "no-tracking": ["--no-tracking"],
                                        "cam0-only-keyframes": ["--keyframe-cameras", "cam0"]}[mode]])
     assert code == 0
     report = json.loads((run / "report.json").read_text())
@@ -62,7 +62,8 @@ def test_multi_process_graph_smoke_run_with_every_third_frame(synthetic_tiny: di
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
     run = tmp_path / "run"
     out = subprocess.run([sys.executable, "-m", "cyberloc_ros.cli", "localize", "--maps",
-                          *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(run), "--every", "3"],
+                          *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(run), "--every", "3",
+                          "--isolated"],
                          capture_output=True, text=True, timeout=600, env=dict(os.environ))
     assert out.returncode == 0, out.stdout + out.stderr
     report = json.loads((run / "report.json").read_text())

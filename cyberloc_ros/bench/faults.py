@@ -355,7 +355,7 @@ def judge_run(row: FaultRow, run: Path, bag: Path, code: int, output: str, *,
 
 def _localize_args(maps: Sequence[Path], bag: Path, run: Path, extra: Sequence[str] = ()) -> list[str]:
     return ["localize", "--maps", *map(str, maps), "--bag", str(bag), "--out", str(run), "--stall-timeout", "20",
-            *extra]
+            "--isolated", *extra]
 
 
 def run_bag_scenario(sc: BagScenario, src: Path, maps: Sequence[Path], work: Path, *,

@@ -19,7 +19,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-__all__ = ["TARGETS", "format_markdown", "run_graph_benchmark"]
+__all__ = ["TARGETS", "evaluate_graph_run", "format_markdown", "run_graph_benchmark", "streamed_sigma_coverage"]
 
 # The issue's "done when" figures.
 TARGETS = {"fps_min": 5.0, "latency_p95_s_max": 0.5, "rss_total_mb_max": 3 * 1024.0,
@@ -30,7 +30,7 @@ def _run_localize(map_dirs: Sequence[Path], bag: Path, run_dir: Path, rate: floa
                   stall_timeout_s: float, tracking: bool = True) -> tuple[int, float]:
     cmd = [sys.executable, "-m", "cyberloc_ros.cli", "localize", "--maps", *map(str, map_dirs), "--bag", str(bag),
            "--out", str(run_dir), "--rate", str(rate), "--every", str(every),
-           "--stall-timeout", str(stall_timeout_s), *([] if tracking else ["--no-tracking"])]
+           "--stall-timeout", str(stall_timeout_s), "--isolated", *([] if tracking else ["--no-tracking"])]
     run_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with (run_dir.parent / "localize.log").open("w") as log:
@@ -48,15 +48,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     was given, or full localization of each), and with `full_batch` also full per-frame
     localization of the ground-truth frames. The streamed poses must be within 2 points of both.
     """
-    from dataclasses import replace
-
     from cyberloc_ros.bagio import bag_summary
-    from cyberloc_ros.evaluation import evaluate_poses, read_tum
-    from cyberloc_ros.geometry import GeodeticAnchor
-    from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
-    from cyberloc_ros.pipeline import BatchConfig, run_batch
-    from cyberloc_ros.session import load_session
-    from cyberloc_ros.tracking import TrackingConfig
 
     out_dir.mkdir(parents=True, exist_ok=True)
     run_dir = out_dir / "run"
@@ -65,24 +57,57 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     load_after = os.getloadavg()
     if not (run_dir / "report.json").is_file():
         raise RuntimeError(f"cyberloc localize exited with {rc} and wrote no report; see {out_dir / 'localize.log'}")
-    rep = json.loads((run_dir / "report.json").read_text())
     summary = bag_summary(query_bag)
     images = next((t.count for t in summary.topics if t.name == "/cam0/image_rect"), 0)
     duration_s = ((summary.end_ns - summary.start_ns) / 1e9 if summary.start_ns is not None
                   and summary.end_ns is not None else None)
+    result: dict[str, Any] = {
+        "query_bag": str(query_bag), "maps": [str(m) for m in map_dirs], "rate": rate, "every": every,
+        "exit_code": rc, "wall_s": wall_s,
+        "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
+        "images_in_bag": images, "bag_duration_s": duration_s,
+    }
+    result.update(evaluate_graph_run(run_dir, query_bag, map_dirs, batch=batch, full_batch=full_batch))
+    result["targets"] = _check_targets(result)
+    (out_dir / "graph.json").write_text(json.dumps(result, indent=1, default=str))
+    text = format_markdown(result)
+    (out_dir / "graph.md").write_text(text + "\n")
+    if echo is not None:
+        echo(text)
+        echo(f"\nwrote {out_dir / 'graph.json'} and {out_dir / 'graph.md'}")
+    return result
 
+
+def evaluate_graph_run(run_dir: Path, query_bag: Path, map_dirs: Sequence[Path], *, batch: bool = True,
+                       full_batch: bool = True) -> dict[str, Any]:
+    """The figures of a finished ``cyberloc localize`` run in `run_dir` against the query's ground truth.
+
+    ``streamed``: the recall of poses.tum over the ground-truth frames the graph was given (a frame
+    without a pose is a miss); ``streamed_all_frames``: over every ground-truth frame of the bag (a
+    frame dropped at the replay or skipped by ``--every`` is a miss too). With `batch`, the offline
+    batch pipeline in the run's mode over the same frames (and with `full_batch`, in tracking mode,
+    full per-frame localization as well) and the streamed poses' gap to it in points.
+    """
+    from dataclasses import replace
+
+    from cyberloc_ros.evaluation import evaluate_poses, read_tum
+    from cyberloc_ros.geometry import GeodeticAnchor
+    from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
+    from cyberloc_ros.pipeline import BatchConfig, run_batch
+    from cyberloc_ros.session import load_session
+    from cyberloc_ros.tracking import TrackingConfig
+
+    rep = json.loads((run_dir / "report.json").read_text())
+    tracking = rep.get("tracking") is not None
     # Streamed poses against ground truth, over every frame the graph was given (no pose = a miss).
     anchor = GeodeticAnchor.from_dict(rep["geodetic_anchor"])
     gt_all = load_session(query_bag, images=False, anchor=anchor).map_from_cam0_gt
     given = sorted(int(f["stamp_ns"]) for f in rep.get("frames", []) if int(f["stamp_ns"]) in gt_all)
     gt = {k: gt_all[k] for k in given}
-    streamed = evaluate_poses("graph /cyberloc/pose", read_tum(run_dir / "poses.tum"), gt)
+    poses = read_tum(run_dir / "poses.tum")
+    streamed = evaluate_poses("graph /cyberloc/pose", poses, gt)
     result: dict[str, Any] = {
-        "query_bag": str(query_bag), "maps": [str(m) for m in map_dirs], "rate": rate, "every": every,
         "tracking": rep.get("tracking"),
-        "exit_code": rc, "wall_s": wall_s,
-        "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
-        "images_in_bag": images, "bag_duration_s": duration_s,
         "frames_published": rep.get("frames_published"), "frames_dropped": rep.get("frames_dropped"),
         "frames_localized": rep.get("frames_localized"), "frames_failed": rep.get("frames_failed"),
         "frames_lost": rep.get("frames_lost"),
@@ -93,7 +118,9 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         "maps_source_images": _map_source_images(map_dirs),
         "rss_with_three_1000_frame_maps_mb": None,
         "streamed": streamed.to_dict(), "evaluated_frames": len(gt),
-        "streamed_1sigma_coverage": streamed_sigma_coverage(rep.get("frames", []), read_tum(run_dir / "poses.tum"), gt),
+        "streamed_all_frames": evaluate_poses("graph /cyberloc/pose (of all frames)", poses, gt_all).to_dict(),
+        "ground_truth_frames": len(gt_all),
+        "streamed_1sigma_coverage": streamed_sigma_coverage(rep.get("frames", []), poses, gt),
     }
     src = list(result["maps_source_images"].values())
     if len(src) >= 3 and all(n is not None and n >= 1000 for n in src):  # maps of 1,000-image recordings
@@ -128,13 +155,6 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
                                                           for t in streamed.recall}
             gaps = {k: min(v, result["streamed_minus_batch_full_points"][k]) for k, v in gaps.items()}
         result["streamed_minus_batch_points"] = gaps
-    result["targets"] = _check_targets(result)
-    (out_dir / "graph.json").write_text(json.dumps(result, indent=1, default=str))
-    text = format_markdown(result)
-    (out_dir / "graph.md").write_text(text + "\n")
-    if echo is not None:
-        echo(text)
-        echo(f"\nwrote {out_dir / 'graph.json'} and {out_dir / 'graph.md'}")
     return result
 
 
@@ -232,6 +252,9 @@ def format_markdown(r: dict[str, Any]) -> str:
         lines += [f"| {k} | {fmt(v.get('p50'), '.3f')} | {fmt(v.get('p95'), '.3f')} |" for k, v in sorted(stages.items())]
         lines.append("")
     cols = [("streamed /cyberloc/pose", r["streamed"])]
+    if r.get("streamed_all_frames") is not None:
+        cols.append((f"streamed, of all {r.get('ground_truth_frames')} ground-truth frames (dropped = miss)",
+                     r["streamed_all_frames"]))
     if "batch" in r:
         cols += [(f"batch PGBA ({r.get('batch_mode', 'full')}, same frames)", r["batch"]),
                  ("batch consensus", r["batch_consensus"])]

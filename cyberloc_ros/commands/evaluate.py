@@ -21,7 +21,9 @@ STAGE_ORDER = ("merged", "greedy", "consensus", "PGO", "PGO_2D2D", "PGO_2D3D", "
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the arguments of ``cyberloc evaluate``."""
-    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
+                        help="a run folder (poses.tum, report.json) or the recording `cyberloc localize` wrote "
+                             "(RUN_DIR/recording; evaluated into a sibling folder <recording>_evaluation)")
     parser.add_argument("--ground-truth", type=Path, required=True, metavar="QUERY_BAG",
                         help="the query bag (its /ground_truth/pose keyframes are the reference)")
 
@@ -115,7 +117,15 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate; exit 2 with a clear message on a bad run directory or bag."""
     from cyberloc_ros.bagio import BagError
     from cyberloc_ros.evaluation import EvaluationError
+    from cyberloc_ros.recording import RecordingError, is_recording, read_recording, write_run_dir
 
+    if is_recording(args.run_dir):  # its poses and finished frames as a run folder beside it
+        try:
+            args.run_dir = write_run_dir(read_recording(args.run_dir),
+                                         args.run_dir.with_name(args.run_dir.name + "_evaluation"))
+        except RecordingError as exc:
+            print(f"cyberloc evaluate: error: {exc}", file=sys.stderr)
+            return 2
     if not (args.run_dir / "poses.tum").is_file() or not (args.run_dir / "report.json").is_file():
         print(f"cyberloc evaluate: error: {args.run_dir} has no poses.tum/report.json; run `cyberloc localize` first",
               file=sys.stderr)

@@ -55,6 +55,8 @@ from cyberloc_ros.records import RecordError
 from cyberloc_ros.retrieval import RetrievalError
 from cyberloc_ros.sync import StampSynchronizer, SyncConfig, SyncError, SyncGroup
 from cyberloc_ros.tables import (
+    DIAGNOSTICS_QOS_DEPTH,
+    TABLE_QOS_DEPTH,
     TableError,
     correspondences_from_table,
     correspondences_to_table,
@@ -244,7 +246,8 @@ def declare_input_qos(node: Node) -> InputQoS:
                                  "RELIABLE image subscriptions (matches the replay; loses nothing at --rate 0); "
                                  "false: qos_profile_sensor_data")
     image_depth = declare_parameter(node, "image_qos_depth", 10, "KEEP_LAST depth of RELIABLE image subscriptions")
-    table_depth = declare_parameter(node, "table_qos_depth", 20, "KEEP_LAST depth of table topics (RELIABLE)")
+    table_depth = declare_parameter(node, "table_qos_depth", TABLE_QOS_DEPTH,
+                                    "KEEP_LAST depth of table topics (RELIABLE)")
     if image_depth < 1 or table_depth < 1:
         raise NodeConfigError(f"image_qos_depth={image_depth}, table_qos_depth={table_depth}; both must be >= 1")
 
@@ -287,8 +290,8 @@ class Diagnostics:
         self.last_error = ""
         self._errors_reported = 0
         self._sources: list[Callable[[], Mapping[str, Any]]] = []
-        self._pub = node.create_publisher(DiagnosticArray, topic,
-                                          QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        self._pub = node.create_publisher(DiagnosticArray, topic, QoSProfile(depth=DIAGNOSTICS_QOS_DEPTH,
+                                                                             reliability=ReliabilityPolicy.RELIABLE))
         if period_s > 0:  # steady clock: a paused /clock must not silence the diagnostics
             node.create_timer(period_s, self.publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
 

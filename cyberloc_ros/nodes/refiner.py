@@ -59,6 +59,8 @@ from cyberloc_ros.tables import (
     KEYFRAME_INLIERS,
     ODOMETRY,
     POSE,
+    POSE_ODOMETRY,
+    POSE_PATH,
     SELECTED,
     SELECTED_DTYPE,
     SELECTED_INLIERS,
@@ -151,8 +153,8 @@ class RefinerNode(Node):
         self.refiner: OnlineRefiner | None = None
         self._tf_pub = self._make_tf_publisher() if self.publish_tf else None
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, POSE, qos.table)
-        self.pub_odom = self.create_publisher(Odometry, "/cyberloc/odometry", qos.table)
-        self.pub_path = self.create_publisher(Path, "/cyberloc/path", qos.table)
+        self.pub_odom = self.create_publisher(Odometry, POSE_ODOMETRY, qos.table)
+        self.pub_path = self.create_publisher(Path, POSE_PATH, qos.table)
         self.pub_done = self.create_publisher(Header, FRAME_DONE, qos.table)
         self._path: list = []
         self._pending_odom: list = []

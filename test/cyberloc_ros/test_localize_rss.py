@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from cyberloc_ros.commands.localize import MALLOC_MMAP_THRESHOLD, RssMonitor, node_environment
+from cyberloc_ros.runtime import MALLOC_MMAP_THRESHOLD, RssMonitor, node_environment
 
 
 def test_rss_monitor_samples_every_process_at_the_instants_of_the_total() -> None:

@@ -41,24 +41,24 @@ def test_diagnostics_report_each_publishers_matched_subscriptions_and_the_collec
 
 
 def test_the_run_waits_for_every_node_to_report_its_publishers_matched() -> None:
-    from cyberloc_ros.commands.localize import _unmatched, _wait_ready
+    from cyberloc_ros.runtime import unmatched_publishers, wait_ready
 
     ready = {"/cyberloc/selected": 1, "/cyberloc/tracks": 2}
     ledger = FrameLedger()
     nodes = ["cyberloc_pnp", "cyberloc_consensus"]
-    assert _unmatched(ledger, nodes, ready) == {"cyberloc_pnp": "no /diagnostics yet",
+    assert unmatched_publishers(ledger, nodes, ready) == {"cyberloc_pnp": "no /diagnostics yet",
                                                "cyberloc_consensus": "no /diagnostics yet"}
     ledger.node_matched["cyberloc_pnp"] = {"/cyberloc/tracks": 1, "/cyberloc/candidates": 0}  # not in `ready`
     ledger.node_matched["cyberloc_consensus"] = {"/cyberloc/selected": 1}
-    assert _unmatched(ledger, nodes, ready) == {"cyberloc_pnp": {"/cyberloc/tracks": 1}}
+    assert unmatched_publishers(ledger, nodes, ready) == {"cyberloc_pnp": {"/cyberloc/tracks": 1}}
     ledger.node_matched["cyberloc_pnp"]["/cyberloc/tracks"] = 2
-    assert _unmatched(ledger, nodes, ready) == {}
+    assert unmatched_publishers(ledger, nodes, ready) == {}
 
     class Discovered:  # the collector's view: every subscriber already in the graph
         def count_subscribers(self, topic: str) -> int:
             return ready[topic]
 
-    assert _wait_ready(Discovered(), None, 5.0, ready, ledger=ledger, nodes=nodes) == ready
+    assert wait_ready(Discovered(), None, 5.0, ready, ledger=ledger, nodes=nodes) == ready
     # A node that never reports only delays the run by the match timeout (then it goes on, with a warning).
     del ledger.node_matched["cyberloc_consensus"]
-    assert _wait_ready(Discovered(), None, 5.0, ready, ledger=ledger, nodes=nodes, match_timeout_s=0.3) == ready
+    assert wait_ready(Discovered(), None, 5.0, ready, ledger=ledger, nodes=nodes, match_timeout_s=0.3) == ready
