@@ -13,11 +13,9 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
-import numpy as np
-
-__all__ = ["ProgressLine", "add_arguments", "format_demo_tables", "run"]
+__all__ = ["add_arguments", "format_demo_tables", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,45 +38,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="scene seed (default: the preset's)")
     parser.add_argument("--kinds", default="sfm,slam,dense,disparity", help="map kinds to build")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or progress lines")
-
-
-class ProgressLine:
-    """The demo's progress while the graph runs: frames done, poses/s and, where the ground truth has the
-    frame, the latest pose's error. On a terminal one line rewritten in place, else a line per `period_s`."""
-
-    def __init__(self, ground_truth: Mapping[int, np.ndarray], total_frames: int, *,
-                 write: Callable[[str], None] | None = None, tty: bool | None = None, period_s: float = 5.0) -> None:
-        self.ground_truth = ground_truth
-        self.total_frames = total_frames
-        self._write = write or (lambda s: (sys.stdout.write(s), sys.stdout.flush()))
-        self._tty = sys.stdout.isatty() if tty is None else tty
-        self._period_s = period_s
-        self._last = -float("inf")
-        self.latest_error_m: float | None = None
-        self.latest_error_stamp_ns: int | None = None
-        self.errors_m: list[float] = []
-
-    def __call__(self, p: Any) -> None:
-        """Take one RunProgress report."""
-        for stamp, pose in p.new_poses:
-            gt = self.ground_truth.get(int(stamp))
-            if gt is not None:
-                self.latest_error_m = float(np.linalg.norm(pose[:3, 3] - gt[:3, 3]))
-                self.latest_error_stamp_ns = int(stamp)
-                self.errors_m.append(self.latest_error_m)
-        now = time.monotonic()
-        final = p.phase == "done"
-        if not final and not self._tty and now - self._last < self._period_s:
-            return
-        self._last = now
-        rate = "-" if p.poses_per_s is None else f"{p.poses_per_s:.1f}"
-        err = "-" if self.latest_error_m is None else f"{100 * self.latest_error_m:.1f} cm"
-        line = (f"  {p.elapsed_s:5.0f} s  {p.phase:<9}  frames {p.frames_finished}/{self.total_frames} done, "
-                f"{p.frames_localized} posed  {rate} poses/s  latest error {err}")
-        if self._tty:
-            self._write("\r" + line.ljust(100) + ("\n" if final else ""))
-        else:
-            self._write(line + "\n")
 
 
 def format_demo_tables(figures: Mapping[str, Any]) -> str:
@@ -125,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     from cyberloc_ros.bench.data import prepare_synthetic
     from cyberloc_ros.bench.graph import evaluate_graph_run
     from cyberloc_ros.mapstore import MapStore
-    from cyberloc_ros.runtime import LocalizeConfig, LocalizeError, run_localization
+    from cyberloc_ros.runtime import LocalizeConfig, LocalizeError, ProgressPrinter, run_localization
     from cyberloc_ros.session import load_session
 
     out: Path = args.out
@@ -147,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     ground_truth = load_session(query_bag, images=False, anchor=anchor).map_from_cam0_gt
     print(f"[4/5] node graph: {len(data.maps)} maps, query {data.query} ({images} frames, "
           f"{len(ground_truth)} with ground truth) replayed at rate {args.rate:g}", flush=True)
-    line = ProgressLine(ground_truth, len(range(0, images, max(1, args.every))))
+    line = ProgressPrinter(len(range(0, images, max(1, args.every))), ground_truth)
     t0 = time.perf_counter()
     try:
         result = run_localization(config, progress=None if args.quiet else line,

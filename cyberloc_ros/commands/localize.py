@@ -79,14 +79,15 @@ def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Run the graph; exit 0 when every frame is accounted for, 1 when some were lost, 2 on bad input."""
-    from cyberloc_ros.runtime import LocalizeError, run_localization
+    from cyberloc_ros.runtime import LocalizeError, ProgressPrinter, run_localization
 
     if args.no_record and (args.record is not None or args.record_images):
         print("cyberloc localize: error: --no-record contradicts --record/--record-images; pass one of them",
               file=sys.stderr)
         return 2
     try:
-        result = run_localization(config_from_args(args), echo=lambda line: print(line, flush=True))
+        result = run_localization(config_from_args(args), progress=ProgressPrinter(period_s=10.0, indent=""),
+                                  echo=lambda line: print(line, flush=True))
     except LocalizeError as exc:
         print(f"cyberloc localize: error: {exc}", file=sys.stderr)
         return 2

@@ -28,6 +28,7 @@ from cyberloc_ros.runtime.localize import (
     ready_subscriptions,
     run_localization,
 )
+from cyberloc_ros.runtime.progress import ProgressPrinter
 from cyberloc_ros.runtime.readiness import (
     READY_SUBSCRIPTIONS,
     READY_SUBSCRIPTIONS_TRACKING,
@@ -51,6 +52,7 @@ __all__ = [
     "LocalizeConfig",
     "LocalizeError",
     "LocalizeResult",
+    "ProgressPrinter",
     "RssMonitor",
     "RunProgress",
     "choose_domain",

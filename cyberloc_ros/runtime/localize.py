@@ -325,11 +325,16 @@ class _Progress:
         new = tuple((stamp, pose) for wall, stamp, pose in posed if wall > self._last_pose_wall)
         if posed:
             self._last_pose_wall = posed[-1][0]
-        recent = [wall for wall, _, _ in posed if wall >= now - self._window_s]
-        span = min(self._window_s, now - (self._t0 if self._t0 is not None else now))
-        rate = len(recent) / span if span > 0.5 else None
+        t0 = self._t0 if self._t0 is not None else now
+        if self.phase == "done":  # the whole run's rate: the graph has stopped, a recent window would be empty
+            span = (posed[-1][0] - t0) if posed else 0.0
+            rate = len(posed) / span if span > 0.5 else None
+        else:
+            recent = [wall for wall, _, _ in posed if wall >= now - self._window_s]
+            span = min(self._window_s, now - t0)
+            rate = len(recent) / span if span > 0.5 else None
         self._callback(RunProgress(
-            phase=self.phase, elapsed_s=now - (self._t0 if self._t0 is not None else now),
+            phase=self.phase, elapsed_s=now - t0,
             frames_received=sum(1 for e in entries if e.image_wall_s is not None),
             frames_finished=sum(1 for e in entries if e.done_wall_s is not None or e.pose_wall_s is not None),
             frames_localized=len(posed), poses_per_s=rate, new_poses=new))

@@ -1,11 +1,14 @@
-"""The localization runtime without a graph: the run's ROS domain, its node parameters, readiness counts, banner."""
+"""The localization runtime without a graph: the run's ROS domain, node parameters, readiness counts, banner,
+progress line."""
 from __future__ import annotations
 
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from cyberloc_ros.recording import RECORDED_TOPICS
@@ -129,3 +132,36 @@ def test_the_start_banner_names_the_domain_every_output_topic_with_its_qos_and_h
         assert "ROS domain 230 (private (--isolated)" in format_start_banner(private, environ=env)
     network = format_start_banner(choose_domain(4, environ={}), environ={"CYBERLOC_NETWORK_DDS": "1"})
     assert "subscribe: ROS_DOMAIN_ID=4 ros2 topic echo" in network and "recording" not in network
+
+
+def _progress(phase: str, finished: int, new_poses: tuple = (), rate: float | None = 2.0) -> Any:
+    from cyberloc_ros.runtime import RunProgress
+
+    return RunProgress(phase=phase, elapsed_s=float(finished), frames_received=finished, frames_finished=finished,
+                       frames_localized=len(new_poses), poses_per_s=rate, new_poses=new_poses)
+
+
+def test_the_progress_line_shows_frames_done_poses_per_second_and_the_latest_error_against_ground_truth() -> None:
+    from cyberloc_ros.runtime import ProgressPrinter
+
+    gt = {10: np.eye(4), 30: np.eye(4)}
+    off = np.eye(4)
+    off[:3, 3] = [0.03, 0.04, 0.0]  # 5 cm from the ground truth
+    out: list[str] = []
+    printer = ProgressPrinter(40, gt, write=out.append, tty=False, period_s=3600.0)
+    printer(_progress("ready", 0, rate=None))
+    printer(_progress("replaying", 5, ((10, off), (20, np.eye(4)))))  # 20 has no ground truth
+    printer(_progress("replaying", 9))  # within the period: not printed
+    printer(_progress("done", 12, ((30, np.eye(4)),), rate=9.5))
+    assert len(out) == 3 and all(line.endswith("\n") for line in out)
+    assert "frames 0/40 done, 0 posed, - poses/s  latest error -" in out[0]
+    assert "frames 5/40 done, 2 posed, 2.0 poses/s  latest error 5.0 cm" in out[1]
+    assert "done" in out[2] and "9.5 poses/s  latest error 0.0 cm" in out[2]
+    assert printer.errors_m == pytest.approx({10: 0.05, 30: 0.0})
+    tty: list[str] = []
+    blind = ProgressPrinter(write=tty.append, tty=True)  # no ground truth: no error column
+    blind(_progress("replaying", 3))
+    blind(_progress("replaying", 4))
+    blind(_progress("done", 4))
+    assert len(tty) == 3 and tty[0].startswith("\r") and not tty[0].endswith("\n") and tty[-1].endswith("\n")
+    assert "latest error" not in "".join(tty) and "frames 4 done" in tty[1]
