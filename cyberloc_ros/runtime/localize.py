@@ -19,11 +19,12 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from cyberloc_ros.recording import GROUND_TRUTH_TOPIC, IMAGE_TOPIC, RECORDED_TOPICS, RecordedTopic
+from cyberloc_ros.bagio import ANCHOR_KEY
+from cyberloc_ros.recording import GROUND_TRUTH_TOPIC, IMAGE_TOPIC, RECORDED_TOPICS, RECORDING_KEY, RecordedTopic
 from cyberloc_ros.runtime.domain import DomainChoice
 from cyberloc_ros.runtime.readiness import READY_SUBSCRIPTIONS, READY_SUBSCRIPTIONS_TRACKING
 from cyberloc_ros.tables import FRAME_DONE, IMAGE0, POSE
@@ -37,7 +38,7 @@ KEYFRAME_CAMERAS = ("auto", "stereo", "cam0")
 # What the graph publishes for a user's stack: (topic and type from the recording's table, what it carries).
 OUTPUT_TOPICS: tuple[tuple[RecordedTopic, str], ...] = tuple(zip(RECORDED_TOPICS, (
     "each localized frame's pose: frame_id map, stamp = its image's, body cam0 (refiner parameter body_frame); "
-    "covariance 6x6 row-major, x y z roll pitch yaw, m and rad",
+    "covariance 6x6 row-major over x y z (m) and rotations about the map's x y z (rad)",
     "the same pose as nav_msgs/Odometry (child_frame_id = the body frame; twist zero)",
     "every pose published so far (map frame)",
     "one per finished frame: stamp = its image's, frame_id 'ok' or 'no_pose: <reason>'",
@@ -180,6 +181,7 @@ def format_start_banner(domain: DomainChoice, *, recording: Path | None = None,
     twidth = max(len(t.msgtype) for t, _ in OUTPUT_TOPICS)
     for topic, what in OUTPUT_TOPICS:
         lines.append(f"  {topic.name:<{width}}  {topic.msgtype:<{twidth}}  {_qos_text(topic)}")
+        lines.append(f"  {'':<{width}}  {what}")
     lines.append(f"subscribe: {prefix} ros2 topic echo {POSE} geometry_msgs/msg/PoseWithCovarianceStamped")
     if recording is not None:
         lines.append(f"recording: {recording} (ros2 bag play {recording}; Foxglove opens "
@@ -202,7 +204,8 @@ def _validate(config: LocalizeConfig) -> tuple[Any, list[Any], set[str], dict[st
     if config.rate < 0:
         raise LocalizeError(f"--rate {config.rate} must be >= 0 (1 = the recorded speed, 0 = paced by the graph)")
     if config.keyframe_cameras not in KEYFRAME_CAMERAS:
-        raise LocalizeError(f"keyframe cameras {config.keyframe_cameras!r}: choose one of {', '.join(KEYFRAME_CAMERAS)}")
+        raise LocalizeError(f"keyframe cameras {config.keyframe_cameras!r}: choose one of "
+                            f"{', '.join(KEYFRAME_CAMERAS)}")
     if not config.maps:
         raise LocalizeError("no maps given; pass --maps MAP_DIR [MAP_DIR ...] (built with `cyberloc map`)")
     try:
@@ -239,15 +242,15 @@ def run_localization(config: LocalizeConfig, *, progress: Callable[[RunProgress]
     from cyberloc_ros.runtime.resources import node_environment
 
     say = echo or (lambda _: None)
-    summary, stores, bag_topics, bag_types = _validate(config)
-    out = config.out
-    anchor = stores[0].anchor
-    try:
+    try:  # first: a bad domain request must not cost the previous recording (replaced in _validate)
         domain = choose_domain(config.domain_id, isolated=config.isolated)
     except DomainError as exc:
         raise LocalizeError(str(exc)) from exc
     recorder: RunRecorder | None = None
+    out = config.out
     with domain:
+        summary, stores, bag_topics, bag_types = _validate(config)
+        anchor = stores[0].anchor
         (out / "logs").mkdir(parents=True, exist_ok=True)
         params = write_params_file(out / "params.yaml", node_params(config))
         if config.recording is not None:
@@ -256,8 +259,8 @@ def run_localization(config: LocalizeConfig, *, progress: Callable[[RunProgress]
                         "run_dir": str(out), "started_unix_s": round(time.time(), 3)}
             try:
                 recorder = RunRecorder(config.recording, _recorded_topics(config), start_ns=summary.start_ns,
-                                       custom_data={"cyberloc.geodetic_anchor": json.dumps(anchor.to_dict()),
-                                                    "cyberloc.recording": json.dumps(run_info)})
+                                       custom_data={ANCHOR_KEY: json.dumps(anchor.to_dict()),
+                                                    RECORDING_KEY: json.dumps(run_info)})
             except RecordingError as exc:
                 raise LocalizeError(str(exc)) from exc
         env = node_environment(os.environ)
