@@ -148,3 +148,18 @@ def test_run_localization_reports_progress_while_the_graph_runs(synthetic_tiny: 
     assert sorted(posed) == sorted(read_tum(tmp_path / "run" / "poses.tum"))
     assert events[-1].frames_localized == result.report["frames_localized"] == len(posed)
     assert (tmp_path / "run" / "recording" / "recording.mcap").is_file()
+
+
+def test_a_recording_path_inside_the_query_bag_is_refused_and_the_bag_is_untouched(
+        synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from cyberloc_ros.cli import main
+
+    bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    before = sorted((p.name, p.stat().st_size) for p in bag.iterdir())
+    code = main(["localize", "--maps", *map(str, tiny_maps.values()), "--bag", str(bag), "--out", str(tmp_path / "run"),
+                 "--isolated", "--record", str(bag)])
+    assert code == 2
+    assert f"recording {bag} would overwrite the input {bag}" in capsys.readouterr().err
+    assert sorted((p.name, p.stat().st_size) for p in bag.iterdir()) == before
+    assert not (tmp_path / "run").exists()

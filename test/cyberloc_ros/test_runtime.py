@@ -165,3 +165,17 @@ def test_the_progress_line_shows_frames_done_poses_per_second_and_the_latest_err
     blind(_progress("done", 4))
     assert len(tty) == 3 and tty[0].startswith("\r") and not tty[0].endswith("\n") and tty[-1].endswith("\n")
     assert "latest error" not in "".join(tty) and "frames 4 done" in tty[1]
+
+
+def test_localize_refuses_contradicting_flags_before_it_touches_anything(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    from cyberloc_ros.cli import main
+
+    base = ["localize", "--maps", str(tmp_path / "m"), "--bag", str(tmp_path / "q"), "--out", str(tmp_path / "run")]
+    assert main([*base, "--isolated", "--domain-id", "3"]) == 2
+    assert "--isolated and --domain-id 3 contradict each other" in capsys.readouterr().err
+    assert main([*base, "--no-record", "--record-images"]) == 2
+    assert "--no-record contradicts" in capsys.readouterr().err
+    assert main([*base, "--domain-id", "300"]) == 2
+    assert "--domain-id 300 is not a ROS domain" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
