@@ -64,13 +64,18 @@ class RecordedTopic:
     msgtype: str
     depth: int = TABLE_QOS_DEPTH
     reliable: bool = True
+    # At most one message per this many ns of drive time (0: every message); the newest one held back is
+    # written when the recording closes, so the last state is always there.
+    min_period_ns: int = 0
 
 
 # What the graph publishes for the user (the refiner's outputs, per-frame completion, every node's diagnostics).
 RECORDED_TOPICS: tuple[RecordedTopic, ...] = (
     RecordedTopic(name=POSE, msgtype="geometry_msgs/msg/PoseWithCovarianceStamped"),
     RecordedTopic(name=POSE_ODOMETRY, msgtype="nav_msgs/msg/Odometry"),
-    RecordedTopic(name=POSE_PATH, msgtype="nav_msgs/msg/Path"),
+    # Each Path message carries every pose so far: recorded in full, a drive's recording would grow with the
+    # square of its length (about 40 MB at 1,000 frames); once a second of drive time it grows linearly.
+    RecordedTopic(name=POSE_PATH, msgtype="nav_msgs/msg/Path", min_period_ns=1_000_000_000),
     RecordedTopic(name=FRAME_DONE, msgtype="std_msgs/msg/Header"),
     RecordedTopic(name=DIAGNOSTICS, msgtype="diagnostic_msgs/msg/DiagnosticArray", depth=DIAGNOSTICS_QOS_DEPTH),
 )
@@ -163,6 +168,9 @@ class RunRecorder:
             raise RecordingError(f"cannot create the recording {self.path}: {err}; pass another --record path "
                                  "or --no-record") from err
         self._connections: dict[str, Any] = {}
+        self._min_period_ns: dict[str, int] = {}
+        self._last_written_ns: dict[str, int] = {}
+        self._held: dict[str, tuple[int, bytes]] = {}  # throttled topics: the newest message not written
         for t in topics:
             self.add_topic(t)
 
@@ -178,6 +186,7 @@ class RunRecorder:
                 return
             self._connections[topic.name] = self._writer.add_connection(
                 topic.name, topic.msgtype, typestore=self._typestore, offered_qos_profiles=[_qos(topic)])
+            self._min_period_ns[topic.name] = int(topic.min_period_ns)
             self.counts[topic.name] = 0
 
     @property
@@ -204,12 +213,23 @@ class RunRecorder:
                 log_time_ns = self._last_ns
             else:
                 self.note_time(log_time_ns)
-            try:
-                self._writer.write(self._connections[topic], int(log_time_ns), raw)
-            except OSError as err:
-                self.error = f"writing {topic} to {self.storage_file} failed: {err}; the recording stops here"
-                return
-            self.counts[topic] += 1
+            period = self._min_period_ns.get(topic, 0)
+            if period > 0:
+                last = self._last_written_ns.get(topic)
+                if last is not None and log_time_ns - last < period:
+                    self._held[topic] = (int(log_time_ns), raw)
+                    return
+                self._held.pop(topic, None)
+                self._last_written_ns[topic] = int(log_time_ns)
+            self._write_locked(topic, int(log_time_ns), raw)
+
+    def _write_locked(self, topic: str, log_time_ns: int, raw: bytes) -> None:
+        try:
+            self._writer.write(self._connections[topic], log_time_ns, raw)
+        except OSError as err:
+            self.error = f"writing {topic} to {self.storage_file} failed: {err}; the recording stops here"
+            return
+        self.counts[topic] += 1
 
     def copy_from_bag(self, bag: Path, topic: RecordedTopic) -> int:
         """Copy every message of `topic` from `bag` (log time = header stamp); 0 when the bag has no such topic."""
@@ -228,6 +248,10 @@ class RunRecorder:
         """Finish the file (index, summary, metadata.yaml); the recording's summary (JSON-ready)."""
         with self._lock:
             if not self._closed:
+                for topic, (log_time_ns, raw) in sorted(self._held.items()):
+                    if self.error is None:
+                        self._write_locked(topic, log_time_ns, raw)
+                self._held.clear()
                 self._closed = True
                 try:
                     self._writer.close()

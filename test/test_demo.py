@@ -30,7 +30,8 @@ def test_the_demo_replays_the_query_through_the_graph_and_counts_dropped_frames_
     from cyberloc_ros.bagio import bag_summary
 
     _reuse_tiny_data(tmp_path / "data", synthetic_tiny, tiny_maps)
-    out = subprocess.run([sys.executable, "-m", "cyberloc_ros.cli", "demo", "--preset", "tiny", "--out", str(tmp_path)],
+    out = subprocess.run([sys.executable, "-m", "cyberloc_ros.cli", "demo", "--preset", "tiny", "--out", str(tmp_path),
+                          "--isolated"],
                          capture_output=True, text=True, timeout=600, env=dict(os.environ))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "synthetic scene: reusing" in out.stdout and "maps: 3 reference sessions mapped" in out.stdout

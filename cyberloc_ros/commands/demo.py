@@ -33,8 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also run the offline batch pipeline over the frames the graph was given and show it "
                              "beside the streamed poses")
     parser.add_argument("--domain-id", type=int, default=None, metavar="N",
-                        help="run the graph in this ROS domain (to watch it from your own nodes); default: a "
-                             "private domain (--isolated), printed when the graph starts")
+                        help="ROS domain of the graph, as for `cyberloc localize`: default $ROS_DOMAIN_ID, else 0, so "
+                             "your own nodes see /cyberloc/pose (printed when the graph starts)")
+    parser.add_argument("--isolated", action="store_true",
+                        help="run the graph in a private domain reserved on this host instead")
     parser.add_argument("--seed", type=int, help="scene seed (default: the preset's)")
     parser.add_argument("--kinds", default="sfm,slam,dense,disparity", help="map kinds to build")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or progress lines")
@@ -100,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     query_bag = data.bags[data.query]
     run_dir = out / "run"
     config = LocalizeConfig(maps=tuple(data.maps), bag=query_bag, out=run_dir, rate=args.rate, every=args.every,
-                            domain_id=args.domain_id, isolated=args.domain_id is None)
+                            domain_id=args.domain_id, isolated=args.isolated)
     images = next((t.count for t in bag_summary(query_bag).topics if t.name == "/cam0/image_rect"), 0)
     anchor = MapStore.open(data.maps[0], verify_checksums=False).anchor  # the run's map frame (its first map's)
     ground_truth = load_session(query_bag, images=False, anchor=anchor).map_from_cam0_gt

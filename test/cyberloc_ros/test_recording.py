@@ -187,3 +187,19 @@ def test_a_new_recording_replaces_an_earlier_one_but_refuses_anything_else_or_an
     assert is_recording(recording["query"].path) is False and (recording["query"].path / "metadata.yaml").is_file()
     with pytest.raises(RecordingError, match="is not a cyberloc recording"):
         read_recording(recording["query"].path)
+
+
+def test_a_throttled_topic_keeps_one_message_a_period_and_its_newest_one(tmp_path: Path) -> None:
+    from rosbags.rosbag2 import Reader
+
+    ts = _typestore()
+    topic = RecordedTopic(name="/cyberloc/frame_done", msgtype="std_msgs/msg/Header", min_period_ns=10 * PERIOD)
+    rec = RunRecorder(tmp_path / "throttled", [topic], start_ns=START_NS)
+    stamps = [START_NS + k * PERIOD for k in range(35)]  # 3.5 s of drive at 10 Hz, one period = 1 s
+    for s in stamps:
+        rec.write(topic.name, _header_msg(ts, s, "ok"))
+    summary = rec.close()
+    with Reader(tmp_path / "throttled") as r:
+        logged = [t for _, t, _ in r.messages()]
+    assert logged == [stamps[0], stamps[10], stamps[20], stamps[30], stamps[34]]
+    assert summary["messages"][topic.name] == 5
