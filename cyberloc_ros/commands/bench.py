@@ -7,7 +7,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph", "tracking")
+BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph", "tracking", "peer")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,11 +29,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="graph: localize every frame fully instead of keyframes + map tracking")
     parser.add_argument("--maps", nargs="+", type=Path, metavar="MAP_DIR",
                         help="graph: run on these maps (with --bag) instead of the synthetic benchmark's, e.g. the "
-                             "three 1,000-frame maps `bench mapping` builds")
+                             "three 1,000-frame maps `bench mapping` builds; peer: the maps `cyberloc map` built "
+                             "from the --references bags, for the graph's row")
     parser.add_argument("--bag", type=Path, metavar="QUERY_BAG", help="graph: the query bag for --maps")
     parser.add_argument("--no-batch", action="store_true",
                         help="graph: skip the offline batch references (long drives: full per-frame localization "
                              "of 1,000 frames takes about half an hour here)")
+    peer = parser.add_argument_group("peer", "the hloc-style pycolmap peer beside the node graph, on the same frames")
+    peer.add_argument("--preset", metavar="NAME",
+                      help="the synthetic scene family to prepare in --data when no bags are given (tiny | demo | "
+                           "benchmark; default demo, tiny with --quick)")
+    peer.add_argument("--references", nargs="+", type=Path, metavar="BAG",
+                      help="reference bags with ground truth (the known poses); the first one's map frame is the "
+                           "common frame")
+    peer.add_argument("--query", type=Path, metavar="BAG", help="the query bag (its cam0 images are localized)")
+    peer.add_argument("--ground-truth", type=Path, metavar="BAG",
+                      help="the bag holding the query's /ground_truth/pose (default: the query bag)")
+    peer.add_argument("--graph-run", type=Path, metavar="RUN_DIR",
+                      help="score this finished `cyberloc localize` run as the graph's row instead of running "
+                           "`cyberloc localize --rate 0` on --maps")
+    peer.add_argument("--no-graph", action="store_true", help="the peer's rows only")
+    peer.add_argument("--every", type=int, default=1, metavar="N", help="localize every N-th ground-truth frame")
+    peer.add_argument("--max-frames", type=int, metavar="N", help="localize at most N ground-truth frames")
+    peer.add_argument("--domain-id", type=int, metavar="N",
+                      help="ROS domain of the graph run (default: a private one from this process id)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
         run_graph_benchmark(maps, bag, args.out, rate=args.rate, tracking=not args.no_tracking,
                             batch=not args.no_batch)
         return 0
+    if args.bench == "peer":
+        return _run_peer(args, data_dir)
     if args.bench == "mapping":
         from cyberloc_ros.bench.mapping import run_mapping_benchmark
 
@@ -95,3 +116,51 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"cyberloc bench: unknown benchmark {args.bench}", file=sys.stderr)
     return 2
+
+
+def _run_peer(args: argparse.Namespace, data_dir: Path) -> int:
+    """`cyberloc bench peer`: explicit bags, or the synthetic family `--preset` prepared in `data_dir`."""
+    from cyberloc_ros.bagio import BagError
+    from cyberloc_ros.bench.peer import PeerConfig, PeerError, run_peer_benchmark
+    from cyberloc_ros.session import SessionError
+
+    def fail(msg: str) -> int:
+        print(f"cyberloc bench peer: error: {msg}", file=sys.stderr)
+        return 2
+
+    explicit = args.references or args.query
+    if explicit and not (args.references and args.query):
+        return fail("--references and --query go together (the reference bags with ground truth, and the query bag)")
+    if args.graph_run and args.no_graph:
+        return fail("--graph-run and --no-graph contradict each other; give one")
+    if args.bag:
+        return fail("the peer's query bag is --query (--bag is the graph benchmark's)")
+    extra: dict[str, object] = {}
+    if explicit:
+        if args.preset:
+            return fail("--preset names a synthetic family to prepare; with --references/--query leave it out")
+        references, query, maps = list(args.references), args.query, list(args.maps or [])
+        if not (maps or args.graph_run or args.no_graph):
+            return fail("the graph's row needs --maps (built by `cyberloc map` from the --references bags) or "
+                        "--graph-run RUN_DIR; or pass --no-graph")
+    else:
+        from cyberloc_ros.bench.data import prepare_synthetic
+        from cyberloc_ros.datasets.synth import PRESETS as SYNTH_PRESETS
+
+        preset = args.preset or ("tiny" if args.quick else "demo")
+        if preset not in SYNTH_PRESETS:
+            return fail(f"--preset {preset!r} is not a synthetic family; choose from {', '.join(SYNTH_PRESETS)}")
+        if args.maps:
+            return fail("--maps goes with --references/--query; a prepared --preset brings its own maps")
+        data = prepare_synthetic(data_dir, preset)
+        references = [data.bags[n] for n in data.references]
+        query, maps = data.bags[data.query], data.maps
+        extra = {"preset": preset, "data": str(data_dir)}
+    try:
+        config = PeerConfig(every=args.every, max_frames=args.max_frames)
+        run_peer_benchmark(references, query, args.out, ground_truth=args.ground_truth, maps=maps,
+                           graph_run=args.graph_run, graph=not args.no_graph, domain_id=args.domain_id,
+                           config=config, extra=extra)
+    except (PeerError, BagError, SessionError) as exc:
+        return fail(str(exc))
+    return 0
