@@ -67,17 +67,22 @@ __all__ = [
     "pose_proximity_pairs",
     "run_graph",
     "run_peer",
+    "row_name",
     "run_peer_benchmark",
 ]
 
 PYCOLMAP_VERSION = "4.2.1"  # the version pinned in requirements.lock (the API used here is 4.x's)
 RETRIEVALS = ("vlad", "oracle")
-ROW_NAMES = {"vlad": "peer (VLAD)", "oracle": "peer (oracle top-10)"}
 GRAPH_ROW = "graph (cyberloc localize)"
 # hloc's absolute-pose RANSAC threshold is 12 px for its 1024-px-wide images (Aachen day-night);
 # the same angle on a W-px-wide image is 12 * W / 1024 px (9.4 px at the rectified 800 px).
 HLOC_RANSAC_PX = 12.0
 HLOC_IMAGE_PX = 1024.0
+
+
+def row_name(retrieval: str, top_k: int) -> str:
+    """The table row of the peer with `retrieval` ("vlad" or "oracle") and `top_k` retrieved images."""
+    return "peer (VLAD)" if retrieval == "vlad" else f"peer (oracle top-{top_k})"
 
 
 class PeerError(ValueError):
@@ -251,24 +256,23 @@ class PeerModel:
         return self.world_from_cam[:, :3, 3]
 
 
-def _load_references(references: Sequence[Path | str], anchor: GeodeticAnchor) -> list[Any]:
+def _check_references(references: Sequence[Path | str], anchor: GeodeticAnchor) -> list[str]:
+    """Session names of the reference bags, each checked for ground truth (poses only: one quick pass)."""
     from cyberloc_ros.session import SessionError, load_session
 
-    sessions = []
+    names = []
     for bag in references:
         try:
-            s = load_session(bag, anchor=anchor)
+            s = load_session(bag, images=False, anchor=anchor)
         except SessionError as exc:
             raise PeerError(f"reference bag {bag}: {exc}") from exc
-        if not len(s.keyframes):
-            raise PeerError(f"reference bag {bag} has no cam0/cam1 frame with a /ground_truth/pose; the peer "
-                            "triangulates from the references' known poses: pass reference sessions converted "
-                            "with their ground truth")
-        sessions.append(s)
-    names = [s.name for s in sessions]
+        if not s.map_from_cam0_gt:
+            raise PeerError(f"reference bag {bag} has no /ground_truth/pose; the peer triangulates from the "
+                            "references' known poses: pass reference sessions converted with their ground truth")
+        names.append(s.name)
     if len(set(names)) != len(names):
         raise PeerError(f"reference bags {[str(b) for b in references]} repeat a session name; pass each once")
-    return sessions
+    return names
 
 
 def build_reference_model(references: Sequence[Path | str], config: PeerConfig, *, anchor: GeodeticAnchor,
@@ -280,7 +284,9 @@ def build_reference_model(references: Sequence[Path | str], config: PeerConfig, 
     With `work_dir` the COLMAP database and the model (COLMAP binary files) are kept there."""
     pycolmap = _pycolmap()
     pycolmap.set_random_seed(int(config.seed))
-    sessions = _load_references(references, anchor)
+    from cyberloc_ros.session import load_session
+
+    session_names = _check_references(references, anchor)
     say = echo or (lambda _msg: None)
     clock = _Clock()
     rec = pycolmap.Reconstruction()
@@ -293,7 +299,10 @@ def build_reference_model(references: Sequence[Path | str], config: PeerConfig, 
     cams = []
     with _quiet_colmap(pycolmap):
         extractor = _sift(pycolmap, config)
-        for ci, s in enumerate(sessions, start=1):
+        for ci, bag in enumerate(references, start=1):
+            s = load_session(bag, anchor=anchor)  # one session's images in memory at a time
+            if not len(s.keyframes):
+                raise PeerError(f"reference bag {bag}: no frame with both images has a /ground_truth/pose")
             cam = _colmap_camera(pycolmap, s.rig.cam0, ci)
             rec.add_camera_with_trivial_rig(cam)
             cams.append(cam)
@@ -312,13 +321,12 @@ def build_reference_model(references: Sequence[Path | str], config: PeerConfig, 
                 poses.append(world_from_cam)
                 uvs.append(uv)
                 descs.append(d)
-            s.images0.clear()
-            s.images1.clear()
+            del s
     t_features = clock.lap()
-    say(f"peer: {len(names)} reference images from {len(sessions)} sessions, "
+    say(f"peer: {len(names)} reference images from {len(session_names)} sessions, "
         f"{int(np.mean([len(u) for u in uvs]))} SIFT features each on average ({t_features[0]:.0f} s)")
     world_from_cam = np.stack(poses)
-    k_by_session = {s.name: cam.calibration_matrix() for s, cam in zip(sessions, cams)}
+    k_by_session = {name: cam.calibration_matrix() for name, cam in zip(session_names, cams)}
     k_of = [k_by_session[sn] for sn in sess_of]
     pairs = pose_proximity_pairs(world_from_cam, config.pair_neighbors, config.pair_max_angle_deg)
     verified: list[tuple[int, int, np.ndarray]] = []
@@ -399,7 +407,7 @@ def build_reference_model(references: Sequence[Path | str], config: PeerConfig, 
         database = RetrievalDatabase(np.stack([vlad(d, vocabulary) for d in descs]), np.asarray(stamps, np.int64))
     t_total = clock.lap()
     stats = {
-        "reference_images": len(names), "reference_sessions": [s.name for s in sessions],
+        "reference_images": len(names), "reference_sessions": session_names,
         "features_per_image_mean": float(np.mean([len(u) for u in uvs])),
         "pairs": int(len(pairs)), "verified_pairs": len(verified),
         "raw_matches": int(raw_total), "verified_matches": int(sum(len(v[2]) for v in verified)),
@@ -485,9 +493,10 @@ class PeerResult:
         return {
             "geodetic_anchor": self.anchor.to_dict(), "ecef_from_map": self.anchor.ecef_from_map.tolist(),
             "frames": len(self.stamps_ns), "stamps_ns": list(self.stamps_ns),
-            "rows": {ROW_NAMES[r]: {**self.recall[r].to_dict(), "seconds_per_frame": self.seconds_per_frame[r]}
+            "rows": {row_name(r, self.config.top_k): {**self.recall[r].to_dict(),
+                                                      "seconds_per_frame": self.seconds_per_frame[r]}
                      for r in self.recall},
-            "per_frame": {ROW_NAMES[r]: {**v, "position_error_m": [
+            "per_frame": {row_name(r, self.config.top_k): {**v, "position_error_m": [
                 None if not np.isfinite(e) else float(e) for e in self.recall[r].translation_errors_m]}
                 for r, v in self.per_frame.items()},
             "model": self.model, "config": asdict(self.config),
@@ -576,7 +585,7 @@ def run_peer(references: Sequence[Path | str], query: Path | str, ground_truth: 
     session.images0.clear()
     session.images1.clear()
     n = max(len(stamps), 1)
-    recall = {r: evaluate_poses(ROW_NAMES[r], poses[r], gt) for r in cfg.retrievals}
+    recall = {r: evaluate_poses(row_name(r, cfg.top_k), poses[r], gt) for r in cfg.retrievals}
     return PeerResult(anchor=anchor, stamps_ns=tuple(stamps), poses=poses, recall=recall,
                       seconds_per_frame={r: {"wall": spent[r][0] / n, "cpu": spent[r][1] / n} for r in cfg.retrievals},
                       per_frame=per_frame, model=model.stats, config=cfg)
@@ -596,7 +605,8 @@ def run_graph(map_dirs: Sequence[Path | str], query: Path | str, run_dir: Path |
     returns its exit code, wall time and the CPU seconds of the whole run (every node process included)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    domain = domain_id if domain_id is not None else 150 + os.getpid() % 80
+    # 200..232: clear of localize's own private default (1..99) and of the tests' domains (100..199).
+    domain = domain_id if domain_id is not None else 200 + os.getpid() % 33
     cmd = [sys.executable, "-m", "cyberloc_ros.cli", "localize", "--maps", *map(str, map_dirs), "--bag", str(query),
            "--out", str(run_dir), "--rate", "0", "--stall-timeout", str(stall_timeout_s), "--domain-id", str(domain)]
     cpu0, t0 = _children_cpu_s(), time.perf_counter()
@@ -642,7 +652,7 @@ def format_markdown(result: Mapping[str, Any]) -> str:
     head = ("| method | frames | poses | " + " | ".join(f"{t:g} m" for t in THRESHOLDS_M)
             + " | median err (cm / deg) | s/frame wall | s/frame CPU |")
     lines = [f"### Peer (hloc-style, pycolmap {result.get('pycolmap_version', '?')}) and graph on the same "
-             f"{result['frames']} query frames", "", head, "|---|" + "---|" * (len(THRESHOLDS_M) + 6)]
+             f"{result['frames']} query frames", "", head, "|---|" + "---|" * (len(THRESHOLDS_M) + 5)]
     fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
     for name, r in rows.items():
         te, re = r["translation_error_m"]["median"], r["rotation_error_deg"]["median"]
@@ -709,7 +719,8 @@ def run_peer_benchmark(references: Sequence[Path | str], query: Path | str, out_
             run_info = run_graph(maps or [], query, run_dir, domain_id=domain_id)
             graph_run = run_dir
             if run_info["exit_code"] not in (0, 1):
-                raise PeerError(f"cyberloc localize exited with {run_info['exit_code']}; see {run_dir / 'localize.log'}")
+                raise PeerError(f"cyberloc localize exited with {run_info['exit_code']}; see "
+                                f"{run_dir / 'localize.log'}")
         recall, info = graph_row(graph_run, gt_bag, peer.stamps_ns)
         info.update({k: run_info[k] for k in ("exit_code", "wall_s", "cpu_s", "domain_id") if k in run_info})
         published = info.get("frames_published") or 0

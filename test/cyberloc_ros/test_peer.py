@@ -105,7 +105,8 @@ def test_the_triangulated_points_lie_near_the_renderers_true_surfaces(
     assert float(np.median(errors)) < 0.30
 
 
-def test_triangulation_keeps_the_known_reference_poses(peer_run: dict[str, Any], synthetic_tiny: dict[str, Any]) -> None:
+def test_triangulation_keeps_the_known_reference_poses(peer_run: dict[str, Any],
+                                                       synthetic_tiny: dict[str, Any]) -> None:
     rec = pycolmap.Reconstruction(str(peer_run["out"] / "peer_model" / "model"))
     refs = _references(synthetic_tiny)
     anchor = load_session(refs[0], images=False).anchor
@@ -209,3 +210,33 @@ def _model_stats() -> dict[str, Any]:
             "build_wall_s": 0.0, "build_cpu_s": 0.0,
             "stage_wall_s": {"features": 0, "matching": 0, "triangulation": 0, "vlad": 0},
             "stage_cpu_s": {"features": 0, "matching": 0, "triangulation": 0, "vlad": 0}}
+
+
+@pytest.mark.slow
+def test_bench_peer_runs_the_graph_and_prints_its_row_beside_the_peers_on_the_same_frames(
+        synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Path], tmp_path: Path) -> None:
+    from cyberloc_ros.cli import main
+
+    refs = _references(synthetic_tiny)
+    rc = main(["bench", "peer", "--references", *map(str, refs), "--query",
+               str(synthetic_tiny["bags"][synthetic_tiny["query"]]), "--maps",
+               *[str(tiny_maps[n]) for n in synthetic_tiny["references"]], "--out", str(tmp_path)])
+    assert rc == 0
+    result = json.loads((tmp_path / "peer.json").read_text())
+    rows = result["rows"]
+    assert list(rows) == [GRAPH_ROW, "peer (VLAD)", "peer (oracle top-10)"]
+    assert {r["frames"] for r in rows.values()} == {result["frames"]}
+    assert result["graph"]["exit_code"] == 0 and result["graph"]["frames_given_of_evaluated"] == result["frames"]
+    assert rows[GRAPH_ROW]["recall"]["0.5m"] >= 0.8  # the graph's own tests hold it to this on the tiny scene
+    assert f"| {GRAPH_ROW} | {result['frames']} |" in (tmp_path / "peer.md").read_text()
+
+
+def test_bench_peer_refuses_half_an_explicit_data_selection(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    from cyberloc_ros.cli import main
+
+    assert main(["bench", "peer", "--query", str(tmp_path), "--out", str(tmp_path)]) == 2
+    assert "--references and --query go together" in capsys.readouterr().err
+    assert main(["bench", "peer", "--references", str(tmp_path), "--query", str(tmp_path), "--out",
+                 str(tmp_path)]) == 2
+    assert "needs --maps" in capsys.readouterr().err
