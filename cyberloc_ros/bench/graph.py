@@ -19,6 +19,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from cyberloc_ros.bench.provenance import write_result
+
 __all__ = ["TARGETS", "evaluate_graph_run", "format_markdown", "run_graph_benchmark", "streamed_sigma_coverage"]
 
 # The "done when" figures.
@@ -69,8 +71,9 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     }
     result.update(evaluate_graph_run(run_dir, query_bag, map_dirs, batch=batch, full_batch=full_batch))
     result["targets"] = _check_targets(result)
-    (out_dir / "graph.json").write_text(json.dumps(result, indent=1, default=str))
     text = format_markdown(result)
+    write_result(out_dir / "graph.json", result, markdown=text,
+                 title=f"Node graph at rate {rate:g}: query {Path(query_bag).name}")
     (out_dir / "graph.md").write_text(text + "\n")
     if echo is not None:
         echo(text)

@@ -46,6 +46,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from cyberloc_ros.bench.provenance import write_result
 from cyberloc_ros.evaluation import THRESHOLDS_M, Recall, evaluate_poses
 from cyberloc_ros.features import match_descriptors
 from cyberloc_ros.geometry import GeodeticAnchor, invert_transform
@@ -605,15 +606,15 @@ def run_graph(map_dirs: Sequence[Path | str], query: Path | str, run_dir: Path |
     returns its exit code, wall time and the CPU seconds of the whole run (every node process included)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    # 200..232: clear of localize's own private default (1..99) and of the tests' domains (100..199).
-    domain = domain_id if domain_id is not None else 200 + os.getpid() % 33
+    # A private domain reserved for the run (--isolated) unless one is asked for.
+    domain_args = ["--isolated"] if domain_id is None else ["--domain-id", str(domain_id)]
     cmd = [sys.executable, "-m", "cyberloc_ros.cli", "localize", "--maps", *map(str, map_dirs), "--bag", str(query),
-           "--out", str(run_dir), "--rate", "0", "--stall-timeout", str(stall_timeout_s), "--domain-id", str(domain)]
+           "--out", str(run_dir), "--rate", "0", "--stall-timeout", str(stall_timeout_s), "--no-record", *domain_args]
     cpu0, t0 = _children_cpu_s(), time.perf_counter()
     with (run_dir / "localize.log").open("w") as log:
         rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
     return {"exit_code": rc, "wall_s": time.perf_counter() - t0, "cpu_s": _children_cpu_s() - cpu0,
-            "domain_id": domain, "command": cmd}
+            "domain_id": domain_id, "command": cmd}
 
 
 def graph_row(run_dir: Path | str, ground_truth: Path | str, stamps_ns: Sequence[int]) -> tuple[Recall, dict[str, Any]]:
@@ -736,7 +737,8 @@ def run_peer_benchmark(references: Sequence[Path | str], query: Path | str, out_
     result["peer"] = peer_d
     result["load_average_1_5_15"] = {"before": list(load_before), "after": list(os.getloadavg())}
     text = format_markdown(result)
-    (out / "peer.json").write_text(json.dumps(result, indent=1, default=str))
+    write_result(out / "peer.json", result, markdown=text,
+                 title=f"External peer (hloc-style, pycolmap) beside the graph: query {Path(query).name}")
     (out / "peer.md").write_text(text + "\n")
     if echo is not None:
         echo(text)

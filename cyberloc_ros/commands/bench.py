@@ -7,7 +7,8 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
-BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph", "tracking", "peer")
+BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph", "tracking", "peer",
+           "report")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-batch", action="store_true",
                         help="graph: skip the offline batch references (long drives: full per-frame localization "
                              "of 1,000 frames takes about half an hour here)")
+    report = parser.add_argument_group("report", "docs/benchmarks.md from the JSON the benches wrote")
+    report.add_argument("--from", dest="sources", nargs="+", type=Path, metavar="DIR_OR_JSON",
+                        help="bench results to include (folders are searched recursively; default: --out)")
+    report.add_argument("--doc", type=Path, default=Path("docs/benchmarks.md"), metavar="FILE",
+                        help="the document to write (default docs/benchmarks.md)")
     peer = parser.add_argument_group("peer", "the hloc-style pycolmap peer beside the node graph, on the same frames")
     peer.add_argument("--preset", metavar="NAME",
                       help="the synthetic scene family to prepare in --data when no bags are given (tiny | demo | "
@@ -52,11 +58,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     peer.add_argument("--every", type=int, default=1, metavar="N", help="localize every N-th ground-truth frame")
     peer.add_argument("--max-frames", type=int, metavar="N", help="localize at most N ground-truth frames")
     peer.add_argument("--domain-id", type=int, metavar="N",
-                      help="ROS domain of the graph run (default: a private one from this process id)")
+                      help="ROS domain of the graph run (default: a private one, `cyberloc localize --isolated`)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run one benchmark."""
+    if args.bench == "report":
+        from cyberloc_ros.bench.provenance import command_line
+        from cyberloc_ros.bench.report import BenchReportError, write_report
+
+        try:
+            doc = write_report(args.sources or [args.out], args.doc, command=command_line())
+        except BenchReportError as exc:
+            print(f"cyberloc bench report: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"wrote {doc}")
+        return 0
     args.out.mkdir(parents=True, exist_ok=True)
     data_dir = args.data or args.out / "data"
     preset = "tiny" if args.quick else "demo"

@@ -23,7 +23,7 @@ from cyberloc_ros.evaluation import write_tum
 from cyberloc_ros.geometry import invert_transform, make_transform
 from cyberloc_ros.session import load_session
 
-pycolmap = pytest.importorskip("pycolmap")
+import pycolmap  # pinned in requirements.lock: a missing install must fail, not skip
 
 
 def _references(tiny: dict[str, Any]) -> list[Path]:
