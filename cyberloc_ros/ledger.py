@@ -5,6 +5,7 @@ latency (image-to-pose) and throughput; per-stage times come from the nodes' dia
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,6 +14,9 @@ import numpy as np
 from cyberloc_ros.sync import StampGate
 
 __all__ = ["FrameEntry", "FrameLedger"]
+
+# Stamps remembered to pair a refused image with its camera_info (either may come first).
+PAIRING_MEMORY = 512
 
 
 @dataclass
@@ -43,6 +47,12 @@ class FrameLedger:
     # images the graph's entry rejects by stamp (the retrieval node applies the same StampGate)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     gate: StampGate = field(default_factory=StampGate)
+    # Images refused for their content (see malformed_image) that no camera_info of theirs has paired yet:
+    # not frames of the run, e.g. another publisher's garbage on the image topic.
+    unpaired_rejections: int = 0
+    _info_stamps: OrderedDict[int, None] = field(default_factory=OrderedDict, repr=False)
+    _refused: OrderedDict[int, str] = field(default_factory=OrderedDict, repr=False)
+    _paired: OrderedDict[int, None] = field(default_factory=OrderedDict, repr=False)
 
     def _entry(self, stamp_ns: int) -> FrameEntry:
         e = self.entries.get(stamp_ns)
@@ -59,6 +69,39 @@ class FrameLedger:
         e = self._entry(stamp_ns)
         if e.image_wall_s is None:
             e.image_wall_s = wall_s
+
+    def malformed_image(self, stamp_ns: int | None, failure: str) -> None:
+        """The graph's entry refused an image for its content (encoding, size, layout, CDR) before its stamp.
+
+        It is a rejected frame of the run once a valid camera_info with the same stamp has come too (a
+        recording publishes one with every image) and no image of that stamp entered the graph; until
+        then it counts as ``unpaired_rejections``, so another process's garbage on the image topic is
+        not taken for frames of the replayed bag.
+        """
+        self.unpaired_rejections += 1
+        if stamp_ns is None or int(stamp_ns) in self.entries or int(stamp_ns) in self._paired:
+            return
+        stamp = int(stamp_ns)
+        if stamp in self._info_stamps:
+            self._pair(stamp, failure)
+        else:
+            self._refused[stamp] = failure
+            _trim(self._refused)
+
+    def camera_info(self, stamp_ns: int) -> None:
+        """A valid camera_info of the query camera with this stamp was seen."""
+        stamp = int(stamp_ns)
+        self._info_stamps[stamp] = None
+        _trim(self._info_stamps)
+        failure = self._refused.pop(stamp, None)
+        if failure is not None and stamp not in self.entries and stamp not in self._paired:
+            self._pair(stamp, failure)
+
+    def _pair(self, stamp: int, failure: str) -> None:
+        self.unpaired_rejections -= 1
+        self._paired[stamp] = None
+        _trim(self._paired)
+        self.rejected.append({"stamp_ns": stamp, "status": "rejected", "failure": failure})
 
     def pose(self, stamp_ns: int, wall_s: float, map_from_cam0: np.ndarray, covariance_ros: np.ndarray | None) -> None:
         """A pose was published for `stamp_ns`."""
@@ -156,6 +199,8 @@ class FrameLedger:
             "frames_failed": counts["failed"],
             # frames published but never seen at all (neither image, nor pose, nor completion) are lost too
             "frames_rejected": len(self.rejected),
+            # images refused for their content without a camera_info of their stamp: not frames of the bag
+            "images_rejected_unpaired": self.unpaired_rejections,
             "frames_lost": counts["lost"] + max(0, (frames_published or 0) - len(self.entries) - len(self.rejected)),
             "latency_s": {"p50": pct(lat, 50), "p95": pct(lat, 95), "max": float(lat.max()) if len(lat) else None},
             # the same over the poses published with their frame (not backfilled ones)
@@ -167,6 +212,11 @@ class FrameLedger:
             "frames": frames,
             "rejected": list(self.rejected),
         }
+
+
+def _trim(d: OrderedDict) -> None:
+    while len(d) > PAIRING_MEMORY:
+        d.popitem(last=False)
 
 
 def _is_int(v: str) -> bool:

@@ -6,13 +6,14 @@ other than the header's are split into (sec, nanosec) uint32 columns: PointCloud
 """
 from __future__ import annotations
 
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Any, Sequence
 
 import numpy as np
 
 from cyberloc_ros.consensus import Decision
 from cyberloc_ros.features import Features
-from cyberloc_ros.geometry import quat_xyzw_from_rotmat, transform_from_tq
+from cyberloc_ros.geometry import UNIT_QUAT_TOL, quat_xyzw_from_rotmat, transform_from_tq
 from cyberloc_ros.localization import Correspondences, LoadedMap, MapRetrieval
 from cyberloc_ros.records import Candidate, TwoViewMatches
 
@@ -31,6 +32,9 @@ __all__ = [
     "KEYFRAME_INLIERS",
     "KEYFRAME_DTYPE",
     "KIND_CODES",
+    "MAX_KEYPOINTS",
+    "MAX_MAPS",
+    "MAX_TABLE_ROWS",
     "POSE",
     "RETRIEVAL",
     "RETRIEVAL_DTYPE",
@@ -38,9 +42,12 @@ __all__ = [
     "SELECTED_DTYPE",
     "SELECTED_INLIERS",
     "TRACKS",
+    "TABLE_TOPICS",
     "TRACK_DTYPE",
     "TableError",
+    "TableLimits",
     "candidates_from_tables",
+    "check_table",
     "correspondences_from_table",
     "correspondences_to_table",
     "decision_to_tables",
@@ -55,6 +62,8 @@ __all__ = [
     "features_dtype",
     "prior_from_table",
     "prior_to_table",
+    "table_dtypes",
+    "table_row_cap",
 ]
 
 IMAGE0, IMAGE1 = "/cam0/image_rect", "/cam1/image_rect"
@@ -101,7 +110,263 @@ SELECTED_DTYPE = np.dtype([
 
 
 class TableError(ValueError):
-    """A table whose columns or values do not fit the receiving stage (the message names the topic)."""
+    """A table whose columns or values do not fit the receiving stage (the message names the topic).
+
+    ``topic``, ``field`` and ``reason`` (a short category: "fields", "dtype", "layout",
+    "too_large", "nonfinite", "range", "pose", "stamp", ...) say what was wrong; nodes count a
+    dropped message under its topic and reason on /diagnostics.
+    """
+
+    def __init__(self, message: str, *, topic: str = "", field: str = "", reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.topic, self.field, self.reason = topic, field, reason
+
+
+# ---------------------------------------------------------------------------- validation of received tables
+
+# Caps on what a table can hold, from what the graph's nodes can produce: a features table has at most
+# the extractor's max_keypoints rows (nodes refuse a max_keypoints above MAX_KEYPOINTS); a candidates or
+# keyframes table one row per map (at most MAX_MAPS maps); a correspondence table one row per
+# (map, kind, camera, retrieved frame, query keypoint) that passed the mutual ratio test, which stays
+# far below MAX_TABLE_ROWS (the 4Seasons demo's largest is a few 10^4); no table has more.
+MAX_KEYPOINTS = 65_536
+MAX_MAPS = 1024
+MAX_TABLE_ROWS = 1 << 21
+MAX_COORDINATE = 1e8  # metres (map points, poses) and pixels: beyond it a value is not a measurement
+_NS = 1_000_000_000
+_INT32_MAX = 2**31 - 1
+
+# topic -> schema name (the keyframe results share the candidates' schemas)
+TABLE_TOPICS: dict[str, str] = {
+    FEATURES: "features", RETRIEVAL: "retrieval", CORRESPONDENCES: "correspondences", TRACKS: "tracks",
+    CANDIDATES: "candidates", CANDIDATE_INLIERS: "inliers", KEYFRAME_CANDIDATES: "candidates",
+    KEYFRAME_INLIERS: "inliers", SELECTED: "selected", SELECTED_INLIERS: "inliers", KEYFRAMES: "keyframes",
+}
+
+
+@dataclass(frozen=True, kw_only=True)
+class TableLimits:
+    """What a receiving node knows about valid tables: its maps and its features' descriptors.
+
+    None means unknown: map indices are then only checked against MAX_MAPS, database rows only
+    for being non-negative, descriptor sizes not at all.
+    """
+
+    num_maps: int | None = None
+    frames_per_map: tuple[int, ...] | None = None
+    descriptor_size: int | None = None
+    max_keypoints: int = MAX_KEYPOINTS
+    max_rows: int = MAX_TABLE_ROWS
+
+    def __post_init__(self) -> None:
+        if self.frames_per_map is not None and self.num_maps is not None and len(self.frames_per_map) != self.num_maps:
+            raise TableError(f"TableLimits: {len(self.frames_per_map)} frame counts for {self.num_maps} maps")
+        if not 0 < self.max_keypoints <= MAX_KEYPOINTS:
+            raise TableError(f"max_keypoints={self.max_keypoints}; the graph's tables take 1..{MAX_KEYPOINTS} "
+                             "keypoints per image (lower the extractor's max_keypoints)")
+
+    @classmethod
+    def of_maps(cls, maps: Sequence[Any], **kw: Any) -> "TableLimits":
+        """Limits of a node holding `maps` (LoadedMap): their count, frames and vocabulary's descriptor size."""
+        desc = int(maps[0].vocabulary.centroids.shape[1]) if maps else None
+        return cls(num_maps=len(maps), frames_per_map=tuple(int(m.num_frames) for m in maps),
+                   descriptor_size=desc, **kw)
+
+    @property
+    def maps_cap(self) -> int:
+        """Number of valid map indices."""
+        return MAX_MAPS if self.num_maps is None else self.num_maps
+
+
+def table_dtypes(topic: str, limits: TableLimits) -> tuple[np.dtype, ...]:
+    """The dtypes a table of `topic` may have (features: uint8 or float32 descriptors of the maps' size)."""
+    schema = _schema(topic)
+    if schema == "features":
+        if limits.descriptor_size is None:
+            raise TableError(f"{topic}: the receiving node does not know the descriptor size", topic=topic)
+        return (features_dtype(limits.descriptor_size, "u1"), features_dtype(limits.descriptor_size, "<f4"))
+    return (_DTYPES[schema],)
+
+
+def table_row_cap(topic: str, limits: TableLimits) -> int:
+    """The most rows a table of `topic` can have (see MAX_TABLE_ROWS)."""
+    schema = _schema(topic)
+    if schema == "features":
+        return min(limits.max_keypoints, limits.max_rows)
+    if schema in ("candidates", "keyframes"):
+        return limits.maps_cap
+    if schema == "selected":
+        return 1
+    if schema == "retrieval" and limits.frames_per_map is not None:
+        return min(sum(limits.frames_per_map), limits.max_rows)
+    return limits.max_rows
+
+
+def _schema(topic: str) -> str:
+    try:
+        return TABLE_TOPICS[topic]
+    except KeyError:
+        raise TableError(f"{topic!r} is not a table topic of the graph ({sorted(TABLE_TOPICS)})", topic=topic) from None
+
+
+def _bad(topic: str, field: str, reason: str, problem: str) -> TableError:
+    return TableError(f"{topic}: {problem}; the publisher is not this graph's node of {topic}, or the nodes "
+                      f"were given different 'maps' or parameters", topic=topic, field=field, reason=reason)
+
+
+def _finite(table: np.ndarray, topic: str, names: Sequence[str], bound: float = MAX_COORDINATE,
+            rows: np.ndarray | None = None) -> None:
+    for name in names:
+        with np.errstate(invalid="ignore"):  # signalling NaN bit patterns of float32 columns
+            col = np.asarray(table[name], np.float64)
+        if rows is not None:
+            col = col[rows]
+        if col.size and not np.all(np.isfinite(col)):
+            raise _bad(topic, name, "nonfinite", f"column {name!r} has non-finite values")
+        if col.size and float(np.abs(col).max()) > bound:
+            raise _bad(topic, name, "range", f"column {name!r} has |value| {float(np.abs(col).max()):.3g} "
+                                             f"above {bound:g}")
+
+
+def _in_range(table: np.ndarray, topic: str, name: str, low: int, high: int, what: str) -> None:
+    col = np.asarray(table[name], np.int64)
+    if col.size and (int(col.min()) < low or int(col.max()) >= high):
+        bad = int(col.min()) if int(col.min()) < low else int(col.max())
+        raise _bad(topic, name, "range", f"{name} {bad} is outside [{low}, {high}) ({what})")
+
+
+def _check_map_column(table: np.ndarray, topic: str, limits: TableLimits) -> None:
+    if len(table) and int(np.asarray(table["map"], np.int64).max()) >= limits.maps_cap:
+        raise TableError(f"{topic}: map index {int(table['map'].max())} but only {limits.maps_cap} maps are loaded; "
+                         "give every node the same 'maps' list", topic=topic, field="map", reason="range")
+    _in_range(table, topic, "map", 0, limits.maps_cap, f"{limits.maps_cap} maps")
+
+
+def _check_db_rows(table: np.ndarray, topic: str, limits: TableLimits) -> None:
+    rows = np.asarray(table["db_row"], np.int64)
+    if limits.frames_per_map is None or not len(rows):
+        return
+    frames = np.asarray(limits.frames_per_map, np.int64)[np.asarray(table["map"], np.int64)]
+    over = rows >= frames
+    if over.any():
+        i = int(np.argmax(over))
+        raise _bad(topic, "db_row", "range", f"db_row {int(rows[i])} of map {int(table['map'][i])}, which has "
+                                             f"{int(frames[i])} frames")
+
+
+def _check_unique(table: np.ndarray, topic: str, names: Sequence[str]) -> None:
+    if len(table) > 1:
+        keys = np.stack([np.asarray(table[n], np.int64) for n in names], axis=1)
+        if len(np.unique(keys, axis=0)) != len(table):
+            raise _bad(topic, names[0], "duplicate", f"rows repeat the same {', '.join(names)}")
+
+
+def _check_poses(table: np.ndarray, topic: str, rows: np.ndarray | None = None) -> None:
+    """Finite translations and unit quaternions (within UNIT_QUAT_TOL: rotations orthonormal) in `rows`."""
+    _finite(table, topic, ("tx", "ty", "tz"), rows=rows)
+    _finite(table, topic, ("qx", "qy", "qz", "qw"), bound=2.0, rows=rows)
+    q = np.stack([np.asarray(table[k], np.float64) for k in ("qx", "qy", "qz", "qw")], axis=-1)
+    if rows is not None:
+        q = q[rows]
+    if len(q):
+        norm = np.linalg.norm(q, axis=1)
+        worst = int(np.argmax(np.abs(norm - 1.0)))
+        if abs(float(norm[worst]) - 1.0) > UNIT_QUAT_TOL:
+            raise _bad(topic, "qw", "pose", f"a quaternion has norm {float(norm[worst]):.6g} (unit within "
+                                            f"{UNIT_QUAT_TOL:g} expected)")
+
+
+def check_table(table: np.ndarray, topic: str, limits: TableLimits = TableLimits(), *,
+                stamp_ns: int | None = None) -> np.ndarray:
+    """`table` after checking it is a valid table of `topic`: its schema's dtype, row cap and value domains.
+
+    Value domains: finite pixels, points and poses (under MAX_COORDINATE), unit quaternions, map
+    indices below the node's map count, database rows below the map's frame count, codes that
+    exist (kind, camera, ok, failure), one row per map where a table has that, and a tracks table's
+    previous stamp a valid time before `stamp_ns`. Raises TableError naming the topic and column.
+    """
+    schema = _schema(topic)
+    a = np.asarray(table)
+    dtypes = table_dtypes(topic, limits)
+    if a.ndim != 1 or a.dtype not in dtypes:
+        raise _bad(topic, "", "dtype", f"table {a.shape=} of dtype {a.dtype} but expected (N,) of {dtypes[0]}")
+    cap = table_row_cap(topic, limits)
+    if len(a) > cap:
+        raise _bad(topic, "", "too_large", f"{len(a)} rows, more than the {cap} this table can have")
+    _CHECKS[schema](a, topic, limits, stamp_ns)
+    return a
+
+
+def _check_features(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    _finite(a, topic, ("u", "v", "score"))
+    if a.dtype["desc"].base != np.uint8 and len(a) and not np.all(np.isfinite(a["desc"])):
+        raise _bad(topic, "desc", "nonfinite", "column 'desc' has non-finite values")
+
+
+def _check_retrieval(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    _check_map_column(a, topic, limits)
+    _check_db_rows(a, topic, limits)
+    _finite(a, topic, ("score",))
+    _check_unique(a, topic, ("map", "db_row"))
+
+
+def _check_correspondences(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    _check_map_column(a, topic, limits)
+    _in_range(a, topic, "kind", 0, len(KIND_CODES), f"kinds {list(KIND_CODES)}")
+    _in_range(a, topic, "camera", 0, 2, "cam0 or cam1")
+    _in_range(a, topic, "point_id", 0, 2**31 - 1, "a map point")
+    _in_range(a, topic, "query_kp", 0, limits.max_keypoints, f"max_keypoints {limits.max_keypoints}")
+    _check_db_rows(a, topic, limits)
+    _finite(a, topic, ("u", "v", "x", "y", "z", "score"))
+
+
+def _check_tracks(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    _finite(a, topic, ("u_prev", "v_prev", "u", "v"))
+    if not len(a):
+        return
+    sec, nanosec = np.asarray(a["prev_sec"], np.int64), np.asarray(a["prev_nanosec"], np.int64)
+    if np.any(sec != sec[0]) or np.any(nanosec != nanosec[0]):
+        raise _bad(topic, "prev_sec", "stamp", "rows name different previous frames (one expected)")
+    if int(sec[0]) > _INT32_MAX or int(nanosec[0]) >= _NS:
+        raise _bad(topic, "prev_nanosec", "stamp", f"previous stamp sec={int(sec[0])}, nanosec={int(nanosec[0])} "
+                                                   "is not a valid ROS time")
+    prev = int(sec[0]) * _NS + int(nanosec[0])
+    if prev <= 0 or (stamp_ns is not None and prev >= stamp_ns):
+        raise _bad(topic, "prev_sec", "stamp", f"previous frame {prev} ns is not before the table's own "
+                                               f"stamp {stamp_ns} ns")
+
+
+def _check_candidates(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    _check_map_column(a, topic, limits)
+    _check_unique(a, topic, ("map",))
+    _in_range(a, topic, "ok", 0, 2, "0 or 1")
+    _in_range(a, topic, "failure", 0, len(FAILURE_CODES), "a FAILURE_CODES value")
+    ok = np.asarray(a["ok"], bool)
+    if np.any(~ok & (np.asarray(a["failure"]) == 0)):
+        raise _bad(topic, "failure", "range", "a failed row (ok 0) without a failure code")
+    _in_range(a, topic, "num_inliers", 0, limits.max_rows + 1, "inliers")
+    _check_poses(a, topic, rows=ok)
+
+
+def _check_inliers(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    _check_map_column(a, topic, limits)
+    _finite(a, topic, ("u", "v", "x", "y", "z"))
+
+
+def _check_keyframes(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    _check_map_column(a, topic, limits)
+    _check_unique(a, topic, ("map",))
+    _check_poses(a, topic)
+
+
+def _check_selected(a: np.ndarray, topic: str, limits: TableLimits, stamp_ns: int | None) -> None:
+    if len(a) != 1:
+        raise _bad(topic, "", "layout", f"{len(a)} rows; a selection has exactly one")
+    _in_range(a, topic, "map", -1, limits.maps_cap, f"-1 (no pose) or one of {limits.maps_cap} maps")
+    ok = np.asarray(a["map"]) >= 0
+    _in_range(a, topic, "num_inliers", 0, limits.max_rows + 1, "inliers")
+    _finite(a, topic, ("score",), bound=np.inf, rows=ok)
+    _check_poses(a, topic, rows=ok)
 
 
 def _set_pose(row: np.void, world_from_cam0: np.ndarray) -> None:
@@ -147,8 +412,19 @@ def candidates_to_tables(candidates: list[Candidate], map_ids: list[str]) -> tup
     return rows, (np.concatenate(inliers) if inliers else np.zeros(0, INLIER_DTYPE))
 
 
-def candidates_from_tables(rows: np.ndarray, inliers: np.ndarray, map_ids: list[str]) -> list[Candidate]:
-    """Inverse of :func:`candidates_to_tables` (failure reasons come back as their category)."""
+def candidates_from_tables(rows: np.ndarray, inliers: np.ndarray, map_ids: list[str], topic: str = CANDIDATES,
+                           inliers_topic: str = CANDIDATE_INLIERS) -> list[Candidate]:
+    """Inverse of :func:`candidates_to_tables` (failure reasons come back as their category).
+
+    Both tables are checked (:func:`check_table`), and inlier rows must belong to a solved map.
+    """
+    limits = TableLimits(num_maps=len(map_ids))
+    check_table(rows, topic, limits)
+    check_table(inliers, inliers_topic, limits)
+    solved = np.asarray(rows["map"][rows["ok"] == 1], np.int64)
+    if len(inliers) and not np.all(np.isin(np.asarray(inliers["map"], np.int64), solved)):
+        raise _bad(inliers_topic, "map", "range", f"inliers of maps {sorted(set(inliers['map'].tolist()))} but "
+                                                  f"{topic} solved only {sorted(solved.tolist())}")
     names = {v: k for k, v in FAILURE_CODES.items()}
     out = []
     for r in rows:
@@ -178,15 +454,9 @@ def prior_to_table(prior: dict[str, np.ndarray], map_ids: Sequence[str]) -> np.n
 
 
 def prior_from_table(table: np.ndarray, map_ids: Sequence[str], topic: str = KEYFRAMES) -> dict[str, np.ndarray]:
-    """Inverse of :func:`prior_to_table`; a bad map index or a non-finite pose is a TableError."""
-    _check_maps(table, len(map_ids), topic)
-    out = {}
-    for r in table:
-        vals = np.array([r[k] for k in ("tx", "ty", "tz", "qx", "qy", "qz", "qw")], np.float64)
-        if not np.all(np.isfinite(vals)) or np.linalg.norm(vals[3:]) < 1e-9:
-            raise TableError(f"{topic}: prior of map {int(r['map'])} is not a finite pose with a unit quaternion")
-        out[map_ids[int(r["map"])]] = _pose_of(r)
-    return out
+    """Inverse of :func:`prior_to_table`; a bad map index, a repeated map or a non-unit pose is a TableError."""
+    check_table(table, topic, TableLimits(num_maps=len(map_ids)))
+    return {map_ids[int(r["map"])]: _pose_of(r) for r in table}
 
 
 def tracks_to_table(matches: TwoViewMatches) -> np.ndarray:
@@ -198,8 +468,10 @@ def tracks_to_table(matches: TwoViewMatches) -> np.ndarray:
     return tab
 
 
-def tracks_from_table(table: np.ndarray, stamp_ns: int, prev_stamp_ns: int | None = None) -> TwoViewMatches | None:
+def tracks_from_table(table: np.ndarray, stamp_ns: int, prev_stamp_ns: int | None = None,
+                      topic: str = TRACKS) -> TwoViewMatches | None:
     """Inverse of :func:`tracks_to_table`; an empty table gives None unless `prev_stamp_ns` is known."""
+    check_table(table, topic, stamp_ns=stamp_ns)
     if len(table):
         prev = int(table["prev_sec"][0]) * 1_000_000_000 + int(table["prev_nanosec"][0])
     elif prev_stamp_ns is not None:
@@ -217,12 +489,6 @@ def features_dtype(descriptor_size: int, descriptor_type: str = "u1") -> np.dtyp
     return np.dtype([("u", "<f4"), ("v", "<f4"), ("score", "<f4"), ("desc", descriptor_type, (descriptor_size,))])
 
 
-def _check_maps(table: np.ndarray, num_maps: int, topic: str) -> None:
-    if len(table) and int(table["map"].max()) >= num_maps:
-        raise TableError(f"{topic}: map index {int(table['map'].max())} but only {num_maps} maps are loaded; "
-                             "give every node the same 'maps' list")
-
-
 def features_to_table(features: Features, descriptor_size: int, quantize: bool) -> np.ndarray:
     """Keypoints (u, v, score, desc) of one image; RootSIFT descriptors quantised to uint8 (x 255) like the maps."""
     n = len(features)
@@ -237,16 +503,21 @@ def features_to_table(features: Features, descriptor_size: int, quantize: bool) 
     return table
 
 
-def features_from_table(raw: np.ndarray, topic: str) -> Features:
-    """Features of a decoded features table (uint8 descriptors become float32 / 255, as the maps' are read)."""
+def features_from_table(raw: np.ndarray, topic: str, limits: TableLimits | None = None) -> Features:
+    """Features of a decoded features table (uint8 descriptors become float32 / 255, as the maps' are read).
+
+    Without `limits` the descriptor size is the table's own (any size is taken).
+    """
     names = raw.dtype.names or ()
     if not {"u", "v", "score", "desc"} <= set(names) or len(raw.dtype["desc"].shape) != 1:
-        raise TableError(f"{topic}: table has columns {list(names)}; expected u, v, score and a desc vector")
+        raise TableError(f"{topic}: table has columns {list(names)}; expected u, v, score and a desc vector",
+                         topic=topic, field="desc", reason="fields")
+    if limits is None:
+        limits = TableLimits(descriptor_size=int(raw.dtype["desc"].shape[0]))
+    check_table(raw, topic, limits)
     desc = raw["desc"]
     d = desc.astype(np.float32) / 255.0 if desc.dtype == np.uint8 else desc.astype(np.float32)
     uv = np.stack([raw["u"], raw["v"]], axis=1).astype(np.float32)
-    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(d))):
-        raise TableError(f"{topic}: non-finite keypoints or descriptors")
     return Features(uv, np.ascontiguousarray(d), raw["score"].astype(np.float32))
 
 
@@ -261,15 +532,12 @@ def retrieval_to_table(retrieval: Sequence[MapRetrieval]) -> np.ndarray:
 
 
 def retrieval_from_table(table: np.ndarray, maps: Sequence[LoadedMap], topic: str) -> list[MapRetrieval]:
-    """One MapRetrieval per map (table order kept) from a retrieval table."""
-    _check_maps(table, len(maps), topic)
+    """One MapRetrieval per map (table order kept) from a retrieval table (checked with the maps' frame counts)."""
+    check_table(table, topic, TableLimits(num_maps=len(maps), frames_per_map=tuple(int(m.num_frames) for m in maps)))
     out = []
     for i, m in enumerate(maps):
         sel = table[table["map"] == i]
         rows = sel["db_row"].astype(np.int64)
-        if len(rows) and int(rows.max()) >= m.num_frames:
-            raise TableError(f"{topic}: map {m.map_id} has {m.num_frames} frames, row {int(rows.max())} "
-                                 "was retrieved; give every node the same 'maps' list")
         frame_ns = np.asarray(m.store.array("frames/frame_ns")[rows], np.int64)
         out.append(MapRetrieval(map_id=m.map_id, rows=rows, frame_ns=frame_ns,
                                 similarity=sel["score"].astype(np.float32)))
@@ -288,8 +556,8 @@ def correspondences_to_table(corr: Correspondences) -> np.ndarray:
 
 
 def correspondences_from_table(table: np.ndarray, map_ids: Sequence[str], topic: str) -> Correspondences:
-    """The core's Correspondences of a correspondence table."""
-    _check_maps(table, len(map_ids), topic)
+    """The core's Correspondences of a correspondence table (checked, :func:`check_table`)."""
+    check_table(table, topic, TableLimits(num_maps=len(map_ids)))
     i64 = np.int64
     return Correspondences(
         map_ids=tuple(map_ids), map_index=table["map"].astype(i64), kind=table["kind"].astype(i64),
@@ -315,11 +583,33 @@ def decision_to_tables(decision: Decision, map_ids: Sequence[str]) -> tuple[np.n
     return row, _inlier_table(c, m)
 
 
-def selected_from_tables(row: np.ndarray, inliers: np.ndarray) -> Candidate | None:
-    """Inverse of :func:`decision_to_tables`: the selected candidate (map id "map<i>"), None for no pose."""
-    if len(row) != 1 or int(row["map"][0]) < 0:
+def selected_from_tables(row: np.ndarray, inliers: np.ndarray, topic: str = SELECTED,
+                         inliers_topic: str = SELECTED_INLIERS,
+                         limits: TableLimits = TableLimits()) -> Candidate | None:
+    """Inverse of :func:`decision_to_tables`: the selected candidate (map id "map<i>"), None for no pose.
+
+    Both tables are checked; inliers must be of the selected map (none with no pose).
+    """
+    check_table(row, topic, limits)
+    check_table(inliers, inliers_topic, limits)
+    m = int(row["map"][0])
+    if len(inliers) and np.any(np.asarray(inliers["map"], np.int64) != m):
+        raise _bad(inliers_topic, "map", "range", f"inliers of maps {sorted(set(inliers['map'].tolist()))} but "
+                                                  f"{topic} selected map {m}")
+    if m < 0:
         return None
     r = row[0]
     return Candidate(map_id=f"map{int(r['map'])}", world_from_cam0=_pose_of(r), num_inliers=int(r["num_inliers"]),
                      uv_inliers=np.stack([inliers["u"], inliers["v"]], axis=1).astype(np.float64),
                      points_in_world=np.stack([inliers["x"], inliers["y"], inliers["z"]], axis=1))
+
+
+_DTYPES: dict[str, np.dtype] = {
+    "retrieval": RETRIEVAL_DTYPE, "correspondences": CORRESPONDENCE_DTYPE, "tracks": TRACK_DTYPE,
+    "candidates": CANDIDATE_DTYPE, "inliers": INLIER_DTYPE, "selected": SELECTED_DTYPE, "keyframes": KEYFRAME_DTYPE,
+}
+_CHECKS = {
+    "features": _check_features, "retrieval": _check_retrieval, "correspondences": _check_correspondences,
+    "tracks": _check_tracks, "candidates": _check_candidates, "inliers": _check_inliers,
+    "keyframes": _check_keyframes, "selected": _check_selected,
+}

@@ -15,8 +15,17 @@ from msg_bridges.errors import (
     PoseBridgeError,
     TimeBridgeError,
 )
-from msg_bridges.image import image_to_numpy, numpy_to_image
-from msg_bridges.pointcloud import pointcloud2_to_structured, structured_to_pointcloud2
+from msg_bridges.image import (
+    MAX_IMAGE_PIXELS,
+    MAX_IMAGE_SIDE,
+    ImageLayout,
+    check_image_layout,
+    image_layout,
+    image_layout_from_cdr,
+    image_to_numpy,
+    numpy_to_image,
+)
+from msg_bridges.pointcloud import pointcloud2_to_structured, pointcloud2_to_table, structured_to_pointcloud2
 from msg_bridges.pose import (
     OdometryRecord,
     StampedPoseWithCovariance,
@@ -33,6 +42,7 @@ from msg_bridges.pose import (
     ros_covariance_from_gtsam,
     transform_to_pose,
 )
+from msg_bridges.tables import TableMessage, table_from_pointcloud2
 from msg_bridges.time import clock_to_ns, header_stamp_ns, make_header, ns_to_clock, ns_to_time, time_to_ns
 from msg_bridges.types import MessageTypes, rclpy_types, rosbags_types
 
@@ -40,19 +50,26 @@ __all__ = [
     "BridgeError",
     "CameraInfoBridgeError",
     "ImageBridgeError",
+    "ImageLayout",
+    "MAX_IMAGE_PIXELS",
+    "MAX_IMAGE_SIDE",
     "MessageTypes",
     "OdometryRecord",
     "PointCloudBridgeError",
     "PoseBridgeError",
     "StampedPoseWithCovariance",
     "StampedTransform",
+    "TableMessage",
     "TimeBridgeError",
     "camera_info_to_pinhole",
     "camera_infos_to_stereo_rig",
     "check_covariance",
+    "check_image_layout",
     "clock_to_ns",
     "gtsam_covariance_from_ros",
     "header_stamp_ns",
+    "image_layout",
+    "image_layout_from_cdr",
     "image_to_numpy",
     "make_header",
     "ns_to_clock",
@@ -61,6 +78,7 @@ __all__ = [
     "odometry_to_record",
     "pinhole_to_camera_info",
     "pointcloud2_to_structured",
+    "pointcloud2_to_table",
     "pose_stamped_to_record",
     "pose_to_transform",
     "pose_with_covariance_stamped_to_record",
@@ -72,6 +90,7 @@ __all__ = [
     "rosbags_types",
     "stereo_rig_to_camera_infos",
     "structured_to_pointcloud2",
+    "table_from_pointcloud2",
     "time_to_ns",
     "transform_to_pose",
 ]

@@ -8,6 +8,7 @@ import numpy as np
 from cyberloc_ros.camera import CameraError, PinholeCamera, StereoRig
 from cyberloc_ros.geometry import make_transform
 from msg_bridges.errors import CameraInfoBridgeError
+from msg_bridges.image import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE
 from msg_bridges.time import make_header
 from msg_bridges.types import MessageTypes, float64_sequence, resolve_types
 
@@ -41,6 +42,10 @@ def camera_info_to_pinhole(msg: Any) -> PinholeCamera:
         raise CameraInfoBridgeError(
             f"CameraInfo (frame {frame!r}) has image size {width}x{height}; the driver must publish "
             f"a calibrated camera (width and height > 0)")
+    if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE or width * height > MAX_IMAGE_PIXELS:
+        raise CameraInfoBridgeError(
+            f"CameraInfo (frame {frame!r}) has image size {width}x{height}, above the graph's cap of "
+            f"{MAX_IMAGE_PIXELS} pixels (side {MAX_IMAGE_SIDE})", reason="too_large")
     if k[0, 0] <= 0 or k[1, 1] <= 0:
         raise CameraInfoBridgeError(
             f"CameraInfo (frame {frame!r}) has fx={k[0, 0]}, fy={k[1, 1]}; focal lengths must be "

@@ -10,7 +10,8 @@ from msg_bridges.errors import PointCloudBridgeError
 from msg_bridges.time import make_header
 from msg_bridges.types import MessageTypes, byte_buffer, resolve_types
 
-__all__ = ["POINTFIELD_DTYPES", "pointcloud2_to_structured", "structured_to_pointcloud2"]
+__all__ = ["MAX_TABLE_FIELDS", "POINTFIELD_DTYPES", "pointcloud2_to_structured", "pointcloud2_to_table",
+           "structured_to_pointcloud2"]
 
 # sensor_msgs/PointField datatype constants -> numpy base types (byte order applied separately).
 POINTFIELD_DTYPES: dict[int, np.dtype] = {
@@ -18,6 +19,8 @@ POINTFIELD_DTYPES: dict[int, np.dtype] = {
     5: np.dtype(np.int32), 6: np.dtype(np.uint32), 7: np.dtype(np.float32), 8: np.dtype(np.float64),
 }
 _DATATYPE_OF = {(dt.kind, dt.itemsize): code for code, dt in POINTFIELD_DTYPES.items()}
+# More fields than any table of the graph has (the features table: 4): a message with more is not one of them.
+MAX_TABLE_FIELDS = 64
 
 
 def _little_endian_layout(dtype: np.dtype) -> tuple[np.dtype, list[tuple[str, int, int, int]]]:
@@ -118,3 +121,60 @@ def pointcloud2_to_structured(msg: Any) -> np.ndarray:
         table = table.reshape(-1)
     wire_is_native = bool(msg.is_bigendian) == (sys.byteorder == "big")
     return table if wire_is_native else table.astype(dtype.newbyteorder("="))
+
+
+def pointcloud2_to_table(msg: Any, dtype: np.dtype, *, max_rows: int, what: str = "PointCloud2") -> np.ndarray:
+    """The rows of a PointCloud2 that carries exactly the 1-D table `dtype` (as `structured_to_pointcloud2` writes it).
+
+    The fields must be `dtype`'s (same names, datatypes, counts and offsets, nothing missing or
+    extra), height 1, ``point_step`` the dtype's size, ``row_step`` and the data length
+    ``width * point_step``, and ``width <= max_rows``; sizes are checked before any row is read, so
+    a message claiming 10^9 rows costs nothing. Returns a native-order copy of dtype `dtype`; any
+    mismatch is a PointCloudBridgeError (``reason`` "fields", "dtype", "layout" or "too_large")
+    naming `what` and the field.
+    """
+    _, expected = _little_endian_layout(np.dtype(dtype))
+    fields = list(msg.fields)
+    if len(fields) > MAX_TABLE_FIELDS:
+        raise PointCloudBridgeError(f"{what}: {len(fields)} fields; a table has {len(expected)}", reason="too_large")
+    got = {}
+    for f in fields:
+        name = str(f.name)
+        if name in got:
+            raise PointCloudBridgeError(f"{what}: field {name!r} appears twice", reason="fields")
+        got[name] = (int(f.offset), int(f.datatype), int(f.count))
+    names = [e[0] for e in expected]
+    missing = [n for n in names if n not in got]
+    extra = sorted(n for n in got if n not in names)
+    if missing or extra:
+        raise PointCloudBridgeError(
+            f"{what}: fields {sorted(got)} but the table has exactly {names} (missing {missing}, unexpected "
+            f"{extra}); the publisher is not this graph's node of that topic", reason="fields")
+    for name, offset, code, count in expected:
+        g_offset, g_code, g_count = got[name]
+        if (g_code, g_count) != (code, count):
+            raise PointCloudBridgeError(
+                f"{what}: field {name!r} has datatype {g_code} x {g_count}, expected {code} x {count} "
+                f"({POINTFIELD_DTYPES[code].name})", reason="dtype")
+        if g_offset != offset:
+            raise PointCloudBridgeError(f"{what}: field {name!r} at offset {g_offset}, expected {offset}",
+                                        reason="layout")
+    itemsize = np.dtype(dtype).itemsize
+    height, width = int(msg.height), int(msg.width)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    if height != 1 or point_step != itemsize:
+        raise PointCloudBridgeError(
+            f"{what}: height {height}, point_step {point_step}; a table has height 1 and point_step {itemsize}",
+            reason="layout")
+    if not 0 <= width <= max_rows:
+        raise PointCloudBridgeError(f"{what}: {width} rows, more than the {max_rows} this table can have",
+                                    reason="too_large")
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if row_step != width * itemsize or data.size != row_step:
+        raise PointCloudBridgeError(
+            f"{what}: {width} rows of {itemsize} bytes need row_step and data of {width * itemsize} bytes, "
+            f"got row_step {row_step} and {data.size} bytes of data", reason="layout")
+    order = ">" if msg.is_bigendian else "<"
+    wire = np.dtype({"names": names, "offsets": [e[1] for e in expected], "itemsize": itemsize,
+                     "formats": [np.dtype(dtype).fields[n][0].newbyteorder(order) for n in names]})
+    return np.frombuffer(data, dtype=wire, count=width).astype(np.dtype(dtype))

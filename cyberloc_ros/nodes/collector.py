@@ -1,9 +1,12 @@
 """Collector node (inside ``cyberloc localize``): fills the run's frame ledger from the live graph.
 
-Subscribes the query images (raw CDR: only the header stamp is read), ``/cyberloc/pose``,
-``/cyberloc/frame_done`` (std_msgs/Header; ``frame_id`` = "ok" or "no_pose: <reason>") and
-``/diagnostics`` (per-stage times as ``time_<stage>_ms_last`` values; each publisher's matched
-subscriptions as ``matched:<topic>``, which the run waits on before replaying).
+Subscribes the query images (raw CDR: only the header and size fields are read), ``/cam0/camera_info``,
+``/cyberloc/pose``, ``/cyberloc/frame_done`` (std_msgs/Header; ``frame_id`` = "ok" or "no_pose: <reason>")
+and ``/diagnostics`` (per-stage times as ``time_<stage>_ms_last`` values; each publisher's matched
+subscriptions as ``matched:<topic>``, which the run waits on before replaying). Images go through the
+graph entry's own :class:`~cyberloc_ros.nodes.common.ImageCheck` (then the ledger's stamp gate), so the
+ledger counts as frames what the graph takes; a refused image is a rejected frame once its camera_info
+is seen (:meth:`~cyberloc_ros.ledger.FrameLedger.malformed_image`).
 """
 from __future__ import annotations
 
@@ -12,10 +15,11 @@ import time
 from rclpy.node import Node
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
+from cyberloc_ros.bagio import BagError
 from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
 from cyberloc_ros.ledger import FrameLedger
-from cyberloc_ros.nodes.common import MATCHED_PREFIX
-from cyberloc_ros.tables import FRAME_DONE, IMAGE0, POSE
+from cyberloc_ros.nodes.common import MATCHED_PREFIX, ImageCheck
+from cyberloc_ros.tables import FRAME_DONE, IMAGE0, INFO0, POSE
 
 __all__ = ["CollectorNode"]
 
@@ -29,17 +33,38 @@ class CollectorNode(Node):
         super().__init__("cyberloc_collector", **kwargs)
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
-        from sensor_msgs.msg import Image
+        from sensor_msgs.msg import CameraInfo, Image
         from std_msgs.msg import Header
 
         self.ledger = ledger
+        self._check = ImageCheck(IMAGE0)
         self.create_subscription(Image, IMAGE0, self._on_image, RELIABLE, raw=True)
+        self.create_subscription(CameraInfo, INFO0, self._on_info, RELIABLE)
         self.create_subscription(PoseWithCovarianceStamped, POSE, self._on_pose, RELIABLE)
         self.create_subscription(Header, FRAME_DONE, self._on_done, RELIABLE)
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE)
 
     def _on_image(self, raw: bytes) -> None:
-        self.ledger.image(raw_header_stamp_ns(raw), time.monotonic())
+        layout, err = self._check.check(raw)
+        if err is None:
+            self.ledger.image(layout.stamp_ns, time.monotonic())
+            return
+        stamp = layout.stamp_ns if layout is not None else None
+        if stamp is None:
+            try:
+                stamp = raw_header_stamp_ns(raw)
+            except BagError:
+                stamp = None
+        self.ledger.malformed_image(stamp, f"image refused ({err.reason}): {err}")
+
+    def _on_info(self, msg: object) -> None:
+        from msg_bridges import BridgeError, header_stamp_ns
+
+        if self._check.on_camera_info(msg) is None:
+            try:
+                self.ledger.camera_info(header_stamp_ns(msg.header))  # type: ignore[attr-defined]
+            except BridgeError:
+                return
 
     def _on_pose(self, msg: object) -> None:
         from msg_bridges import BridgeError, pose_with_covariance_stamped_to_record

@@ -10,6 +10,13 @@ Conventions every pipeline node follows:
 * Every input frame yields its outputs with the input's header (stamp and frame id), empty or
   failed when the frame could not be processed; the failure is counted and reported on
   ``/diagnostics`` with per-stage timings.
+* Every received message is checked before it touches any of the node's state (any process of the
+  ROS domain may publish on the graph's topics): a table through
+  :func:`msg_bridges.table_from_pointcloud2` (:func:`subscribe_table`), an image through
+  :class:`ImageCheck` before its stamp reaches the stamp gate, a camera_info or odometry message
+  through its bridge. A message that fails is dropped and counted as ``rejected_messages`` and
+  ``rejected_<topic>_<reason>`` (e.g. ``rejected_cyberloc_candidates_nonfinite``) on ``/diagnostics``;
+  it never yields a frame or a pose.
 """
 from __future__ import annotations
 
@@ -55,7 +62,9 @@ from cyberloc_ros.records import RecordError
 from cyberloc_ros.retrieval import RetrievalError
 from cyberloc_ros.sync import StampSynchronizer, SyncConfig, SyncError, SyncGroup
 from cyberloc_ros.tables import (
+    MAX_KEYPOINTS,
     TableError,
+    TableLimits,
     correspondences_from_table,
     correspondences_to_table,
     decision_to_tables,
@@ -67,16 +76,22 @@ from cyberloc_ros.tracking import TrackingConfig, TrackingError
 from cyberloc_ros.twoview import TwoViewError
 from msg_bridges import (
     BridgeError,
+    ImageBridgeError,
+    ImageLayout,
+    TableMessage,
     camera_info_to_pinhole,
     camera_infos_to_stereo_rig,
+    check_image_layout,
     header_stamp_ns,
-    pointcloud2_to_structured,
+    image_layout_from_cdr,
     structured_to_pointcloud2,
+    table_from_pointcloud2,
 )
 
 __all__ = [
     "PIPELINE_ERRORS",
     "Diagnostics",
+    "ImageCheck",
     "InputQoS",
     "RigFromInfos",
     "NodeConfigError",
@@ -98,6 +113,8 @@ __all__ = [
     "retrieval_from_table",
     "retrieval_to_table",
     "run_node",
+    "subscribe_table",
+    "topic_key",
 ]
 
 
@@ -208,6 +225,9 @@ def declare_localization_config(node: Node, names: Sequence[str]) -> Localizatio
     for name in names:
         get, put, description = _LOCALIZATION_PARAMS[name]
         config = put(config, declare_parameter(node, name, get(config), description))
+    if not 0 < config.features.max_keypoints <= MAX_KEYPOINTS:
+        # the receiving nodes refuse features tables longer than this (cyberloc_ros.tables.MAX_KEYPOINTS)
+        raise NodeConfigError(f"parameter 'max_keypoints'={config.features.max_keypoints}; use 1..{MAX_KEYPOINTS}")
     return config
 
 
@@ -273,6 +293,11 @@ class _Timing:
         self.last_s = seconds
 
 
+def topic_key(topic: str) -> str:
+    """A topic name as a diagnostics key part: ``/cyberloc/candidates`` -> ``cyberloc_candidates``."""
+    return topic.strip("/").replace("/", "_")
+
+
 MATCHED_PREFIX = "matched:"  # /diagnostics keys: subscriptions matched per publisher (Diagnostics.matched)
 MATCH_IGNORED_TOPICS = frozenset({"/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static"})
 
@@ -295,6 +320,17 @@ class Diagnostics:
     def count(self, key: str, n: int = 1) -> None:
         """Add `n` to counter `key`."""
         self.counts[key] += n
+
+    def reject(self, topic: str, err: BaseException | str, reason: str | None = None) -> None:
+        """Count a dropped input message: ``rejected_messages`` and ``rejected_<topic>_<reason>``, and log it.
+
+        `reason` defaults to the error's own ``reason`` (TableError, BridgeError), else "invalid".
+        """
+        why = reason or getattr(err, "reason", None) or "invalid"
+        self.counts["rejected_messages"] += 1
+        self.counts[f"rejected_{topic_key(topic)}_{why}"] += 1
+        self.last_error = f"rejected {topic} ({why}): {err}"
+        self._node.get_logger().warning(self.last_error, throttle_duration_sec=1.0)
 
     def error(self, what: str, err: BaseException | str) -> None:
         """Count an error of kind `what` and log it (throttled)."""
@@ -345,7 +381,7 @@ class Diagnostics:
             values[f"time_{name}_ms_last"] = f"{1e3 * t.last_s:.2f}"
             values[f"time_{name}_ms_mean"] = f"{1e3 * t.total_s / max(t.count, 1):.2f}"
             values[f"time_{name}_ms_max"] = f"{1e3 * t.max_s:.2f}"
-        fresh = self.counts["errors"] > self._errors_reported
+        fresh = self.counts["errors"] + self.counts["rejected_messages"] > self._errors_reported
         return DiagnosticStatus(level=DiagnosticStatus.WARN if fresh else DiagnosticStatus.OK,
                                 name=self._node.get_fully_qualified_name(),
                                 message=self.last_error if fresh else "ok",
@@ -355,7 +391,7 @@ class Diagnostics:
     def publish(self) -> None:
         """Publish the status now."""
         status = self.status()
-        self._errors_reported = self.counts["errors"]
+        self._errors_reported = self.counts["errors"] + self.counts["rejected_messages"]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self._node.get_clock().now().to_msg()
         self._pub.publish(msg)
@@ -380,7 +416,16 @@ class RigFromInfos:
         self._stale = False
 
     def on_info(self, index: int, msg: Any) -> None:
-        """Take camera `index`'s CameraInfo."""
+        """Take camera `index`'s CameraInfo; one that is no valid rectified camera is rejected and dropped.
+
+        Only valid infos reach the rig, so a stream of bad ones between good ones does not rebuild
+        it (which would restart tracking).
+        """
+        try:
+            camera_info_to_pinhole(msg)
+        except BridgeError as err:
+            self._diagnostics.reject(tables.INFO1 if index else tables.INFO0, err)
+            return
         key = (tuple(msg.k), tuple(msg.p), tuple(msg.d), msg.width, msg.height)
         if self._keys.get(index) != key:
             self._infos[index], self._keys[index] = msg, key
@@ -389,14 +434,17 @@ class RigFromInfos:
     def rig(self) -> StereoRig:
         """The current rig; NodeInputError before valid infos have come."""
         if self._stale:
+            rig = None
             try:
                 if self.stereo and 1 in self._infos and 0 in self._infos:
-                    self._rig = camera_infos_to_stereo_rig(self._infos[0], self._infos[1])
+                    rig = camera_infos_to_stereo_rig(self._infos[0], self._infos[1])
                 elif 0 in self._infos and not self.stereo:
                     cam0 = camera_info_to_pinhole(self._infos[0])
-                    self._rig = StereoRig(cam0=cam0, cam1=cam0, cam1_from_cam0=np.eye(4))
+                    rig = StereoRig(cam0=cam0, cam1=cam0, cam1_from_cam0=np.eye(4))
             except BridgeError as err:
                 self._diagnostics.error("camera_info", err)  # keep the previous rig
+            if rig is not None and rig != self._rig:  # the same calibration keeps the same rig object
+                self._rig = rig
             self._stale = False
         if self._rig is None:
             need = ("/cam0/camera_info and /cam1/camera_info" if self.stereo else tables.INFO0)
@@ -491,19 +539,35 @@ class StampSync:
 # ---------------------------------------------------------------------------- tables
 
 
+def subscribe_table(node: Node, diagnostics: Diagnostics, topic: str, limits: TableLimits,
+                    on_table: Callable[[TableMessage], None], qos: QoSProfile) -> Any:
+    """Subscribe PointCloud2 `topic`; `on_table` gets each message that is a valid table of it (a TableMessage).
+
+    Anything else is counted (:meth:`Diagnostics.reject`) and dropped before the node sees it.
+    """
+    from sensor_msgs.msg import PointCloud2
+
+    def callback(msg: Any) -> None:
+        try:
+            decoded = table_from_pointcloud2(msg, topic, limits)
+        except TableError as err:
+            diagnostics.reject(topic, err)
+            return
+        on_table(decoded)
+
+    return node.create_subscription(PointCloud2, topic, callback, qos)
+
+
 def decode_table(msg: Any, dtype: np.dtype, topic: str) -> np.ndarray:
-    """A PointCloud2 table as `dtype` (columns checked by name and shape, values cast); NodeInputError else."""
-    raw = pointcloud2_to_structured(msg)
-    names = raw.dtype.names or ()
-    out = np.zeros(len(raw), dtype)
-    for name in dtype.names:
-        if name not in names:
-            raise NodeInputError(f"{topic}: table has columns {list(names)} but needs {list(dtype.names)}")
-        if raw.dtype[name].shape != dtype[name].shape:
-            raise NodeInputError(f"{topic}: column {name!r} has shape {raw.dtype[name].shape}, "
-                                 f"expected {dtype[name].shape}")
-        out[name] = raw[name]
-    return out
+    """The rows of a received table: a TableMessage's (already checked), or a PointCloud2 checked now.
+
+    Raises TableError when the message is not a valid table of `topic` with dtype `dtype`.
+    """
+    decoded = msg if isinstance(msg, TableMessage) else table_from_pointcloud2(msg, topic)
+    if decoded.table.dtype != np.dtype(dtype):
+        raise TableError(f"{topic}: table of dtype {decoded.table.dtype}, expected {np.dtype(dtype)}", topic=topic,
+                         reason="dtype")
+    return decoded.table
 
 
 def publish_table(publisher: Any, table: np.ndarray, stamp_ns: int, frame_id: str) -> None:
@@ -511,9 +575,55 @@ def publish_table(publisher: Any, table: np.ndarray, stamp_ns: int, frame_id: st
     publisher.publish(structured_to_pointcloud2(table, stamp_ns, frame_id))
 
 
-def features_from_table(msg: Any, topic: str) -> Features:
-    """Features of a features table message (see :func:`cyberloc_ros.tables.features_from_table`)."""
-    return tables.features_from_table(pointcloud2_to_structured(msg), topic)
+def features_from_table(msg: Any, topic: str, limits: TableLimits | None = None) -> Features:
+    """Features of a features table message (see :func:`cyberloc_ros.tables.features_from_table`).
+
+    A PointCloud2 is checked now, with `limits` (default: the descriptor size it carries).
+    """
+    if not isinstance(msg, TableMessage):
+        if limits is None:
+            size = next((int(f.count) for f in msg.fields if str(f.name) == "desc"), 0)
+            limits = TableLimits(descriptor_size=size)
+        msg = table_from_pointcloud2(msg, topic, limits)
+    return tables.features_from_table(msg.table, topic, limits)
+
+
+# ---------------------------------------------------------------------------- images
+
+
+class ImageCheck:
+    """Which raw (CDR) images of one camera topic may enter the graph, decided from their claimed fields.
+
+    An image is taken when it parses as a sensor_msgs/Image, its stamp is a valid time, its encoding
+    is supported, its size is under the cap (``msg_bridges.MAX_IMAGE_PIXELS``) and equal to the
+    latest valid camera_info's of that camera, and its data is exactly ``height * step`` bytes: all
+    read without touching (or copying) the pixels. The entry nodes (retrieval, pnp) check before the
+    stamp gate, so a malformed image with a far-future stamp cannot move the gate; the run's
+    collector applies the same check so both count the same frames.
+    """
+
+    def __init__(self, topic: str) -> None:
+        self.topic = topic
+        self.size: tuple[int, int] | None = None  # (width, height) of the latest valid camera_info
+
+    def on_camera_info(self, msg: Any) -> BridgeError | None:
+        """Take a camera_info's image size; the error (nothing taken) when it is no valid rectified camera."""
+        try:
+            cam = camera_info_to_pinhole(msg)
+        except BridgeError as err:
+            return err
+        self.size = (int(cam.width), int(cam.height))
+        return None
+
+    def check(self, raw: bytes) -> tuple[ImageLayout | None, ImageBridgeError | None]:
+        """(layout, None) for an image the graph takes, else (layout or None, the error with its reason)."""
+        layout = None
+        try:
+            layout = image_layout_from_cdr(raw)
+            check_image_layout(layout, expected_size=self.size, what=self.topic)
+        except ImageBridgeError as err:
+            return layout, err
+        return layout, None
 
 
 # ---------------------------------------------------------------------------- main

@@ -39,6 +39,7 @@ from cyberloc_ros.nodes.common import (
     decode_table,
     publish_table,
     run_node,
+    subscribe_table,
 )
 from cyberloc_ros.records import FrameCandidates, TwoViewMatches
 from cyberloc_ros.sync import SyncGroup
@@ -53,6 +54,7 @@ from cyberloc_ros.tables import (
     SELECTED_INLIERS,
     TRACK_DTYPE,
     TRACKS,
+    TableLimits,
     candidates_from_tables,
     tracks_from_table,
 )
@@ -91,9 +93,9 @@ class ConsensusNode(PipelineNode):
         self._inliers_pub = self.create_publisher(PointCloud2, SELECTED_INLIERS, qos.table)
         self._done_pub = (self.create_publisher(Header, FRAME_DONE, QoSProfile(depth=100,
                                                 reliability=ReliabilityPolicy.RELIABLE)) if frame_done else None)
-        self.create_subscription(PointCloud2, CANDIDATES, lambda m: self._add("candidates", m), qos.table)
-        self.create_subscription(PointCloud2, CANDIDATE_INLIERS, lambda m: self._add("inliers", m), qos.table)
-        self.create_subscription(PointCloud2, TRACKS, lambda m: self._add("tracks", m), qos.table)
+        limits = TableLimits(num_maps=len(self.map_ids))
+        for key, topic in (("candidates", CANDIDATES), ("inliers", CANDIDATE_INLIERS), ("tracks", TRACKS)):
+            subscribe_table(self, self.diagnostics, topic, limits, lambda m, k=key: self._add(k, m), qos.table)
         self.create_subscription(CameraInfo, INFO0, self._on_info0, qos.image)
         if self._idle_flush_s > 0:
             self.create_timer(min(0.5, self._idle_flush_s / 2), self._on_idle_timer, clock=self._steady)
@@ -129,7 +131,7 @@ class ConsensusNode(PipelineNode):
         try:
             self._camera = camera_info_to_pinhole(msg).K
         except BridgeError as err:
-            self.diagnostics.error("camera_info", err)
+            self.diagnostics.reject(INFO0, err)
 
     def _on_frame(self, group: SyncGroup) -> None:
         t0 = time.perf_counter()

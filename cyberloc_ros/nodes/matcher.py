@@ -22,6 +22,7 @@ import time
 from typing import Any, Sequence
 
 import numpy as np
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from cyberloc_ros.camera import PinholeCamera
@@ -37,6 +38,7 @@ from cyberloc_ros.localization import (
 )
 from cyberloc_ros.records import Candidate
 from cyberloc_ros.nodes.common import (
+    ImageCheck,
     PipelineNode,
     PIPELINE_ERRORS,
     NodeInputError,
@@ -52,6 +54,7 @@ from cyberloc_ros.nodes.common import (
     publish_table,
     retrieval_from_table,
     run_node,
+    subscribe_table,
     warm_up,
 )
 from cyberloc_ros.sync import SyncGroup
@@ -71,6 +74,7 @@ from cyberloc_ros.tables import (
     RETRIEVAL_DTYPE,
     TRACK_DTYPE,
     TRACKS,
+    TableLimits,
     candidates_to_tables,
     prior_from_table,
     tracks_to_table,
@@ -106,15 +110,19 @@ class MatcherNode(PipelineNode):
         self._tracks_pub = None if self.tracking else self.create_publisher(PointCloud2, TRACKS, qos.table)
         self.rigs = RigFromInfos(self.diagnostics, self._stereo)
         warm_up(self, self.maps, self.config, self.diagnostics, extractor=self._extractor, match=True)
+        # the caps of the graph (MAX_KEYPOINTS), not this node's max_keypoints: the retrieval node may keep more
+        limits = TableLimits.of_maps(self.maps)
+        self._image1_check = ImageCheck(IMAGE1)
         if self.tracking:
-            self.create_subscription(PointCloud2, KEYFRAMES, lambda m: self._add("keyframe", m), qos.table)
-            self.create_subscription(CameraInfo, INFO1, lambda m: self.rigs.on_info(1, m), qos.image)
+            subscribe_table(self, self.diagnostics, KEYFRAMES, limits, lambda m: self._add("keyframe", m), qos.table)
             self._kf_candidates_pub = self.create_publisher(PointCloud2, KEYFRAME_CANDIDATES, qos.table)
             self._kf_inliers_pub = self.create_publisher(PointCloud2, KEYFRAME_INLIERS, qos.table)
-        self.create_subscription(PointCloud2, FEATURES, lambda m: self._add("features", m), qos.table)
-        self.create_subscription(PointCloud2, RETRIEVAL, lambda m: self._add("retrieval", m), qos.table)
-        if self._stereo:
-            self.create_subscription(Image, IMAGE1, lambda m: self._add("image1", m), qos.image)
+        if self.tracking or self._stereo:
+            self.create_subscription(CameraInfo, INFO1, self._on_info1, qos.image)
+        subscribe_table(self, self.diagnostics, FEATURES, limits, lambda m: self._add("features", m), qos.table)
+        subscribe_table(self, self.diagnostics, RETRIEVAL, limits, lambda m: self._add("retrieval", m), qos.table)
+        if self._stereo:  # raw: checked from its CDR fields before its pixels are copied
+            self.create_subscription(Image, IMAGE1, self._on_raw_image1, qos.image, raw=True)
         self.create_subscription(CameraInfo, INFO0, self._on_info0, qos.image)
 
     def _add(self, key: str, msg: Any) -> None:
@@ -123,20 +131,37 @@ class MatcherNode(PipelineNode):
         except BridgeError as err:
             self.diagnostics.error(f"stamp_{key}", err)
             return
-        if key == "image1" and (reason := self._gate1.admit(stamp)) is not None:
+        self.sync.add(key, stamp, msg)
+
+    def _on_raw_image1(self, raw: bytes) -> None:
+        layout, err = self._image1_check.check(raw)
+        if err is not None:  # the frame goes on with cam0 only
+            self.diagnostics.reject(IMAGE1, err)
+            return
+        stamp = layout.stamp_ns
+        if (reason := self._gate1.admit(stamp)) is not None:
             self.diagnostics.count("rejected_stamp")  # as the retrieval node does for cam0 (StampGate)
             self.diagnostics.error("stamp_image1", reason)
             return
-        self.sync.add(key, stamp, msg)
+        try:
+            msg = deserialize_message(raw, Image)
+        except (RuntimeError, ValueError, TypeError) as exc:  # rclpy raises untyped errors for bad CDR
+            self.diagnostics.reject(IMAGE1, exc, "cdr")
+            return
+        self.sync.add("image1", stamp, msg)
 
     def _on_info0(self, msg: CameraInfo) -> None:
-        self.rigs.on_info(0, msg)
         try:
             camera = camera_info_to_pinhole(msg)
         except BridgeError as err:
-            self.diagnostics.error("camera_info", err)
+            self.diagnostics.reject(INFO0, err)
             return
+        self.rigs.on_info(0, msg)
         self._camera0 = camera
+
+    def _on_info1(self, msg: CameraInfo) -> None:
+        self.rigs.on_info(1, msg)  # rejects (and counts) an invalid one
+        self._image1_check.on_camera_info(msg)
 
     def _on_frame(self, group: SyncGroup) -> None:
         if self.tracking and "keyframe" not in group.items:

@@ -47,9 +47,12 @@ A keyframe's prior is each map's tracked pose or, when no map is tracked, the ne
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
 only the very first keyframe of a drive is localized without one.
 
-Images go through the same stamp gate as the retrieval node's (rejected stamps yield nothing);
-an image that cannot be decoded or does not fit the camera info gives failed candidates and
-empty tracks for its frame, and tracking goes on from the previous good frame.
+Images go through the same checks as the retrieval node's: an image that is not one the graph can
+take (:class:`~cyberloc_ros.nodes.common.ImageCheck`: undecodable, bad encoding, a size above the cap or
+other than its camera_info's) is rejected and counted, and so is one with a stamp the stamp gate rejects;
+neither yields anything. A frame that still cannot be processed gives failed candidates and empty tracks,
+and tracking goes on from the previous good frame. Keyframe results for a stamp no request is
+outstanding for are dropped (``rejected_<topic>_unasked``) before they reach the synchroniser.
 """
 from __future__ import annotations
 
@@ -63,12 +66,11 @@ from rclpy.clock import Clock, ClockType
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from cyberloc_ros.bagio import BagError
-from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
 from cyberloc_ros.camera import StereoRig
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.localization import solve_candidates
 from cyberloc_ros.nodes.common import (
+    ImageCheck,
     PipelineNode,
     PIPELINE_ERRORS,
     NodeConfigError,
@@ -85,6 +87,7 @@ from cyberloc_ros.nodes.common import (
     publish_table,
     retrieval_from_table,
     run_node,
+    subscribe_table,
 )
 from collections import OrderedDict
 
@@ -111,6 +114,7 @@ from cyberloc_ros.tables import (
     RETRIEVAL_DTYPE,
     TRACK_DTYPE,
     TRACKS,
+    TableLimits,
     candidates_from_tables,
     candidates_to_tables,
     prior_to_table,
@@ -184,17 +188,22 @@ class PnPNode(PipelineNode):
         self.rigs = RigFromInfos(self.diagnostics, self.config.use_stereo_generalized)
         self._candidates_pub = self.create_publisher(PointCloud2, CANDIDATES, qos.table)
         self._inliers_pub = self.create_publisher(PointCloud2, CANDIDATE_INLIERS, qos.table)
+        self._limits = TableLimits.of_maps(self.maps)
+        self._image_checks = (ImageCheck(IMAGE0), ImageCheck(IMAGE1))
         self.create_subscription(CameraInfo, INFO0, lambda m: self._on_info(0, m), qos.image)
         self.create_subscription(CameraInfo, INFO1, lambda m: self._on_info(1, m), qos.image)
         if self.track_config is None:
             self.sync = StampSync(self, ("correspondences", "retrieval"), self._on_frame, self.diagnostics)
-            self.create_subscription(PointCloud2, RETRIEVAL, lambda m: self._add("retrieval", m), qos.table)
+            subscribe_table(self, self.diagnostics, RETRIEVAL, self._limits, lambda m: self._add("retrieval", m),
+                            qos.table)
         else:
             self._setup_tracking(qos)
-        self.create_subscription(PointCloud2, CORRESPONDENCES, lambda m: self._add("correspondences", m), qos.table)
+        subscribe_table(self, self.diagnostics, CORRESPONDENCES, self._limits,
+                        lambda m: self._add("correspondences", m), qos.table)
 
     def _on_info(self, index: int, msg: CameraInfo) -> None:
-        self.rigs.on_info(index, msg)
+        self.rigs.on_info(index, msg)  # rejects (and counts) an invalid one
+        self._image_checks[index].on_camera_info(msg)
         if self.track_config is not None and self._rig_wait is not None:
             try:
                 self.rigs.rig()
@@ -213,6 +222,11 @@ class PnPNode(PipelineNode):
         return self.rigs.rig()
 
     def _add(self, key: str, msg: Any) -> None:
+        if self.track_config is not None and msg.stamp_ns not in self._requests:
+            # a keyframe result nobody asked for (e.g. after its timeout): it must not reach the synchroniser
+            self.diagnostics.reject(msg.topic, f"stamp {msg.stamp_ns} ns is no outstanding keyframe request",
+                                    "unasked")
+            return
         (self.sync if self.track_config is None else self.results).add_message(key, msg)
 
     def _publish(self, stamp: int, frame_id: str, candidates: Sequence[Candidate],
@@ -319,6 +333,7 @@ class PnPNode(PipelineNode):
         self._schedule = KeyframeSchedule(cfg.keyframe_interval_s)
         self._tracker: MapTracker | None = None
         self._gate = StampGate()
+        self._gate1 = StampGate()
         self._requests: dict[int, _Request] = {}
         self._held: _Request | None = None
         self._queue: deque[SyncGroup] = deque()
@@ -329,12 +344,14 @@ class PnPNode(PipelineNode):
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._tracks_pub = self.create_publisher(PointCloud2, TRACKS, qos.table)
         self._keyframes_pub = self.create_publisher(PointCloud2, KEYFRAMES, qos.table)
-        self.create_subscription(PointCloud2, KEYFRAME_CANDIDATES, lambda m: self._add("candidates", m), qos.table)
-        self.create_subscription(PointCloud2, KEYFRAME_INLIERS, lambda m: self._add("inliers", m), qos.table)
+        subscribe_table(self, self.diagnostics, KEYFRAME_CANDIDATES, self._limits,
+                        lambda m: self._add("candidates", m), qos.table)
+        subscribe_table(self, self.diagnostics, KEYFRAME_INLIERS, self._limits, lambda m: self._add("inliers", m),
+                        qos.table)
         self.create_subscription(Image, IMAGE0, self._on_raw_image0, qos.image, raw=True)
         self.create_subscription(Odometry, ODOMETRY, self._on_odometry, qos.image)
         if self.config.use_stereo_generalized:
-            self.create_subscription(Image, IMAGE1, lambda m: self.frames.add_message("image1", m), qos.image)
+            self.create_subscription(Image, IMAGE1, self._on_raw_image1, qos.image, raw=True)
         self.create_timer(0.2, self._on_timer, clock=self._steady)
         self.diagnostics.add_source(lambda: {"keyframes_outstanding": len(self._requests),
                                              "frames_held": len(self._queue) + (self._held is not None)})
@@ -343,12 +360,11 @@ class PnPNode(PipelineNode):
 
     def _on_raw_image0(self, raw: bytes) -> None:
         self.diagnostics.count("frames_in")
-        try:
-            stamp = raw_header_stamp_ns(raw)
-        except BagError as err:
-            self.diagnostics.error("stamp", err)
-            self.diagnostics.count("rejected_stamp")
+        layout, err = self._image_checks[0].check(raw)
+        if err is not None:  # before the stamp gate, as the retrieval node (and the run's ledger) do
+            self.diagnostics.reject(IMAGE0, err)
             return
+        stamp = layout.stamp_ns
         reason = self._gate.admit(stamp)
         if reason is not None:  # the retrieval node and the run's ledger reject the same frames
             self.diagnostics.count("rejected_stamp")
@@ -362,11 +378,29 @@ class PnPNode(PipelineNode):
         if not self._odom_expected:  # no odometry stream: do not wait for it
             self.frames.add("odom", stamp, None)
 
+    def _on_raw_image1(self, raw: bytes) -> None:
+        layout, err = self._image_checks[1].check(raw)
+        if err is not None:  # its frame goes on with cam0 only
+            self.diagnostics.reject(IMAGE1, err)
+            return
+        if (reason := self._gate1.admit(layout.stamp_ns)) is not None:  # as the matcher's cam1 (StampGate)
+            self.diagnostics.count("rejected_stamp")
+            self.diagnostics.error("stamp_image1", reason)
+            return
+        try:
+            msg = deserialize_message(raw, Image)
+        except (RuntimeError, ValueError, TypeError) as exc:  # rclpy raises untyped errors for bad CDR
+            self.diagnostics.reject(IMAGE1, exc, "cdr")
+            return
+        self.frames.add("image1", layout.stamp_ns, msg)
+
     def _on_odometry(self, msg: Odometry) -> None:
         try:
             rec = odometry_to_record(msg)
+            if rec.stamp_ns == 0:
+                raise BridgeError(f"{ODOMETRY}: header stamp is zero (not set)", reason="stamp")
         except BridgeError as err:
-            self.diagnostics.error("odometry", err)
+            self.diagnostics.reject(ODOMETRY, err)
             return
         self._odom[rec.stamp_ns] = rec.parent_from_child
         while len(self._odom) > 2000:

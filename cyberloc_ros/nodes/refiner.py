@@ -31,7 +31,9 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.geometry import check_transform, invert_transform
@@ -44,12 +46,14 @@ from cyberloc_ros.nodes.common import (
     declare_parameter,
     decode_table,
     run_node,
+    subscribe_table,
 )
 from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
 from cyberloc_ros.records import Candidate
 from cyberloc_ros.refinement import COVARIANCE_METHODS, RefineConfig, RefineError
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.sync import SyncGroup
+from msg_bridges import TableMessage
 from cyberloc_ros.tables import (
     FRAME_DONE,
     INFO0,
@@ -64,6 +68,7 @@ from cyberloc_ros.tables import (
     SELECTED_INLIERS,
     TRACK_DTYPE,
     TRACKS,
+    TableLimits,
     candidates_from_tables,
     selected_from_tables,
     tracks_from_table,
@@ -148,6 +153,10 @@ class RefinerNode(Node):
             raise NodeConfigError(f"refiner parameters: {err}") from err
         qos = declare_input_qos(self)
         self.diag = Diagnostics(self)
+        # The graph's map list (not loaded here): only its length, to check the map indices of received tables.
+        dirs = self.declare_parameter("maps", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+            description="map directories of the graph (only their number is used here)")).value
+        self.limits = TableLimits(num_maps=len(dirs) if dirs else None)
         self.refiner: OnlineRefiner | None = None
         self._tf_pub = self._make_tf_publisher() if self.publish_tf else None
         self.pub_pose = self.create_publisher(PoseWithCovarianceStamped, POSE, qos.table)
@@ -164,13 +173,13 @@ class RefinerNode(Node):
         self.create_subscription(CameraInfo, INFO0, self._on_info, qos.table)
         self.create_subscription(Odometry, ODOMETRY, self._on_odometry, qos.image)
         for key, topic in (("selected", SELECTED), ("inliers", SELECTED_INLIERS), ("tracks", TRACKS)):
-            self.create_subscription(PointCloud2, topic, lambda m, k=key: self._on_table(k, m), qos.table)
+            subscribe_table(self, self.diag, topic, self.limits, lambda m, k=key: self._on_table(k, m), qos.table)
         if late:
             self.keyframes = StampSync(self, ("candidates", "inliers"), self._on_keyframe, self.diag,
                                        label="sync_keyframe", timeout_param="keyframe_sync_timeout_s")
             for key, topic in (("candidates", KEYFRAME_CANDIDATES), ("inliers", KEYFRAME_INLIERS)):
-                self.create_subscription(PointCloud2, topic, lambda m, k=key: self.keyframes.add_message(k, m),
-                                         qos.table)
+                subscribe_table(self, self.diag, topic, self.limits,
+                                lambda m, k=key: self.keyframes.add(k, m.stamp_ns, m), qos.table)
 
     def _make_tf_publisher(self) -> object | None:
         try:
@@ -196,38 +205,39 @@ class RefinerNode(Node):
         return out
 
     def _on_info(self, msg: object) -> None:
-        from msg_bridges import camera_info_to_pinhole
+        from msg_bridges import BridgeError, camera_info_to_pinhole
 
+        try:
+            camera = camera_info_to_pinhole(msg)
+        except BridgeError as err:
+            self.diag.reject(INFO0, err)
+            return
         if self.refiner is None:
             try:
-                self.refiner = OnlineRefiner(camera_info_to_pinhole(msg), self.config)
+                self.refiner = OnlineRefiner(camera, self.config)
             except PIPELINE_ERRORS as err:
                 self.diag.error("camera_info", err)
 
     def _on_odometry(self, msg: object) -> None:
-        from msg_bridges import odometry_to_record
+        from msg_bridges import BridgeError, odometry_to_record
 
-        if self.refiner is None:  # odometry before the first camera_info: keep the latest few
-            self._pending_odom = self._pending_odom[-200:] + [msg]
-            return
-        for m in self._pending_odom:
-            self._add_odometry(m, odometry_to_record)
-        self._pending_odom = []
-        self._add_odometry(msg, odometry_to_record)
-
-    def _add_odometry(self, msg: object, decode: object) -> None:
         try:
-            rec = decode(msg)  # type: ignore[operator]
-        except PIPELINE_ERRORS as err:
-            self.diag.error("odometry", err)
+            rec = odometry_to_record(msg)
+            if rec.stamp_ns == 0:
+                raise BridgeError(f"{ODOMETRY}: header stamp is zero (not set)", reason="stamp")
+        except BridgeError as err:
+            self.diag.reject(ODOMETRY, err)
             return
-        assert self.refiner is not None
+        if self.refiner is None:  # odometry before the first camera_info: keep the latest few
+            self._pending_odom = self._pending_odom[-200:] + [rec]
+            return
+        for r in self._pending_odom:
+            self.refiner.add_odometry(r.stamp_ns, r.parent_from_child)
+        self._pending_odom = []
         self.refiner.add_odometry(rec.stamp_ns, rec.parent_from_child)
 
-    def _on_table(self, key: str, msg: object) -> None:
-        from msg_bridges import header_stamp_ns
-
-        self.sync.add(key, header_stamp_ns(msg.header), msg)  # type: ignore[attr-defined]
+    def _on_table(self, key: str, msg: TableMessage) -> None:
+        self.sync.add(key, msg.stamp_ns, msg)
 
     def _selected(self, group: SyncGroup) -> Candidate | None:
         if "selected" not in group.items:
@@ -235,7 +245,7 @@ class RefinerNode(Node):
         row = decode_table(group.items["selected"], SELECTED_DTYPE, SELECTED)
         inl = (decode_table(group.items["inliers"], INLIER_DTYPE, SELECTED_INLIERS) if "inliers" in group.items
                else np.zeros(0, INLIER_DTYPE))
-        return selected_from_tables(row, inl)
+        return selected_from_tables(row, inl, limits=self.limits)
 
     def _on_keyframe(self, group: SyncGroup) -> None:
         """A keyframe's full result, frames after its own: its frame's global pose in the window, if still there."""
@@ -248,7 +258,8 @@ class RefinerNode(Node):
             rows = decode_table(group.items["candidates"], CANDIDATE_DTYPE, KEYFRAME_CANDIDATES)
             inl = decode_table(group.items["inliers"], INLIER_DTYPE, KEYFRAME_INLIERS)
             n = int(rows["map"].max()) + 1 if len(rows) else 0
-            cands = candidates_from_tables(rows, inl, [f"map{i}" for i in range(n)])
+            cands = candidates_from_tables(rows, inl, [f"map{i}" for i in range(n)], KEYFRAME_CANDIDATES,
+                                           KEYFRAME_INLIERS)
             used = self.refiner.add_late_global(group.stamp_ns, cands)
             self.diag.count("late_keyframes_used" if used is not None else "late_keyframes_unused")
         except (*PIPELINE_ERRORS, ValueError) as err:

@@ -2,17 +2,19 @@
 
 Subscribes ``/cam0/image_rect``; publishes, with the image's header, ``/cyberloc/features``
 (u, v, score, desc: RootSIFT x 255 as uint8, or float32 for ONNX extractors) and
-``/cyberloc/retrieval`` (map, db_row, score; best first per map). Every image yields both
-messages; an image that cannot be processed (undecodable CDR, bad encoding or size, a size
-other than /cam0/camera_info's) gives empty tables and a diagnostic. The node is the graph's
-entry: an image whose stamp the :class:`~cyberloc_ros.sync.StampGate` rejects (zero, repeated,
-out of order) yields nothing and is counted as ``rejected_stamp`` (the run's ledger applies the
-same gate).
+``/cyberloc/retrieval`` (map, db_row, score; best first per map). The node is the graph's
+entry: an image that is not one the graph can take (:class:`~cyberloc_ros.nodes.common.ImageCheck`:
+undecodable CDR, unsupported encoding, a size above the cap or other than /cam0/camera_info's,
+data not ``height * step`` bytes) is rejected before its stamp is looked at
+(``rejected_cam0_image_rect_<reason>``), and an image whose stamp the
+:class:`~cyberloc_ros.sync.StampGate` rejects (zero, repeated, out of order) is counted as
+``rejected_stamp``; either yields nothing (the run's ledger applies the same checks). Every image
+taken yields both messages (empty tables and a diagnostic when its frame could not be processed).
 
 Tracking mode (``tracking`` true): only the frames the pnp node asks for on
 ``/cyberloc/keyframes`` are processed (images are held by stamp until asked for, or until the
-request stream has passed them); a keyframe whose image never came (dropped, or rejected by its
-stamp) is answered with empty tables and a diagnostic, so the pnp node never waits in vain.
+request stream has passed them); a keyframe whose image never came (dropped, or rejected) is answered
+with empty tables and a diagnostic, so the pnp node never waits in vain.
 """
 from __future__ import annotations
 
@@ -23,13 +25,11 @@ import numpy as np
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from cyberloc_ros.bagio import BagError
-from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
-
 from cyberloc_ros.dds import ensure_host_local_dds
 from cyberloc_ros.features import make_extractor
 from cyberloc_ros.localization import QueryFrame, extract_query_features, retrieve
 from cyberloc_ros.nodes.common import (
+    ImageCheck,
     PipelineNode,
     PIPELINE_ERRORS,
     declare_input_qos,
@@ -42,10 +42,20 @@ from cyberloc_ros.nodes.common import (
     retrieval_to_table,
     NodeInputError,
     run_node,
+    subscribe_table,
     warm_up,
 )
 from cyberloc_ros.sync import StampGate, SyncGroup
-from cyberloc_ros.tables import FEATURES, IMAGE0, INFO0, KEYFRAMES, RETRIEVAL, RETRIEVAL_DTYPE, features_dtype
+from cyberloc_ros.tables import (
+    FEATURES,
+    IMAGE0,
+    INFO0,
+    KEYFRAMES,
+    RETRIEVAL,
+    RETRIEVAL_DTYPE,
+    TableLimits,
+    features_dtype,
+)
 from msg_bridges import image_to_numpy
 
 __all__ = ["RetrievalNode", "main"]
@@ -68,29 +78,36 @@ class RetrievalNode(PipelineNode):
         self._features_pub = self.create_publisher(PointCloud2, FEATURES, qos.table)
         self._retrieval_pub = self.create_publisher(PointCloud2, RETRIEVAL, qos.table)
         self._gate = StampGate()
-        self._image_size: tuple[int, int] | None = None  # (width, height) of the latest /cam0/camera_info
+        self._image_check = ImageCheck(IMAGE0)
         self.tracking = declare_tracking(self) is not None
         warm_up(self, self.maps, self.config, self.diagnostics, extractor=self._extractor)  # before subscribing
         if self.tracking:  # images wait (by stamp) for the pnp node's keyframe requests
             self.sync = StampSync(self, ("image", "keyframe"), self._on_keyframe_group, self.diagnostics)
-            self.create_subscription(PointCloud2, KEYFRAMES, lambda m: self.sync.add_message("keyframe", m), qos.table)
-        # raw: an undecodable image still has a header stamp to answer with, so the stream goes on
+            subscribe_table(self, self.diagnostics, KEYFRAMES, TableLimits.of_maps(self.maps),
+                            lambda m: self.sync.add_message("keyframe", m), qos.table)
+        # raw: an image is checked from its CDR fields (ImageCheck) before its pixels are copied
         self.create_subscription(Image, IMAGE0, self._on_raw_image, qos.image, raw=True)
         self.create_subscription(CameraInfo, INFO0, self._on_info, qos.image)
         self.get_logger().info(f"retrieval over {len(self.maps)} maps ({', '.join(m.map_id for m in self.maps)}), "
                                f"top_k={self.config.top_k}")
 
+    @property
+    def _image_size(self) -> tuple[int, int] | None:
+        """(width, height) of the latest valid /cam0/camera_info."""
+        return self._image_check.size
+
     def _on_info(self, msg: CameraInfo) -> None:
-        self._image_size = (int(msg.width), int(msg.height))
+        err = self._image_check.on_camera_info(msg)
+        if err is not None:
+            self.diagnostics.reject(INFO0, err)
 
     def _on_raw_image(self, raw: bytes) -> None:
         self.diagnostics.count("frames_in")
-        try:
-            stamp = raw_header_stamp_ns(raw)
-        except BagError as err:  # no stamp to answer with: nothing downstream can wait for this frame
-            self.diagnostics.error("stamp", err)
-            self.diagnostics.count("rejected_stamp")
+        layout, err = self._image_check.check(raw)
+        if err is not None:  # before the stamp gate: a malformed image's stamp must not move it
+            self.diagnostics.reject(IMAGE0, err)
             return
+        stamp = layout.stamp_ns
         reason = self._gate.admit(stamp)
         if reason is not None:
             self.diagnostics.count("rejected_stamp")

@@ -1,6 +1,7 @@
 """StampSynchronizer: stamp-ordered joins with bounded buffers, timeouts, stragglers and time jumps (no ROS)."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from cyberloc_ros.sync import StampSynchronizer, SyncConfig, SyncError
@@ -103,6 +104,19 @@ def test_memory_is_bounded() -> None:
     for t in range(10):
         s.add("a", t, t, 0)
     assert len(s._released) == 3
+
+
+def test_a_flood_of_stamps_on_one_stream_never_holds_more_than_capacity_frames_or_memory_stamps() -> None:
+    # what another publisher can do to a node's synchroniser with well-formed tables: every stamp it sends
+    # opens a frame, and only `capacity` of them (plus the one being added) are ever held
+    rng = np.random.default_rng(3)
+    s = StampSynchronizer(SyncConfig(keys=("a", "b"), capacity=10, timeout_ns=None, memory=64, ordered_streams=True))
+    held = 0
+    for k, t in enumerate(rng.integers(1, 2**62, 20_000)):
+        s.add("a", int(t), bytes(16), k)
+        held = max(held, s.pending)
+    assert held <= 11 and len(s._released) <= 64 and len(s._latest) <= 2
+    assert sum(s.counts[r] for r in ("overflow", "jump", "complete", "skipped")) >= 20_000 - 11
 
 
 @pytest.mark.parametrize("kw", [dict(keys=()), dict(keys=("a", "a")), dict(keys=("a",), capacity=0),

@@ -31,9 +31,13 @@ def test_prior_tables_for_unknown_maps_or_with_bad_poses_are_refused() -> None:
         prior_from_table(table, MAPS)
     table = prior_to_table({"day": np.eye(4)}, MAPS)
     table["qx"] = np.nan
-    with pytest.raises(TableError, match="not a finite pose"):
+    with pytest.raises(TableError, match="'qx' has non-finite values"):
         prior_from_table(table, MAPS)
     table = prior_to_table({"day": np.eye(4)}, MAPS)
     table[["qx", "qy", "qz", "qw"]] = (0.0, 0.0, 0.0, 0.0)
-    with pytest.raises(TableError, match="unit quaternion"):
+    with pytest.raises(TableError, match="quaternion has norm 0"):
+        prior_from_table(table, MAPS)
+    table = prior_to_table({"day": np.eye(4), "snow": np.eye(4)}, MAPS)
+    table["map"] = 0
+    with pytest.raises(TableError, match="repeat the same map"):
         prior_from_table(table, MAPS)

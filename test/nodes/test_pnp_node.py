@@ -440,15 +440,36 @@ def test_real_time_a_late_keyframe_result_without_surviving_tracks_reaches_the_n
     assert _error_m(rows, harness.got[CANDIDATE_INLIERS][s2], frame, s2) < best + 0.05
 
 
-def test_tracking_mode_answers_an_undecodable_or_missized_image_with_failed_rows(
+def test_tracking_mode_rejects_a_missized_image_without_output_and_takes_the_next_frame(
         ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
     frame = track_frame
     node, harness, (s0, s1, _) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False)
     small = frame["session"].images0[s0][::2, ::2]
     harness.pubs[IMAGE0].publish(numpy_to_image(small, "mono8", s0, "cam0", types=rclpy_types()))
-    assert spin(executor, lambda: harness.done(s0), TIMEOUT_S)  # its cam1 image never comes: out after the timeout
-    rows = harness.got[CANDIDATES][s0]
-    assert len(rows) == 2 and not rows["ok"].any() and np.all(rows["failure"] == FAILURE_CODES["other"])
-    assert "camera_info says" in node.diagnostics.last_error and s0 in harness.got[TRACKS]
+    assert spin(executor, lambda: node.diagnostics.counts["rejected_cam0_image_rect_size"] == 1, TIMEOUT_S)
+    assert "camera_info says" in node.diagnostics.last_error
     harness.images(frame["session"], s1)  # the stream goes on
     assert spin(executor, lambda: s1 in harness.got[KEYFRAMES], TIMEOUT_S)
+    assert s0 not in harness.got[CANDIDATES] and s0 not in harness.got[TRACKS]  # the rejected frame yields nothing
+    assert node.diagnostics.counts["rejected_stamp"] == 0
+
+def test_a_frame_whose_correspondences_were_replaced_by_garbage_gets_a_failed_row_per_map_never_a_pose(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], frame: dict[str, Any]) -> None:
+    node, harness = start(ros_context, executor, spin, frame)
+    stamp = frame["stamp"]
+    corr = frame["correspondences"]
+    nan, far, maps, kind = corr.copy(), corr.copy(), corr.copy(), corr.copy()
+    nan["x"][len(nan) // 2] = np.nan  # one bad row spoils the table
+    far["z"] += 1e9
+    maps["map"][0] = 7
+    kind["kind"][-1] = 200
+    harness.pubs[RETRIEVAL].publish(structured_to_pointcloud2(frame["retrieval"], stamp, "cam0"))
+    for garbage in (nan, far, maps, kind):
+        harness.pubs[CORRESPONDENCES].publish(structured_to_pointcloud2(garbage, stamp, "cam0"))
+    assert spin(executor, lambda: harness.done(stamp), 2 * TIMEOUT_S)  # after the sync timeout: no correspondences
+    rows = harness.got[CANDIDATES][stamp]
+    np.testing.assert_array_equal(rows["map"], [0, 1])
+    assert not rows["ok"].any() and len(harness.got[CANDIDATE_INLIERS][stamp]) == 0
+    c = node.diagnostics.counts
+    assert c["rejected_cyberloc_correspondences_nonfinite"] == 1 and c["rejected_cyberloc_correspondences_range"] == 3
+    assert c["rejected_messages"] == 4 and "no correspondences" in node.diagnostics.last_error

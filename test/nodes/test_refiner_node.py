@@ -207,3 +207,70 @@ def test_a_late_keyframe_result_becomes_its_frames_global_pose_in_the_window(
         "late_keyframes_unused"] >= 2, 10.0)
     assert refiner.diag.counts["late_keyframes_used"] == 1
     assert refiner.diag.counts["late_keyframes_unused"] == 1
+
+
+def _garbage_selections(stamp: int, pose: np.ndarray) -> list[Any]:
+    """Messages on /cyberloc/selected for `stamp` that no consensus node sends: each must be dropped."""
+    from msg_bridges import structured_to_pointcloud2
+    from msg_bridges.types import rclpy_types
+
+    t = rclpy_types()
+    row, _ = _selected(pose, np.random.default_rng(0), np.zeros((0, 3)))
+    nan, huge = row.copy(), row.copy()
+    nan["qw"] = np.nan
+    huge["tx"] = 1e12
+    unit = row.copy()
+    unit[["qx", "qy", "qz", "qw"]] = (0.0, 0.0, 0.0, 2.0)
+    extra = np.zeros(1, SELECTED_DTYPE.descr + [("extra", "<f4")])
+    wrong = np.zeros(1, [(n, "<f4") for n in SELECTED_DTYPE.names])  # every column float32
+    msgs = [structured_to_pointcloud2(a, stamp, "cam0", t) for a in (nan, huge, unit, extra, wrong)]
+    short = structured_to_pointcloud2(row, stamp, "cam0", t)
+    short.data = short.data[:-3]
+    claims = structured_to_pointcloud2(row, stamp, "cam0", t)
+    claims.width, claims.row_step = 10**7, 10**7 * claims.point_step
+    two = structured_to_pointcloud2(np.concatenate([row, row]), stamp, "cam0", t)
+    return [*msgs, short, claims, two]
+
+
+def test_a_frame_whose_selection_was_replaced_by_garbage_gets_no_pose_and_the_drive_goes_on(
+        ros_context: Any, executor: Any, spin: Any, rng: np.random.Generator) -> None:
+    from msg_bridges import (OdometryRecord, header_stamp_ns, pinhole_to_camera_info, record_to_odometry,
+                             structured_to_pointcloud2)
+
+    refiner, src, got = _make_nodes(ros_context, [])
+    executor.add_node(refiner)
+    executor.add_node(src)
+    n, bad = 8, 4
+    truth = _poses(n)
+    pts = np.c_[rng.uniform(-10, 10, 400), rng.uniform(-3, 1, 400), rng.uniform(5, 70, 400)]
+    assert spin(executor, lambda: all(p.get_subscription_count() > 0 for p in src.pubs.values()), 10.0)
+    src.pubs["info"].publish(pinhole_to_camera_info(CAM, T0, "cam0"))
+    garbage = _garbage_selections(T0 + bad * DT, truth[bad] @ make_transform(np.eye(3), [5.0, 0.0, 0.0]))
+    for k in range(n):
+        stamp = T0 + k * DT
+        src.pubs["odom"].publish(record_to_odometry(OdometryRecord(
+            stamp_ns=stamp, parent_frame="odom", child_frame="cam0", parent_from_child=truth[k],
+            pose_covariance_ros=np.zeros((6, 6)), linear_velocity=np.zeros(3), angular_velocity=np.zeros(3),
+            twist_covariance_ros=np.zeros((6, 6)))))
+        row, inl = _selected(truth[k], rng, pts)
+        if k == bad:  # the consensus node's selection never comes: garbage with its stamp does
+            for msg in garbage:
+                src.pubs["selected"].publish(msg)
+        else:
+            src.pubs["selected"].publish(structured_to_pointcloud2(row, stamp, "cam0"))
+        src.pubs["inliers"].publish(structured_to_pointcloud2(inl, stamp, "cam0"))
+        src.pubs["tracks"].publish(structured_to_pointcloud2(np.zeros(0, TRACK_DTYPE), stamp, "cam0"))
+        assert spin(executor, lambda: len(got["done"]) >= k + (k != bad), 20.0), f"frame {k} never finished"
+    assert spin(executor, lambda: len(got["done"]) >= n, 20.0)
+    done = {header_stamp_ns(d): d.frame_id for d in got["done"]}
+    assert sorted(done) == [T0 + k * DT for k in range(n)]
+    assert done[T0 + bad * DT].startswith("no_pose") and "selection never arrived" in done[T0 + bad * DT]
+    posed = {header_stamp_ns(m.header): m for m in got["pose"]}
+    assert T0 + bad * DT not in posed and set(posed) == {T0 + k * DT for k in range(n) if k != bad}
+    c = refiner.diag.counts
+    assert c["rejected_messages"] == len(garbage)
+    assert {k: v for k, v in c.items() if k.startswith("rejected_cyberloc_selected_")} == {
+        "rejected_cyberloc_selected_nonfinite": 1, "rejected_cyberloc_selected_range": 1,
+        "rejected_cyberloc_selected_pose": 1, "rejected_cyberloc_selected_fields": 1,
+        "rejected_cyberloc_selected_dtype": 1, "rejected_cyberloc_selected_layout": 1,
+        "rejected_cyberloc_selected_too_large": 2}  # 10^7 rows claimed, and two rows where one is all there is

@@ -32,6 +32,7 @@ from cyberloc_ros.tables import FEATURES, IMAGE0, RETRIEVAL  # noqa: E402
 from msg_bridges import header_stamp_ns, numpy_to_image, pointcloud2_to_structured, rclpy_types  # noqa: E402
 
 TIMEOUT_S = 20.0
+S = 1_000_000_000
 RELIABLE = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 CONFIG = LocalizationConfig(top_k=3, features=FeatureConfig(max_keypoints=1000))
 
@@ -106,7 +107,7 @@ def test_a_rendered_query_image_yields_its_features_and_a_nearby_database_frame_
     assert np.linalg.norm(data["db_centres"][top] - gt) < 3.0, "the best match of map 0 is not a nearby frame"
 
 
-def test_an_undecodable_image_gives_empty_tables_for_its_stamp_and_a_warning(
+def test_an_image_of_an_unsupported_encoding_is_rejected_counted_and_warned_without_output(
         ros_context: Any, executor: Any, spin: Callable[..., bool], data: dict[str, Any]) -> None:
     node = make_node(ros_context, data["map_dirs"][:1])
     harness = Harness(ros_context)
@@ -116,17 +117,17 @@ def test_an_undecodable_image_gives_empty_tables_for_its_stamp_and_a_warning(
     bad = Image(encoding="32FC1", height=4, width=4, step=16, data=bytes(64))
     bad.header.stamp.sec, bad.header.frame_id = 42, "cam0"
     harness.image_pub.publish(bad)
-    stamp = 42 * 1_000_000_000
-    assert spin(executor, lambda: harness.both(stamp), TIMEOUT_S)
-    assert len(pointcloud2_to_structured(harness.got[FEATURES][stamp])) == 0
-    assert len(pointcloud2_to_structured(harness.got[RETRIEVAL][stamp])) == 0
-    assert node.diagnostics.counts["errors_frame"] == 1 and node.diagnostics.counts["frames_out"] == 1
+    harness.image_pub.publish(numpy_to_image(np.zeros((24, 32), np.uint8), "mono8", 43 * S, "cam0", rclpy_types()))
+    assert spin(executor, lambda: harness.both(43 * S), TIMEOUT_S)  # the stream goes on
+    assert 42 * S not in harness.got[FEATURES] and 42 * S not in harness.got[RETRIEVAL]
+    assert node.diagnostics.counts["rejected_cam0_image_rect_encoding"] == 1
+    assert node.diagnostics.counts["rejected_messages"] == 1 and node.diagnostics.counts["frames_out"] == 1
 
     def warned() -> bool:
         return any(s.level == DiagnosticStatus.WARN and "32FC1" in s.message
                    for d in harness.diagnostics for s in d.status)
 
-    assert spin(executor, warned, TIMEOUT_S), "the failure was not reported on /diagnostics"
+    assert spin(executor, warned, TIMEOUT_S), "the rejection was not reported on /diagnostics"
 
 
 def test_an_empty_map_list_or_an_unknown_preset_fails_at_construction(
@@ -154,7 +155,7 @@ def _raw_harness(ctx: Any) -> tuple[Harness, Any]:
     return harness, harness.node.create_publisher(Image, IMAGE0, RELIABLE)
 
 
-def test_undecodable_image_bytes_still_get_empty_tables_under_their_header_stamp(
+def test_truncated_image_cdr_is_rejected_before_its_stamp_reaches_the_stamp_gate(
         ros_context: Any, executor: Any, spin: Callable[..., bool], data: dict[str, Any]) -> None:
     from rclpy.serialization import serialize_message
 
@@ -164,13 +165,14 @@ def test_undecodable_image_bytes_still_get_empty_tables_under_their_header_stamp
     executor.add_node(harness.node)
     assert spin(executor, lambda: harness.image_pub.get_subscription_count() > 0, TIMEOUT_S)
     good = Image(encoding="mono8", height=40, width=40, step=40, data=bytes(1600))
-    good.header.stamp.sec, good.header.frame_id = 43, "cam0"
+    good.header.stamp.sec, good.header.frame_id = 4300, "cam0"  # far ahead of the next good frame
     raw = serialize_message(good)[:48]  # the header survives, the image body is cut off
     harness.image_pub.publish(raw)  # rclpy publishers take serialized bytes as they are
-    stamp = 43 * 1_000_000_000
-    assert spin(executor, lambda: harness.both(stamp), TIMEOUT_S), "the undecodable frame got no answer"
-    assert len(pointcloud2_to_structured(harness.got[FEATURES][stamp])) == 0
-    assert node.diagnostics.counts["errors_undecodable"] == 1
+    harness.image_pub.publish(numpy_to_image(np.zeros((24, 32), np.uint8), "mono8", 44 * S, "cam0", rclpy_types()))
+    assert spin(executor, lambda: harness.both(44 * S), TIMEOUT_S), "the stamp gate was moved by the bad image"
+    assert 4300 * S not in harness.got[FEATURES]
+    assert node.diagnostics.counts["rejected_cam0_image_rect_cdr"] == 1
+    assert node.diagnostics.counts["rejected_stamp"] == 0
 
 
 def test_zero_repeated_and_backwards_stamps_are_rejected_and_counted_without_output(
@@ -189,7 +191,7 @@ def test_zero_repeated_and_backwards_stamps_are_rejected_and_counted_without_out
     assert node.diagnostics.counts["frames_out"] == 2
 
 
-def test_an_image_of_another_size_than_the_camera_info_gets_empty_tables(
+def test_an_image_of_another_size_than_the_camera_info_is_rejected_and_a_bad_camera_info_ignored(
         ros_context: Any, executor: Any, spin: Callable[..., bool], data: dict[str, Any]) -> None:
     from cyberloc_ros.camera import PinholeCamera
     from msg_bridges import pinhole_to_camera_info
@@ -208,7 +210,15 @@ def test_an_image_of_another_size_than_the_camera_info_gets_empty_tables(
     cam = PinholeCamera(fx=100.0, fy=100.0, cx=10.0, cy=10.0, width=image.shape[1] * 2, height=image.shape[0] * 2)
     info_pub.publish(pinhole_to_camera_info(cam, stamp, "cam0", rclpy_types()))
     assert spin(executor, lambda: node._image_size is not None, TIMEOUT_S)
+    huge = pinhole_to_camera_info(cam, stamp, "cam0", rclpy_types())
+    huge.width = huge.height = 20000  # refused: the size the node checks images against stays
+    info_pub.publish(huge)
+    assert spin(executor, lambda: node.diagnostics.counts["rejected_cam0_camera_info_too_large"] == 1, TIMEOUT_S)
+    assert node._image_size == (cam.width, cam.height)
     harness.image_pub.publish(numpy_to_image(image, "mono8", stamp, "cam0", rclpy_types()))
-    assert spin(executor, lambda: harness.both(stamp), TIMEOUT_S)
-    assert len(pointcloud2_to_structured(harness.got[FEATURES][stamp])) == 0
-    assert "camera_info says" in node.diagnostics.last_error
+    assert spin(executor, lambda: node.diagnostics.counts["rejected_cam0_image_rect_size"] == 1, TIMEOUT_S)
+    later = stamp + S
+    harness.image_pub.publish(numpy_to_image(np.zeros((cam.height, cam.width), np.uint8), "mono8", later, "cam0",
+                                             rclpy_types()))
+    assert spin(executor, lambda: harness.both(later), TIMEOUT_S)
+    assert stamp not in harness.got[FEATURES] and "camera_info says" in node.diagnostics.last_error
