@@ -11,6 +11,8 @@ NODE_ENTRY_POINTS = [
     "cyberloc_pnp = cyberloc_ros.nodes.pnp:main",
     "cyberloc_consensus = cyberloc_ros.nodes.consensus:main",
     "cyberloc_refiner = cyberloc_ros.nodes.refiner:main",
+    # not a node of the graph: a hostile publisher on its topics, for robustness tests of a deployment
+    "cyberloc_rogue = cyberloc_ros.nodes.rogue:main",
 ]
 
 setup(

@@ -197,13 +197,18 @@ class BagScenario:
 
 def bag_scenarios() -> list[BagScenario]:
     """The bad-query-bag rows of the matrix (graph runs)."""
-    img = "clear diagnostic; frame fails with a reason or is bridged by odometry; later frames localize"
+    img = ("refused at the graph's entry before the stamp gate (counted, listed as rejected with its reason, "
+           "no pose); later frames localize")
     return [
         BagScenario("baseline (clean 8-frame window)", "every frame localized", None),
-        BagScenario("image: undecodable CDR (truncated message)", img, _corrupt_cdr, FAULT_FRAMES),
-        BagScenario("image: data shorter than height*step", img, _image_fault(_short_data), FAULT_FRAMES),
-        BagScenario("image: wrong encoding (yuv422)", img, _image_fault(_wrong_encoding), FAULT_FRAMES),
-        BagScenario("image: wrong size (half of camera_info's)", img, _image_fault(_half_size), FAULT_FRAMES),
+        BagScenario("image: undecodable CDR (truncated message)", img, _corrupt_cdr,
+                    FAULT_FRAMES, must_not_pose=True),
+        BagScenario("image: data shorter than height*step", img, _image_fault(_short_data),
+                    FAULT_FRAMES, must_not_pose=True),
+        BagScenario("image: wrong encoding (yuv422)", img, _image_fault(_wrong_encoding),
+                    FAULT_FRAMES, must_not_pose=True),
+        BagScenario("image: wrong size (half of camera_info's)", img, _image_fault(_half_size),
+                    FAULT_FRAMES, must_not_pose=True),
         BagScenario("stamps: zero", "frames rejected and counted; stream goes on", _stamps("zero"),
                     FAULT_FRAMES, must_not_pose=True),
         BagScenario("stamps: duplicate of previous frame", "duplicates rejected and counted; stream goes on",

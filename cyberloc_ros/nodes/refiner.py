@@ -24,7 +24,9 @@ disagree with the odometry's own step (Sampson distance over ``odometry_epipolar
 dropped first (diagnostics ``tracks_gated_by_odometry``). The body frame is
 ``cam0`` by default, or ``base_link`` (any name) through the static ``base_from_cam0`` extrinsic.
 With ``publish_tf`` and tf2_msgs importable, ``map -> odom``
-goes on ``/tf`` as robot_localization / AMCL do.
+goes on ``/tf`` as robot_localization / AMCL do. Received tables, odometry and camera infos are
+checked before use (``nodes.common``); the graph's ``maps`` parameter, when given, only bounds the
+map indices of received tables (the maps are not opened here).
 """
 from __future__ import annotations
 
@@ -99,7 +101,7 @@ class RefinerNode(Node):
         super().__init__("cyberloc_refiner", **kwargs)
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Odometry, Path
-        from sensor_msgs.msg import CameraInfo, PointCloud2
+        from sensor_msgs.msg import CameraInfo
         from std_msgs.msg import Header
 
         variant = declare_parameter(self, "variant", "PGBA", "refinement variant: PGO, PGO_2D2D, PGO_2D3D or PGBA")
