@@ -69,6 +69,13 @@ class FrameLedger:
         e = self._entry(stamp_ns)
         if e.image_wall_s is None:
             e.image_wall_s = wall_s
+        stamp = int(stamp_ns)
+        self._refused.pop(stamp, None)
+        if self._paired.pop(stamp, "absent") is None:
+            # a refused image of this stamp came first (another publisher's, with a copied stamp): the frame is
+            # this one, so that refusal was not a frame of the run after all
+            self.rejected = [r for r in self.rejected if not (r["stamp_ns"] == stamp and r.get("refused"))]
+            self.unpaired_rejections += 1
 
     def malformed_image(self, stamp_ns: int | None, failure: str) -> None:
         """The graph's entry refused an image for its content (encoding, size, layout, CDR) before its stamp.
@@ -101,7 +108,7 @@ class FrameLedger:
         self.unpaired_rejections -= 1
         self._paired[stamp] = None
         _trim(self._paired)
-        self.rejected.append({"stamp_ns": stamp, "status": "rejected", "failure": failure})
+        self.rejected.append({"stamp_ns": stamp, "status": "rejected", "failure": failure, "refused": True})
 
     def pose(self, stamp_ns: int, wall_s: float, map_from_cam0: np.ndarray, covariance_ros: np.ndarray | None) -> None:
         """A pose was published for `stamp_ns`."""

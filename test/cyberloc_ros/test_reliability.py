@@ -66,6 +66,31 @@ def test_ledger_counts_rejected_images_once_and_never_as_lost() -> None:
     assert rep["frames_localized"] + rep["frames_failed"] + rep["frames_rejected"] == 5
 
 
+def test_a_refused_image_is_a_rejected_frame_only_once_its_camera_info_pairs_it() -> None:
+    ledger = FrameLedger()
+    ledger.camera_info(1 * S)
+    ledger.malformed_image(1 * S, "image refused (encoding): yuv422")  # the bag's own bad frame, info first
+    ledger.malformed_image(2 * S, "image refused (size): 64x48")  # ... image first
+    ledger.camera_info(2 * S)
+    for stamp in (7 * S, 7 * S, 10**18, None):  # another publisher's garbage: no camera_info of its own
+        ledger.malformed_image(stamp, "image refused (too_large)")
+    ledger.malformed_image(1 * S, "image refused (cdr)")  # the same stamp again: still one frame
+    rep = ledger.summary(frames_published=2)
+    assert rep["frames_rejected"] == 2 and [r["stamp_ns"] for r in rep["rejected"]] == [1 * S, 2 * S]
+    assert rep["images_rejected_unpaired"] == 5 and rep["frames_lost"] == 0
+
+
+def test_a_refused_image_with_a_copied_stamp_is_no_frame_once_that_stamps_image_enters() -> None:
+    ledger = FrameLedger()
+    ledger.camera_info(3 * S)
+    ledger.malformed_image(3 * S, "image refused (size): 64x48")  # garbage that beat the frame's own image
+    ledger.image(3 * S, 0.0)
+    ledger.malformed_image(3 * S, "image refused (size): 64x48")  # ... and garbage after it
+    ledger.done(3 * S, 1.0, "no global pose")
+    rep = ledger.summary(frames_published=1)
+    assert rep["frames_rejected"] == 0 and rep["frames_failed"] == 1 and rep["images_rejected_unpaired"] == 2
+
+
 def test_ledger_counts_a_frame_finished_before_its_image_was_seen_as_not_lost() -> None:
     ledger = FrameLedger()
     ledger.pose(1 * S, 1.0, np.eye(4), None)  # the collector matched after the first image went out

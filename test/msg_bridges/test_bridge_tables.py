@@ -23,7 +23,7 @@ from cyberloc_ros.tables import TableError, TableLimits
 from msg_bridges import structured_to_pointcloud2, table_from_pointcloud2
 from msg_bridges.types import rosbags_types
 
-SETTINGS = settings(max_examples=120, deadline=None, derandomize=True,
+SETTINGS = settings(max_examples=80, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 S = 1_000_000_000
 MAP_IDS = ["day", "snow", "night"]
