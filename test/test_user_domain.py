@@ -101,6 +101,19 @@ def test_a_subscriber_in_the_users_domain_receives_every_localized_frame_in_stam
         assert np.linalg.eigvalsh(cov).min() > 0, m["stamp_ns"]
 
 
+def _last_path_length(recording: Path) -> int:
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(recording) as reader:
+        conns = [c for c in reader.connections if c.topic == "/cyberloc/path"]
+        last = None
+        for conn, _, raw in reader.messages(connections=conns):
+            last = ts.deserialize_cdr(raw, conn.msgtype)
+    return len(last.poses) if last is not None else 0
+
+
 def test_the_runs_recording_holds_what_the_user_received_and_the_ground_truth_and_evaluates_like_the_run(
         user_domain_run: dict[str, Any]) -> None:
     from cyberloc_ros.bagio import bag_summary
@@ -116,7 +129,11 @@ def test_the_runs_recording_holds_what_the_user_received_and_the_ground_truth_an
     assert len(rec.ground_truth) == gt_count == r["report"]["recording"]["ground_truth_copied"] > 0
     assert set(rec.finished) | set(rec.map_from_body) == {f["stamp_ns"] for f in r["report"]["frames"]}
     counts = {t.name: t.count for t in bag_summary(recording).topics}
-    assert counts["/cyberloc/odometry"] == counts["/cyberloc/path"] == len(r["received"])
+    assert counts["/cyberloc/odometry"] == len(r["received"])
+    # The path once a second of drive time, and its newest message last: it holds every pose the user received.
+    stamps = [m["stamp_ns"] for m in r["received"]]
+    assert 1 <= counts["/cyberloc/path"] <= 2 + (max(stamps) - min(stamps)) // 1_000_000_000 < len(stamps)
+    assert _last_path_length(recording) == len(stamps)
     assert counts["/diagnostics"] > 0 and "/cam0/image_rect" not in counts  # images only with --record-images
     for target in (r["run"], recording):
         out = subprocess.run([sys.executable, "-m", "cyberloc_ros.cli", "evaluate", str(target), "--ground-truth",
