@@ -34,9 +34,7 @@ from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.refinement import RefineConfig, RefineFrame, polish_frames, refine_batch
 from cyberloc_ros.session import SessionError, load_session
-from cyberloc_ros.tracking import (KeyframeSchedule, MapTracker, OdometryAnchor, TrackDrift, TrackingConfig,
-                                   TrackingError, check_against_keyframe, keyframe_seeds, merge_keyframe,
-                                   tracking_lost, tracking_prior, withhold_tracked)
+from cyberloc_ros.tracking import MapTracker, TrackingConfig, TrackingError
 
 __all__ = ["BatchConfig", "BatchResult", "localize_sequence", "refine_inputs", "refine_sequence", "run_batch",
            "stream_poses"]
@@ -82,6 +80,8 @@ class BatchResult:
     polished_consensus: dict[int, Candidate | None] = field(default_factory=dict)
     # Tracked mode with keyframe_delay_frames: (frame index the result came before, keyframe stamp, its candidates)
     late_keyframes: list[tuple[int, int, tuple[Candidate, ...]]] = field(default_factory=list)
+    # Tracked mode: every keyframe asked, in order: (stamp, why; see cyberloc_ros.keyframes.KeyframePolicy)
+    keyframes: list[tuple[int, str]] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
     anchor: Any = None
     camera: Any = None
@@ -155,13 +155,14 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     """Stage 1 as the real-time graph runs it: keyframes localized fully (gated by the tracked prior),
     every other frame's candidates from the map tracks; the 2D-2D tracks from optical flow.
 
-    With ``keyframe_delay_frames`` D > 0 it follows the real-time pnp node: a keyframe's result is
-    applied D frames later (re-seeding the tracks through the buffered frames, anchoring the
-    odometry, carried to the next frame for maps whose tracks did not survive), one keyframe is
-    outstanding at a time (one due meanwhile is asked for the newest frame as soon as the result is in),
-    and tracked poses are checked against the last keyframe moved by the odometry
-    (:func:`check_against_keyframe`, :class:`TrackDrift`).
+    The keyframe decisions are :class:`~cyberloc_ros.keyframes.KeyframeController`'s, the pnp node's
+    state machine, fed the same events. With ``keyframe_delay_frames`` D > 0 a keyframe's result is
+    applied D frames later, as the real-time graph gets it (``hold=False``: one outstanding at a
+    time, the checks of tracked poses on, an owed keyframe asked for the newest frame as soon as the
+    result is in); with D = 0 each result is applied at once (``hold=True``, ``--rate 0``).
     """
+    from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest
+
     tcfg = config.tracking
     assert tcfg is not None
     delay = int(config.keyframe_delay_frames)
@@ -170,86 +171,57 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     lcfg = config.localization
     use_cam1 = lcfg.use_stereo_generalized
     tracker = MapTracker(res.map_ids, session.rig, tcfg)
-    schedule = KeyframeSchedule(tcfg.keyframe_interval_s)
-    anchor = OdometryAnchor(tcfg.min_inliers)
-    kf_anchor = OdometryAnchor(tcfg.min_inliers)  # keyframe results only (real time: the checks' reference)
-    drift = TrackDrift(tcfg)
+    control = KeyframeController(tcfg, hold=delay == 0)
     odom = session.odom_from_cam0
-    pending: dict[int, tuple[int, Any, list[Candidate], list[Candidate]]] = {}  # apply at frame i: its result
-    owed = carry = False
+    pending: dict[int, tuple[int, Any, list[Candidate]]] = {}  # apply before frame i: (keyframe, corr, full)
     t_loc = t_track = 0.0
-    keyframes = 0
-    # The previous frame (real time, with odometry): an owed keyframe is asked for it as soon as a result comes in.
-    previous: tuple[int, np.ndarray, Any, list[Candidate], np.ndarray] | None = None
+    # The previous frame's images: an owed keyframe is asked for it as soon as a result comes in.
+    previous: tuple[int, np.ndarray, Any] | None = None
 
-    def solve_keyframe(k_ns: int, image0: np.ndarray, image1: Any, cands_k: Sequence[Candidate],
-                       o_k: np.ndarray | None) -> tuple[Any, list[Candidate]]:
-        qf = extract_query_features(QueryFrame(stamp_ns=k_ns, image0=image0, image1=image1), maps, lcfg,
+    def solve_keyframe(req: KeyframeRequest, image0: np.ndarray, image1: Any) -> tuple[Any, list[Candidate]]:
+        res.keyframes.append((req.stamp_ns, req.reason))
+        qf = extract_query_features(QueryFrame(stamp_ns=req.stamp_ns, image0=image0, image1=image1), maps, lcfg,
                                     keyframe=True)
-        prior = tracking_prior(cands_k, tcfg.min_inliers) or anchor.prior(k_ns, o_k)
-        solved = localize_keyframe(qf, retrieve(qf, maps, lcfg), maps, session.rig, lcfg, prior)
+        solved = localize_keyframe(qf, retrieve(qf, maps, lcfg), maps, session.rig, lcfg, req.prior)
         if config.merged_baseline:
-            res.merged[k_ns] = solve_merged(solved.correspondences, session.rig, lcfg, retrieval=solved.retrieval)
+            res.merged[req.stamp_ns] = solve_merged(solved.correspondences, session.rig, lcfg,
+                                                    retrieval=solved.retrieval)
         return solved.correspondences, solved.candidates
 
     for i, ns in enumerate(_progress(stamps, "localize (tracked)", config.progress, len(stamps))):
         t0 = time.perf_counter()
         image0, image1 = session.images0.pop(ns), session.images1.pop(ns)
         if i in pending:  # a late result comes in before this frame is tracked
-            k_ns, corr, full, tracked_k = pending.pop(i)
+            k_ns, corr, full = pending.pop(i)
             res.late_keyframes.append((i, k_ns, tuple(full)))
-            merged = merge_keyframe(full, tracked_k)
-            carry = anchor.update(k_ns, merged, odom.get(k_ns)) and tcfg.carry_keyframe_poses
-            kf_anchor.update(k_ns, merged, odom.get(k_ns))
-            newest = tracker.latest_stamp_ns
-            predicted = {}
-            if newest is not None and odom.get(k_ns) is not None and odom.get(newest) is not None:
-                delta = np.linalg.solve(odom[k_ns], odom[newest])
-                predicted = {c.map_id: c.world_from_cam0 @ delta for c in full if c.world_from_cam0 is not None}
-            tracker.reseed(k_ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px,
-                                                tcfg.real_time_max_seeds),
-                           newest_world_from_cam0=predicted)
-            if owed and not pending and previous is not None and previous[0] > k_ns and delay > 1:
-                # As the pnp node: the owed keyframe is asked for the newest frame taken, at once (with D = 1
-                # the next frame asks it); its result comes D frames after that frame.
-                owed = False
-                keyframes += 1
-                p_ns, p_image0, p_image1, p_cands, p_odom = previous
-                pending[i - 1 + delay] = (p_ns, *solve_keyframe(p_ns, p_image0, p_image1, p_cands, p_odom),
-                                          list(p_cands))
+            done = control.on_result(k_ns, full)
+            owed = done.request
+            if owed is not None:
+                # As the pnp node: an owed keyframe is asked for the newest frame taken (the previous one) at once;
+                # its result comes D frames after that frame.
+                if previous is None or previous[0] != owed.stamp_ns:
+                    raise TrackingError(f"owed keyframe {owed.stamp_ns} is not the previous frame; the keyframe "
+                                        "controller and the pipeline disagree on the frames taken")
+                pending[i - 1 + delay] = (owed.stamp_ns, *solve_keyframe(owed, *previous[1:]))
+            control.reseed(done, corr, session.rig, tracker)
         tracked = tracker.push(ns, image0, image1 if use_cam1 else None)
         t_track += time.perf_counter() - t0
-        cands: Sequence[Candidate] = tracked.candidates
-        o = odom.get(ns)
-        if delay > 0:
-            cands, dropped = check_against_keyframe(cands, kf_anchor, ns, o, tcfg)
-            cands, drifted = drift.check(cands, kf_anchor, ns, o, tracker)
-            tracker.drop([*dropped, *drifted])
-            anchor.update(ns, cands, o)
-        eligible = delay == 0 or o is not None
-        if schedule.is_keyframe(ns, lost=tracking_lost(cands), eligible=eligible) or (owed and eligible):
-            owed = bool(pending)
-            if not pending:
-                keyframes += 1
-                corr, full = solve_keyframe(ns, image0, image1, cands, o)
-                if delay > 0:
-                    pending[i + delay] = (ns, corr, full, list(cands))
-                else:
-                    tracker.reseed(ns, keyframe_seeds(corr, full, session.rig, tcfg.seed_max_error_px))
-                    cands = merge_keyframe(full, cands)  # a map the keyframe could not solve stays tracked
-        if delay == 0:
-            anchor.update(ns, cands, o)
-        else:
-            previous = (ns, image0, image1, list(cands), o) if eligible else None
-            if not tcfg.real_time_tracked_poses:
-                cands = withhold_tracked(cands)
-            if carry:
-                carry = False
-                carried = anchor.carried(ns, o)
-                cands = [c if c.world_from_cam0 is not None else carried.get(c.map_id, c) for c in cands]
+        # A drive without any odometry: every frame may be a keyframe (the node finds that out after 3 frames).
+        decision = control.on_frame(tracked, odom.get(ns), tracker, eligible=True if not odom else None)
+        cands = decision.candidates
+        if decision.request is not None:
+            corr, full = solve_keyframe(decision.request, image0, image1)
+            if delay > 0:
+                pending[i + delay] = (ns, corr, full)
+            else:  # held: the frame's output is its keyframe result
+                done = control.reseed(control.on_result(ns, full), corr, session.rig, tracker)
+                cands = done.candidates
+        assert cands is not None  # held only until its result, which came just above
+        previous = (ns, image0, image1)
         res.frames.append(FrameCandidates(stamp_ns=ns, candidates=tuple(cands)))
         res.tracks.append(tracked.consecutive)
         t_loc += time.perf_counter() - t0
+    keyframes = len(res.keyframes)
     res.timings_s["localization_per_frame"] = t_loc / max(len(stamps), 1)
     res.timings_s["keyframes"] = float(keyframes)
     res.timings_s["tracking_per_frame"] = t_track / max(len(stamps), 1)

@@ -4,8 +4,9 @@ Full single-image localization (features, retrieval, matching, RANSAC-PnP agains
 costs seconds per frame on a 2-core machine. A vehicle needs a pose for every frame within a
 fraction of a second, so the real-time graph localizes *keyframes* fully and tracks in between:
 
-1. :class:`KeyframeSchedule`: a keyframe is the first frame seen in each ``keyframe_interval_s``
-   bucket of stamps (a pure function of the stamps seen, so nodes that see the same frames agree).
+1. :class:`~cyberloc_ros.keyframes.KeyframePolicy`: a keyframe once the vehicle has driven or turned
+   far enough since the last one, its tracks die out, tracking is lost, or at the latest after
+   ``keyframe_interval_s`` (:mod:`cyberloc_ros.keyframes` holds the whole keyframe state machine).
 2. :meth:`MapTracker.reseed`: a keyframe's correspondences that fit its candidate pose (per map)
    become that map's tracks: query pixels (cam0 and cam1) bound to map points.
 3. :meth:`MapTracker.push`: each new stereo frame moves every track by pyramidal Lucas-Kanade
@@ -25,8 +26,8 @@ for gross errors, :class:`TrackDrift` for what the tracks added since their seed
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
@@ -39,9 +40,9 @@ from cyberloc_ros.records import Candidate, TwoViewMatches
 if TYPE_CHECKING:
     from cyberloc_ros.localization import Correspondences
 
-__all__ = ["KeyframeSchedule", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackDrift", "TrackingConfig",
+__all__ = ["KEYFRAME_POLICY_PARAMETERS", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackDrift", "TrackingConfig",
            "TrackingError", "check_against_keyframe", "keyframe_seeds", "merge_keyframe", "seed_rows",
-           "spread_rows", "tracking_lost", "tracking_prior"]
+           "spread_rows", "tracking_lost", "tracking_prior", "with_keyframe_policy", "withhold_tracked"]
 
 
 class TrackingError(ValueError):
@@ -58,7 +59,16 @@ def _tracking_pnp() -> PnPConfig:
 class TrackingConfig:
     """Keyframe schedule, optical flow and tracked-PnP settings."""
 
-    keyframe_interval_s: float = 1.0  # full localization once per this many seconds of stamps; 0 = every frame
+    # Keyframe policy (:class:`~cyberloc_ros.keyframes.KeyframePolicy`): a frame is localized fully when the
+    # vehicle has driven `keyframe_distance_m` or turned `keyframe_rotation_deg` since the last keyframe (SLAM
+    # odometry; the tracked pose without it), when fewer than `keyframe_min_track_fraction` of the best map's
+    # tracks survive, when tracking is lost, and at the latest `keyframe_interval_s` of stamps after the last
+    # one (0 = every frame a keyframe). Distance, not time: the tracks die with the metres driven, whatever
+    # the frame rate and the speed. None / 0 turns a trigger off.
+    keyframe_interval_s: float = 1.0
+    keyframe_distance_m: float | None = 6.0
+    keyframe_rotation_deg: float | None = 10.0
+    keyframe_min_track_fraction: float = 0.0
     window_px: int = 15  # Lucas-Kanade window side
     pyramid_levels: int = 3
     max_forward_backward_px: float = 0.5  # a track whose backward flow misses its start by more is dropped
@@ -101,9 +111,24 @@ class TrackingConfig:
     # poses are not published, only the keyframe priors and the checks come from them, and the optical flow
     # costs per track: the late results' seeds are moved through every buffered frame since their keyframe.
     real_time_max_seeds: int | None = 150
+    # Every frame, each track's flow position is refined by aligning its keyframe patch onto the frame
+    # (MapTracker._align_to_keyframe): without it the flow's sub-pixel errors add up over the frames (at 30 Hz
+    # three times as many per metre as at 10 Hz). A track is dropped when its patch moves more than
+    # `align_max_shift_px` from the flow's position or matches worse than `align_min_ncc`.
+    align_to_keyframe: bool = True
+    align_max_shift_px: float = 2.0
+    align_min_ncc: float = 0.7
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:
+        for name in ("keyframe_distance_m", "keyframe_rotation_deg"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise TrackingError(f"tracking config {name}={value}: expected a positive number (or None = off)")
+        if not (0.0 <= self.keyframe_min_track_fraction < 1.0) or not np.isfinite(self.keyframe_interval_s):
+            raise TrackingError(f"tracking config keyframe_min_track_fraction={self.keyframe_min_track_fraction}, "
+                                f"keyframe_interval_s={self.keyframe_interval_s}: expected a fraction in [0, 1) "
+                                "(0 = off) and a finite interval >= 0 s (0 = every frame a keyframe)")
         if (self.keyframe_interval_s < 0 or self.window_px < 5 or self.pyramid_levels < 0
                 or self.max_forward_backward_px <= 0 or self.seed_max_error_px <= 0
                 or self.min_inliers < MIN_CORRESPONDENCES or self.buffer_frames < 2 or self.corners < 0
@@ -116,32 +141,29 @@ class TrackingConfig:
                                 "real_time_max_seeds >= min_inliers (or None)")
 
 
-class KeyframeSchedule:
-    """Decides, frame by frame in stamp order, which frames are localized fully."""
+# The keyframe policy's fields, as ROS parameters of the pnp node (same names; <= 0 turns distance and rotation off)
+# and `cyberloc localize` flags; keyframe_interval_s is declared with `tracking` on every node.
+KEYFRAME_POLICY_PARAMETERS = {
+    "keyframe_distance_m": "a keyframe once the odometry has driven this far since the last one (<= 0: off)",
+    "keyframe_rotation_deg": "a keyframe once the odometry has turned this much since the last one (<= 0: off)",
+    "keyframe_min_track_fraction": "a keyframe once the best map keeps fewer than this share of its seeded tracks "
+                                   "(0: off)",
+}
 
-    def __init__(self, interval_s: float) -> None:
-        if interval_s < 0:
-            raise TrackingError(f"keyframe interval {interval_s} s; expected >= 0 (0 = every frame a keyframe)")
-        self._interval_ns = int(round(interval_s * 1e9))
-        self._bucket: int | None = None
 
-    def is_keyframe(self, stamp_ns: int, *, lost: bool = False, eligible: bool = True) -> bool:
-        """True for the first eligible frame seen in each interval bucket of stamps (every eligible frame when
-        the interval is 0), and for any eligible frame on which tracking is `lost` (no map tracked: relocalize
-        at once). The real-time graph passes ``eligible=False`` for a frame without odometry in a drive
-        that has it: a late keyframe result of that frame could not anchor the odometry prior."""
-        if not eligible:
-            return False
-        if self._interval_ns <= 0:
-            return True
-        bucket = int(stamp_ns) // self._interval_ns
-        fresh = bucket != self._bucket
-        self._bucket = bucket
-        return fresh or lost
-
-    def reset(self) -> None:
-        """Forget the last bucket (the next frame is a keyframe)."""
-        self._bucket = None
+def with_keyframe_policy(config: TrackingConfig, parameters: Mapping[str, Any]) -> TrackingConfig:
+    """`config` with the keyframe policy values `parameters` gives, by parameter name (the pnp node's, the
+    report's ``tracking`` block): ``keyframe_interval_s`` and :data:`KEYFRAME_POLICY_PARAMETERS`, where a
+    distance or rotation <= 0 turns that trigger off; other keys are ignored. Checked by TrackingConfig."""
+    values: dict[str, Any] = {}
+    if parameters.get("keyframe_interval_s") is not None:
+        values["keyframe_interval_s"] = float(parameters["keyframe_interval_s"])
+    for name in ("keyframe_distance_m", "keyframe_rotation_deg"):
+        if parameters.get(name) is not None:
+            values[name] = float(parameters[name]) if float(parameters[name]) > 0 else None
+    if parameters.get("keyframe_min_track_fraction") is not None:
+        values["keyframe_min_track_fraction"] = float(parameters["keyframe_min_track_fraction"])
+    return replace(config, **values)
 
 
 def tracking_lost(candidates: Sequence[Candidate]) -> bool:
@@ -350,6 +372,30 @@ class _Tracks:
     points: list[np.ndarray]
     seed_stamp_ns: int
     seed_pose: np.ndarray | None = None  # the seeds' own pose at the keyframe (before they moved)
+    seeded: int = 0  # tracks right after the seeds were moved onto the newest frame (the survivors' reference)
+    # Per camera, each track's pixel in the keyframe's image (its patch is the reference every frame's
+    # position is aligned to), and the keyframe's images; empty / None: not anchored.
+    uv_key: list[np.ndarray] = field(default_factory=list)
+    key_images: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
+    last_pose: np.ndarray | None = None  # the tracks' pose on the newest frame they were solved on
+
+    def carried_over(self) -> "_Tracks":
+        """An empty copy with this one's keyframe, to be filled camera by camera (`keep`)."""
+        return _Tracks(uv=[], points=[], seed_stamp_ns=self.seed_stamp_ns, seed_pose=self.seed_pose,
+                       seeded=self.seeded, key_images=self.key_images, last_pose=self.last_pose)
+
+    def keep(self, source: "_Tracks", c: int, uv: np.ndarray, mask: np.ndarray) -> None:
+        """Append camera `c`'s tracks of `source` where `mask` holds, at their new pixels `uv`."""
+        self.uv.append(np.asarray(uv, np.float64).reshape(-1, 2)[mask])
+        self.points.append(source.points[c][mask])
+        if len(source.uv_key) > c:
+            self.uv_key.append(source.uv_key[c][mask])
+
+    def keep_none(self) -> None:
+        """Append an empty camera."""
+        self.uv.append(np.zeros((0, 2)))
+        self.points.append(np.zeros((0, 3)))
+        self.uv_key.append(np.zeros((0, 2)))
 
     def __len__(self) -> int:
         return sum(len(u) for u in self.uv)
@@ -390,6 +436,10 @@ class MapTracker:
         self._corners: np.ndarray = np.zeros((0, 2), np.float32)  # corners of the newest frame
         self._lk = dict(winSize=(self.config.window_px, self.config.window_px), maxLevel=self.config.pyramid_levels,
                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        from cyberloc_ros.patch_alignment import AlignmentConfig
+
+        self._alignment = AlignmentConfig(max_shift_px=self.config.align_max_shift_px,
+                                          min_ncc=self.config.align_min_ncc)
 
     @property
     def latest_stamp_ns(self) -> int | None:
@@ -415,6 +465,15 @@ class MapTracker:
         too few seeds to solve)."""
         t = self._tracks.get(map_id)
         return None if t is None or t.seed_pose is None else t.seed_pose.copy()
+
+    def track_fraction(self) -> float | None:
+        """Of the map with the most tracks, the share of its seeds (as moved onto their first frame) still
+        tracked; None when no map is tracked."""
+        held = [t for t in self._tracks.values() if t.seeded > 0]
+        if not held:
+            return None
+        best = max(held, key=len)
+        return len(best) / best.seeded
 
     def drop(self, map_ids: Sequence[str]) -> None:
         """Forget these maps' tracks (they fail until the next keyframe re-seeds them)."""
@@ -449,14 +508,12 @@ class MapTracker:
                  cur: tuple[np.ndarray, np.ndarray | None], extra: np.ndarray | None = None
                  ) -> tuple[dict[str, _Tracks], np.ndarray | None, np.ndarray | None]:
         """All maps' tracks moved one frame, in one flow call per camera; `extra` cam0 pixels ride along."""
-        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns, seed_pose=t.seed_pose)
-               for mid, t in tracks.items()}
+        out = {mid: t.carried_over() for mid, t in tracks.items()}
         moved_extra = kept_extra = None
         for c in (0, 1):
             if prev[c] is None or cur[c] is None:
-                for mid, t in tracks.items():
-                    out[mid].uv.append(np.zeros((0, 2)))
-                    out[mid].points.append(np.zeros((0, 3)))
+                for o in out.values():
+                    o.keep_none()
                 continue
             parts = [t.uv[c] for t in tracks.values()]
             if c == 0 and extra is not None:
@@ -467,8 +524,7 @@ class MapTracker:
             for mid, t in tracks.items():
                 n = len(t.uv[c])
                 sel = slice(start, start + n)
-                out[mid].uv.append(moved[sel][ok[sel]])
-                out[mid].points.append(t.points[c][ok[sel]])
+                out[mid].keep(t, c, moved[sel], ok[sel])
                 start += n
             if c == 0 and extra is not None:
                 moved_extra, kept_extra = moved[start:], ok[start:]
@@ -500,19 +556,23 @@ class MapTracker:
                 raise TrackingError(f"seeds for unknown map {mid!r}; maps are {', '.join(self.map_ids)}")
             if len(uvs) != 2 or len(pts) != 2:
                 raise TrackingError(f"seeds of map {mid}: expected ([uv0, uv1], [points0, points1])")
-            fresh[mid] = _Tracks(uv=[np.asarray(u, np.float64).reshape(-1, 2) for u in uvs],
-                                 points=[np.asarray(p, np.float64).reshape(-1, 3) for p in pts],
-                                 seed_stamp_ns=int(stamp_ns))
-        for t in fresh.values():
-            t.seed_pose = self._seed_pose(t)
+            uv = [np.asarray(u, np.float64).reshape(-1, 2) for u in uvs]
+            fresh[mid] = _Tracks(uv=uv, points=[np.asarray(p, np.float64).reshape(-1, 3) for p in pts],
+                                 seed_stamp_ns=int(stamp_ns), uv_key=[u.copy() for u in uv])
         frames = list(self._frames)
+        for t in fresh.values():
+            t.seed_pose = t.last_pose = self._seed_pose(t)
+            if self.config.align_to_keyframe:
+                t.key_images = (frames[i][1], frames[i][2])
         late = len(frames) - 1 - i
         if late > (self.config.chain_frames if max_chain is None else max_chain) and newest_world_from_cam0:
             fresh = self._transfer(fresh, frames[i][1:], frames[-1][1:], newest_world_from_cam0)
         else:
             for k in range(i + 1, len(frames)):
                 fresh, _, _ = self._advance(fresh, frames[k - 1][1:], frames[k][1:])
+                fresh = self._align_to_keyframe(fresh, frames[k][1:])
         for mid, t in fresh.items():
+            t.seeded = len(t)
             self._tracks[mid] = t
         return len(frames) - 1 - i
 
@@ -521,8 +581,7 @@ class MapTracker:
         """Tracks of a late keyframe moved straight onto the newest frame, from predicted poses (see reseed)."""
         import cv2
 
-        out = {mid: _Tracks(uv=[], points=[], seed_stamp_ns=t.seed_stamp_ns, seed_pose=t.seed_pose)
-               for mid, t in tracks.items()}
+        out = {mid: t.carried_over() for mid, t in tracks.items()}
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         for c, (cam, ext) in enumerate(((self.rig.cam0, np.eye(4)), (self.rig.cam1, self.rig.cam1_from_cam0))):
             starts, guesses, owners, points = [], [], [], []
@@ -537,11 +596,10 @@ class MapTracker:
                 starts.append(t.uv[c])
                 guesses.append(guess)
                 owners.append(np.full(len(guess), len(points)))
-                points.append((mid, t.points[c]))
+                points.append((mid, t))
             if not starts:
                 for o in out.values():
-                    o.uv.append(np.zeros((0, 2)))
-                    o.points.append(np.zeros((0, 3)))
+                    o.keep_none()
                 continue
             p0 = np.ascontiguousarray(np.concatenate(starts), np.float32).reshape(-1, 1, 2)
             g = np.concatenate(guesses)
@@ -556,15 +614,43 @@ class MapTracker:
                   & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1))
             owner = np.concatenate(owners)
             seen = set()
-            for k, (mid, pts) in enumerate(points):
+            for k, (mid, t) in enumerate(points):
                 sel = owner == k
-                out[mid].uv.append(p1[sel][ok[sel]])
-                out[mid].points.append(pts[ok[sel]])
+                out[mid].keep(t, c, p1[sel], ok[sel])
                 seen.add(mid)
             for mid, o in out.items():
                 if mid not in seen:
-                    o.uv.append(np.zeros((0, 2)))
-                    o.points.append(np.zeros((0, 3)))
+                    o.keep_none()
+        return out
+
+    def _align_to_keyframe(self, tracks: Mapping[str, _Tracks], cur: tuple[np.ndarray, np.ndarray | None]
+                           ) -> dict[str, _Tracks]:
+        """Each track's flow position refined by aligning its keyframe patch (affine warp, gain and bias) onto
+        this frame: the position then refers to the keyframe pixel's surface point, so the optical flow's
+        errors do not add up frame after frame. The initial patch scale is the ratio of the point's depths
+        (keyframe pose, and the tracks' last pose for this frame). A track whose patch does not align (its
+        surface changed or is hidden) is dropped."""
+        from cyberloc_ros.patch_alignment import align_patches
+
+        out = dict(tracks)
+        for mid, t in tracks.items():
+            if t.key_images[0] is None or t.seed_pose is None or len(t.uv_key) != 2:
+                continue
+            pose_now = t.last_pose if t.last_pose is not None else t.seed_pose
+            aligned = t.carried_over()
+            for c, ext in ((0, np.eye(4)), (1, self.rig.cam1_from_cam0)):
+                key, img = t.key_images[c], cur[c]
+                if key is None or img is None or not len(t.uv[c]):
+                    aligned.keep(t, c, t.uv[c], np.ones(len(t.uv[c]), bool))
+                    continue
+                homog = np.c_[t.points[c], np.ones(len(t.points[c]))].T
+                z_key = (ext @ invert_transform(t.seed_pose) @ homog)[2]
+                z_now = (ext @ invert_transform(pose_now) @ homog)[2]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    scale = np.where((z_key > 0.1) & (z_now > 0.1), z_key / z_now, 1.0)
+                uv, ok = align_patches(key, img, t.uv_key[c], t.uv[c], scale, self._alignment)
+                aligned.keep(t, c, uv, ok)
+            out[mid] = aligned
         return out
 
     def push(self, stamp_ns: int, image0: np.ndarray, image1: np.ndarray | None = None) -> TrackedFrame:
@@ -582,6 +668,7 @@ class MapTracker:
         if self._frames:
             prev_stamp, p0, p1 = self._frames[-1]
             self._tracks, moved, kept = self._advance(self._tracks, (p0, p1), cur, extra=self._corners)
+            self._tracks = self._align_to_keyframe(self._tracks, cur)
             consecutive = self._consecutive(prev_stamp, int(stamp_ns), self._corners, moved, kept)
         self._frames.append((int(stamp_ns), cur[0], cur[1]))
         self._corners = self._detect_corners(cur[0])
@@ -660,7 +747,8 @@ class MapTracker:
         parts = [inl[:n0], inl[n0:]] if len(t.uv[1]) else [inl, np.zeros(0, bool)]
         t.uv = [u[m] for u, m in zip(t.uv, parts)]
         t.points = [p[m] for p, m in zip(t.points, parts)]
-        pose = invert_transform(res.cam_from_world)
+        t.uv_key = [k[m] for k, m in zip(t.uv_key, parts)] if len(t.uv_key) == 2 else t.uv_key
+        pose = t.last_pose = invert_transform(res.cam_from_world)
         stats.update(inliers_cam0=float(len(t.uv[0])), inliers_cam1=float(len(t.uv[1])),
                      inlier_error_px_median=float(np.median(res.errors_px[inl])) if inl.any() else float("nan"))
         if res.num_inliers < need:

@@ -56,7 +56,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
     from cyberloc_ros.pipeline import BatchConfig, run_batch
     from cyberloc_ros.session import load_session
-    from cyberloc_ros.tracking import TrackingConfig
+    from cyberloc_ros.tracking import TrackingConfig, with_keyframe_policy
 
     out_dir.mkdir(parents=True, exist_ok=True)
     run_dir = out_dir / "run"
@@ -102,10 +102,9 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         t0 = time.perf_counter()
         if tracking:  # the same keyframes-and-tracking pipeline, over the frames the graph was given
             received = tuple(sorted(int(f["stamp_ns"]) for f in rep.get("frames", [])))
-            interval = float((rep.get("tracking") or {}).get("keyframe_interval_s", 1.0))
             stereo = (rep.get("tracking") or {}).get("keyframe_cameras", "stereo") == "stereo"
             cfg = BatchConfig(stamps=received, progress=False, merged_baseline=False, variants=("PGBA",),
-                              tracking=TrackingConfig(keyframe_interval_s=interval),
+                              tracking=with_keyframe_policy(TrackingConfig(), rep.get("tracking") or {}),
                               localization=replace(LOCALIZATION_PRESETS["default"], keyframe_stereo=stereo))
         else:
             cfg = BatchConfig(stamps=tuple(given), progress=False, merged_baseline=False, variants=("PGBA",))
@@ -207,7 +206,9 @@ def format_markdown(r: dict[str, Any]) -> str:
     fmt = lambda v, spec=".2f": "-" if v is None else format(v, spec)  # noqa: E731
     lat = r.get("latency_s") or {}
     rss = r.get("peak_rss_mb") or {}
-    mode = (f"tracking, keyframe every {r['tracking'].get('keyframe_interval_s')} s" if r.get("tracking")
+    kf = r.get("tracking") or {}
+    mode = (f"tracking, a keyframe per {kf.get('keyframe_distance_m', '-')} m / {kf.get('keyframe_rotation_deg', '-')} "
+            f"deg, at most {kf.get('keyframe_interval_s')} s apart" if r.get("tracking")
             else "full localization of every frame")
     lines = [f"### Node graph at rate {r['rate']:g}, {mode} ({r['query_bag']})", "",
              "| figure | value |", "|---|---|",

@@ -69,9 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay the bag N times as one long drive, each loop's stamps shifted past the "
                              "previous one's (soak / overload tests; only loop 1 has ground truth)")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
-    parser.add_argument("--keyframe-interval", type=float, default=1.0, metavar="S",
-                        help="localize one keyframe per S seconds of stamps fully (and any frame on which tracking "
-                             "is lost) and track every map in between (default 1.0; 0 = every frame a keyframe)")
+    _add_keyframe_policy_arguments(parser)
     parser.add_argument("--keyframe-cameras", choices=("auto", "stereo", "cam0"), default="auto",
                         help="what keyframes extract and match: the stereo rig, or cam0 only (about half the "
                              "CPU, so at a real rate their results come back sooner); auto (default): cam0 at a "
@@ -91,6 +89,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how long a node waits for a frame's other inputs before processing it without them")
 
 
+def _add_keyframe_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    """The keyframe policy's flags (TrackingConfig fields, pnp node parameters of the same names), each value
+    checked by the dataclass when parsed."""
+    from cyberloc_ros.tracking import TrackingConfig, TrackingError
+
+    defaults = TrackingConfig()
+
+    def checked(name: str, off_when_zero: bool) -> Any:
+        def parse(text: str) -> float:
+            try:
+                value = float(text)
+                TrackingConfig(**{name: None if off_when_zero and value == 0 else value})
+            except (ValueError, TrackingError) as exc:
+                raise argparse.ArgumentTypeError(str(exc)) from exc
+            return value
+        return parse
+
+    parser.add_argument("--keyframe-max-interval", "--keyframe-interval", dest="keyframe_interval",
+                        type=checked("keyframe_interval_s", False), default=defaults.keyframe_interval_s, metavar="S",
+                        help="track every map between keyframes (frames localized fully) and make a keyframe at the "
+                             "latest S seconds of stamps after the last one (default %(default)s; 0 = every frame a "
+                             "keyframe); --keyframe-interval is the same flag")
+    parser.add_argument("--keyframe-distance", type=checked("keyframe_distance_m", True),
+                        default=defaults.keyframe_distance_m or 0.0, metavar="M",
+                        help="a keyframe once the SLAM odometry has driven M metres since the last one, whatever the "
+                             "frame rate and speed (default %(default)s; 0 = off)")
+    parser.add_argument("--keyframe-rotation", type=checked("keyframe_rotation_deg", True),
+                        default=defaults.keyframe_rotation_deg or 0.0, metavar="DEG",
+                        help="a keyframe once the odometry has turned DEG degrees since the last one "
+                             "(default %(default)s; 0 = off)")
+    parser.add_argument("--keyframe-min-tracks", type=checked("keyframe_min_track_fraction", False),
+                        default=defaults.keyframe_min_track_fraction, metavar="FRACTION",
+                        help="a keyframe once the best map keeps fewer than FRACTION of the tracks its last keyframe "
+                             "seeded (default %(default)s; 0 = off)")
+
+
 def _params(args: argparse.Namespace) -> dict[str, dict[str, object]]:
     maps = [str(p.resolve()) for p in args.maps]
     # Stages run in order, so a frame's inputs arrive late only by the upstream processing time: the
@@ -102,9 +136,17 @@ def _params(args: argparse.Namespace) -> dict[str, dict[str, object]]:
     return {"/**": common, "/cyberloc_refiner": {"variant": args.variant},
             "/cyberloc_matcher": {"keyframe_stereo": _keyframe_cameras(args) == "stereo"},
             # --rate 0: each keyframe's full result before the next frame (deterministic, as the batch pipeline)
-            "/cyberloc_pnp": {"keyframe_wait": args.rate == 0,
+            "/cyberloc_pnp": {"keyframe_wait": args.rate == 0, **_keyframe_policy(args),
                               # a held keyframe gives up well before the run's stall timeout
                               "keyframe_timeout_s": max(1.0, min(15.0, 0.5 * float(args.stall_timeout)))}}
+
+
+def _keyframe_policy(args: argparse.Namespace) -> dict[str, float]:
+    """The pnp node's keyframe policy parameters from the flags (a tracking run only)."""
+    if not _tracking(args):
+        return {}
+    return {"keyframe_distance_m": float(args.keyframe_distance), "keyframe_rotation_deg": float(args.keyframe_rotation),
+            "keyframe_min_track_fraction": float(args.keyframe_min_tracks)}
 
 
 def _keyframe_cameras(args: argparse.Namespace) -> str:
@@ -323,7 +365,7 @@ def run(args: argparse.Namespace) -> int:
         "bag": str(args.bag), "maps": [str(p) for p in args.maps], "rate": args.rate, "every": args.every,
         "loops": args.loops,
         "tracking": ({"keyframe_interval_s": args.keyframe_interval, "keyframe_wait": args.rate == 0,
-                      "keyframe_cameras": _keyframe_cameras(args)}
+                      "keyframe_cameras": _keyframe_cameras(args), **_keyframe_policy(args)}
                      if _tracking(args) else None),
         "ecef_from_map": anchor.ecef_from_map.tolist(), "geodetic_anchor": anchor.to_dict(),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,

@@ -116,19 +116,9 @@ from cyberloc_ros.tables import (
     prior_to_table,
     tracks_to_table,
 )
-from cyberloc_ros.tracking import (
-    KeyframeSchedule,
-    MapTracker,
-    OdometryAnchor,
-    TrackDrift,
-    TrackedFrame,
-    check_against_keyframe,
-    keyframe_seeds,
-    merge_keyframe,
-    tracking_lost,
-    tracking_prior,
-    withhold_tracked,
-)
+from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest
+from cyberloc_ros.tracking import (KEYFRAME_POLICY_PARAMETERS, MapTracker, TrackedFrame, TrackingError,
+                                   with_keyframe_policy)
 from msg_bridges import BridgeError, image_to_numpy, odometry_to_record
 
 __all__ = ["PnPNode", "main"]
@@ -295,18 +285,20 @@ class PnPNode(PipelineNode):
         if 0 < max_seeds < cfg.min_inliers:
             raise NodeConfigError(f"parameter 'max_track_seeds'={max_seeds}: a tracked pose needs {cfg.min_inliers} "
                                   f"inliers; use at least {cfg.min_inliers}, or 0 to seed every correspondence")
-        cfg = self.track_config = replace(cfg, max_deviation_m=deviation if deviation > 0 else None,
-                                          max_drift_m=drift if drift > 0 else None,
-                                          real_time_tracked_poses=publish_tracked, carry_keyframe_poses=carry,
-                                          real_time_max_seeds=max_seeds if max_seeds > 0 else None)
-        self._drift = TrackDrift(cfg)
-        self._anchor = OdometryAnchor(cfg.min_inliers)
-        self._keyframe_anchor = OdometryAnchor(cfg.min_inliers)  # keyframe results only: checks tracked poses
-        self._carry_pending = False   # a keyframe result anchored the odometry: carry it to the next frame
-        self._keyframe_owed = False   # a keyframe came due while one was outstanding
-        # The newest frame taken (real time, with odometry where the drive has it): an owed keyframe is asked
-        # for it the moment the outstanding result comes in, not on the next frame.
-        self._newest: tuple[int, str, TrackedFrame, np.ndarray | None] | None = None
+        policy = {name: declare_parameter(self, name, float(getattr(cfg, name) or 0.0), text)
+                  for name, text in KEYFRAME_POLICY_PARAMETERS.items()}
+        try:
+            cfg = self.track_config = with_keyframe_policy(replace(
+                cfg, max_deviation_m=deviation if deviation > 0 else None, max_drift_m=drift if drift > 0 else None,
+                real_time_tracked_poses=publish_tracked, carry_keyframe_poses=carry,
+                real_time_max_seeds=max_seeds if max_seeds > 0 else None), policy)
+        except TrackingError as exc:
+            raise NodeConfigError(f"keyframe policy parameters {policy}: {exc}") from exc
+        self._control = KeyframeController(cfg, hold=self._wait, max_carry_frames=self._max_carry)
+        # The keyframe state machine, as the batch pipeline drives it (cyberloc_ros.keyframes); the node keeps
+        # what only it needs: frame ids, the tracked frames of outstanding requests, timings.
+        self._frame_ids: OrderedDict[int, str] = OrderedDict()  # of the last frames taken (owed keyframes)
+        self._newest_tracked: TrackedFrame | None = None
         self._odom: OrderedDict[int, np.ndarray] = OrderedDict()
         keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
         # A frame's images and odometry come from one source at one time: a short wait joins them.
@@ -316,7 +308,6 @@ class PnPNode(PipelineNode):
         self._odom_misses = 0
         self.results = StampSync(self, ("correspondences", "candidates", "inliers"), self._on_result,
                                  self.diagnostics, label="sync_keyframe")
-        self._schedule = KeyframeSchedule(cfg.keyframe_interval_s)
         self._tracker: MapTracker | None = None
         self._gate = StampGate()
         self._requests: dict[int, _Request] = {}
@@ -338,7 +329,8 @@ class PnPNode(PipelineNode):
         self.create_timer(0.2, self._on_timer, clock=self._steady)
         self.diagnostics.add_source(lambda: {"keyframes_outstanding": len(self._requests),
                                              "frames_held": len(self._queue) + (self._held is not None)})
-        self.get_logger().info(f"tracking {len(self.maps)} maps, keyframe every {cfg.keyframe_interval_s} s, "
+        self.get_logger().info(f"tracking {len(self.maps)} maps, a keyframe per {cfg.keyframe_distance_m} m or "
+                               f"{cfg.keyframe_rotation_deg} deg driven, at most {cfg.keyframe_interval_s} s apart, "
                                f"{'waiting for' if self._wait else 'not waiting for'} keyframe results")
 
     def _on_raw_image0(self, raw: bytes) -> None:
@@ -452,17 +444,12 @@ class PnPNode(PipelineNode):
             if t is not None:
                 self.diagnostics.count("tracking_restarts_calibration")
             t = self._tracker = MapTracker(self.map_ids, rig, self.track_config)
-            self._schedule.reset()
+            self._control.reset()
         last = t.latest_stamp_ns
         if last is not None and (stamp <= last or stamp - last > self._max_gap_ns):
             self.diagnostics.count("tracking_restarts_gap")
             t.reset()
-            self._schedule.reset()
-            self._drift.reset()
-            self._keyframe_owed = False
-            if stamp <= last:
-                self._anchor.reset()
-                self._keyframe_anchor.reset()
+            self._control.reset(anchors=stamp <= last)
         with self.diagnostics.stage("tracking"):
             return t.push(stamp, image0, image1)
 
@@ -480,65 +467,39 @@ class PnPNode(PipelineNode):
                                             for i in self.map_ids], None, tracks=True)
             return
         odom = group.items.get("odom")
-        # Real time only: held keyframes (--rate 0) re-seed the tracks before they get older than one interval.
-        checked, drop = ((tracked.candidates, []) if self._wait else
-                         check_against_keyframe(tracked.candidates, self._keyframe_anchor, stamp, odom,
-                                                self.track_config))
-        if drop:
-            self.diagnostics.count("tracked_poses_off_the_keyframe_odometry", len(drop))
-        if not self._wait:
-            checked, drifted = self._drift.check(checked, self._keyframe_anchor, stamp, odom, self._tracker)
-            self.diagnostics.count("tracked_poses_drifted", len(drifted))
-            drop = [*drop, *drifted]
-        if drop:
-            self._tracker.drop(drop)
-            tracked = replace(tracked, candidates=tuple(checked))
-        self.diagnostics.count("candidates_tracked", sum(c.world_from_cam0 is not None for c in tracked.candidates))
-        self._anchor.update(stamp, tracked.candidates, odom)
-        # Real time, with odometry in the drive: a keyframe needs its own, since its late result must anchor
-        # the odometry prior (held keyframes are solved at once, as in the batch pipeline: any frame will do).
-        # A keyframe due while one is outstanding is owed: asked for the newest frame as soon as that result is
-        # in (_ask_owed_now), else on the next eligible frame (a result slower than the interval would otherwise
-        # halve the keyframe rate).
         eligible = self._wait or odom is not None or not self._odom_expected
-        self._newest = (stamp, frame_id, tracked, odom) if eligible and not self._wait else None
-        if (self._schedule.is_keyframe(stamp, lost=tracking_lost(tracked.candidates), eligible=eligible)
-                or (self._keyframe_owed and eligible)):
-            if self._wait or not self._requests:
-                if self._keyframe_owed:
-                    self.diagnostics.count("keyframes_asked_late")
-                self._keyframe_owed = False
-                self._ask(stamp, frame_id, tracked, t0, odom)
-                if self._wait:
-                    return
-            elif not self._keyframe_owed:
-                self._keyframe_owed = True
-                self.diagnostics.count("keyframes_skipped_busy")
-        candidates = tracked.candidates
-        if not self._wait and not self.track_config.real_time_tracked_poses:
-            candidates = withhold_tracked(candidates)
-        if self._carry_pending:
-            # A late keyframe result whose tracks did not survive reaches the graph as its pose moved here by
-            # the odometry (maps with a published tracked pose on this frame keep it).
-            self._carry_pending = False
-            carried = self._anchor.carried(stamp, odom)
-            candidates = [c if c.world_from_cam0 is not None else carried.get(c.map_id, c) for c in candidates]
-            self.diagnostics.count("keyframe_poses_carried_by_odometry",
-                                   sum(c is carried.get(c.map_id) for c in candidates))
-        self._publish(stamp, frame_id, candidates, tracked.consecutive, tracks=True)
+        decision = self._control.on_frame(tracked, odom, self._tracker, eligible=eligible)
+        self.diagnostics.count("tracked_poses_off_the_keyframe_odometry", len(decision.dropped))
+        self.diagnostics.count("tracked_poses_drifted", len(decision.drifted))
+        self.diagnostics.count("candidates_tracked", decision.tracked_ok)
+        self._frame_ids[stamp] = frame_id
+        while len(self._frame_ids) > 4:
+            self._frame_ids.popitem(last=False)
+        self._newest_tracked = tracked
+        if decision.skipped_busy:
+            self.diagnostics.count("keyframes_skipped_busy")
+        if decision.request is not None:
+            self._ask(decision.request, frame_id, tracked, t0)
+            if decision.candidates is None:  # held for its full result
+                return
+        self.diagnostics.count("keyframe_poses_carried_by_odometry", decision.carried)
+        assert decision.candidates is not None
+        self._publish(stamp, frame_id, decision.candidates, tracked.consecutive, tracks=True)
         self.diagnostics.add_time("total", time.perf_counter() - t0)
 
-    def _ask(self, stamp: int, frame_id: str, tracked: TrackedFrame, t0: float, odom: np.ndarray | None) -> None:
-        prior = tracking_prior(tracked.candidates, self.track_config.min_inliers)
-        if not prior:
-            prior = self._anchor.prior(stamp, odom)
-            self.diagnostics.count("keyframes_odometry_prior" if prior else "keyframes_without_prior")
-        req = _Request(stamp_ns=stamp, frame_id=frame_id, tracked=tracked, prior=prior,
-                       asked_ns=self._steady.now().nanoseconds, t_frame=t0, hold=self._wait)
-        self._requests[stamp] = req
-        if self._wait:
+    def _ask(self, request: KeyframeRequest, frame_id: str, tracked: TrackedFrame, t0: float) -> None:
+        """Publish a keyframe request (the controller's) on /cyberloc/keyframes; hold the frame when waiting."""
+        if request.prior_source != "tracked":
+            self.diagnostics.count("keyframes_odometry_prior" if request.prior else "keyframes_without_prior")
+        if request.late:
+            self.diagnostics.count("keyframes_asked_late")
+        self.diagnostics.count(f"keyframes_for_{request.reason}")
+        req = _Request(stamp_ns=request.stamp_ns, frame_id=frame_id, tracked=tracked, prior=request.prior,
+                       asked_ns=self._steady.now().nanoseconds, t_frame=t0, hold=request.hold)
+        self._requests[request.stamp_ns] = req
+        if request.hold:
             self._held = req
-        publish_table(self._keyframes_pub, prior_to_table(prior, self.map_ids), stamp, frame_id)
+        publish_table(self._keyframes_pub, prior_to_table(request.prior, self.map_ids), request.stamp_ns, frame_id)
         self.diagnostics.count("keyframes_asked")
 
     def _on_result(self, group: SyncGroup) -> None:
@@ -550,7 +511,7 @@ class PnPNode(PipelineNode):
         if req is None:
             self.diagnostics.count("keyframe_results_unasked")  # e.g. after its timeout
             return
-        full = None
+        merged = None
         try:
             missing = [k for k in ("correspondences", "candidates", "inliers") if k not in group.items]
             if missing:
@@ -565,65 +526,35 @@ class PnPNode(PipelineNode):
             if [c.map_id for c in full] != self.map_ids:
                 raise NodeInputError(f"{KEYFRAME_CANDIDATES} at {stamp}: rows for maps {[c.map_id for c in full]}, "
                                      f"expected one per map in order {self.map_ids}")
-            merged = merge_keyframe(full, req.tracked.candidates)
-            anchored = self._anchor.update(stamp, merged, self.odometry_at(stamp))
-            self._keyframe_anchor.update(stamp, merged, self.odometry_at(stamp))
-            self._ask_owed_now(stamp)
-            self._carry_pending = anchored and not req.hold and self.track_config.carry_keyframe_poses
-            seeds = keyframe_seeds(corr, full, self.rig(), self.track_config.seed_max_error_px,
-                                   None if req.hold else self.track_config.real_time_max_seeds)
-            predicted = self._predicted_newest(stamp, full)
-            late = self._frames_since(stamp)
-            if late > self._max_carry and not predicted:
-                raise NodeInputError(f"keyframe {stamp}: result {late} frames late (max_carry_frames="
-                                     f"{self._max_carry}) and no odometry to predict the newest frame; it anchors "
-                                     "the odometry prior only")
+            done = self._control.on_result(stamp, full)
+            merged = done.candidates
+            if done.request is not None:  # owed: asked for the newest frame taken, before the tracks are re-seeded
+                self.diagnostics.count("keyframes_asked_on_result")
+                self._ask(done.request, *self._requests_newest(done.request.stamp_ns), time.perf_counter())
             with self.diagnostics.stage("reseed"):
-                carried = (self._tracker.reseed(stamp, seeds, newest_world_from_cam0=predicted)
-                           if self._tracker is not None else 0)
+                done = self._control.reseed(done, corr, self.rig(), self._tracker)
+            if done.reseed_error is not None:
+                raise NodeInputError(done.reseed_error)
             self.diagnostics.count("keyframes_done")
             self.diagnostics.add_time("keyframe_delay", (self._steady.now().nanoseconds - req.asked_ns) / _NS)
-            self.diagnostics.count("keyframe_frames_carried", carried)
+            self.diagnostics.count("keyframe_frames_carried", done.frames_carried)
         except PIPELINE_ERRORS as err:
             self.diagnostics.error("keyframe", err)
+            if merged is None:
+                self._control.give_up(stamp)
         if req.hold:
-            cands = merge_keyframe(full, req.tracked.candidates) if full is not None else req.tracked.candidates
-            self._release(req, cands)
+            self._release(req, merged if merged is not None else req.tracked.candidates)
 
-    def _ask_owed_now(self, result_stamp: int) -> None:
-        """Real time: a keyframe owed while this result was outstanding is asked at once, for the newest frame
-        taken (its tracked poses or the fresh result moved by the odometry as the prior), before the tracks
-        are re-seeded: the retrieval node starts on it about a re-seed plus a frame sooner (0.2-0.3 s on the
-        demo), so the keyframe results come more often."""
-        if not self._keyframe_owed or self._requests or self._newest is None or self._newest[0] <= result_stamp:
-            return
-        stamp, frame_id, tracked, odom = self._newest
-        self._keyframe_owed = False
-        self.diagnostics.count("keyframes_asked_late")
-        self.diagnostics.count("keyframes_asked_on_result")
-        self._ask(stamp, frame_id, tracked, time.perf_counter(), odom)
-
-    def _predicted_newest(self, stamp: int, full: Sequence[Candidate]) -> dict[str, np.ndarray]:
-        """Each solved map's keyframe pose moved to the newest tracked frame by the odometry ({} without it)."""
-        newest = self._tracker.latest_stamp_ns if self._tracker is not None else None
-        if newest is None or newest == stamp:
-            return {}
-        o_key, o_new = self.odometry_at(stamp), self.odometry_at(newest)
-        if o_key is None or o_new is None:
-            return {}
-        delta = np.linalg.solve(o_key, o_new)  # odometry keyframe -> newest (cam0 frames)
-        return {c.map_id: c.world_from_cam0 @ delta for c in full if c.world_from_cam0 is not None}
-
-    def _frames_since(self, stamp: int) -> int:
-        """Frames the tracker took after `stamp` (0 for the newest)."""
-        t = self._tracker
-        if t is None:
-            return 0
-        stamps = t.buffered_stamps()
-        return len(stamps) - 1 - stamps.index(stamp) if stamp in stamps else len(stamps)
+    def _requests_newest(self, stamp: int) -> tuple[str, TrackedFrame]:
+        """Frame id and tracked frame of the newest frame taken (`stamp`), for an owed keyframe asked for it."""
+        if self._newest_tracked is None or self._newest_tracked.stamp_ns != stamp:
+            raise NodeInputError(f"owed keyframe {stamp} is not the newest frame taken; the controller and the node "
+                                 "disagree")
+        return self._frame_ids.get(stamp, ""), self._newest_tracked
 
     def _give_up(self, req: _Request, why: str) -> None:
         self._requests.pop(req.stamp_ns, None)
+        self._control.give_up(req.stamp_ns)
         self.diagnostics.count("keyframe_timeouts")
         self.diagnostics.error("keyframe", f"keyframe {req.stamp_ns}: {why}; its tracked candidates stand")
         if req.hold:

@@ -4,6 +4,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cyberloc_ros.evaluation import evaluate_poses
 from cyberloc_ros.pipeline import BatchConfig, run_batch
 from cyberloc_ros.session import load_session
@@ -59,13 +61,28 @@ def test_tracked_batch_localizes_keyframes_fully_and_tracks_every_frame_between(
     from cyberloc_ros.tracking import TrackingConfig
 
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    tcfg = TrackingConfig(keyframe_interval_s=1.0, keyframe_distance_m=4.0)
     res = run_batch(list(tiny_maps.values()), bag,
-                    BatchConfig(tracking=TrackingConfig(keyframe_interval_s=1.0), progress=False, variants=("PGBA",),
-                                merged_baseline=False))
-    seconds = {s // 1_000_000_000 for s in res.stamps}  # the first frame of each second is a keyframe
-    assert res.timings_s["keyframes"] == len(seconds) >= 3
+                    BatchConfig(tracking=tcfg, progress=False, variants=("PGBA",), merged_baseline=False))
+    # A keyframe per 4 m driven (odometry path) or per second, whichever comes first; each the frame nearest
+    # its bound (at most half a frame's step past it).
+    stamps = [k for k, _ in res.keyframes]
+    assert res.timings_s["keyframes"] == len(stamps) >= 4 and res.keyframes[0][1] == "first"
+    odo = res.odom_from_cam0
+    with_odometry = [k for k in res.stamps if k in odo]  # the first frame (and ~1 %) have none
+    path = np.cumsum([0.0] + [float(np.linalg.norm(odo[b][:3, 3] - odo[a][:3, 3]))
+                              for a, b in zip(with_odometry, with_odometry[1:])])
+    at = dict(zip(with_odometry, path))
+    step = float(np.max(np.diff(path)))
+    for (a, _), (b, why) in zip(res.keyframes, res.keyframes[1:]):
+        assert why in ("distance", "interval", "rotation"), res.keyframes
+        if a in at and b in at:
+            assert at[b] - at[a] <= tcfg.keyframe_distance_m + 0.5 * step + 1e-6
+        assert (b - a) / 1e9 <= tcfg.keyframe_interval_s + 0.1
+    keyframe_frames = [f for f in res.frames if f.stamp_ns in set(stamps)]
+    assert all(any(c.ok and not c.stats.get("tracked") for c in f.candidates) for f in keyframe_frames)
     tracked = [f for f in res.frames if any(c.stats.get("tracked") for c in f.candidates)]
-    assert len(tracked) >= len(res.frames) - len(seconds)
+    assert len(tracked) >= len(res.frames) - len(stamps)
     assert res.tracks[0] is None and all(t is not None and len(t) > 20 for t in res.tracks[1:])
     gt = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
     gt = {k: v for k, v in gt.items() if k in set(res.stamps)}

@@ -8,7 +8,7 @@ import pytest
 from cyberloc_ros.camera import PinholeCamera, StereoRig
 from cyberloc_ros.features import match_descriptor_groups, match_descriptor_groups_guided
 from cyberloc_ros.geometry import invert_transform
-from cyberloc_ros.tracking import KeyframeSchedule, MapTracker, TrackingConfig, TrackingError, seed_rows, spread_rows
+from cyberloc_ros.tracking import MapTracker, TrackingConfig, TrackingError, seed_rows, spread_rows
 
 W, H = 640, 360
 CAM = PinholeCamera(fx=400.0, fy=400.0, cx=320.0, cy=180.0, width=W, height=H)
@@ -131,19 +131,6 @@ def test_tracker_rejects_stamps_that_do_not_increase_and_reseeds_of_unknown_fram
         tracker.reseed(STAMPS[1], {"other": ([np.zeros((0, 2))] * 2, [np.zeros((0, 3))] * 2)})
 
 
-def test_keyframe_schedule_takes_the_first_frame_of_each_interval() -> None:
-    stamps = [int(1e9 * (5 + 0.1 * k)) for k in range(25)]  # 5.0 .. 7.4 s at 10 Hz
-    s = KeyframeSchedule(1.0)
-    picked = [t for t in stamps if s.is_keyframe(t)]
-    assert picked == [stamps[0], stamps[10], stamps[20]]
-    s = KeyframeSchedule(1.0)
-    assert [s.is_keyframe(t) for t in stamps[1:4]] == [True, False, False]  # a dropped first frame moves it
-    every = KeyframeSchedule(0.0)
-    assert all(every.is_keyframe(t) for t in stamps)
-    with pytest.raises(TrackingError):
-        KeyframeSchedule(-1.0)
-
-
 def test_seed_rows_keep_one_row_per_query_keypoint_that_fits_the_pose() -> None:
     pts = np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 10.0], [0.0, 1.0, 10.0], [1.0, 1.0, 10.0]])
     uv = np.c_[CAM.fx * pts[:, 0] / pts[:, 2] + CAM.cx, CAM.fy * pts[:, 1] / pts[:, 2] + CAM.cy]
@@ -233,17 +220,6 @@ def test_guided_matching_is_the_pairwise_definition_over_groups_with_duplicate_d
                 want.append([i, j, g])
     want = sorted(want, key=lambda r: (r[2], r[0]))
     assert len(want) > 100 and got.tolist() == want
-
-
-def test_keyframe_schedule_relocalizes_at_once_when_lost_and_skips_frames_without_odometry() -> None:
-    sched = KeyframeSchedule(1.0)
-    assert not sched.is_keyframe(100, eligible=False)  # the drive has odometry, this frame has none
-    assert sched.is_keyframe(200)
-    assert not sched.is_keyframe(300_000_000)
-    assert sched.is_keyframe(400_000_000, lost=True)  # nothing tracked: do not wait for the next second
-    assert not sched.is_keyframe(500_000_000)
-    sched.reset()
-    assert sched.is_keyframe(600_000_000)
 
 
 def test_odometry_anchor_moves_the_last_pose_by_the_odometry_and_goes_stale() -> None:
