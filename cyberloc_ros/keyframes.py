@@ -341,7 +341,7 @@ class KeyframeController:
             return replace(result, reseeded=True, reseed_error="no tracker yet")
         stamp = result.stamp_ns
         seeds = keyframe_seeds(correspondences, result.full, rig, self.config.seed_max_error_px,
-                               None if self.hold else self.config.real_time_max_seeds)
+                               None if self.hold else self.config.real_time_max_seeds, kinds=self.config.seed_kinds)
         predicted = self._predicted_newest(stamp, result.odom_from_cam0, result.full, tracker)
         stamps = tracker.buffered_stamps()
         late = len(stamps) - 1 - stamps.index(stamp) if stamp in stamps else len(stamps)

@@ -65,14 +65,19 @@ class TrackingConfig:
     # tracks survive, when tracking is lost, and at the latest `keyframe_interval_s` of stamps after the last
     # one (0 = every frame a keyframe). Distance, not time: the tracks die with the metres driven, whatever
     # the frame rate and the speed. None / 0 turns a trigger off.
-    keyframe_interval_s: float = 1.0
-    keyframe_distance_m: float | None = 6.0
+    keyframe_interval_s: float = 2.0
+    keyframe_distance_m: float | None = 8.0
     keyframe_rotation_deg: float | None = 10.0
     keyframe_min_track_fraction: float = 0.0
     window_px: int = 15  # Lucas-Kanade window side
     pyramid_levels: int = 3
     max_forward_backward_px: float = 0.5  # a track whose backward flow misses its start by more is dropped
     seed_max_error_px: float = 3.0  # keyframe correspondences within this of the candidate pose start tracks
+    # ... of these map kinds, a query keypoint's point of an earlier kind first (None: every kind, least error
+    # first). Multi-view points before stereo ones: a disparity point's depth error (quadratic in the depth)
+    # is invisible at the keyframe and grows into the tracked pose as the car drives towards it (30 Hz demo
+    # drive, 6-9 m after the keyframe: 100 % of the tracked poses within 5 cm with this order, 96 % without).
+    seed_kinds: tuple[str, ...] | None = ("sfm", "slam", "disparity", "dense")
     min_inliers: int = 15  # a tracked candidate needs this many PnP inliers among its tracks
     corners: int = 200  # extra Shi-Tomasi corners per frame for the k-1 -> k 2D-2D matches
     epipolar_px: float | None = 2.0  # essential-matrix check of the 2D-2D matches; None = off
@@ -118,9 +123,17 @@ class TrackingConfig:
     align_to_keyframe: bool = True
     align_max_shift_px: float = 2.0
     align_min_ncc: float = 0.7
+    align_half_size_px: int = 9
+    align_iterations: int = 15
+    align_every_m: float = 1.0  # ... once the tracked pose has moved this far since the last alignment
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:
+        from cyberloc_ros.localization import KINDS
+
+        if self.seed_kinds is not None and (not self.seed_kinds or any(k not in KINDS for k in self.seed_kinds)):
+            raise TrackingError(f"tracking config seed_kinds={self.seed_kinds}: expected map kinds among "
+                                f"{', '.join(KINDS)} (or None = every kind)")
         for name in ("keyframe_distance_m", "keyframe_rotation_deg"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value > 0):
@@ -378,11 +391,13 @@ class _Tracks:
     uv_key: list[np.ndarray] = field(default_factory=list)
     key_images: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
     last_pose: np.ndarray | None = None  # the tracks' pose on the newest frame they were solved on
+    aligned_pose: np.ndarray | None = None  # last_pose when the tracks were last aligned to the keyframe
 
     def carried_over(self) -> "_Tracks":
         """An empty copy with this one's keyframe, to be filled camera by camera (`keep`)."""
         return _Tracks(uv=[], points=[], seed_stamp_ns=self.seed_stamp_ns, seed_pose=self.seed_pose,
-                       seeded=self.seeded, key_images=self.key_images, last_pose=self.last_pose)
+                       seeded=self.seeded, key_images=self.key_images, last_pose=self.last_pose,
+                       aligned_pose=self.aligned_pose)
 
     def keep(self, source: "_Tracks", c: int, uv: np.ndarray, mask: np.ndarray) -> None:
         """Append camera `c`'s tracks of `source` where `mask` holds, at their new pixels `uv`."""
@@ -402,13 +417,17 @@ class _Tracks:
 
 
 def seed_rows(uv: np.ndarray, points: np.ndarray, camera: np.ndarray, query_kp: np.ndarray,
-              world_from_cam0: np.ndarray, rig: StereoRig, max_error_px: float) -> np.ndarray:
-    """Rows whose point projects within `max_error_px` of its pixel under the pose, one per query keypoint."""
+              world_from_cam0: np.ndarray, rig: StereoRig, max_error_px: float,
+              rank: np.ndarray | None = None) -> np.ndarray:
+    """Rows whose point projects within `max_error_px` of its pixel under the pose, one per query keypoint:
+    the one of lowest `rank` (N,) (default: all equal), then of least error; rows of negative rank never."""
     from cyberloc_ros.localization import remove_duplicate_matches
 
     err = rig_reprojection_errors_px(world_from_cam0, uv, points, camera, rig)
-    good = np.flatnonzero(err < max_error_px)
-    keep = remove_duplicate_matches(camera[good], query_kp[good], err[good])
+    rank = np.zeros(len(err), np.int64) if rank is None else np.asarray(rank, np.int64)
+    good = np.flatnonzero((err < max_error_px) & (rank >= 0))
+    # Lexicographic (rank, error): errors below max_error_px never outweigh one rank.
+    keep = remove_duplicate_matches(camera[good], query_kp[good], rank[good] * (2.0 * max_error_px) + err[good])
     return good[keep]
 
 
@@ -439,7 +458,8 @@ class MapTracker:
         from cyberloc_ros.patch_alignment import AlignmentConfig
 
         self._alignment = AlignmentConfig(max_shift_px=self.config.align_max_shift_px,
-                                          min_ncc=self.config.align_min_ncc)
+                                          min_ncc=self.config.align_min_ncc, half_size_px=self.config.align_half_size_px,
+                                          iterations=self.config.align_iterations)
 
     @property
     def latest_stamp_ns(self) -> int | None:
@@ -561,7 +581,7 @@ class MapTracker:
                                  seed_stamp_ns=int(stamp_ns), uv_key=[u.copy() for u in uv])
         frames = list(self._frames)
         for t in fresh.values():
-            t.seed_pose = t.last_pose = self._seed_pose(t)
+            t.seed_pose = t.last_pose = t.aligned_pose = self._seed_pose(t)
             if self.config.align_to_keyframe:
                 t.key_images = (frames[i][1], frames[i][2])
         late = len(frames) - 1 - i
@@ -629,28 +649,64 @@ class MapTracker:
         this frame: the position then refers to the keyframe pixel's surface point, so the optical flow's
         errors do not add up frame after frame. The initial patch scale is the ratio of the point's depths
         (keyframe pose, and the tracks' last pose for this frame). A track whose patch does not align (its
-        surface changed or is hidden) is dropped."""
-        from cyberloc_ros.patch_alignment import align_patches
+        surface changed or is hidden) is dropped. Every map and camera in one batch."""
+        from cyberloc_ros.patch_alignment import align_patches_many
 
-        out = dict(tracks)
+        if not self.config.align_to_keyframe:
+            return dict(tracks)
+        images: list[np.ndarray] = []
+        index: dict[int, int] = {}
+
+        def slot(img: np.ndarray) -> int:
+            if id(img) not in index:
+                index[id(img)] = len(images)
+                images.append(img)
+            return index[id(img)]
+
+        jobs = []  # (map id, camera, key slot, current slot, scale)
+        due = []
         for mid, t in tracks.items():
             if t.key_images[0] is None or t.seed_pose is None or len(t.uv_key) != 2:
                 continue
             pose_now = t.last_pose if t.last_pose is not None else t.seed_pose
-            aligned = t.carried_over()
+            if t.aligned_pose is not None and np.linalg.norm(pose_now[:3, 3] - t.aligned_pose[:3, 3]) \
+                    < self.config.align_every_m:
+                continue  # the flow's error since the last alignment is still small
+            due.append(mid)
             for c, ext in ((0, np.eye(4)), (1, self.rig.cam1_from_cam0)):
                 key, img = t.key_images[c], cur[c]
                 if key is None or img is None or not len(t.uv[c]):
-                    aligned.keep(t, c, t.uv[c], np.ones(len(t.uv[c]), bool))
                     continue
                 homog = np.c_[t.points[c], np.ones(len(t.points[c]))].T
                 z_key = (ext @ invert_transform(t.seed_pose) @ homog)[2]
                 z_now = (ext @ invert_transform(pose_now) @ homog)[2]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     scale = np.where((z_key > 0.1) & (z_now > 0.1), z_key / z_now, 1.0)
-                uv, ok = align_patches(key, img, t.uv_key[c], t.uv[c], scale, self._alignment)
-                aligned.keep(t, c, uv, ok)
+                jobs.append((mid, c, slot(key), slot(img), scale))
+        if not jobs:
+            return dict(tracks)
+        sizes = [len(tracks[mid].uv[c]) for mid, c, _, _, _ in jobs]
+        uv, ok = align_patches_many(
+            images.__getitem__, np.concatenate([np.full(n, k) for n, (_, _, k, _, _) in zip(sizes, jobs)]),
+            np.concatenate([np.full(n, f) for n, (_, _, _, f, _) in zip(sizes, jobs)]),
+            np.concatenate([tracks[mid].uv_key[c] for mid, c, _, _, _ in jobs]),
+            np.concatenate([tracks[mid].uv[c] for mid, c, _, _, _ in jobs]),
+            np.concatenate([j[4] for j in jobs]), self._alignment)
+        result: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+        start = 0
+        for n, (mid, c, _, _, _) in zip(sizes, jobs):
+            result.setdefault(mid, {})[c] = (uv[start:start + n], ok[start:start + n])
+            start += n
+        out = dict(tracks)
+        for mid, per_camera in result.items():
+            t = tracks[mid]
+            aligned = t.carried_over()
+            for c in (0, 1):
+                moved, keep = per_camera.get(c, (t.uv[c], np.ones(len(t.uv[c]), bool)))
+                aligned.keep(t, c, moved, keep)
             out[mid] = aligned
+        for mid in due:
+            out[mid].aligned_pose = out[mid].last_pose
         return out
 
     def push(self, stamp_ns: int, image0: np.ndarray, image1: np.ndarray | None = None) -> TrackedFrame:
@@ -780,17 +836,27 @@ def spread_rows(uv: np.ndarray, n: int, width: int, height: int, grid: tuple[int
 
 
 def keyframe_seeds(correspondences: "Correspondences", candidates: Sequence[Candidate], rig: StereoRig,
-                   max_error_px: float, max_seeds: int | None = None
+                   max_error_px: float, max_seeds: int | None = None, kinds: Sequence[str] | None = None
                    ) -> dict[str, tuple[list[np.ndarray], list[np.ndarray]]]:
     """Per map with a keyframe pose: its correspondences that fit the pose, as tracker seeds (cam0, cam1);
-    at most `max_seeds` per map and camera, spread over the image (:func:`spread_rows`)."""
+    at most `max_seeds` per map and camera, spread over the image (:func:`spread_rows`). `kinds`: only
+    points of these map kinds, a query keypoint's point of an earlier kind first (default: every kind)."""
+    from cyberloc_ros.localization import KINDS
+
     out: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     ids = list(correspondences.map_ids)
+    unknown = [k for k in (kinds or ()) if k not in KINDS]
+    if unknown:
+        raise TrackingError(f"seed kinds {unknown} are not map kinds; choose from {', '.join(KINDS)}")
+    order = np.full(len(KINDS), -1 if kinds is not None else 0, np.int64)
+    for r, k in enumerate(kinds or ()):
+        order[KINDS.index(k)] = r
     for c in candidates:
         if c.world_from_cam0 is None or c.map_id not in ids:
             continue
         t = correspondences.select(correspondences.map_index == ids.index(c.map_id))
-        rows = seed_rows(t.uv, t.points_in_world, t.camera, t.query_kp, c.world_from_cam0, rig, max_error_px)
+        rows = seed_rows(t.uv, t.points_in_world, t.camera, t.query_kp, c.world_from_cam0, rig, max_error_px,
+                         rank=order[t.kind])
         cam = t.camera[rows]
         uvs, pts = [], []
         for k, camera in ((0, rig.cam0), (1, rig.cam1)):

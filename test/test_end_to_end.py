@@ -14,6 +14,7 @@ import pytest
 from cyberloc_ros.evaluation import evaluate_poses, read_tum
 from cyberloc_ros.geometry import GeodeticAnchor
 from cyberloc_ros.session import load_session
+from cyberloc_ros.tracking import TrackingConfig
 
 pytestmark = pytest.mark.ros
 
@@ -39,8 +40,12 @@ def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_
     if mode != "no-tracking":  # keyframes fully localized, every other frame tracked (wait mode at --rate 0)
         pnp = report["diagnostics"]["cyberloc_pnp"]
         cam0_only = mode == "cam0-only-keyframes"
-        assert report["tracking"] == {"keyframe_interval_s": 1.0, "keyframe_wait": True,
-                                      "keyframe_cameras": "cam0" if cam0_only else "stereo"}
+        defaults = TrackingConfig()
+        assert report["tracking"] == {"keyframe_interval_s": defaults.keyframe_interval_s, "keyframe_wait": True,
+                                      "keyframe_cameras": "cam0" if cam0_only else "stereo",
+                                      "keyframe_distance_m": defaults.keyframe_distance_m,
+                                      "keyframe_rotation_deg": defaults.keyframe_rotation_deg,
+                                      "keyframe_min_track_fraction": defaults.keyframe_min_track_fraction}
         assert 0 < int(pnp["keyframes_done"]) == int(pnp["keyframes_asked"]) < report["frames_received"] / 2
         assert int(pnp.get("keyframe_timeouts", 0)) == 0
         # in that mode every keyframe is matched with cam0 only
@@ -55,6 +60,29 @@ def test_single_process_graph_localizes_every_frame_of_the_tiny_scene(synthetic_
     assert np.asarray(report["ecef_from_map"]).shape == (4, 4)
     rec = evaluate_poses("graph", read_tum(run / "poses.tum"), _ground_truth(bag, run))
     assert rec.recall[0.1] >= 0.9 and rec.recall[0.5] >= 0.99, rec.to_dict()
+    if mode == "tracking":
+        _assert_equals_the_batch_pipeline(report, run, list(tiny_maps.values()), bag)
+
+
+def _assert_equals_the_batch_pipeline(report: dict[str, Any], run: Path, maps: list[Path], bag: Path) -> None:
+    """`--rate 0` in the graph is the batch pipeline in tracked mode (one keyframe state machine, fed the same
+    events): the same keyframes for the same reasons, and the same streamed poses."""
+    from cyberloc_ros.pipeline import BatchConfig, localize_sequence, stream_poses
+    from cyberloc_ros.tracking import with_keyframe_policy
+
+    received = tuple(sorted(int(f["stamp_ns"]) for f in report["frames"]))
+    cfg = BatchConfig(stamps=received, progress=False, merged_baseline=False, variants=("PGBA",),
+                      tracking=with_keyframe_policy(TrackingConfig(), report["tracking"]))
+    res = localize_sequence(maps, bag, cfg)
+    pnp = report["diagnostics"]["cyberloc_pnp"]
+    assert int(pnp["keyframes_asked"]) == len(res.keyframes) >= 2
+    for reason in {r for _, r in res.keyframes}:
+        assert int(pnp[f"keyframes_for_{reason}"]) == sum(1 for _, r in res.keyframes if r == reason), reason
+    graph = read_tum(run / "poses.tum")
+    batch = stream_poses(res, cfg)
+    assert set(graph) == set(batch)
+    worst = max(float(np.linalg.norm(graph[k][:3, 3] - batch[k][:3, 3])) for k in batch)
+    assert worst < 1e-3, worst  # the tables' float32 pixels are the extractor's own; poses go as float64
 
 
 def test_multi_process_graph_smoke_run_with_every_third_frame(synthetic_tiny: dict[str, Any],

@@ -28,9 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-tracking", action="store_true",
                         help="graph: localize every frame fully instead of keyframes + map tracking")
     parser.add_argument("--maps", nargs="+", type=Path, metavar="MAP_DIR",
-                        help="graph: run on these maps (with --bag) instead of the synthetic benchmark's, e.g. the "
-                             "three 1,000-frame maps `bench mapping` builds")
-    parser.add_argument("--bag", type=Path, metavar="QUERY_BAG", help="graph: the query bag for --maps")
+                        help="graph, tracking: run on these maps (with --bag) instead of the synthetic benchmark's, "
+                             "e.g. the three 1,000-frame maps `bench mapping` builds")
+    parser.add_argument("--bag", type=Path, metavar="QUERY_BAG", help="graph, tracking: the query bag for --maps")
+    parser.add_argument("--rates", nargs="+", type=float, default=(), metavar="HZ",
+                        help="tracking: the benchmark's query drive rendered at these frame rates (with --speeds)")
+    parser.add_argument("--speeds", nargs="+", type=float, default=(), metavar="MPS",
+                        help="tracking: ... and these mean speeds (3-15 m/s), every combination a query")
     parser.add_argument("--no-batch", action="store_true",
                         help="graph: skip the offline batch references (long drives: full per-frame localization "
                              "of 1,000 frames takes about half an hour here)")
@@ -64,7 +68,12 @@ def run(args: argparse.Namespace) -> int:
     if args.bench == "tracking":
         from cyberloc_ros.bench.tracking import run_tracking_benchmark
 
-        run_tracking_benchmark(args.out / "tracking.json", data_dir=data_dir, preset=preset)
+        if bool(args.maps) != bool(args.bag) or bool(args.rates) != bool(args.speeds):
+            print("cyberloc bench tracking: --maps and --bag go together, and so do --rates and --speeds",
+                  file=sys.stderr)
+            return 2
+        run_tracking_benchmark(args.out / "tracking.json", data_dir=data_dir, preset=preset, rates=args.rates,
+                               speeds=args.speeds, maps=args.maps, bag=args.bag)
         return 0
     if args.bench == "faults":
         from cyberloc_ros.bench.faults import run_faults_benchmark
