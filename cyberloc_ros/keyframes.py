@@ -45,9 +45,19 @@ if TYPE_CHECKING:
     from cyberloc_ros.localization import Correspondences
     from cyberloc_ros.tracking import MapTracker
 
-__all__ = ["FrameDecision", "KeyframeController", "KeyframePolicy", "KeyframeRequest", "ResultDecision"]
+__all__ = ["FrameDecision", "KeyframeController", "KeyframePolicy", "KeyframeRequest", "ResultDecision",
+           "tracker_config"]
 
 REASONS = ("first", "lost", "interval", "distance", "rotation", "tracks")
+
+
+def tracker_config(config: TrackingConfig, *, hold: bool) -> TrackingConfig:
+    """The MapTracker's settings for a run: at a real rate with tracked poses withheld (the default) the tracks
+    only give the keyframe priors and the checks, so they are not aligned to their keyframe patches (about
+    0.02 s a frame the pnp node needs to keep up)."""
+    if hold or config.real_time_tracked_poses:
+        return config
+    return replace(config, align_to_keyframe=False)
 
 
 def _rotation_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -62,7 +72,8 @@ class KeyframePolicy:
     Fed every frame in stamp order with :meth:`step`; :meth:`mark` says the last stepped frame was
     asked as a keyframe (motion, time and tracks are then counted from it). The motion since the
     keyframe comes from the SLAM odometry when that keyframe had it, else from the tracked pose
-    (``world_from_cam0``, e.g. the best map's); without either only tracks, loss and time decide.
+    (``world_from_cam0``, e.g. the best map's); a keyframe with neither counts from the first later
+    frame with either; without any, only tracks, loss and time decide.
     A pure function of what it is fed: the graph and the batch pipeline agree.
     """
 
@@ -104,6 +115,10 @@ class KeyframePolicy:
         self._prev_stamp = stamp
         self._last = (stamp, None if odom_from_cam0 is None else np.asarray(odom_from_cam0, np.float64),
                       None if world_from_cam0 is None else np.asarray(world_from_cam0, np.float64))
+        if self._ref_motion is None and self._ref_stamp is not None:
+            # The keyframe had neither (a drive's first frame has no odometry): count from this frame on.
+            odom, pose = self._last[1], self._last[2]
+            self._ref_motion = ("odometry", odom) if odom is not None else ("pose", pose) if pose is not None else None
         if self._ref_motion is not None:
             source, ref = self._ref_motion
             pose = self._last[1] if source == "odometry" else self._last[2]
@@ -125,7 +140,8 @@ class KeyframePolicy:
         # Taken at the frame nearest the threshold: at 10 and at 30 Hz the same metres on average.
         if cfg.keyframe_distance_m is not None and self._path_m + 0.5 * self._step_m >= cfg.keyframe_distance_m:
             return "distance"
-        if cfg.keyframe_rotation_deg is not None and self._rot_deg + 0.5 * self._rot_step_deg >= cfg.keyframe_rotation_deg:
+        if cfg.keyframe_rotation_deg is not None \
+                and self._rot_deg + 0.5 * self._rot_step_deg >= cfg.keyframe_rotation_deg:
             return "rotation"
         if cfg.keyframe_min_track_fraction > 0 and track_fraction is not None \
                 and track_fraction < cfg.keyframe_min_track_fraction:
@@ -178,7 +194,7 @@ class ResultDecision:
 
     stamp_ns: int
     full: tuple[Candidate, ...]        # the full localization's candidates
-    candidates: tuple[Candidate, ...]  # full result, tracked pose where the full solve failed (a held keyframe's output)
+    candidates: tuple[Candidate, ...]  # full result, tracked pose where the full solve failed (held: the output)
     odom_from_cam0: np.ndarray | None  # the keyframe's SLAM pose
     request: KeyframeRequest | None = None  # an owed keyframe, asked now for the newest frame
     reseeded: bool = False             # KeyframeController.reseed ran

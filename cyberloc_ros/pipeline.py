@@ -161,7 +161,7 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     time, the checks of tracked poses on, an owed keyframe asked for the newest frame as soon as the
     result is in); with D = 0 each result is applied at once (``hold=True``, ``--rate 0``).
     """
-    from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest
+    from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest, tracker_config
 
     tcfg = config.tracking
     assert tcfg is not None
@@ -170,7 +170,7 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
         raise TrackingError(f"keyframe_delay_frames={delay}; expected >= 0 (0 = results at once)")
     lcfg = config.localization
     use_cam1 = lcfg.use_stereo_generalized
-    tracker = MapTracker(res.map_ids, session.rig, tcfg)
+    tracker = MapTracker(res.map_ids, session.rig, tracker_config(tcfg, hold=delay == 0))
     control = KeyframeController(tcfg, hold=delay == 0)
     odom = session.odom_from_cam0
     pending: dict[int, tuple[int, Any, list[Candidate]]] = {}  # apply before frame i: (keyframe, corr, full)

@@ -8,12 +8,16 @@ fraction of a second, so the real-time graph localizes *keyframes* fully and tra
    far enough since the last one, its tracks die out, tracking is lost, or at the latest after
    ``keyframe_interval_s`` (:mod:`cyberloc_ros.keyframes` holds the whole keyframe state machine).
 2. :meth:`MapTracker.reseed`: a keyframe's correspondences that fit its candidate pose (per map)
-   become that map's tracks: query pixels (cam0 and cam1) bound to map points.
+   become that map's tracks: query pixels (cam0 and cam1) bound to map points, a query keypoint's
+   multi-view (sfm, slam) point before its stereo (disparity, dense) one (``seed_kinds``).
 3. :meth:`MapTracker.push`: each new stereo frame moves every track by pyramidal Lucas-Kanade
-   with a forward-backward check, then solves each map's pose by RANSAC-PnP on its tracks (the
-   rig as a generalized camera). The result is one :class:`~cyberloc_ros.records.Candidate` per
-   map, as full localization gives, so consensus and refinement run unchanged. The same flow
-   gives the cam0 k-1 -> k 2D-2D matches (tracks plus fresh corners) for the Sampson terms.
+   with a forward-backward check, refines it (every ``align_every_m`` driven) by aligning the
+   track's keyframe patch onto the frame (affine warp, :mod:`cyberloc_ros.patch_alignment`), so the
+   flow's sub-pixel errors do not add up over the frames, then solves each map's pose by RANSAC-PnP
+   on its tracks (the rig as a generalized camera). The result is one
+   :class:`~cyberloc_ros.records.Candidate` per map, as full localization gives, so consensus and
+   refinement run unchanged. The same flow gives the cam0 k-1 -> k 2D-2D matches (tracks plus
+   fresh corners) for the Sampson terms.
 
 Every tracked pose is still an absolute pose against the map's own 3D points (not chained
 relative motion): drift can only come from the 2D tracks, which the forward-backward check and
@@ -457,9 +461,9 @@ class MapTracker:
                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
         from cyberloc_ros.patch_alignment import AlignmentConfig
 
-        self._alignment = AlignmentConfig(max_shift_px=self.config.align_max_shift_px,
-                                          min_ncc=self.config.align_min_ncc, half_size_px=self.config.align_half_size_px,
-                                          iterations=self.config.align_iterations)
+        self._alignment = AlignmentConfig(
+            max_shift_px=self.config.align_max_shift_px, min_ncc=self.config.align_min_ncc,
+            half_size_px=self.config.align_half_size_px, iterations=self.config.align_iterations)
 
     @property
     def latest_stamp_ns(self) -> int | None:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -121,7 +122,8 @@ def tracked_error_by_distance(tracked: Any, full: Any | None, gt: dict[int, np.n
             continue
         et = np.array([r[1] for r in sel])
         row: dict[str, Any] = {"from_m": lo, "to_m": None if not np.isfinite(hi) else hi, "frames": len(sel),
-                               "tracked_median_m": float(np.median(et)), "tracked_recall_0.05": float(np.mean(et < 0.05))}
+                               "tracked_median_m": float(np.median(et)),
+                               "tracked_recall_0.05": float(np.mean(et < 0.05))}
         ef = np.array([r[2] for r in sel if r[2] is not None])
         if len(ef):
             row.update({"full_median_m": float(np.median(ef)), "full_recall_0.05": float(np.mean(ef < 0.05))})
@@ -161,7 +163,7 @@ def _summary(name: str, res: Any, cfg: Any, cpu_loc: float, wall_loc: float, gt_
             "align_to_keyframe": tracking.align_to_keyframe},
         "frames": len(res.stamps), "evaluated_frames": len(gt),
         "keyframes": int(res.timings_s.get("keyframes", len(res.stamps))),
-        "keyframe_reasons": ({r: sum(1 for _, x in res.keyframes if x == r) for r in sorted({x for _, x in res.keyframes})}
+        "keyframe_reasons": (dict(sorted(Counter(r for _, r in res.keyframes).items()))
                              if tracking is not None else None),
         "localization_cpu_s_per_frame": cpu_loc / n, "localization_wall_s_per_frame": wall_loc / n,
         "tracking_s_per_frame": res.timings_s.get("tracking_per_frame"),

@@ -145,7 +145,8 @@ def _keyframe_policy(args: argparse.Namespace) -> dict[str, float]:
     """The pnp node's keyframe policy parameters from the flags (a tracking run only)."""
     if not _tracking(args):
         return {}
-    return {"keyframe_distance_m": float(args.keyframe_distance), "keyframe_rotation_deg": float(args.keyframe_rotation),
+    return {"keyframe_distance_m": float(args.keyframe_distance),
+            "keyframe_rotation_deg": float(args.keyframe_rotation),
             "keyframe_min_track_fraction": float(args.keyframe_min_tracks)}
 
 

@@ -13,16 +13,20 @@ Tracking mode (``tracking`` true, the real-time graph; see :mod:`cyberloc_ros.tr
 node also subscribes the stereo images and is the graph's entry for candidates. Every frame's
 map tracks are moved by optical flow and each map's pose solved from them; the node publishes the
 candidates, the inliers and ``/cyberloc/tracks`` (cam0 k-1 -> k matches from the same flow) for
-every frame. A keyframe (one per ``keyframe_interval_s`` of stamps, and any frame on which no map
-is tracked) is also published on ``/cyberloc/keyframes`` with its tracked pose per map as the
-prior; the retrieval and matcher nodes localize it fully (the matcher solves its candidates,
-gated by the prior, at a lower priority), and its correspondences and candidates
-(``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``) come back here to re-seed
-the tracks. Tracking never stops for a keyframe.
+every frame. A keyframe (:class:`~cyberloc_ros.keyframes.KeyframePolicy`: once the odometry has
+driven ``keyframe_distance_m`` or turned ``keyframe_rotation_deg`` since the last one, when the best
+map keeps fewer than ``keyframe_min_track_fraction`` of its tracks, when no map is tracked, and at
+the latest ``keyframe_interval_s`` after the last one) is also published on ``/cyberloc/keyframes``
+with its tracked pose per map as the prior; the retrieval and matcher nodes localize it fully (the
+matcher solves its candidates, gated by the prior, at a lower priority), and its correspondences
+and candidates (``/cyberloc/keyframe_candidates`` + ``/cyberloc/keyframe_inliers``) come back here
+to re-seed the tracks. Tracking never stops for a keyframe. Which frames are keyframes and what a
+result does is :class:`~cyberloc_ros.keyframes.KeyframeController`'s decision, the state machine
+the batch pipeline drives too; ``keyframes_for_<reason>`` counts the keyframes by reason.
 
 * ``keyframe_wait`` true (``cyberloc localize --rate 0``): a keyframe's candidates are published
   once its full result is in (at most ``keyframe_timeout_s`` later), and later frames wait:
-  the output is deterministic and equals the batch pipeline's.
+  the output is deterministic and equals the batch pipeline's (``BatchConfig(tracking=...)``).
 * ``keyframe_wait`` false (real time): a keyframe is published at once from tracking; its full
   result, when it comes, re-seeds the tracks through the buffered images (at most
   ``max_carry_frames``; an older result only anchors the odometry prior). At most one keyframe
@@ -116,7 +120,7 @@ from cyberloc_ros.tables import (
     prior_to_table,
     tracks_to_table,
 )
-from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest
+from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest, tracker_config
 from cyberloc_ros.tracking import (KEYFRAME_POLICY_PARAMETERS, MapTracker, TrackedFrame, TrackingError,
                                    with_keyframe_policy)
 from msg_bridges import BridgeError, image_to_numpy, odometry_to_record
@@ -443,7 +447,7 @@ class PnPNode(PipelineNode):
         if t is None or t.rig is not rig:
             if t is not None:
                 self.diagnostics.count("tracking_restarts_calibration")
-            t = self._tracker = MapTracker(self.map_ids, rig, self.track_config)
+            t = self._tracker = MapTracker(self.map_ids, rig, tracker_config(self.track_config, hold=self._wait))
             self._control.reset()
         last = t.latest_stamp_ns
         if last is not None and (stamp <= last or stamp - last > self._max_gap_ns):

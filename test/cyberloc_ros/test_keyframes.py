@@ -109,6 +109,12 @@ def test_a_lost_frame_or_dying_tracks_make_a_keyframe_at_once_and_without_odomet
             policy.mark(0)
     assert reasons == ["first", None, None, None, "distance", "distance"]
     assert policy.travelled_m == pytest.approx(7.5)
+    # A drive's first frame has no odometry (nor a tracked pose): the distance counts from the next frame that has.
+    policy = KeyframePolicy(cfg)
+    policy.step(0)
+    policy.mark(0)
+    reasons = [policy.step(k * NS // 10, odom_from_cam0=_path_pose(1.5 * k)) for k in range(1, 7)]
+    assert reasons == [None, None, None, None, "distance", "distance"]
 
 
 def test_tracking_config_rejects_bad_keyframe_policy_values_with_the_field_name() -> None:

@@ -5,6 +5,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from cyberloc_ros.evaluation import evaluate_poses
 from cyberloc_ros.pipeline import BatchConfig, run_batch
@@ -145,3 +146,42 @@ def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
     with pytest.raises(TrackingError, match="keyframe_delay_frames"):
         localize_sequence(list(tiny_maps.values()), bag, BatchConfig(tracking=TrackingConfig(), progress=False,
                                                                      keyframe_delay_frames=-1))
+
+
+@pytest.mark.slow
+def test_tracked_poses_of_a_30_hz_drive_are_as_precise_as_full_localization_of_the_same_frames(
+        tiny_maps: dict[str, Path], tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from cyberloc_ros.bench.tracking import prepare_query_variant, tracked_error_by_distance
+    from cyberloc_ros.localization import load_maps
+    from cyberloc_ros.pipeline import localize_sequence
+    from cyberloc_ros.tracking import TrackingConfig
+
+    # The tiny scene's query drive at 30 Hz and 15 m/s (0.5 m a frame), against the tiny scene's maps.
+    bag = prepare_query_variant(tmp_path, "tiny", 30.0, 15.0, echo=None)
+    maps = list(tiny_maps.values())
+    anchor = load_maps(maps, verify_checksums=False)[0].store.anchor
+    gt = load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
+    policy = TrackingConfig()
+
+    def tracked(tracking: TrackingConfig) -> Any:
+        return localize_sequence(maps, bag, BatchConfig(tracking=tracking, progress=False, merged_baseline=False))
+
+    full = localize_sequence(maps, bag, BatchConfig(stamps=tuple(sorted(gt)), progress=False, merged_baseline=False))
+    res = tracked(policy)
+    rows = tracked_error_by_distance(res, full, gt)
+    n = sum(r["frames"] for r in rows)
+    tracked_recall = sum(r["tracked_recall_0.05"] * r["frames"] for r in rows) / n
+    full_recall = sum(r["full_recall_0.05"] * r["frames"] for r in rows) / n
+    # Within 10 points of full localization at 0.05 m (93 % against 100 % when written), with a keyframe per
+    # keyframe_distance_m driven.
+    assert n >= 10 and tracked_recall >= full_recall - 0.1, rows
+    assert len(res.keyframes) >= 3 and all(why == "distance" for _, why in res.keyframes[1:]), res.keyframes
+    # A keyframe per second of stamps (15 m here, the behaviour before the distance policy), chained flow, every
+    # map kind seeded alike: the tracked poses between them are not as precise (60 % when written).
+    old = tracked(replace(policy, keyframe_interval_s=1.0, keyframe_distance_m=None, keyframe_rotation_deg=None,
+                          align_to_keyframe=False, seed_kinds=None))
+    old_rows = tracked_error_by_distance(old, full, gt)
+    old_recall = sum(r["tracked_recall_0.05"] * r["frames"] for r in old_rows) / sum(r["frames"] for r in old_rows)
+    assert old_recall < tracked_recall
