@@ -452,3 +452,21 @@ def test_tracking_mode_answers_an_undecodable_or_missized_image_with_failed_rows
     assert "camera_info says" in node.diagnostics.last_error and s0 in harness.got[TRACKS]
     harness.images(frame["session"], s1)  # the stream goes on
     assert spin(executor, lambda: s1 in harness.got[KEYFRAMES], TIMEOUT_S)
+
+
+def test_tracking_mode_maps_the_keyframe_policy_parameters_onto_the_tracking_config_and_rejects_bad_ones(
+        ros_context: Any, frame: dict[str, Any]) -> None:
+    def node(**params: Any) -> PnPNode:
+        return PnPNode(context=ros_context, parameter_overrides=[
+            Parameter("maps", value=frame["map_dirs"]), Parameter("tracking", value=True),
+            *(Parameter(k, value=v) for k, v in params.items())])
+
+    n = node(keyframe_distance_m=12.5, keyframe_rotation_deg=0.0, keyframe_min_track_fraction=0.3,
+             keyframe_interval_s=3.0)
+    cfg = n.track_config
+    assert (cfg.keyframe_distance_m, cfg.keyframe_rotation_deg, cfg.keyframe_min_track_fraction,
+            cfg.keyframe_interval_s) == (12.5, None, 0.3, 3.0)  # a rotation <= 0 turns that trigger off
+    assert n._control.config is cfg
+    n.destroy_node()
+    with pytest.raises(NodeConfigError, match="keyframe_min_track_fraction"):
+        node(keyframe_min_track_fraction=1.5)
