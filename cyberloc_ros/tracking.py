@@ -68,8 +68,9 @@ class TrackingConfig:
     # odometry; the tracked pose without it), when fewer than `keyframe_min_track_fraction` of the best map's
     # tracks survive, when tracking is lost, and at the latest `keyframe_interval_s` of stamps after the last
     # one (0 = every frame a keyframe). Distance, not time: the tracks die with the metres driven, whatever
-    # the frame rate and the speed. None / 0 turns a trigger off.
-    keyframe_interval_s: float = 2.0
+    # the frame rate and the speed (a per-second schedule gave one keyframe per 30 m at 30 m/s). Below 8 m/s
+    # the second decides, as it always did on the demo's 7.5 m/s drive. None / 0 turns a trigger off.
+    keyframe_interval_s: float = 1.0
     keyframe_distance_m: float | None = 8.0
     keyframe_rotation_deg: float | None = 10.0
     keyframe_min_track_fraction: float = 0.0
@@ -120,10 +121,12 @@ class TrackingConfig:
     # poses are not published, only the keyframe priors and the checks come from them, and the optical flow
     # costs per track: the late results' seeds are moved through every buffered frame since their keyframe.
     real_time_max_seeds: int | None = 150
-    # Every frame, each track's flow position is refined by aligning its keyframe patch onto the frame
-    # (MapTracker._align_to_keyframe): without it the flow's sub-pixel errors add up over the frames (at 30 Hz
-    # three times as many per metre as at 10 Hz). A track is dropped when its patch moves more than
-    # `align_max_shift_px` from the flow's position or matches worse than `align_min_ncc`.
+    # Each track's flow position is refined by aligning its keyframe patch onto the frame, once the tracked pose
+    # has moved `align_every_m` since the last alignment (MapTracker._align_to_keyframe): without it the flow's
+    # sub-pixel errors add up frame after frame (at 30 Hz three times as many per metre as at 10 Hz; 30 Hz,
+    # 15 m/s demo drive, 6-9 m after the keyframe: 100 % of the tracked poses within 5 cm aligned, 58 % not).
+    # A track is dropped when its patch moves more than `align_max_shift_px` from the flow's position or
+    # matches worse than `align_min_ncc`.
     align_to_keyframe: bool = True
     align_max_shift_px: float = 2.0
     align_min_ncc: float = 0.7

@@ -303,7 +303,6 @@ class PnPNode(PipelineNode):
         # what only it needs: frame ids, the tracked frames of outstanding requests, timings.
         self._frame_ids: OrderedDict[int, str] = OrderedDict()  # of the last frames taken (owed keyframes)
         self._newest_tracked: TrackedFrame | None = None
-        self._odom: OrderedDict[int, np.ndarray] = OrderedDict()
         keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
         # A frame's images and odometry come from one source at one time: a short wait joins them.
         self.frames = StampSync(self, keys, self._on_images, self.diagnostics, label="sync_frame",
@@ -364,24 +363,10 @@ class PnPNode(PipelineNode):
         except BridgeError as err:
             self.diagnostics.error("odometry", err)
             return
-        self._odom[rec.stamp_ns] = rec.parent_from_child
-        while len(self._odom) > 2000:
-            self._odom.popitem(last=False)
         if not self._odom_expected:
             self._odom_expected = True
             self.diagnostics.count("odometry_resumed")
         self.frames.add("odom", rec.stamp_ns, rec.parent_from_child)
-
-    def odometry_at(self, stamp_ns: int, tolerance_ns: int = 5_000_000) -> np.ndarray | None:
-        """The SLAM pose (odom from cam0) of a frame, within `tolerance_ns`, or None."""
-        if stamp_ns in self._odom:
-            return self._odom[stamp_ns]
-        for s in reversed(self._odom):  # the newest are the likely ones
-            if abs(s - stamp_ns) <= tolerance_ns:
-                return self._odom[s]
-            if s < stamp_ns - tolerance_ns:
-                break
-        return None
 
     def _on_images(self, group: SyncGroup) -> None:
         if "image0" not in group.items:

@@ -52,7 +52,7 @@ def _keyframe_positions(config: TrackingConfig, rate_hz: float, speed_mps: float
 
 
 def test_keyframes_are_as_many_metres_apart_at_10_and_30_hz_and_at_7_and_27_m_per_s() -> None:
-    cfg = TrackingConfig()  # the defaults: distance and rotation decide, the seconds only bound
+    cfg = TrackingConfig(keyframe_interval_s=10.0)  # distance and rotation decide, the seconds only bound
     runs = {(rate, speed): _keyframe_positions(cfg, rate, speed) for rate in (10.0, 30.0) for speed in (7.3, 27.0)}
     counts = {k: len(v) for k, v in runs.items()}
     spacing = {k: float(np.median(np.diff(v))) for k, v in runs.items()}
