@@ -15,6 +15,7 @@ import numpy as np
 from cyberloc_ros.consensus import PRESETS as CONSENSUS_PRESETS
 from cyberloc_ros.consensus import ConsensusConfig, select_consensus, select_greedy
 from cyberloc_ros.geometry import invert_transform
+from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest, tracker_config
 from cyberloc_ros.localization import (
     PRESETS as LOCALIZATION_PRESETS,
 )
@@ -161,8 +162,6 @@ def _localize_tracked(res: BatchResult, stamps: Sequence[int], maps: Sequence[An
     time, the checks of tracked poses on, an owed keyframe asked for the newest frame as soon as the
     result is in); with D = 0 each result is applied at once (``hold=True``, ``--rate 0``).
     """
-    from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest, tracker_config
-
     tcfg = config.tracking
     assert tcfg is not None
     delay = int(config.keyframe_delay_frames)

@@ -90,7 +90,6 @@ from cyberloc_ros.nodes.common import (
     retrieval_from_table,
     run_node,
 )
-from collections import OrderedDict
 
 from nav_msgs.msg import Odometry
 
@@ -301,8 +300,7 @@ class PnPNode(PipelineNode):
         self._control = KeyframeController(cfg, hold=self._wait, max_carry_frames=self._max_carry)
         # The keyframe state machine, as the batch pipeline drives it (cyberloc_ros.keyframes); the node keeps
         # what only it needs: frame ids, the tracked frames of outstanding requests, timings.
-        self._frame_ids: OrderedDict[int, str] = OrderedDict()  # of the last frames taken (owed keyframes)
-        self._newest_tracked: TrackedFrame | None = None
+        self._newest: tuple[str, TrackedFrame] | None = None  # frame id and tracking of the newest frame taken
         keys = ("image0", "image1", "odom") if self.config.use_stereo_generalized else ("image0", "odom")
         # A frame's images and odometry come from one source at one time: a short wait joins them.
         self.frames = StampSync(self, keys, self._on_images, self.diagnostics, label="sync_frame",
@@ -461,10 +459,7 @@ class PnPNode(PipelineNode):
         self.diagnostics.count("tracked_poses_off_the_keyframe_odometry", len(decision.dropped))
         self.diagnostics.count("tracked_poses_drifted", len(decision.drifted))
         self.diagnostics.count("candidates_tracked", decision.tracked_ok)
-        self._frame_ids[stamp] = frame_id
-        while len(self._frame_ids) > 4:
-            self._frame_ids.popitem(last=False)
-        self._newest_tracked = tracked
+        self._newest = (frame_id, tracked)
         if decision.skipped_busy:
             self.diagnostics.count("keyframes_skipped_busy")
         if decision.request is not None:
@@ -518,8 +513,14 @@ class PnPNode(PipelineNode):
             done = self._control.on_result(stamp, full)
             merged = done.candidates
             if done.request is not None:  # owed: asked for the newest frame taken, before the tracks are re-seeded
-                self.diagnostics.count("keyframes_asked_on_result")
-                self._ask(done.request, *self._requests_newest(done.request.stamp_ns), time.perf_counter())
+                newest = self._newest_taken(done.request.stamp_ns)
+                if newest is None:
+                    self._control.give_up(done.request.stamp_ns)
+                    self.diagnostics.error("keyframe", f"owed keyframe {done.request.stamp_ns} is not the newest "
+                                                       "frame taken; not asked")
+                else:
+                    self.diagnostics.count("keyframes_asked_on_result")
+                    self._ask(done.request, *newest, time.perf_counter())
             with self.diagnostics.stage("reseed"):
                 done = self._control.reseed(done, corr, self.rig(), self._tracker)
             if done.reseed_error is not None:
@@ -534,12 +535,11 @@ class PnPNode(PipelineNode):
         if req.hold:
             self._release(req, merged if merged is not None else req.tracked.candidates)
 
-    def _requests_newest(self, stamp: int) -> tuple[str, TrackedFrame]:
-        """Frame id and tracked frame of the newest frame taken (`stamp`), for an owed keyframe asked for it."""
-        if self._newest_tracked is None or self._newest_tracked.stamp_ns != stamp:
-            raise NodeInputError(f"owed keyframe {stamp} is not the newest frame taken; the controller and the node "
-                                 "disagree")
-        return self._frame_ids.get(stamp, ""), self._newest_tracked
+    def _newest_taken(self, stamp: int) -> tuple[str, TrackedFrame] | None:
+        """Frame id and tracked frame of the newest frame taken if it is `stamp` (an owed keyframe's), else None."""
+        if self._newest is None or self._newest[1].stamp_ns != stamp:
+            return None
+        return self._newest
 
     def _give_up(self, req: _Request, why: str) -> None:
         self._requests.pop(req.stamp_ns, None)

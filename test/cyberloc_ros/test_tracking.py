@@ -333,3 +333,36 @@ def test_tracks_that_drift_from_the_keyframe_moved_by_the_odometry_fail_whatever
     assert fresh.check(tracked(2.03, 0.0, 13.0)[:1], keyframe, kf + 200_000_000, pose(3.0), old)[1] == []
     assert fresh.check(tracked(2.2, 0.0, 14.0)[:1], keyframe, kf + 300_000_000, pose(4.0), old)[1] == ["a"]
 
+
+
+def test_tracks_aligned_to_their_keyframe_patch_do_not_drift_as_chained_flow_does() -> None:
+    # 15 frames at 30 Hz towards the wall (5 m of its 10 m: the texture grows 2x): chained flow adds its sub-pixel
+    # errors frame after frame; aligning each track's keyframe patch (scaled by the depth ratio) does not.
+    poses = [_pose(0.03 * k, 0.01 * k, 0.35 * k, 0.2 * k) for k in range(16)]
+    stamps = [1_000_000_000 + 33_333_333 * k for k in range(16)]
+    errors, pose_errors = {}, {}
+    for align in (False, True):
+        tracker = MapTracker(["mapA"], RIG, TrackingConfig(align_to_keyframe=align, align_every_m=0.0))
+        tracker.push(stamps[0], *_frame(poses[0]))
+        tracker.reseed(stamps[0], {"mapA": _seeds(poses[0], _frame(poses[0])[0])})
+        for k in range(1, 16):
+            c = tracker.push(stamps[k], *_frame(poses[k])).candidates[0]
+        assert c.ok and c.num_inliers >= 40
+        in_cam = (invert_transform(poses[-1]) @ np.c_[c.points_in_world, np.ones(len(c.points_in_world))].T).T
+        truth = np.c_[CAM.fx * in_cam[:, 0] / in_cam[:, 2] + CAM.cx, CAM.fy * in_cam[:, 1] / in_cam[:, 2] + CAM.cy]
+        errors[align] = float(np.median(np.linalg.norm(truth - c.uv_inliers, axis=1)))
+        pose_errors[align] = float(np.linalg.norm(c.world_from_cam0[:3, 3] - poses[-1][:3, 3]))
+    assert errors[True] < 0.1 < 0.5 < errors[False], errors  # px (measured: 0.02 against 1.6)
+    assert pose_errors[True] < 0.005 < pose_errors[False], pose_errors  # m (0.001 against 0.017)
+
+
+def test_a_map_keeps_the_share_of_its_seeded_tracks_that_survive() -> None:
+    tracker = MapTracker(["mapA", "mapB"], RIG)
+    assert tracker.track_fraction() is None  # nothing tracked
+    tracker.push(STAMPS[0], *_frame(POSES[0]))
+    uvs, pts = _seeds(POSES[0], _frame(POSES[0])[0])
+    tracker.reseed(STAMPS[0], {"mapA": (uvs, pts), "mapB": ([uvs[0][:30], uvs[1][:0]], [pts[0][:30], pts[1][:0]])})
+    assert tracker.track_fraction() == 1.0
+    tracker.push(STAMPS[1], *_frame(POSES[1]))
+    n = tracker.num_tracks("mapA")
+    assert tracker.track_fraction() == pytest.approx(n / (len(uvs[0]) + len(uvs[1])))  # the map with most tracks
