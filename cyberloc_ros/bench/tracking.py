@@ -6,9 +6,10 @@ localized fully (the paper's setting), once with the default keyframe policy
 keyframe results applied at once as ``cyberloc localize --rate 0`` does) and once with a keyframe
 per second of stamps only (the policy's distance and rotation off), for comparison. The real-time
 modes emulate the graph at the recorded rate: each keyframe's result is applied a fixed number of
-frames after its own (``BatchConfig.keyframe_delay_frames``), with the real-time checks of tracked
-poses, so a change of the real-time logic can be measured deterministically, without the graph's
-timing noise. ``streamed`` is what the graph publishes at once (online consensus window and
+frames after its own (``BatchConfig.keyframe_delay_frames``: 0.9 and 1.2 s in frames of the query's
+rate; the graph measured about 0.8-1.1 s on the demo), with the real-time checks of tracked poses,
+so a change of the real-time logic can be measured deterministically, without the graph's timing
+noise. ``streamed`` is what the graph publishes at once (online consensus window and
 fixed-lag refiner, :func:`cyberloc_ros.pipeline.stream_poses`).
 
 Reported per mode: recall of consensus, PGBA and streamed at every threshold, the gap to full
@@ -247,12 +248,14 @@ def format_markdown(result: dict[str, Any]) -> str:
 
 
 def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "demo", full: bool = True,
-                           delays: Sequence[int] = (9, 12), rates: Sequence[float] = (), speeds: Sequence[float] = (),
+                           delays_s: Sequence[float] = (0.9, 1.2), rates: Sequence[float] = (),
+                           speeds: Sequence[float] = (),
                            maps: Sequence[Path] | None = None, bag: Path | None = None,
                            echo: Callable[[str], None] | None = print) -> dict[str, Any]:
     """Full localization, the default keyframe policy and a keyframe per second on each query (the benchmark's,
     its variants at `rates` x `speeds`, or `bag` against `maps`), then the real-time graph's stages emulated
-    offline with keyframe results `delays` frames late (cam0 keyframes as at a real rate); JSON + markdown."""
+    offline with keyframe results `delays_s` late (as frames of the query's rate; cam0 keyframes as at a real
+    rate); JSON + markdown."""
     from cyberloc_ros.bench.data import prepare_synthetic
     from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
     from cyberloc_ros.localization import load_maps
@@ -273,7 +276,10 @@ def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "dem
     cam0 = replace(LOCALIZATION_PRESETS["default"], keyframe_stereo=False)
     queries = []
     for query in bags:
-        gt_all = load_session(query, images=False, anchor=anchor).map_from_cam0_gt
+        session = load_session(query, images=False, anchor=anchor)
+        gt_all = session.map_from_cam0_gt
+        period_s = float(np.median(np.diff(np.asarray(session.frame_ns, np.int64)))) / 1e9
+        delays = [max(1, int(round(d / period_s))) for d in delays_s]
         runs: list[tuple[str, Any, int, Any]] = [("full, every frame", None, 0, None)] if full else []
         runs += [(f"policy ({policy.keyframe_distance_m:g} m / {policy.keyframe_rotation_deg:g} deg / "
                   f"{policy.keyframe_interval_s:g} s)", policy, 0, None),
@@ -290,7 +296,7 @@ def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "dem
                 what = "PGBA" if m["recall"]["PGBA"] is not None else "streamed"
                 echo(f"{query.name}: {name}: CPU {m['localization_cpu_s_per_frame']:.3f} s/frame, {m['keyframes']} "
                      f"keyframes, {what} @0.05/0.1 m {m['recall'][what]['0.05']:.3f}/{m['recall'][what]['0.1']:.3f}")
-        queries.append({"query_bag": str(query), "modes": modes})
+        queries.append({"query_bag": str(query), "frame_rate_hz": 1.0 / period_s, "modes": modes})
     result = {"maps": [str(m) for m in map_dirs], "preset": preset, "queries": queries,
               "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())}}
     out_json.parent.mkdir(parents=True, exist_ok=True)
