@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # imported when a run starts: `cyberloc --help` imports every command module
     from cyberloc_ros.runtime import LocalizeConfig
@@ -32,9 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay the bag N times as one long drive, each loop's stamps shifted past the "
                              "previous one's (soak / overload tests; only loop 1 has ground truth)")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
-    parser.add_argument("--keyframe-interval", type=float, default=1.0, metavar="S",
-                        help="localize one keyframe per S seconds of stamps fully (and any frame on which tracking "
-                             "is lost) and track every map in between (default 1.0; 0 = every frame a keyframe)")
+    _add_keyframe_policy_arguments(parser)
     parser.add_argument("--keyframe-cameras", choices=("auto", "stereo", "cam0"), default="auto",
                         help="what keyframes extract and match: the stereo rig, or cam0 only (about half the "
                              "CPU, so at a real rate their results come back sooner); auto (default): cam0 at a "
@@ -64,6 +62,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also record the replayed /cam0/image_rect (about 0.3 MB a frame)")
 
 
+def _add_keyframe_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    """The keyframe policy's flags (TrackingConfig fields, pnp node parameters of the same names), each value
+    checked by the dataclass when parsed."""
+    from cyberloc_ros.tracking import TrackingConfig, TrackingError
+
+    defaults = TrackingConfig()
+
+    def checked(name: str, off_when_zero: bool) -> Any:
+        def parse(text: str) -> float:
+            try:
+                value = float(text)
+                TrackingConfig(**{name: None if off_when_zero and value == 0 else value})
+            except (ValueError, TrackingError) as exc:
+                raise argparse.ArgumentTypeError(str(exc)) from exc
+            return value
+        return parse
+
+    parser.add_argument("--keyframe-max-interval", "--keyframe-interval", dest="keyframe_interval",
+                        type=checked("keyframe_interval_s", False), default=defaults.keyframe_interval_s, metavar="S",
+                        help="track every map between keyframes (frames localized fully) and make a keyframe at the "
+                             "latest S seconds of stamps after the last one (default %(default)s; 0 = every frame a "
+                             "keyframe); --keyframe-interval is the same flag")
+    parser.add_argument("--keyframe-distance", type=checked("keyframe_distance_m", True),
+                        default=defaults.keyframe_distance_m or 0.0, metavar="M",
+                        help="a keyframe once the SLAM odometry has driven M metres since the last one, whatever the "
+                             "frame rate and speed (default %(default)s; 0 = off)")
+    parser.add_argument("--keyframe-rotation", type=checked("keyframe_rotation_deg", True),
+                        default=defaults.keyframe_rotation_deg or 0.0, metavar="DEG",
+                        help="a keyframe once the odometry has turned DEG degrees since the last one "
+                             "(default %(default)s; 0 = off)")
+    parser.add_argument("--keyframe-min-tracks", type=checked("keyframe_min_track_fraction", False),
+                        default=defaults.keyframe_min_track_fraction, metavar="FRACTION",
+                        help="a keyframe once the best map keeps fewer than FRACTION of the tracks its last keyframe "
+                             "seeded (default %(default)s; 0 = off)")
+
+
 def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
     """The run's configuration from the parsed flags."""
     from cyberloc_ros.runtime import LocalizeConfig
@@ -71,6 +105,8 @@ def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
     return LocalizeConfig(
         maps=tuple(args.maps), bag=args.bag, out=args.out, rate=args.rate, every=args.every, loops=args.loops,
         single_process=args.single_process, keyframe_interval_s=args.keyframe_interval,
+        keyframe_distance_m=args.keyframe_distance, keyframe_rotation_deg=args.keyframe_rotation,
+        keyframe_min_track_fraction=args.keyframe_min_tracks,
         keyframe_cameras=args.keyframe_cameras, tracking=not args.no_tracking, variant=args.variant,
         ready_timeout_s=args.ready_timeout, stall_timeout_s=args.stall_timeout, max_restarts=args.max_restarts,
         domain_id=args.domain_id, isolated=args.isolated, sync_timeout_s=args.sync_timeout,

@@ -61,7 +61,12 @@ class LocalizeConfig:
     every: int = 1
     loops: int = 1
     single_process: bool = False
+    # The keyframe policy (TrackingConfig's fields of the same names, checked there; 0 turns the distance,
+    # rotation and track-share triggers off): a keyframe per metres driven or degrees turned, seconds a bound.
     keyframe_interval_s: float = 1.0
+    keyframe_distance_m: float = 8.0
+    keyframe_rotation_deg: float = 10.0
+    keyframe_min_track_fraction: float = 0.0
     keyframe_cameras: str = "auto"  # "auto": cam0 at a real rate, stereo at rate 0
     tracking: bool = True
     variant: str = "PGBA"
@@ -117,6 +122,15 @@ class LocalizeResult:
     recording: Path | None
 
 
+def keyframe_policy(config: LocalizeConfig) -> dict[str, float]:
+    """The pnp node's keyframe policy parameters of a tracking run ({} without tracking)."""
+    if not config.tracking:
+        return {}
+    return {"keyframe_distance_m": float(config.keyframe_distance_m),
+            "keyframe_rotation_deg": float(config.keyframe_rotation_deg),
+            "keyframe_min_track_fraction": float(config.keyframe_min_track_fraction)}
+
+
 def node_params(config: LocalizeConfig) -> dict[str, dict[str, object]]:
     """The nodes' ROS parameters: {node name or '/**': {parameter: value}} (the params file of the run)."""
     maps = [str(Path(p).resolve()) for p in config.maps]
@@ -130,7 +144,7 @@ def node_params(config: LocalizeConfig) -> dict[str, dict[str, object]]:
         "/**": common, "/cyberloc_refiner": {"variant": config.variant},
         "/cyberloc_matcher": {"keyframe_stereo": config.resolved_keyframe_cameras == "stereo"},
         # rate 0: each keyframe's full result before the next frame (deterministic, as the batch pipeline)
-        "/cyberloc_pnp": {"keyframe_wait": config.rate == 0,
+        "/cyberloc_pnp": {"keyframe_wait": config.rate == 0, **keyframe_policy(config),
                           # a held keyframe gives up well before the run's stall timeout
                           "keyframe_timeout_s": max(1.0, min(15.0, 0.5 * float(config.stall_timeout_s)))}}
     for node, extra in config.node_parameters.items():
@@ -194,9 +208,15 @@ def _validate(config: LocalizeConfig) -> tuple[Any, list[Any], set[str], dict[st
     from cyberloc_ros.bagio import BagError, bag_summary
     from cyberloc_ros.mapstore import MapError, MapStore, check_same_area
     from cyberloc_ros.recording import RecordingError, prepare_recording_path
+    from cyberloc_ros.tracking import TrackingConfig, TrackingError, with_keyframe_policy
 
     if config.keyframe_interval_s < 0:
         raise LocalizeError(f"--keyframe-interval {config.keyframe_interval_s} must be >= 0")
+    try:
+        with_keyframe_policy(TrackingConfig(), {"keyframe_interval_s": config.keyframe_interval_s,
+                                                **keyframe_policy(config)})
+    except TrackingError as exc:
+        raise LocalizeError(f"keyframe policy: {exc}") from exc
     if config.loops < 1:
         raise LocalizeError(f"--loops {config.loops} must be >= 1 (1 plays the bag once)")
     if config.every < 1:
@@ -481,7 +501,7 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
         "bag": str(config.bag), "maps": [str(p) for p in config.maps], "rate": config.rate, "every": config.every,
         "loops": config.loops,
         "tracking": ({"keyframe_interval_s": config.keyframe_interval_s, "keyframe_wait": config.rate == 0,
-                      "keyframe_cameras": config.resolved_keyframe_cameras}
+                      "keyframe_cameras": config.resolved_keyframe_cameras, **keyframe_policy(config)}
                      if config.tracking else None),
         "graph_ready_s": t_ready - t_start, "run_s": t_end - t_ready,
         "frames_dropped": int(replay.get("frames_dropped", 0)), "replay": replay, "peak_rss_mb": rss.peak,

@@ -4,6 +4,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pytest
+
 from cyberloc_ros.evaluation import evaluate_poses
 from cyberloc_ros.pipeline import BatchConfig, run_batch
 from cyberloc_ros.session import load_session
@@ -59,13 +62,28 @@ def test_tracked_batch_localizes_keyframes_fully_and_tracks_every_frame_between(
     from cyberloc_ros.tracking import TrackingConfig
 
     bag = synthetic_tiny["bags"][synthetic_tiny["query"]]
+    tcfg = TrackingConfig(keyframe_interval_s=1.0, keyframe_distance_m=4.0)
     res = run_batch(list(tiny_maps.values()), bag,
-                    BatchConfig(tracking=TrackingConfig(keyframe_interval_s=1.0), progress=False, variants=("PGBA",),
-                                merged_baseline=False))
-    seconds = {s // 1_000_000_000 for s in res.stamps}  # the first frame of each second is a keyframe
-    assert res.timings_s["keyframes"] == len(seconds) >= 3
+                    BatchConfig(tracking=tcfg, progress=False, variants=("PGBA",), merged_baseline=False))
+    # A keyframe per 4 m driven (odometry path) or per second, whichever comes first; each the frame nearest
+    # its bound (at most half a frame's step past it).
+    stamps = [k for k, _ in res.keyframes]
+    assert res.timings_s["keyframes"] == len(stamps) >= 4 and res.keyframes[0][1] == "first"
+    odo = res.odom_from_cam0
+    with_odometry = [k for k in res.stamps if k in odo]  # the first frame (and ~1 %) have none
+    path = np.cumsum([0.0] + [float(np.linalg.norm(odo[b][:3, 3] - odo[a][:3, 3]))
+                              for a, b in zip(with_odometry, with_odometry[1:])])
+    at = dict(zip(with_odometry, path))
+    step = float(np.max(np.diff(path)))
+    for (a, _), (b, why) in zip(res.keyframes, res.keyframes[1:]):
+        assert why in ("distance", "interval", "rotation"), res.keyframes
+        if a in at and b in at:
+            assert at[b] - at[a] <= tcfg.keyframe_distance_m + 0.5 * step + 1e-6
+        assert (b - a) / 1e9 <= tcfg.keyframe_interval_s + 0.1
+    keyframe_frames = [f for f in res.frames if f.stamp_ns in set(stamps)]
+    assert all(any(c.ok and not c.stats.get("tracked") for c in f.candidates) for f in keyframe_frames)
     tracked = [f for f in res.frames if any(c.stats.get("tracked") for c in f.candidates)]
-    assert len(tracked) >= len(res.frames) - len(seconds)
+    assert len(tracked) >= len(res.frames) - len(stamps)
     assert res.tracks[0] is None and all(t is not None and len(t) > 20 for t in res.tracks[1:])
     gt = load_session(bag, images=False, anchor=res.anchor).map_from_cam0_gt
     gt = {k: v for k, v in gt.items() if k in set(res.stamps)}
@@ -128,3 +146,42 @@ def test_tracked_batch_with_late_keyframe_results_emulates_the_real_time_graph(
     with pytest.raises(TrackingError, match="keyframe_delay_frames"):
         localize_sequence(list(tiny_maps.values()), bag, BatchConfig(tracking=TrackingConfig(), progress=False,
                                                                      keyframe_delay_frames=-1))
+
+
+@pytest.mark.slow
+def test_tracked_poses_of_a_30_hz_drive_are_as_precise_as_full_localization_of_the_same_frames(
+        tiny_maps: dict[str, Path], tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from cyberloc_ros.bench.tracking import prepare_query_variant, tracked_error_by_distance
+    from cyberloc_ros.localization import load_maps
+    from cyberloc_ros.pipeline import localize_sequence
+    from cyberloc_ros.tracking import TrackingConfig
+
+    # The tiny scene's query drive at 30 Hz and 15 m/s (0.5 m a frame), against the tiny scene's maps.
+    bag = prepare_query_variant(tmp_path, "tiny", 30.0, 15.0, echo=None)
+    maps = list(tiny_maps.values())
+    anchor = load_maps(maps, verify_checksums=False)[0].store.anchor
+    gt = load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
+    policy = TrackingConfig()
+
+    def tracked(tracking: TrackingConfig) -> Any:
+        return localize_sequence(maps, bag, BatchConfig(tracking=tracking, progress=False, merged_baseline=False))
+
+    full = localize_sequence(maps, bag, BatchConfig(stamps=tuple(sorted(gt)), progress=False, merged_baseline=False))
+    res = tracked(policy)
+    rows = tracked_error_by_distance(res, full, gt)
+    n = sum(r["frames"] for r in rows)
+    tracked_recall = sum(r["tracked_recall_0.05"] * r["frames"] for r in rows) / n
+    full_recall = sum(r["full_recall_0.05"] * r["frames"] for r in rows) / n
+    # Within 10 points of full localization at 0.05 m (93 % against 100 % when written), with a keyframe per
+    # keyframe_distance_m driven.
+    assert n >= 10 and tracked_recall >= full_recall - 0.1, rows
+    assert len(res.keyframes) >= 3 and all(why == "distance" for _, why in res.keyframes[1:]), res.keyframes
+    # A keyframe per second of stamps (15 m here, the behaviour before the distance policy), chained flow, every
+    # map kind seeded alike: the tracked poses between them are not as precise (60 % when written).
+    old = tracked(replace(policy, keyframe_interval_s=1.0, keyframe_distance_m=None, keyframe_rotation_deg=None,
+                          align_to_keyframe=False, seed_kinds=None))
+    old_rows = tracked_error_by_distance(old, full, gt)
+    old_recall = sum(r["tracked_recall_0.05"] * r["frames"] for r in old_rows) / sum(r["frames"] for r in old_rows)
+    assert old_recall < tracked_recall

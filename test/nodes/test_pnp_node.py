@@ -453,6 +453,7 @@ def test_tracking_mode_rejects_a_missized_image_without_output_and_takes_the_nex
     assert s0 not in harness.got[CANDIDATES] and s0 not in harness.got[TRACKS]  # the rejected frame yields nothing
     assert node.diagnostics.counts["rejected_stamp"] == 0
 
+
 def test_a_frame_whose_correspondences_were_replaced_by_garbage_gets_a_failed_row_per_map_never_a_pose(
         ros_context: Any, executor: Any, spin: Callable[..., bool], frame: dict[str, Any]) -> None:
     node, harness = start(ros_context, executor, spin, frame)
@@ -473,3 +474,21 @@ def test_a_frame_whose_correspondences_were_replaced_by_garbage_gets_a_failed_ro
     c = node.diagnostics.counts
     assert c["rejected_cyberloc_correspondences_nonfinite"] == 1 and c["rejected_cyberloc_correspondences_range"] == 3
     assert c["rejected_messages"] == 4 and "no correspondences" in node.diagnostics.last_error
+
+
+def test_tracking_mode_maps_the_keyframe_policy_parameters_onto_the_tracking_config_and_rejects_bad_ones(
+        ros_context: Any, frame: dict[str, Any]) -> None:
+    def node(**params: Any) -> PnPNode:
+        return PnPNode(context=ros_context, parameter_overrides=[
+            Parameter("maps", value=frame["map_dirs"]), Parameter("tracking", value=True),
+            *(Parameter(k, value=v) for k, v in params.items())])
+
+    n = node(keyframe_distance_m=12.5, keyframe_rotation_deg=0.0, keyframe_min_track_fraction=0.3,
+             keyframe_interval_s=3.0)
+    cfg = n.track_config
+    assert (cfg.keyframe_distance_m, cfg.keyframe_rotation_deg, cfg.keyframe_min_track_fraction,
+            cfg.keyframe_interval_s) == (12.5, None, 0.3, 3.0)  # a rotation <= 0 turns that trigger off
+    assert n._control.config is cfg
+    n.destroy_node()
+    with pytest.raises(NodeConfigError, match="keyframe_min_track_fraction"):
+        node(keyframe_min_track_fraction=1.5)
