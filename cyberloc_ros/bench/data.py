@@ -22,8 +22,12 @@ class SyntheticData:
 
 def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str, ...] = ("sfm", "slam", "dense",
                                                                                         "disparity"),
-                      seed: int | None = None, progress: bool = True, log: Any = print) -> SyntheticData:
-    """Render (or reuse) the scene, convert every session, map every reference; idempotent."""
+                      seed: int | None = None, progress: bool = True, log: Any = print,
+                      frame_rate_hz: float | None = None) -> SyntheticData:
+    """Render (or reuse) the scene, convert every session, map every reference; idempotent.
+
+    `frame_rate_hz` renders the preset's route at another frame rate (the same drives, more frames per
+    second) into its own scene, bags and maps (``<preset>_<rate>hz``) next to the preset's."""
     from cyberloc_ros.datasets.convert import ConvertConfig, convert_recording
     from cyberloc_ros.datasets.synth import PRESETS as SYNTH_PRESETS
     from cyberloc_ros.datasets.synth import SynthError, generate, load_scene
@@ -32,8 +36,13 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
     from cyberloc_ros.mapstore import MapError, MapStore
     from cyberloc_ros.session import load_session
 
-    scene_dir = data_dir / f"scene_{preset}"
     cfg = replace(SYNTH_PRESETS[preset], progress=progress)
+    if frame_rate_hz is not None and frame_rate_hz != cfg.frame_rate_hz:
+        # frames count a full-coverage session: scaled with the rate, the route (and every drive) stays the same
+        cfg = replace(cfg, frame_rate_hz=float(frame_rate_hz),
+                      frames=round(cfg.frames * float(frame_rate_hz) / cfg.frame_rate_hz))
+        preset = f"{preset}_{frame_rate_hz:g}hz"
+    scene_dir = data_dir / f"scene_{preset}"
     if seed is not None:
         cfg = replace(cfg, seed=seed)
     scene = None
@@ -42,7 +51,8 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
             scene = load_scene(scene_dir)
         except SynthError as exc:  # written by another generator version: render it again
             log(f"synthetic scene: {exc}")
-        if scene is not None and (scene.config.seed != cfg.seed or scene.config.frames != cfg.frames):
+        if scene is not None and (scene.config.seed != cfg.seed or scene.config.frames != cfg.frames
+                                  or scene.config.frame_rate_hz != cfg.frame_rate_hz):
             scene = None
     fresh = scene is None  # a new rendering: the bags and maps of an old one are stale
     if fresh:

@@ -24,8 +24,10 @@ import numpy as np
 
 from cyberloc_ros.bagio import ANCHOR_KEY, BagMessage, bag_summary, iter_raw_messages
 
-__all__ = ["FaultRow", "RssVerdict", "format_table", "judge_rss", "overload_loops", "rewrite_bag",
-           "run_faults_benchmark", "view_coverage"]
+__all__ = ["GROUPS", "KILL_NODES", "BagScenario", "FaultRow", "RssVerdict", "bag_scenarios", "first_error_line",
+           "format_table", "gap_scenarios", "judge_rss", "judge_run", "overload_loops", "rewrite_bag",
+           "run_bag_scenario", "run_determinism_row", "run_faults_benchmark", "run_kill_row", "run_overload_row",
+           "run_refusal_rows", "run_stall_row", "view_coverage"]
 
 IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
 INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
@@ -44,22 +46,29 @@ def _typestore() -> Any:
 
 
 def rewrite_bag(src: Path, dst: Path, *, frames: int | None = None, transform: Transform | None = None,
-                custom_data: dict[str, str] | None = None) -> dict[str, int]:
+                custom_data: dict[str, str] | None = None, loops: int = 1) -> dict[str, int]:
     """Copy the first `frames` cam0 frames of bag `src` (all messages up to the next frame) into `dst`.
 
-    `transform` may drop, alter or add messages; returns the messages written per topic.
+    With `loops` > 1 the bag is first laid end to end that many times as the replay's ``--loops`` does
+    (each lap's log times and header stamps shifted past the previous lap's), so a fault can be placed in
+    one lap of a long drive. `transform` may drop, alter or add messages (its frame index counts over
+    every lap); returns the messages written per topic.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from cyberloc_ros.replay import LoopedMessages, ReplayConfig, plan_replay
 
     ts = _typestore()
     summary = bag_summary(src)
     counts: dict[str, int] = {}
     frame = -1
-    with Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        for key, value in (summary.custom_data if custom_data is None else custom_data).items():
-            writer.set_custom_data(key, value)
-        conns: dict[str, Any] = {}
-        with iter_raw_messages(src) as stream:
+    plan = plan_replay(ReplayConfig(bag=src, loops=loops, publish_clock=False), summary)
+    stream = LoopedMessages(lambda: iter_raw_messages(src), plan)
+    try:
+        with Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            for key, value in (summary.custom_data if custom_data is None else custom_data).items():
+                writer.set_custom_data(key, value)
+            conns: dict[str, Any] = {}
             for msg in stream:
                 if msg.topic == "/cam0/image_rect":
                     frame += 1
@@ -70,6 +79,8 @@ def rewrite_bag(src: Path, dst: Path, *, frames: int | None = None, transform: T
                         conns[out.topic] = writer.add_connection(out.topic, out.msgtype, typestore=ts)
                     writer.write(conns[out.topic], out.log_time_ns, out.data)
                     counts[out.topic] = counts.get(out.topic, 0) + 1
+    finally:
+        stream.close()
     return counts
 
 
@@ -193,37 +204,84 @@ class BagScenario:
     bad_frames: tuple[int, ...] = ()  # frames whose own input is bad (their pose, if any, is not from it)
     must_not_pose: bool = False  # no pose at all may come out for bad_frames
     extra: tuple[str, ...] = ()
+    resume_frame: int | None = None  # the graph goes on: some frame at or after this one is posed
+    frames: int = FRAMES  # the window (cam0 frames, over every lap)
+    loops: int = 1  # laps of the query laid end to end in the bag (a long drive for the real-rate rows)
+    rate: float = 0.0
+
+    @property
+    def slug(self) -> str:
+        """A file name for the scenario's bag and run."""
+        name = f"{self.name} rate{self.rate:g}" if self.rate > 0 else self.name
+        return "".join(c if c.isalnum() else "_" for c in name).strip("_")[:60]
+
+
+def _after(frame: int) -> Transform:
+    """Odometry from `frame` on dropped: the SLAM stream ends early, the images go on."""
+    def t(msg: BagMessage, k: int) -> Iterable[BagMessage]:
+        if msg.topic == ODOMETRY and k >= frame:
+            return
+        yield msg
+    return t
 
 
 def bag_scenarios() -> list[BagScenario]:
-    """The bad-query-bag rows of the matrix (graph runs)."""
+    """The bad-query-bag rows of the matrix (graph runs at --rate 0 on an 8-frame window)."""
     img = "clear diagnostic; frame fails with a reason or is bridged by odometry; later frames localize"
+    after = FAULT_FRAMES[-1] + 1
     return [
-        BagScenario("baseline (clean 8-frame window)", "every frame localized", None),
-        BagScenario("image: undecodable CDR (truncated message)", img, _corrupt_cdr, FAULT_FRAMES),
-        BagScenario("image: data shorter than height*step", img, _image_fault(_short_data), FAULT_FRAMES),
-        BagScenario("image: wrong encoding (yuv422)", img, _image_fault(_wrong_encoding), FAULT_FRAMES),
-        BagScenario("image: wrong size (half of camera_info's)", img, _image_fault(_half_size), FAULT_FRAMES),
+        BagScenario("baseline (clean 8-frame window)", "every frame localized", None, resume_frame=0),
+        BagScenario("image: undecodable CDR (truncated message)", img, _corrupt_cdr, FAULT_FRAMES,
+                    resume_frame=after),
+        BagScenario("image: data shorter than height*step", img, _image_fault(_short_data), FAULT_FRAMES,
+                    resume_frame=after),
+        BagScenario("image: wrong encoding (yuv422)", img, _image_fault(_wrong_encoding), FAULT_FRAMES,
+                    resume_frame=after),
+        BagScenario("image: wrong size (half of camera_info's)", img, _image_fault(_half_size), FAULT_FRAMES,
+                    resume_frame=after),
         BagScenario("stamps: zero", "frames rejected and counted; stream goes on", _stamps("zero"),
-                    FAULT_FRAMES, must_not_pose=True),
+                    FAULT_FRAMES, must_not_pose=True, resume_frame=after),
         BagScenario("stamps: duplicate of previous frame", "duplicates rejected and counted; stream goes on",
-                    _stamps("duplicate"), FAULT_FRAMES, must_not_pose=True),
+                    _stamps("duplicate"), FAULT_FRAMES, must_not_pose=True, resume_frame=after),
         BagScenario("stamps: backwards", "out-of-order frames rejected and counted; stream goes on",
-                    _stamps("backwards"), FAULT_FRAMES, must_not_pose=True),
+                    _stamps("backwards"), FAULT_FRAMES, must_not_pose=True, resume_frame=after),
         BagScenario("odometry: NaN quaternion", "odometry rejected (diagnostic); frames still localize",
-                    _odometry_fault(_nan_quat)),
+                    _odometry_fault(_nan_quat), resume_frame=after),
         BagScenario("odometry: non-unit quaternion", "odometry rejected or normalised (diagnostic)",
-                    _odometry_fault(_scaled_quat)),
+                    _odometry_fault(_scaled_quat), resume_frame=after),
         BagScenario("camera_info: missing", "every frame fails 'no camera_info'; no pose", _drop(INFO_TOPICS),
                     tuple(range(FRAMES)), must_not_pose=True),
         BagScenario("camera_info: changes mid-run (fx, fy x1.3)", "change detected (diagnostic); frames accounted",
                     _info_change_from(FAULT_FRAMES[0]), tuple(range(FAULT_FRAMES[0], FRAMES))),
+        *gap_scenarios(rate=0.0),
+    ]
+
+
+# At the recorded rate the gaps sit in lap 3 of a 6-lap drive (186 frames, about 19 s): far from the start-up.
+REAL_RATE_GAP_LOOPS = 6
+_LAP = 31
+
+
+def gap_scenarios(*, rate: float) -> list[BagScenario]:
+    """Odometry and image gaps, and odometry ending early: at rate 0 on the 8-frame window, at a real rate
+    (``rate`` > 0, multi-process, the default tracking mode) in lap 3 of a 6-lap drive."""
+    if rate == 0:
+        gap, end, frames, loops = (2, 3, 4), 4, FRAMES, 1
+    else:
+        first = 2 * _LAP + 10
+        gap, end, frames, loops = (first, first + 1, first + 2), 3 * _LAP + 7, REAL_RATE_GAP_LOOPS * _LAP, \
+            REAL_RATE_GAP_LOOPS
+    resume = gap[-1] + 1
+    kw = dict(frames=frames, loops=loops, rate=rate)
+    return [
         BagScenario("odometry: gap of 3 frames", "frames in the gap still localize (no odometry link)",
-                    _drop((ODOMETRY,), (2, 3, 4))),
+                    _drop((ODOMETRY,), gap), resume_frame=resume, **kw),
         BagScenario("odometry: none at all (images only)", "frames localize from images alone",
-                    _drop((ODOMETRY,))),
+                    _drop((ODOMETRY,)), resume_frame=0, **kw),
+        BagScenario(f"odometry: ends early (none from frame {end} on)", "frames without odometry still localize "
+                    "from images; every frame accounted", _after(end), resume_frame=end + 2, **kw),
         BagScenario("images missing for 3 frames (odometry only)", "no frame, no pose for the gap; rest localize",
-                    _drop(FRAME_TOPICS, (2, 3, 4))),
+                    _drop(FRAME_TOPICS, gap), resume_frame=resume, **kw),
     ]
 
 
@@ -275,6 +333,15 @@ def _published_image_stamps(bag: Path, loops: int = 1, loop_shift_ns: int = 0) -
     return [s + k * loop_shift_ns if s else s for k in range(loops) for s in stamps]
 
 
+def _looped_stamps(bag: Path, loops: int) -> list[int]:
+    """The cam0 stamps of `bag` laid end to end `loops` times (as rewrite_bag and the replay's --loops do)."""
+    from cyberloc_ros.replay import loop_shift_ns
+
+    s = bag_summary(bag)
+    shift = loop_shift_ns(s, s.start_ns or 0, None, IMAGE_TOPICS[0]) if loops > 1 else 0
+    return _published_image_stamps(bag, loops, shift)
+
+
 def _cam0_stamps_by_frame(bag: Path) -> dict[int, int]:
     with iter_raw_messages(bag, topics=["/cam0/image_rect"]) as stream:
         return {k: _stamp_of(m) for k, m in enumerate(stream)}
@@ -294,6 +361,20 @@ def _interesting_counters(report: dict[str, Any]) -> dict[str, int]:
     return out
 
 
+def first_error_line(run: Path, output: str) -> str | None:
+    """The run's first error: the command's own ``error:`` line, else the first WARN / ERROR a node logged."""
+    for line in output.splitlines():
+        if "error:" in line.lower() and "[" not in line[:2]:
+            return line.strip()[:300]
+    texts = [output] + [p.read_text(errors="replace") for p in sorted((run / "logs").glob("*.log"))] \
+        if (run / "logs").is_dir() else [output]
+    for text in texts:
+        for line in text.splitlines():
+            if "[WARN]" in line or "[ERROR]" in line:
+                return line.strip()[:300]
+    return None
+
+
 def _valid_pose(t: np.ndarray) -> bool:
     r = t[:3, :3]
     return bool(np.all(np.isfinite(t)) and np.allclose(r @ r.T, np.eye(3), atol=1e-6)
@@ -308,6 +389,7 @@ def judge_run(row: FaultRow, run: Path, bag: Path, code: int, output: str, *,
     report_path = run / "report.json"
     if not report_path.is_file():
         row.observed = f"exit {code}, no report.json: {output.strip().splitlines()[-1:]}"
+        row.details = {"exit_code": code, "error_line": first_error_line(run, output), "run_dir": str(run)}
         return row
     report = json.loads(report_path.read_text())
     poses = read_tum(run / "poses.tum") if (run / "poses.tum").is_file() else {}
@@ -338,7 +420,8 @@ def judge_run(row: FaultRow, run: Path, bag: Path, code: int, output: str, *,
                    "counters": counters, "frames_lost_reported": lost_reported, "fabricated_stamps": fabricated,
                    "restarts": report.get("restarts", []), "peak_rss_mb": report.get("peak_rss_mb"),
                    "latency_s": report.get("latency_s"), "replay": report.get("replay"),
-                   "poses_for_bad_frames": sorted(s for s in poses if s in bad), "run_dir": str(run)}
+                   "poses_for_bad_frames": sorted(s for s in poses if s in bad), "run_dir": str(run),
+                   "error_line": first_error_line(run, output)}
     parts = [f"exit {code}", ", ".join(f"{k} {v}" for k, v in sorted(statuses.items()))]
     if rejected:
         parts.append(f"rejected {rejected}")
@@ -353,34 +436,48 @@ def judge_run(row: FaultRow, run: Path, bag: Path, code: int, output: str, *,
     return row
 
 
-def _localize_args(maps: Sequence[Path], bag: Path, run: Path, extra: Sequence[str] = ()) -> list[str]:
+def _localize_args(maps: Sequence[Path], bag: Path, run: Path, extra: Sequence[str] = (), *,
+                   isolated: bool = True) -> list[str]:
     return ["localize", "--maps", *map(str, maps), "--bag", str(bag), "--out", str(run), "--stall-timeout", "20",
-            "--isolated", *extra]
+            *(("--isolated",) if isolated else ()), *extra]
 
 
 def run_bag_scenario(sc: BagScenario, src: Path, maps: Sequence[Path], work: Path, *,
-                     single_process: bool = True) -> FaultRow:
-    """Write the scenario's bag, localize it, judge the run."""
+                     single_process: bool | None = None) -> FaultRow:
+    """Write the scenario's bag, localize it (single-process at rate 0 unless told, the multi-process graph at a
+    real rate), judge the run: accounting, fabricated poses and, with `resume_frame`, that the graph went on."""
     import shutil
 
-    slug = "".join(c if c.isalnum() else "_" for c in sc.name).strip("_")[:50]
-    bag, run = work / "bags" / slug, work / "runs" / slug
+    from cyberloc_ros.evaluation import read_tum
+
+    bag, run = work / "bags" / sc.slug, work / "runs" / sc.slug
     shutil.rmtree(bag, ignore_errors=True)
     shutil.rmtree(run, ignore_errors=True)
     bag.parent.mkdir(parents=True, exist_ok=True)
-    rewrite_bag(src, bag, frames=FRAMES, transform=sc.transform)
-    good = _cam0_stamps_by_frame(src)
+    rewrite_bag(src, bag, frames=sc.frames, transform=sc.transform, loops=sc.loops)
+    good = dict(enumerate(_looped_stamps(src, sc.loops)[: sc.frames]))
     bad_stamps = {good[k] for k in sc.bad_frames if k in good}
     if sc.name.startswith("stamps"):  # the bad frames went in under other stamps
         now = _cam0_stamps_by_frame(bag)
-        bad_stamps = {now[k] for k in sc.bad_frames if k in now} - {good[k] for k in range(FRAMES)
+        bad_stamps = {now[k] for k in sc.bad_frames if k in now} - {good[k] for k in range(sc.frames)
                                                                       if k not in sc.bad_frames}
-    extra = (*(("--single-process",) if single_process else ()), *sc.extra)
+    if single_process is None:
+        single_process = sc.rate == 0
+    extra = (*(("--single-process",) if single_process else ()), *(("--rate", f"{sc.rate:g}") if sc.rate else ()),
+             *sc.extra)
     t0 = time.monotonic()
-    code, out = _cli(_localize_args(maps, bag, run, extra), run.parent / f"{slug}.log")
-    row = judge_run(FaultRow(group="bad input", scenario=sc.name, expected=sc.expected), run, bag, code, out,
-                    bad_stamps=bad_stamps, must_not_pose=sc.must_not_pose)
+    code, out = _cli(_localize_args(maps, bag, run, extra), run.parent / f"{sc.slug}.log")
+    scenario = sc.name + (f" (--rate {sc.rate:g}, multi-process, lap 3 of {sc.loops})" if sc.rate > 0 else "")
+    row = judge_run(FaultRow(group="bad input" if sc.rate == 0 else "gap", scenario=scenario, expected=sc.expected),
+                    run, bag, code, out, bad_stamps=bad_stamps, must_not_pose=sc.must_not_pose)
     row.details["wall_s"] = round(time.monotonic() - t0, 1)
+    if sc.resume_frame is not None and row.details.get("exit_code") is not None:
+        from_stamp = good.get(sc.resume_frame, max(good.values()))
+        poses = read_tum(run / "poses.tum") if (run / "poses.tum").is_file() else {}
+        later = sum(1 for s in poses if s >= from_stamp)
+        row.details["posed_from_resume_frame"] = later
+        row.observed += f"; {later} frames posed from frame {sc.resume_frame} on"
+        row.ok = row.ok and later > 0
     return row
 
 
@@ -522,75 +619,154 @@ def run_onnx_row(src: Path, work: Path) -> FaultRow:
 # ---------------------------------------------------------------------------- faults, overload, determinism
 
 
-def _wait_for_line(log: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and proc.poll() is None:
-        if log.is_file() and text in log.read_text(errors="replace"):
-            return True
-        time.sleep(0.2)
-    return False
+# Kills and stalls: at rate 0 on a 24-frame window, at the recorded rate on REAL_RATE_LOOPS laps of the query.
+KILL_NODES = ("retrieval", "matcher", "pnp", "consensus", "refiner")
+KEYFRAME_NODES = ("retrieval", "matcher", "pnp")  # killed the moment a keyframe is asked (it is then outstanding)
+KILL_WINDOW: int | None = None  # the whole tiny query (31 frames; keyframes at rate 0 on frames 0, 4, 14, 24)
+KILL_FRAME = 8  # the first keyframe asked (or frame finished) at or after this frame of the window, in lap 2 at rate 1
+REAL_RATE_LOOPS = 6  # laps of the 3.1 s tiny query: about 19 s of replay, room for a restart (5-10 s) and after
+STALL_S = 5.0
 
 
-def _kill_node_during(module: str, after_s: float, record: dict[str, Any]) -> Callable[[subprocess.Popen, Path],
-                                                                                       None]:
-    """SIGKILL the graph's process running `module`, `after_s` seconds after the replay started."""
-    import psutil
-
-    def during(proc: subprocess.Popen, log: Path) -> None:
-        if not _wait_for_line(log, "graph ready", proc, 300):
-            record["error"] = "graph never became ready"
-            return
-        time.sleep(after_s)
-        for child in psutil.Process(proc.pid).children(recursive=True):
-            try:
-                cmd = child.cmdline()
-            except psutil.Error:
-                continue
-            if "-m" in cmd and module in cmd:
-                record.update(pid=child.pid, t=time.time())
-                os.kill(child.pid, signal.SIGKILL)
-                return
-        record["error"] = f"no process runs {module}"
-    return during
-
-
-def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, frames: int = 24,
-                 after_s: float = 4.0) -> FaultRow:
-    """Kill one node process mid-run: the orchestrator restarts it, the graph resumes, every frame accounted."""
-    import shutil
-
-    bag, run = work / "bags" / f"window{frames}", work / "runs" / f"kill_{node}"
+def _window(src: Path, work: Path, frames: int | None) -> Path:
+    bag = work / "bags" / (f"window{frames}" if frames is not None else "whole")
     if not bag.is_dir():
         rewrite_bag(src, bag, frames=frames)
+    return bag
+
+
+def _trigger_stamp(bag: Path, frame: int, rate: float) -> int:
+    """The stamp of `frame` of the bag, in the second lap of the looped replay at a real rate."""
+    from cyberloc_ros.replay import loop_shift_ns
+
+    stamps = _cam0_stamps_by_frame(bag)
+    stamp = stamps[min(frame, len(stamps) - 1)]
+    if rate > 0:
+        s = bag_summary(bag)
+        stamp += loop_shift_ns(s, s.start_ns or 0, None, IMAGE_TOPICS[0])
+    return stamp
+
+
+def _rate_args(rate: float) -> tuple[str, ...]:
+    return ("--rate", f"{rate:g}", "--loops", str(REAL_RATE_LOOPS)) if rate > 0 else ()
+
+
+def _where(rate: float, frames: int | None) -> str:
+    n = "the whole query" if frames is None else f"{frames} frames"
+    return f"--rate {rate:g}, {REAL_RATE_LOOPS} laps of {n}" if rate > 0 else f"--rate 0, {n}"
+
+
+def _recovery_text(rec: Any) -> str:
+    def s(v: float | None) -> str:
+        return "never" if v is None else f"{v:.1f} s"
+    return (f"recovery: next new pose {s(rec.next_pose_s)}, node back {s(rec.node_back_s)}, next keyframe result "
+            f"{s(rec.next_keyframe_result_s)} after the fault")
+
+
+def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, rate: float = 0.0,
+                 frames: int | None = KILL_WINDOW, at_frame: int = KILL_FRAME) -> FaultRow:
+    """SIGKILL one node process at a chosen instant: the pnp, retrieval and matcher nodes the moment a keyframe
+    is asked (so it is outstanding), the consensus and refiner nodes when a frame is finished (the refiner's
+    window then holds the frames before it). The orchestrator restarts it, the graph resumes, every frame is
+    accounted for; the row reports whether a keyframe was outstanding and the recovery times."""
+    import shutil
+
+    from cyberloc_ros.bench.injection import Injection, run_observed
+
+    bag = _window(src, work, frames)
+    run = work / "runs" / f"kill_{node}_rate{rate:g}"
     shutil.rmtree(run, ignore_errors=True)
-    record: dict[str, Any] = {}
-    code, out = _cli(_localize_args(maps, bag, run), run.parent / f"kill_{node}.log",
-                     during=_kill_node_during(f"cyberloc_ros.nodes.{node}", after_s, record))
-    row = judge_run(FaultRow(group="fault", scenario=f"SIGKILL the {node} node {after_s:.0f} s into the replay",
-                             expected="restarted (policy: up to 3 restarts, 0.5 s back-off); others keep running; "
-                                      "frames in the gap lost and counted; graph resumes"),
-                    run, bag, code, out)
+    on = "keyframe" if node in KEYFRAME_NODES else "done"
+    inj = Injection(action="kill", target=node, on=on, min_stamp_ns=_trigger_stamp(bag, at_frame, rate))
+    obs = run_observed(_localize_args(maps, bag, run, _rate_args(rate), isolated=False), run.parent / f"{run.name}.log",
+                       inj)
+    when = (f"the moment the pnp node asks for a keyframe (at or after frame {at_frame})" if on == "keyframe" else
+            f"when frame {at_frame} is finished (the refiner's 30-frame window holding the frames before it)")
+    where = _where(rate, frames)
+    row = judge_run(FaultRow(group="kill", scenario=f"SIGKILL the {node} node {when} ({where})",
+                             expected="restarted (up to 3 restarts, 0.5 s back-off), others keep running; frames in "
+                                      "the gap failed or lost and counted; a keyframe asked after the restart is "
+                                      "answered and new frames are posed" + ("; the kill lands with a keyframe "
+                                                                            "outstanding" if on == "keyframe" else "")),
+                    run, bag, obs.code, obs.output)
+    rec = obs.record
+    recovery = (obs.timeline.recovery(rec.t_s, node=f"cyberloc_{node}", after_stamp_ns=rec.event_stamp_ns)
+                if rec.t_s is not None else None)
     restarts = row.details.get("restarts", [])
     restarted = any(e.get("node") == node and e.get("event") == "restarted" for e in restarts)
     others = [e for e in restarts if e.get("node") != node]
-    statuses = row.details.get("statuses", {})
-    resumed = _localized_after(run, record.get("t"))
-    row.details.update(kill=record, restarted=restarted, other_restarts=others, localized_after_restart=resumed)
-    row.observed = (f"killed pid {record.get('pid')}; {'restarted' if restarted else 'NOT restarted'}; "
-                    f"other restarts {len(others)}; {resumed} frames localized after the kill; " + row.observed)
-    row.ok = row.ok and restarted and not others and "error" not in record and resumed > 0
-    _ = statuses
+    outstanding = rec.outstanding_keyframes
+    # for a keyframe trigger: was the very keyframe whose request set it off still unanswered at the kill
+    trigger_outstanding = rec.event_stamp_ns is not None and rec.event_stamp_ns in outstanding
+    row.details.update(injection=rec.to_dict(), restarted=restarted, other_restarts=others,
+                       recovery=recovery.to_dict() if recovery else None, keyframe_outstanding_at_kill=bool(outstanding),
+                       triggering_keyframe_outstanding=trigger_outstanding, domain_id=obs.domain_id)
+    fired = rec.fired and rec.error is None and rec.t_s is not None
+    row.observed = ("; ".join(filter(None, [
+        f"killed pid {rec.pid} at frame stamp {rec.event_stamp_ns} after {rec.frames_done_before} frames finished"
+        if fired else f"NOT killed ({rec.error or 'trigger never seen'})",
+        (f"keyframes outstanding at the kill: {len(outstanding)}"
+         + (f" (the one just asked: {'yes' if trigger_outstanding else 'NO'})" if on == "keyframe" else "")
+         if fired else None),
+        "restarted" if restarted else "NOT restarted", f"other restarts {len(others)}" if others else None,
+        _recovery_text(recovery) if recovery else None])) + "; " + row.observed)
+    recovered = (recovery is not None and recovery.next_pose_s is not None and recovery.node_back_s is not None
+                 and (node not in KEYFRAME_NODES or recovery.next_keyframe_result_s is not None))
+    row.ok = (row.ok and fired and restarted and not others and recovered
+              and (on != "keyframe" or trigger_outstanding))
     return row
 
 
-def _localized_after(run: Path, t_kill: float | None) -> int:
-    """Frames localized after the kill: their pose's wall time is not stored, so count by ledger order."""
-    if t_kill is None or not (run / "report.json").is_file():
-        return 0
-    frames = json.loads((run / "report.json").read_text())["frames"]
-    # frames are in stamp order; the ones after the last lost/failed frame of the gap came after the restart
-    last_bad = max((i for i, f in enumerate(frames) if f["status"] != "localized"), default=-1)
-    return sum(1 for f in frames[last_bad + 1:] if f["status"] == "localized")
+def run_stall_row(src: Path, maps: Sequence[Path], work: Path, *, rate: float = 0.0,
+                  frames: int | None = KILL_WINDOW,
+                  at_frame: int = KILL_FRAME, stall_s: float = STALL_S) -> FaultRow:
+    """Stop the replay process (SIGSTOP) for `stall_s` when frame `at_frame` is finished, then resume it.
+
+    At rate 0 the output must not change at all (poses.tum byte-identical to an unstalled run of the same
+    bag); at a real rate the frames due meanwhile are dropped at the replay and counted, and new frames are
+    posed after it."""
+    import hashlib
+    import shutil
+
+    from cyberloc_ros.bench.injection import Injection, run_observed
+
+    bag = _window(src, work, frames)
+    run = work / "runs" / f"stall_replay_rate{rate:g}"
+    shutil.rmtree(run, ignore_errors=True)
+    inj = Injection(action="stall", target="replay", on="done", min_stamp_ns=_trigger_stamp(bag, at_frame, rate),
+                    stall_s=stall_s)
+    obs = run_observed(_localize_args(maps, bag, run, _rate_args(rate), isolated=False), run.parent / f"{run.name}.log",
+                       inj)
+    where = _where(rate, frames)
+    expected = ("no frame lost, no timeout fired; poses.tum byte-identical to an unstalled run" if rate == 0 else
+                "frames due during the stall dropped at the replay and counted; new frames posed after it")
+    row = judge_run(FaultRow(group="stall", scenario=f"replay stalled (SIGSTOP) for {stall_s:g} s after frame "
+                             f"{at_frame}, then resumed ({where})", expected=expected), run, bag, obs.code, obs.output)
+    rec = obs.record
+    fired = rec.fired and rec.error is None and rec.t_resumed_s is not None
+    recovery = obs.timeline.recovery(rec.t_resumed_s) if fired else None
+    row.details.update(injection=rec.to_dict(), recovery=recovery.to_dict() if recovery else None)
+    parts = [f"replay stopped at frame stamp {rec.event_stamp_ns} for {(rec.t_resumed_s - rec.t_s):.1f} s" if fired
+             else f"NOT stalled ({rec.error or 'trigger never seen'})"]
+    if recovery is not None:
+        parts.append(f"first new pose {'never' if recovery.next_pose_s is None else f'{recovery.next_pose_s:.1f} s'}"
+                     " after the replay resumed")
+    same = True
+    if rate == 0:
+        ref = work / "runs" / "stall_reference_rate0"
+        shutil.rmtree(ref, ignore_errors=True)
+        code, out = _cli(_localize_args(maps, bag, ref), ref.parent / f"{ref.name}.log")
+        digests = [hashlib.sha256((r / "poses.tum").read_bytes()).hexdigest() if (r / "poses.tum").is_file() else None
+                   for r in (run, ref)]
+        same = digests[0] is not None and digests[0] == digests[1]
+        row.details.update(sha256=digests, reference_exit_code=code)
+        parts.append(f"poses.tum {'identical to' if same else 'DIFFERENT from'} the unstalled run's")
+        timeouts = int(((row.details.get("replay") or {}).get("ack_timeouts")) or 0)
+        parts.append(f"replay ack timeouts {timeouts}")
+        same = same and timeouts == 0
+    row.observed = "; ".join(parts) + "; " + row.observed
+    row.ok = row.ok and fired and same and recovery is not None and recovery.next_pose_s is not None
+    return row
 
 
 def run_determinism_row(src: Path, maps: Sequence[Path], work: Path, *, frames: int = FRAMES,
@@ -795,23 +971,47 @@ def _r(v: Any) -> Any:
 # ---------------------------------------------------------------------------- the benchmark
 
 
+GROUPS = ("files", "inputs", "gaps", "kill", "stall", "determinism", "overload")
+TIMING_RATES = (0.0, 1.0)  # rows about timing (kills, stalls, gaps) run paced and at the recorded rate
+
+
 def format_table(rows: Sequence[FaultRow]) -> str:
-    """The markdown table: scenario, expected, observed, frames in, poses out, accounted, verdict."""
-    head = ("| group | scenario | expected | observed | frames in | poses out | accounted | silent losses "
-            "| fabricated | ok |\n|---|---|---|---|---|---|---|---|---|---|")
-    lines = [head]
+    """The markdown table: row, expectation, observed (with the frame accounting), verdict."""
+    lines = ["| row | expectation | observed | verdict |", "|---|---|---|---|"]
     for r in rows:
-        obs = r.observed.replace("|", "/").replace("\n", " ")
-        lines.append(f"| {r.group} | {r.scenario} | {r.expected} | {obs} | {r.frames_in} | {r.poses_out} | "
-                     f"{r.accounted} | {r.silent_losses} | {r.fabricated} | {'yes' if r.ok else 'NO'} |")
+        counts = (f"in {r.frames_in}, posed {r.poses_out}, accounted {r.accounted}, silent losses {r.silent_losses}, "
+                  f"fabricated {r.fabricated}")
+        obs = f"{counts}; {r.observed}".replace("|", "/").replace("\n", " ")
+        lines.append(f"| {r.group}: {r.scenario} | {r.expected} | {obs} | {'pass' if r.ok else 'FAIL'} |")
     return "\n".join(lines)
+
+
+def _write(out_dir: Path, rows: Sequence[FaultRow], *, done: bool) -> None:
+    from cyberloc_ros.bench.provenance import write_result
+
+    table = format_table(rows)
+    passed = sum(r.ok for r in rows)
+    summary = {"rows_total": len(rows), "rows_passed": passed, "complete": done,
+               "silent_losses": sum(r.silent_losses for r in rows), "fabricated": sum(r.fabricated for r in rows)}
+    write_result(out_dir / "faults.json", {"summary": summary, "rows": [r.to_dict() for r in rows]},
+                 title="Fault matrix (cyberloc bench faults)",
+                 markdown=f"{passed} of {len(rows)} rows pass; silent losses {summary['silent_losses']}, "
+                          f"fabricated poses {summary['fabricated']}.\n\n{table}")
+    (out_dir / "faults.md").write_text(f"# cyberloc bench faults\n\n{passed} of {len(rows)} rows pass.\n\n{table}\n")
 
 
 def run_faults_benchmark(out_dir: Path, data_dir: Path, *, quick: bool = False,
                          only: Sequence[str] = ()) -> list[FaultRow]:
-    """Run the matrix on the tiny synthetic scene; write faults.md and faults.json into `out_dir`."""
+    """Run the matrix on the tiny synthetic scene; write faults.md and faults.json (with provenance) into `out_dir`.
+
+    Timing rows (node kills, replay stalls, odometry and image gaps) run at --rate 0 and at the recorded rate
+    with the default tracking mode; `quick` kills only the pnp node, stalls only at the recorded rate, skips
+    the real-rate gaps and overloads for a few loops."""
     from cyberloc_ros.bench.data import prepare_synthetic
 
+    unknown = [g for g in only if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"fault groups {unknown}: choose from {', '.join(GROUPS)}")
     data = prepare_synthetic(data_dir, "tiny", progress=False)
     src, maps = data.bags[data.query], list(data.maps)
     work = out_dir / "work"
@@ -823,8 +1023,8 @@ def run_faults_benchmark(out_dir: Path, data_dir: Path, *, quick: bool = False,
 
     def emit(row: FaultRow) -> None:
         rows.append(row)
-        print(f"[{'ok' if row.ok else 'NO'}] {row.group}: {row.scenario}: {row.observed[:160]}", flush=True)
-        (out_dir / "faults.json").write_text(json.dumps([r.to_dict() for r in rows], indent=1, default=str))
+        print(f"[{'pass' if row.ok else 'FAIL'}] {row.group}: {row.scenario}: {row.observed[:200]}", flush=True)
+        _write(out_dir, rows, done=False)
 
     if want("files"):
         for row in run_refusal_rows(src, maps, work):
@@ -833,17 +1033,24 @@ def run_faults_benchmark(out_dir: Path, data_dir: Path, *, quick: bool = False,
     if want("inputs"):
         for sc in bag_scenarios():
             emit(run_bag_scenario(sc, src, maps, work))
+    if want("gaps") and not quick:
+        for sc in gap_scenarios(rate=1.0):
+            emit(run_bag_scenario(sc, src, maps, work))
     if want("kill"):
-        for node in (("pnp",) if quick else ("retrieval", "matcher", "pnp", "consensus", "refiner")):
-            emit(run_kill_row(node, src, maps, work))
+        for rate in TIMING_RATES:
+            for node in (("pnp",) if quick else KILL_NODES):
+                emit(run_kill_row(node, src, maps, work, rate=rate))
+    if want("stall"):
+        for rate in ((1.0,) if quick else TIMING_RATES):
+            emit(run_stall_row(src, maps, work, rate=rate))
     if want("determinism"):
         emit(run_determinism_row(src, maps, work))
     if want("overload"):
         for rate in (2.0, 4.0):
             loops = OVERLOAD_QUICK_LOOPS if quick else overload_loops(src, rate)
             emit(run_overload_row(rate, src, maps, work, loops=loops, require_rss=not quick))
-    table = format_table(rows)
-    (out_dir / "faults.md").write_text("# cyberloc bench faults\n\n" + table + "\n")
-    print("\n" + table)
-    print(f"\nwrote {out_dir / 'faults.md'} and {out_dir / 'faults.json'}")
+    _write(out_dir, rows, done=True)
+    print("\n" + format_table(rows))
+    print(f"\n{sum(r.ok for r in rows)} of {len(rows)} rows pass; wrote {out_dir / 'faults.md'} and "
+          f"{out_dir / 'faults.json'}")
     return rows
