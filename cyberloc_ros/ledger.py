@@ -40,6 +40,8 @@ class FrameLedger:
     node_counters: dict[str, dict[str, str]] = field(default_factory=dict)
     # node name -> {topic: subscriptions its publisher of that topic has matched} (latest /diagnostics)
     node_matched: dict[str, dict[str, int]] = field(default_factory=dict)
+    # node name -> {topic: publishers its subscription of that topic has matched} (latest /diagnostics)
+    node_subscribed: dict[str, dict[str, int]] = field(default_factory=dict)
     # images the graph's entry rejects by stamp (the retrieval node applies the same StampGate)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     gate: StampGate = field(default_factory=StampGate)

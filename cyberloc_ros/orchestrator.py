@@ -14,9 +14,9 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Callable, Mapping
 
-__all__ = ["GRAPH_NODES", "NodeProcess", "ProcessGraph", "RestartPolicy", "write_params_file"]
+__all__ = ["GRAPH_NODES", "NodeProcess", "ProcessGraph", "RestartPolicy", "RestartWatch", "write_params_file"]
 
 # The five nodes of the graph, in data-flow order: (name, module with main()).
 GRAPH_NODES: tuple[tuple[str, str], ...] = (
@@ -151,3 +151,49 @@ class ProcessGraph:
     def stop(self) -> dict[str, int | None]:
         """Stop every node (reverse data-flow order so producers stop last)."""
         return {n.name: n.stop() for n in reversed(self.nodes)}
+
+
+class RestartWatch:
+    """Restarted nodes, until each one's new process reports (its /diagnostics pid differs from the old one's),
+    is ready (e.g. its inputs matched) and has stayed so for `settle_s`.
+
+    Frames that were inside a crashed node are lost and never acknowledged; the replay holds their
+    in-flight slots until its ack timeout (10 s). The run releases them once the node is back
+    (not at the restart: frames sent to a node still loading its maps, or whose subscriptions the
+    replay has not matched yet, would be lost as well), so the graph resumes as soon as it can take
+    frames again. Matching completes on each side on its own: `settle_s` gives the publishers' side
+    time after the node's own subscriptions have matched.
+    """
+
+    def __init__(self, settle_s: float = 0.5) -> None:
+        self.settle_s = float(settle_s)
+        self._waiting: dict[str, str | None] = {}  # node name -> pid of the process that died (None: unknown)
+        self._ready_since: dict[str, float] = {}
+
+    def restarted(self, node: str, old_pid: str | None) -> None:
+        """`node` (its ROS name) was restarted; its previous process had `old_pid`."""
+        self._waiting[node] = old_pid
+        self._ready_since.pop(node, None)
+
+    @property
+    def waiting(self) -> tuple[str, ...]:
+        """Nodes restarted and not back yet."""
+        return tuple(self._waiting)
+
+    def back(self, counters: Mapping[str, Mapping[str, str]], ready: Callable[[str], bool] = lambda node: True,
+             now_s: float | None = None) -> list[str]:
+        """The restarted nodes whose new process has reported in `counters` (node -> latest /diagnostics values)
+        and has been `ready` for `settle_s` by `now_s` (default: the monotonic clock); each is returned once."""
+        now = time.monotonic() if now_s is None else now_s
+        out = []
+        for node, old in list(self._waiting.items()):
+            pid = (counters.get(node) or {}).get("pid")
+            if pid is None or pid == old or not ready(node):
+                self._ready_since.pop(node, None)
+                continue
+            since = self._ready_since.setdefault(node, now)
+            if now - since >= self.settle_s:
+                del self._waiting[node]
+                del self._ready_since[node]
+                out.append(node)
+        return out

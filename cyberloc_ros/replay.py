@@ -62,6 +62,7 @@ class ReplayConfig:
     start_offset_s / duration_s: a window relative to the bag's first message; start_ns / stop_ns
     give it in absolute log time instead (stop is exclusive). topics: () replays every topic.
     ack_topic: std_msgs/msg/Header acknowledgements of processed pace-topic frames (None: off).
+    release_topic: std_msgs/msg/Header releases of unacknowledged frames the graph lost (None: off).
     loops: play the window this many times, each loop's stamps shifted past the previous one's.
     """
 
@@ -93,6 +94,10 @@ class ReplayConfig:
     # skipped on every frame topic (counted as dropped) instead of delaying playback.
     drop_when_busy: bool = False
     loops: int = 1
+    # A supervisor that restarted a crashed node releases the frames lost in it here (a Header whose stamp
+    # frees every in-flight frame at or before it), so playback goes on once the node is back instead of
+    # after the ack timeout; counted as released, not as acknowledged.
+    release_topic: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "bag", Path(self.bag))
@@ -132,6 +137,11 @@ class ReplayConfig:
         _check_topic_name(self.pace_topic, "pace_topic")
         if self.ack_topic is not None:
             _check_topic_name(self.ack_topic, "ack_topic")
+        if self.release_topic is not None:
+            _check_topic_name(self.release_topic, "release_topic")
+            if self.ack_topic is None:
+                raise ReplayError(f"release_topic {self.release_topic} releases unacknowledged frames; it needs an "
+                                  "ack_topic (without acknowledgements nothing is in flight)")
         if not (isinstance(self.max_in_flight, int) and self.max_in_flight >= 1):
             raise ReplayError(f"max_in_flight={self.max_in_flight!r} must be an integer >= 1")
         if self.ack_timeout_s is not None and not (math.isfinite(self.ack_timeout_s) and self.ack_timeout_s > 0):
@@ -388,6 +398,7 @@ class ReplayScheduler:
         self.messages_dropped = 0
         self.ack_timeouts = 0
         self.stale_acks = 0
+        self.frames_released = 0
 
     @classmethod
     def from_plan(cls, plan: ReplayPlan, messages: Iterable[BagMessage]) -> "ReplayScheduler":
@@ -527,6 +538,14 @@ class ReplayScheduler:
         self._in_flight = keep
         return released
 
+    def release(self, stamp_ns: int) -> int:
+        """Free every in-flight frame stamped <= stamp_ns without an acknowledgement (the graph lost it)."""
+        keep = [f for f in self._in_flight if f.stamp_ns > stamp_ns]
+        released = len(self._in_flight) - len(keep)
+        self.frames_released += released
+        self._in_flight = keep
+        return released
+
     def next_event_ns(self) -> int | None:
         """When due() next has work: a message's due time, an ack deadline, or None (wait / done)."""
         if self._t0 is None:
@@ -579,6 +598,7 @@ class ReplayReport:
     frames_dropped: int = 0
     loops: int = 1
     loop_shift_ns: int = 0
+    frames_released: int = 0
 
     @property
     def total(self) -> int:
@@ -593,7 +613,7 @@ class ReplayReport:
                 "frames": self.frames, "ack_timeouts": self.ack_timeouts, "stale_acks": self.stale_acks,
                 "wall_time_s": self.wall_time_s, "unmatched_topics": list(self.unmatched_topics),
                 "frames_dropped": self.frames_dropped, "loops": self.loops, "loop_shift_ns": self.loop_shift_ns,
-                "error": self.error}
+                "frames_released": self.frames_released, "error": self.error}
 
 
 def write_report(report: ReplayReport, path: str | Path) -> None:

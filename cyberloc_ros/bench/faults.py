@@ -352,13 +352,39 @@ def _interesting_counters(report: dict[str, Any]) -> dict[str, int]:
     out: dict[str, int] = {}
     keys = ("errors", "sync_late", "sync_duplicate", "sync_time_jumps", "sync_overflow", "sync_timeout",
             "sync_skipped",
-            "rejected", "no_pose", "resets", "dropped", "time_jumps", "camera_info")
+            "rejected", "no_pose", "resets", "dropped", "time_jumps", "camera_info", "tracking_restarts")
     for node, values in (report.get("diagnostics") or {}).items():
         for k, v in values.items():
             if isinstance(v, int) and v and k != "errors" and any(k.startswith(p) for p in keys):
                 short = node.rsplit("_", 1)[-1] if node.startswith("cyberloc_") else node
                 out[f"{short}.{k}"] = out.get(f"{short}.{k}", 0) + v
     return out
+
+
+def pose_errors(bag: Path, report: Mapping[str, Any], poses: Mapping[int, np.ndarray]) -> dict[str, Any]:
+    """Translation errors (m) of `poses` against the bag's ground truth; a lap k > 0 of a ``--loops`` replay is
+    compared with lap 0 (the same frames, stamps shifted by k * loop_shift_ns). Empty without ground truth."""
+    from cyberloc_ros.bagio import BagError
+    from cyberloc_ros.geometry import GeodeticAnchor
+    from cyberloc_ros.session import load_session
+
+    try:
+        anchor = GeodeticAnchor.from_dict(report["geodetic_anchor"])
+        gt = load_session(bag, images=False, anchor=anchor).map_from_cam0_gt
+    except (BagError, KeyError, TypeError, ValueError) as exc:  # evidence only: no ground truth, no errors
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    replay = report.get("replay") or {}
+    shift, start = int(replay.get("loop_shift_ns") or 0), int(replay.get("start_ns") or 0)
+    errs = []
+    for stamp, pose in poses.items():
+        s0 = stamp - ((stamp - start) // shift) * shift if shift > 0 and stamp >= start else stamp
+        truth = gt.get(stamp, gt.get(s0))
+        if truth is not None:
+            errs.append(float(np.linalg.norm(pose[:3, 3] - truth[:3, 3])))
+    if not errs:
+        return {"poses_with_ground_truth": 0}
+    return {"poses_with_ground_truth": len(errs), "median_m": round(float(np.median(errs)), 4),
+            "max_m": round(max(errs), 4), "over_1m": sum(e > 1.0 for e in errs)}
 
 
 def first_error_line(run: Path, output: str) -> str | None:
@@ -431,15 +457,20 @@ def judge_run(row: FaultRow, run: Path, bag: Path, code: int, output: str, *,
         parts.append("diagnostics: " + ", ".join(f"{k}={v}" for k, v in sorted(counters.items())))
     if bad:
         parts.append(f"poses for bad frames {len(row.details['poses_for_bad_frames'])}/{len(bad)}")
+    errors = pose_errors(bag, report, poses)
+    row.details["pose_error_vs_ground_truth"] = errors
+    if errors.get("poses_with_ground_truth"):
+        parts.append(f"error vs ground truth median {100 * errors['median_m']:.1f} cm, max {100 * errors['max_m']:.1f} "
+                     f"cm over {errors['poses_with_ground_truth']} poses")
     row.observed = "; ".join(p for p in parts if p)
     row.ok = row.silent_losses == 0 and row.fabricated == 0 and exit_ok
     return row
 
 
 def _localize_args(maps: Sequence[Path], bag: Path, run: Path, extra: Sequence[str] = (), *,
-                   isolated: bool = True) -> list[str]:
-    return ["localize", "--maps", *map(str, maps), "--bag", str(bag), "--out", str(run), "--stall-timeout", "20",
-            *(("--isolated",) if isolated else ()), *extra]
+                   isolated: bool = True, stall_timeout_s: float = 20.0) -> list[str]:
+    return ["localize", "--maps", *map(str, maps), "--bag", str(bag), "--out", str(run), "--stall-timeout",
+            f"{stall_timeout_s:g}", *(("--isolated",) if isolated else ()), *extra]
 
 
 def run_bag_scenario(sc: BagScenario, src: Path, maps: Sequence[Path], work: Path, *,
@@ -484,78 +515,96 @@ def run_bag_scenario(sc: BagScenario, src: Path, maps: Sequence[Path], work: Pat
 # ---------------------------------------------------------------------------- bad files (refused up front)
 
 
-def _bad_bags(src: Path, work: Path) -> list[tuple[str, Path]]:
-    """(name, bag dir) of bags that must be refused before the graph starts."""
+def _bad_bags(src: Path, work: Path, want: Callable[[str], bool] = lambda name: True) -> list[tuple[str, Path]]:
+    """(name, bag dir) of bags that must be refused before the graph starts (those `want` picks)."""
     import shutil
 
     root = work / "bad_bags"
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
+
+    def truncate(d: Path) -> None:
+        for f in d.glob("*.mcap"):
+            data = f.read_bytes()
+            f.write_bytes(data[: len(data) // 2])
+
     out = []
-    empty = root / "empty"
-    rewrite_bag(src, empty, frames=0)
-    out.append(("bag: empty (no messages)", empty))
-    trunc = root / "truncated"
-    shutil.copytree(src, trunc)
-    for f in trunc.glob("*.mcap"):
-        data = f.read_bytes()
-        f.write_bytes(data[: len(data) // 2])
-    out.append(("bag: truncated storage file", trunc))
-    nometa = root / "no_metadata"
-    shutil.copytree(src, nometa)
-    (nometa / "metadata.yaml").unlink()
-    out.append(("bag: metadata.yaml missing", nometa))
-    odo_only = root / "odometry_only"
-    rewrite_bag(src, odo_only, transform=_drop(FRAME_TOPICS))
-    out.append(("bag: odometry only, no images", odo_only))
+    for name, slug, make in (
+            ("bag: empty (no messages)", "empty", lambda d: rewrite_bag(src, d, frames=0)),
+            ("bag: truncated storage file", "truncated", lambda d: (shutil.copytree(src, d), truncate(d))),
+            ("bag: metadata.yaml missing", "no_metadata",
+             lambda d: (shutil.copytree(src, d), (d / "metadata.yaml").unlink())),
+            ("bag: odometry only, no images", "odometry_only",
+             lambda d: rewrite_bag(src, d, transform=_drop(FRAME_TOPICS)))):
+        if want(name):
+            make(root / slug)
+            out.append((name, root / slug))
     return out
 
 
-def _bad_maps(good: Path, work: Path) -> list[tuple[str, Path]]:
-    """(name, map dir) of maps that must be refused before the graph starts."""
+def _bad_maps(good: Path, work: Path, want: Callable[[str], bool] = lambda name: True) -> list[tuple[str, Path]]:
+    """(name, map dir) of maps that must be refused before the graph starts (those `want` picks)."""
     import shutil
 
     root = work / "bad_maps"
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
-    out = [("map: directory missing", root / "does_not_exist")]
-    trunc = root / "truncated"
-    shutil.copytree(good, trunc)
-    biggest = max((trunc / "arrays").rglob("*.npy"), key=lambda p: p.stat().st_size)
-    biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 2])
-    out.append(("map: array file truncated", trunc))
-    flipped = root / "corrupted"
-    shutil.copytree(good, flipped)
-    biggest = max((flipped / "arrays").rglob("*.npy"), key=lambda p: p.stat().st_size)
-    data = bytearray(biggest.read_bytes())
-    data[-100] ^= 0xFF
-    biggest.write_bytes(bytes(data))
-    out.append(("map: array bytes flipped (same size)", flipped))
-    for name, change in (("map: other schema version", lambda m: m.update(schema_version=m["schema_version"] + 1)),
-                         ("map: of another place (anchor 900 km away)",
-                          lambda m: m["geodetic_anchor"].update(lat_deg=m["geodetic_anchor"]["lat_deg"] + 8.0)),
-                         ("map: manifest not JSON", None)):
+
+    def biggest_array(d: Path) -> Path:
+        return max((d / "arrays").rglob("*.npy"), key=lambda p: p.stat().st_size)
+
+    def truncate(d: Path) -> None:
+        f = biggest_array(d)
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+    def flip(d: Path) -> None:
+        f = biggest_array(d)
+        data = bytearray(f.read_bytes())
+        data[-100] ^= 0xFF
+        f.write_bytes(bytes(data))
+
+    def manifest(change: Callable[[dict[str, Any]], None] | None) -> Callable[[Path], None]:
+        def edit(d: Path) -> None:
+            path = d / "manifest.json"
+            if change is None:
+                path.write_text(path.read_text()[:50])
+            else:
+                m = json.loads(path.read_text())
+                change(m)
+                path.write_text(json.dumps(m))
+        return edit
+
+    out = []
+    for name, edit in (
+            ("map: directory missing", None),
+            ("map: array file truncated", truncate),
+            ("map: array bytes flipped (same size)", flip),
+            ("map: other schema version", manifest(lambda m: m.update(schema_version=m["schema_version"] + 1))),
+            ("map: of another place (anchor 900 km away)",
+             manifest(lambda m: m["geodetic_anchor"].update(lat_deg=m["geodetic_anchor"]["lat_deg"] + 8.0))),
+            ("map: manifest not JSON", manifest(None))):
+        if not want(name):
+            continue
         d = root / "".join(c if c.isalnum() else "_" for c in name)[:40]
-        shutil.copytree(good, d)
-        manifest = d / "manifest.json"
-        if change is None:
-            manifest.write_text(manifest.read_text()[:50])
-        else:
-            m = json.loads(manifest.read_text())
-            change(m)
-            manifest.write_text(json.dumps(m))
+        if edit is not None:
+            shutil.copytree(good, d)
+            edit(d)
         out.append((name, d))
     return out
 
 
-def run_refusal_rows(src: Path, maps: Sequence[Path], work: Path) -> list[FaultRow]:
-    """Bad bags and maps: ``cyberloc localize`` must exit 2 with an error naming the file, start nothing."""
+def run_refusal_rows(src: Path, maps: Sequence[Path], work: Path, *, only: Sequence[str] = ()) -> list[FaultRow]:
+    """Bad bags and maps (all, or the names in `only`): ``cyberloc localize`` must exit 2 with an error naming
+    the file, start nothing."""
+    def want(name: str) -> bool:
+        return not only or name in only
+
     rows = []
-    cases = [(name, bag, list(maps)) for name, bag in _bad_bags(src, work)]
+    cases = [(name, bag, list(maps)) for name, bag in _bad_bags(src, work, want)]
     good_bag = work / "bags" / "good"
     if not good_bag.is_dir():
         rewrite_bag(src, good_bag, frames=FRAMES)
-    cases += [(name, good_bag, [*maps[:1], bad]) for name, bad in _bad_maps(maps[-1], work)]
+    cases += [(name, good_bag, [*maps[:1], bad]) for name, bad in _bad_maps(maps[-1], work, want)]
     for name, bag, map_dirs in cases:
         run = work / "runs" / ("refuse_" + "".join(c if c.isalnum() else "_" for c in name)[:40])
         t0 = time.monotonic()
@@ -569,8 +618,8 @@ def run_refusal_rows(src: Path, maps: Sequence[Path], work: Path) -> list[FaultR
         row.observed = f"exit {code}; {'graph started; ' if started else ''}{error.strip()[:220]}"
         row.fabricated = int(poses)
         row.ok = code == 2 and named and not started and not poses
-        row.details = {"exit_code": code, "error": error, "names_file": named, "graph_started": started,
-                       "wall_s": round(time.monotonic() - t0, 1)}
+        row.details = {"exit_code": code, "error": error, "error_line": error, "names_file": named,
+                       "graph_started": started, "wall_s": round(time.monotonic() - t0, 1)}
         rows.append(row)
     return rows
 
@@ -664,7 +713,8 @@ def _recovery_text(rec: Any) -> str:
 
 
 def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, rate: float = 0.0,
-                 frames: int | None = KILL_WINDOW, at_frame: int = KILL_FRAME) -> FaultRow:
+                 frames: int | None = KILL_WINDOW, at_frame: int = KILL_FRAME,
+                 stall_timeout_s: float = 20.0) -> FaultRow:
     """SIGKILL one node process at a chosen instant: the pnp, retrieval and matcher nodes the moment a keyframe
     is asked (so it is outstanding), the consensus and refiner nodes when a frame is finished (the refiner's
     window then holds the frames before it). The orchestrator restarts it, the graph resumes, every frame is
@@ -678,8 +728,8 @@ def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, rate
     shutil.rmtree(run, ignore_errors=True)
     on = "keyframe" if node in KEYFRAME_NODES else "done"
     inj = Injection(action="kill", target=node, on=on, min_stamp_ns=_trigger_stamp(bag, at_frame, rate))
-    obs = run_observed(_localize_args(maps, bag, run, _rate_args(rate), isolated=False), run.parent / f"{run.name}.log",
-                       inj)
+    obs = run_observed(_localize_args(maps, bag, run, _rate_args(rate), isolated=False,
+                                      stall_timeout_s=stall_timeout_s), run.parent / f"{run.name}.log", inj)
     when = (f"the moment the pnp node asks for a keyframe (at or after frame {at_frame})" if on == "keyframe" else
             f"when frame {at_frame} is finished (the refiner's 30-frame window holding the frames before it)")
     where = _where(rate, frames)

@@ -35,12 +35,18 @@ class Recovery:
 class RunTimeline:
     """Arrival times (monotonic seconds) of what a run's graph published; safe to fill from another thread."""
 
+    images: dict[int, float] = field(default_factory=dict)  # stamp -> its cam0 image first seen (entered the graph)
     keyframes_asked: dict[int, float] = field(default_factory=dict)  # stamp -> first request seen
     keyframes_answered: dict[int, float] = field(default_factory=dict)  # stamp -> first full result seen
     poses: list[tuple[float, int]] = field(default_factory=list)  # (arrival, stamp), arrival order
     done: list[tuple[float, int]] = field(default_factory=list)  # (arrival, stamp) of /cyberloc/frame_done
     pids: dict[str, list[tuple[float, str]]] = field(default_factory=dict)  # node -> (first seen, pid) per process
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def image(self, stamp_ns: int, t_s: float) -> None:
+        """The cam0 image of frame `stamp_ns` was published into the graph."""
+        with self._lock:
+            self.images.setdefault(int(stamp_ns), float(t_s))
 
     def keyframe_asked(self, stamp_ns: int, t_s: float) -> None:
         """The pnp node asked for the full localization of frame `stamp_ns`."""
@@ -90,11 +96,13 @@ class RunTimeline:
         """How long after `t_fault_s` the graph posed a new frame, `node` ran again and a keyframe was answered.
 
         A new frame is newer than every frame posed before the fault and than `after_stamp_ns` (the frame the
-        faulted node was at: frames behind it may still come out of the stages downstream of it)."""
+        faulted node was at: frames behind it may still come out of the stages downstream of it) and, where
+        images were seen, entered the graph after the fault."""
         with self._lock:
             before = [s for ta, s in self.poses if ta <= t_fault_s]
             newest = max([*before, *([after_stamp_ns] if after_stamp_ns is not None else [])], default=None)
-            after = [(ta, s) for ta, s in self.poses if ta > t_fault_s and (newest is None or s > newest)]
+            after = [(ta, s) for ta, s in self.poses if ta > t_fault_s and (newest is None or s > newest)
+                     and self.images.get(s, float("inf")) > t_fault_s]
             new_pid = None
             if node is not None:
                 old = [pid for ta, pid in self.pids.get(node, []) if ta <= t_fault_s]

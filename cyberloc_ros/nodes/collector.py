@@ -3,7 +3,8 @@
 Subscribes the query images (raw CDR: only the header stamp is read), ``/cyberloc/pose``,
 ``/cyberloc/frame_done`` (std_msgs/Header; ``frame_id`` = "ok" or "no_pose: <reason>") and
 ``/diagnostics`` (per-stage times as ``time_<stage>_ms_last`` values; each publisher's matched
-subscriptions as ``matched:<topic>``, which the run waits on before replaying).
+subscriptions as ``matched:<topic>``, which the run waits on before replaying, and each subscription's
+matched publishers as ``subscribed:<topic>``, which it waits on before a restarted node gets frames).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
 from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
 from cyberloc_ros.ledger import FrameLedger
-from cyberloc_ros.nodes.common import MATCHED_PREFIX
+from cyberloc_ros.nodes.common import MATCHED_PREFIX, SUBSCRIBED_PREFIX
 from cyberloc_ros.tables import FRAME_DONE, IMAGE0, POSE
 
 __all__ = ["CollectorNode"]
@@ -60,16 +61,18 @@ class CollectorNode(Node):
 
     def _on_diag(self, msg: object) -> None:
         for st in getattr(msg, "status", []):
-            self.ledger.counters(str(st.hardware_id), {kv.key: kv.value for kv in st.values
-                                                       if not kv.key.startswith(("time_", MATCHED_PREFIX))})
-            matched = {}
-            for kv in st.values:
-                if kv.key.startswith(MATCHED_PREFIX):
-                    try:
-                        matched[kv.key[len(MATCHED_PREFIX):]] = int(kv.value)
-                    except ValueError:
-                        continue
-            self.ledger.node_matched[str(st.hardware_id)] = matched
+            self.ledger.counters(str(st.hardware_id), {kv.key: kv.value for kv in st.values if not kv.key.startswith(
+                ("time_", MATCHED_PREFIX, SUBSCRIBED_PREFIX))})
+            for prefix, into in ((MATCHED_PREFIX, self.ledger.node_matched),
+                                 (SUBSCRIBED_PREFIX, self.ledger.node_subscribed)):
+                counts = {}
+                for kv in st.values:
+                    if kv.key.startswith(prefix):
+                        try:
+                            counts[kv.key[len(prefix):]] = int(kv.value)
+                        except ValueError:
+                            continue
+                into[str(st.hardware_id)] = counts
             for kv in st.values:
                 # Nodes report `time_<stage>_ms_last` (see nodes.common.Diagnostics).
                 if kv.key.startswith("time_") and kv.key.endswith("_ms_last"):

@@ -277,6 +277,7 @@ class _Timing:
 
 
 MATCHED_PREFIX = "matched:"  # /diagnostics keys: subscriptions matched per publisher (Diagnostics.matched)
+SUBSCRIBED_PREFIX = "subscribed:"  # /diagnostics keys: publishers matched per subscription (Diagnostics.matched)
 MATCH_IGNORED_TOPICS = frozenset({"/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static"})
 
 
@@ -335,7 +336,15 @@ class Diagnostics:
             if pub.topic_name not in MATCH_IGNORED_TOPICS:
                 n = int(pub.get_subscription_count())
                 counts[pub.topic_name] = min(counts.get(pub.topic_name, n), n)
-        return {f"{MATCHED_PREFIX}{t}": str(n) for t, n in counts.items()}
+        # and ``subscribed:<topic>``, the publishers each subscription matched: a restarted node takes frames
+        # once its inputs are matched (the run's supervisor waits on it before the replay goes on)
+        subscribed: dict[str, int] = {}
+        for sub in self._node.subscriptions:
+            if sub.topic_name not in MATCH_IGNORED_TOPICS:
+                n = int(sub.get_publisher_count())
+                subscribed[sub.topic_name] = min(subscribed.get(sub.topic_name, n), n)
+        return ({f"{MATCHED_PREFIX}{t}": str(n) for t, n in counts.items()}
+                | {f"{SUBSCRIBED_PREFIX}{t}": str(n) for t, n in subscribed.items()})
 
     def status(self) -> DiagnosticStatus:
         """The current status: WARN when errors happened since the last publish, else OK."""

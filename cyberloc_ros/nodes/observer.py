@@ -1,10 +1,10 @@
 """Observer node (inside ``cyberloc bench faults``): a run's graph seen from outside, for fault injection.
 
-Subscribes ``/cyberloc/keyframes`` (the pnp node's requests), ``/cyberloc/keyframe_candidates``
+Subscribes ``/cam0/image_rect`` (the frames entering the graph), ``/cyberloc/keyframes`` (the pnp node's requests), ``/cyberloc/keyframe_candidates``
 (their full results), ``/cyberloc/pose``, ``/cyberloc/frame_done`` (raw CDR: only the header stamp
 is read) and ``/diagnostics`` (each node's process id), and records the arrival times into a
 :class:`~cyberloc_ros.bench.timeline.RunTimeline`. `on_event(kind, stamp_ns, t_s)` is called after
-each recorded message (kind "keyframe", "keyframe_result", "pose" or "done"), in the executor's
+each recorded message (kind "image", "keyframe", "keyframe_result", "pose" or "done"), in the executor's
 thread, so a fault can be injected at the instant a keyframe is asked. It publishes nothing.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from cyberloc_ros.bagio import BagError
 from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
 from cyberloc_ros.bench.timeline import RunTimeline
-from cyberloc_ros.tables import FRAME_DONE, KEYFRAME_CANDIDATES, KEYFRAMES, POSE
+from cyberloc_ros.tables import FRAME_DONE, IMAGE0, KEYFRAME_CANDIDATES, KEYFRAMES, POSE
 
 __all__ = ["ObserverNode"]
 
@@ -33,13 +33,14 @@ class ObserverNode(Node):
         super().__init__("cyberloc_fault_observer", **kwargs)
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
-        from sensor_msgs.msg import PointCloud2
+        from sensor_msgs.msg import Image, PointCloud2
         from std_msgs.msg import Header
 
         self.timeline = timeline
         self._on_event = on_event
         self.undecodable = 0
         for topic, msgtype, kind, record in (
+                (IMAGE0, Image, "image", timeline.image),
                 (KEYFRAMES, PointCloud2, "keyframe", timeline.keyframe_asked),
                 (KEYFRAME_CANDIDATES, PointCloud2, "keyframe_result", timeline.keyframe_answered),
                 (POSE, PoseWithCovarianceStamped, "pose", timeline.pose),

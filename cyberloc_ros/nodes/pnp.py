@@ -39,9 +39,10 @@ the tracks. Tracking never stops for a keyframe.
   driven) since its tracks were seeded (:class:`~cyberloc_ros.tracking.TrackDrift`).
   Tracked poses are not published at a real rate unless ``publish_tracked_poses`` is true (their
   frames' rows fail, "tracked pose not published"): chained seeds slide, and the refiner does better
-  with the late keyframe results and the odometry alone. They still give the keyframes' priors, so a
-  late result seeds at most ``max_track_seeds`` tracks per map and camera (150, spread over the image;
-  the flow through the buffered images costs per track).
+  with the late keyframe results and the odometry alone; in a drive without odometry (3 frames in a
+  row without it) they are published, since the refiner then has nothing to carry the results with.
+  They still give the keyframes' priors, so a late result seeds at most ``max_track_seeds`` tracks
+  per map and camera (150, spread over the image; the flow through the buffered images costs per track).
 
 A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
@@ -515,7 +516,9 @@ class PnPNode(PipelineNode):
                 self._keyframe_owed = True
                 self.diagnostics.count("keyframes_skipped_busy")
         candidates = tracked.candidates
-        if not self._wait and not self.track_config.real_time_tracked_poses:
+        # Without odometry in the drive the refiner cannot carry the late keyframe results to later frames, so
+        # the tracked poses are the only per-frame poses: they are published then.
+        if not self._wait and not self.track_config.real_time_tracked_poses and self._odom_expected:
             candidates = withhold_tracked(candidates)
         if self._carry_pending:
             # A late keyframe result whose tracks did not survive reaches the graph as its pose moved here by

@@ -83,6 +83,8 @@ _PARAMS: dict[str, tuple[Any, str]] = {
     "min_subscribers": (None, "'TOPIC=N' entries: with wait_for_subscribers, wait for N subscribers on TOPIC"),
     "drop_when_busy": (False, "rate > 0 with acks: drop (and count) frames due while max_in_flight are unacked"),
     "loops": (1, "play the window this many times, each loop's stamps shifted past the previous loop's"),
+    "release_topic": ("", "std_msgs/Header releases of unacknowledged frames the graph lost (a restarted node's); "
+                          "empty disables"),
 }
 
 
@@ -103,7 +105,7 @@ _FLOAT_PARAMS = ("rate", "start_offset_s", "duration_s", "ack_timeout_s", "wait_
 
 # The parameter value that stands for a config field's None.
 _NONE_SENTINELS: dict[str, Any] = {"duration_s": -1.0, "start_ns": -1, "stop_ns": -1, "ack_topic": "",
-                                   "ack_timeout_s": 0.0, "summary_path": ""}
+                                   "ack_timeout_s": 0.0, "summary_path": "", "release_topic": ""}
 
 
 def _to_param(name: str, value: Any) -> Any:
@@ -136,7 +138,8 @@ def _from_params(values: dict[str, Any]) -> ReplayConfig:
         summary_path=values["summary_path"] or None, every=int(values["every"]),
         frame_topics=tuple(values["frame_topics"] or ReplayConfig.__dataclass_fields__["frame_topics"].default),
         min_subscribers=parse_min_subscribers(values["min_subscribers"] or ()),
-        drop_when_busy=bool(values["drop_when_busy"]), loops=int(values["loops"]))
+        drop_when_busy=bool(values["drop_when_busy"]), loops=int(values["loops"]),
+        release_topic=values["release_topic"] or None)
 
 
 def parse_min_subscribers(entries: Sequence[str]) -> tuple[tuple[str, int], ...]:
@@ -201,6 +204,9 @@ class ReplayNode(Node):
         if cfg.ack_topic is not None:
             self._ack_sub = self.create_subscription(Header, cfg.ack_topic, self._on_ack,
                                                      QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        if cfg.release_topic is not None:
+            self.create_subscription(Header, cfg.release_topic, self._on_release,
+                                     QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         self._stream = LoopedMessages(
             lambda: iter_raw_messages(cfg.bag, topics=self.plan.topic_names, start_ns=self.plan.start_ns,
                                       stop_ns=self.plan.stop_ns), self.plan)
@@ -259,6 +265,14 @@ class ReplayNode(Node):
         if self._scheduler.started and not self.done.done():
             self._pump(self._now())
 
+    def _on_release(self, msg: Header) -> None:
+        released = self._scheduler.release(msg.stamp.sec * _NS + msg.stamp.nanosec)
+        if released:
+            self.get_logger().info(f"{released} unacknowledged frames released on {self.config.release_topic} "
+                                   "(lost in the graph)")
+        if self._scheduler.started and not self.done.done():
+            self._pump(self._now())
+
     def _pump(self, now: int) -> None:
         """Publish what is due, then sleep until the scheduler's next event."""
         if self.done.done():
@@ -303,7 +317,7 @@ class ReplayNode(Node):
                             frames=s.frames_dispatched, ack_timeouts=s.ack_timeouts, stale_acks=s.stale_acks,
                             wall_time_s=wall, unmatched_topics=self._unmatched, error=error,
                             frames_dropped=s.frames_dropped, loops=self.plan.loops,
-                            loop_shift_ns=self.plan.loop_shift_ns)
+                            loop_shift_ns=self.plan.loop_shift_ns, frames_released=s.frames_released)
 
     def stop(self, error: str | None = None) -> ReplayReport:
         """End playback now (e.g. on Ctrl-C): log and write the report, complete `done`."""
@@ -383,6 +397,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--loops", type=int, default=1, metavar="N",
                    help="play the bag (or window) N times as one drive: each loop's log times and header stamps "
                         "shifted by the window's span plus one frame period (default 1)")
+    p.add_argument("--release-topic", default=None, metavar="TOPIC",
+                   help="std_msgs/Header releases of unacknowledged frames the graph lost, e.g. in a crashed node "
+                        "(with --ack-topic; its stamp frees every in-flight frame up to it)")
     return p
 
 
@@ -396,7 +413,7 @@ def config_from_args(ns: argparse.Namespace) -> ReplayConfig:
                         wait_for_subscribers=ns.wait_for_subscribers, wait_timeout_s=ns.wait_timeout,
                         qos_depth=ns.qos_depth, summary_path=ns.summary, every=ns.every,
                         min_subscribers=parse_min_subscribers(ns.min_subscribers),
-                        drop_when_busy=ns.drop_when_busy, loops=ns.loops)
+                        drop_when_busy=ns.drop_when_busy, loops=ns.loops, release_topic=ns.release_topic)
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -29,10 +29,12 @@ from cyberloc_ros.runtime.domain import DomainChoice
 from cyberloc_ros.runtime.readiness import READY_SUBSCRIPTIONS, READY_SUBSCRIPTIONS_TRACKING
 from cyberloc_ros.tables import FRAME_DONE, IMAGE0, POSE
 
-__all__ = ["KEYFRAME_CAMERAS", "OUTPUT_TOPICS", "REPLAYED_TOPICS", "LocalizeConfig", "LocalizeError",
+__all__ = ["KEYFRAME_CAMERAS", "OUTPUT_TOPICS", "REPLAYED_TOPICS", "REPLAY_RELEASE", "LocalizeConfig", "LocalizeError",
            "LocalizeResult", "RunProgress", "format_start_banner", "node_params", "ready_subscriptions",
            "run_localization"]
 
+# The run tells the replay which unacknowledged frames the graph lost (in a crashed node, once it is back).
+REPLAY_RELEASE = "/cyberloc/replay_release"
 REPLAYED_TOPICS = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info", "/slam/odometry")
 KEYFRAME_CAMERAS = ("auto", "stereo", "cam0")
 # What the graph publishes for a user's stack: (topic and type from the recording's table, what it carries).
@@ -351,10 +353,14 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
     from rclpy.context import Context
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Header
+
     from cyberloc_ros.ledger import FrameLedger
     from cyberloc_ros.nodes.collector import CollectorNode
-    from cyberloc_ros.orchestrator import GRAPH_NODES, NodeProcess, ProcessGraph, RestartPolicy
-    from cyberloc_ros.runtime.readiness import wait_ready
+    from cyberloc_ros.orchestrator import GRAPH_NODES, NodeProcess, ProcessGraph, RestartPolicy, RestartWatch
+    from cyberloc_ros.runtime.readiness import unmatched_publishers, wait_ready
+    from msg_bridges import make_header
     from cyberloc_ros.runtime.resources import RssMonitor
 
     out = config.out
@@ -376,9 +382,37 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
     rss = RssMonitor()
     report_progress = _Progress(ledger, progress, config.progress_period_s)
 
+    ready_subs = ready_subscriptions(config)
+    watch = RestartWatch()
+    release_pub = collector.create_publisher(Header, REPLAY_RELEASE, QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.RELIABLE))
+
+    def restarted_node_ready(node: str) -> bool:
+        """Its publishers matched the graph's subscribers, and each of its subscriptions matched a publisher
+        (where the graph has one: the orchestrator's view still counts the dead process's endpoints)."""
+        if unmatched_publishers(ledger, [node], ready_subs):
+            return False
+        subscribed = ledger.node_subscribed.get(node)
+        if subscribed is None:
+            return False
+        return all(n > 0 or collector.count_publishers(topic) == 0 for topic, n in subscribed.items())
+
     def tick(replay_pid: int | None) -> None:
-        if graph is not None:
-            graph.supervise()
+        if graph is None:
+            rss.sample(graph, replay_pid)
+            report_progress.report()
+            return
+        for name in graph.supervise():
+            node = f"cyberloc_{name}"
+            watch.restarted(node, (ledger.node_counters.get(node) or {}).get("pid"))
+        # A restarted node is back (new pid, its publishers and its inputs matched): the frames lost in the dead
+        # process will never be acknowledged, so the replay is told to stop waiting for them.
+        for node in watch.back(ledger.node_counters, restarted_node_ready):
+            newest = max(list(ledger.entries), default=None)
+            if newest is not None:
+                release_pub.publish(make_header(newest, ""))
+            graph.events.append({"node": node.removeprefix("cyberloc_"), "event": "back", "t": time.time(),
+                                 "released_up_to_ns": newest})
         rss.sample(graph, replay_pid)
         report_progress.report()
 
@@ -416,7 +450,6 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
             executor.add_node(n)
         spin = threading.Thread(target=executor.spin, daemon=True)
         spin.start()
-        ready_subs = ready_subscriptions(config)
         try:
             ready = wait_ready(collector, graph, config.ready_timeout_s, ready_subs, ledger=ledger,
                                nodes=[f"cyberloc_{name}" for name, _ in GRAPH_NODES])
@@ -435,7 +468,7 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
                       # every subscriber of a replayed topic, the collector's included, must have matched
                       "--min-subscribers", *[f"{t}={ready_subs.get(t, 1)}" for t in REPLAYED_TOPICS
                                              if t in bag_topics]]
-        replay_cmd += ["--ack-topic", FRAME_DONE, "--max-in-flight", "2"]
+        replay_cmd += ["--ack-topic", FRAME_DONE, "--max-in-flight", "2", "--release-topic", REPLAY_RELEASE]
         if config.rate > 0:
             # Real time: a frame due while two are in the graph is dropped at the source (all its topics).
             replay_cmd += ["--drop-when-busy"]

@@ -58,6 +58,17 @@ def test_frames_behind_the_faulted_node_coming_out_downstream_are_not_a_recovery
     assert rec.next_pose_stamp_ns == 5 * S and rec.next_pose_s == pytest.approx(7.0) and rec.poses_after == 1
 
 
+def test_a_frame_that_entered_the_graph_before_the_fault_is_not_a_recovery_where_images_were_seen() -> None:
+    tl = RunTimeline()
+    for k, t in ((1, 0.5), (2, 1.5), (3, 4.0)):
+        tl.image(k * S, t)
+    tl.pose(1 * S, 1.0)
+    tl.pose(2 * S, 3.0)  # its image went in at 1.5, before the consensus node died at 2.0
+    tl.pose(3 * S, 4.5)
+    rec = tl.recovery(2.0)
+    assert rec.next_pose_stamp_ns == 3 * S and rec.next_pose_s == pytest.approx(2.5)
+
+
 def test_a_graph_that_never_recovers_reports_none_rather_than_a_time() -> None:
     tl = RunTimeline()
     tl.node_pid("cyberloc_pnp", "7", 0.1)

@@ -5,7 +5,7 @@ import os
 import time
 from pathlib import Path
 
-from cyberloc_ros.orchestrator import NodeProcess, ProcessGraph, RestartPolicy, write_params_file
+from cyberloc_ros.orchestrator import NodeProcess, ProcessGraph, RestartPolicy, RestartWatch, write_params_file
 
 
 def _proc(tmp_path: Path, name: str, module: str, argv: list[str]) -> NodeProcess:
@@ -29,6 +29,24 @@ def test_a_crashing_node_is_restarted_then_given_up_while_the_others_keep_runnin
     finally:
         codes = graph.stop()
     assert not sleeper.alive and codes["sleeper"] is not None
+
+
+def test_a_restarted_node_counts_as_back_once_its_new_process_reports_and_stays_ready_for_the_settle_time() -> None:
+    watch = RestartWatch(settle_s=0.5)
+    watch.restarted("cyberloc_pnp", "100")
+    watch.restarted("cyberloc_matcher", None)  # died before it ever reported
+    counters = {"cyberloc_pnp": {"pid": "100"}, "cyberloc_retrieval": {"pid": "7"}}
+    assert watch.back(counters, now_s=0.0) == [] and watch.waiting == ("cyberloc_pnp", "cyberloc_matcher")
+    counters["cyberloc_pnp"] = {"pid": "231"}
+    counters["cyberloc_matcher"] = {"pid": "232"}
+    not_matcher = lambda node: node != "cyberloc_matcher"  # noqa: E731  (its inputs are not matched yet)
+    assert watch.back(counters, not_matcher, now_s=1.0) == []  # ready from now on: it settles first
+    assert watch.back(counters, not_matcher, now_s=1.4) == []
+    assert watch.back(counters, not_matcher, now_s=1.5) == ["cyberloc_pnp"]
+    assert watch.back(counters, now_s=2.0) == []  # the matcher's inputs matched now
+    assert watch.back(counters, lambda node: False, now_s=2.4) == []  # ... and unmatched again: settling restarts
+    assert watch.back(counters, now_s=2.6) == [] and watch.back(counters, now_s=3.1) == ["cyberloc_matcher"]
+    assert watch.back(counters, now_s=9.0) == [] and watch.waiting == ()
 
 
 def test_params_file_is_valid_ros_yaml(tmp_path: Path) -> None:

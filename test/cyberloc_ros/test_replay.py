@@ -237,6 +237,26 @@ def test_an_acknowledgement_releases_every_frame_up_to_its_stamp() -> None:
     assert s.acknowledge(msgs[0].log_time_ns) == 0 and s.stale_acks == 1
 
 
+def test_frames_lost_in_the_graph_are_released_at_once_and_counted_apart_from_acknowledgements() -> None:
+    msgs = frames_with_odometry(4)
+    s = ReplayScheduler(msgs, rate=0.0, pace_topic=PACE, acks_enabled=True, max_in_flight=2,
+                        ack_timeout_ns=10_000 * MS)
+    s.start(0)
+    assert [d.frame_stamp_ns for d in s.due(0) if d.frame_stamp_ns is not None] == [1000 * MS, 1100 * MS]
+    assert s.blocked and s.next_event_ns() == 10_000 * MS  # without a release: wait for the ack timeout
+    assert s.release(1000 * MS) == 1  # a crashed node lost frame 0: freed long before the timeout
+    assert [d.frame_stamp_ns for d in s.due(1) if d.frame_stamp_ns is not None] == [1200 * MS]
+    assert s.release(900 * MS) == 0 and s.stale_acks == 0  # an empty release is not a stale ack
+    assert s.acknowledge(1200 * MS) == 2
+    assert (s.frames_released, s.ack_timeouts) == (1, 0)
+
+
+def test_a_release_topic_needs_acknowledgements() -> None:
+    with pytest.raises(ReplayError, match="release_topic /release .* needs an ack_topic"):
+        ReplayConfig(bag=Path("b"), release_topic="/release")
+    assert ReplayConfig(bag=Path("b"), ack_topic="/ack", release_topic="/release").release_topic == "/release"
+
+
 def test_an_unacknowledged_frame_is_released_after_the_timeout_and_counted() -> None:
     msgs = frames_with_odometry(2)
     s = ReplayScheduler(msgs, rate=0.0, pace_topic=PACE, acks_enabled=True, max_in_flight=1,

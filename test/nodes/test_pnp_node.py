@@ -347,6 +347,29 @@ def test_real_time_tracked_poses_are_not_published_by_default_but_still_tracked(
     assert rows["ok"].sum() == node.diagnostics.counts["keyframe_poses_carried_by_odometry"]
 
 
+def test_real_time_once_the_odometry_has_stopped_the_tracked_poses_are_published(
+        ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
+    frame = track_frame
+    node, harness, (s0, s1, s2) = start_tracking(ros_context, executor, spin, frame, keyframe_wait=False,
+                                                 max_track_drift_m=0.0, frame_sync_timeout_s=0.3)
+    stamps = sorted(frame["session"].images0)
+    s3 = stamps[stamps.index(s2) + 1]
+    harness.images(frame["session"], s0)  # the keyframe, with odometry; then the SLAM stream ends
+    assert spin(executor, lambda: harness.done(s0) and s0 in harness.got[KEYFRAMES], TIMEOUT_S)
+    harness.result(s0, frame)
+    assert spin(executor, lambda: node.diagnostics.counts["keyframes_done"] == 1, TIMEOUT_S)
+    for s in (s1, s2):
+        harness.images(frame["session"], s, odometry=False)
+    assert spin(executor, lambda: harness.done(s1, s2), TIMEOUT_S)
+    assert len(harness.got[CANDIDATE_INLIERS][s2]) == 0  # odometry still expected: tracked poses withheld
+    harness.images(frame["session"], s3, odometry=False)
+    assert spin(executor, lambda: harness.done(s3), TIMEOUT_S)
+    assert node.diagnostics.counts["frames_without_odometry"] == 3 and not node._odom_expected
+    # the refiner has no odometry to carry the keyframe results with now: the tracked pose goes out
+    assert len(harness.got[CANDIDATE_INLIERS][s3]) > 0
+    assert _error_m(harness.got[CANDIDATES][s3], harness.got[CANDIDATE_INLIERS][s3], frame, s3) < 0.2
+
+
 def test_real_time_a_late_keyframe_result_seeds_at_most_max_track_seeds_per_map_and_camera(
         ros_context: Any, executor: Any, spin: Callable[..., bool], track_frame: dict[str, Any]) -> None:
     frame = track_frame

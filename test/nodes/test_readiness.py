@@ -40,6 +40,37 @@ def test_diagnostics_report_each_publishers_matched_subscriptions_and_the_collec
     assert "matched:/cyberloc/probe" not in ledger.node_counters["cyberloc_probe"]  # not a counter
 
 
+def test_diagnostics_report_each_subscriptions_matched_publishers_for_a_restarted_node_to_be_waited_on(
+        ros_context: Any, executor: Any, spin: Callable[..., bool]) -> None:
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Header
+
+    from cyberloc_ros.nodes.collector import CollectorNode
+    from cyberloc_ros.nodes.common import Diagnostics
+
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    node = Node("cyberloc_probe", context=ros_context)
+    node.create_subscription(Header, "/cyberloc/probe_in", lambda m: None, qos)
+    diag = Diagnostics(node, period_s=0.0)
+    assert diag.matched() == {"subscribed:/cyberloc/probe_in": "0"}  # its input has no publisher yet
+    source = Node("cyberloc_source", context=ros_context)
+    source.create_publisher(Header, "/cyberloc/probe_in", qos)
+    ledger = FrameLedger()
+    collector = CollectorNode(ledger, context=ros_context)
+    for n in (node, source, collector):
+        executor.add_node(n)
+    assert spin(executor, lambda: diag.matched()["subscribed:/cyberloc/probe_in"] == "1", 10.0)
+
+    def published() -> bool:
+        diag.publish()
+        return ledger.node_subscribed.get("cyberloc_probe") == {"/cyberloc/probe_in": 1}
+
+    assert spin(executor, published, 10.0)
+    assert not any(k.startswith("subscribed:") for k in ledger.node_counters["cyberloc_probe"])
+    assert ledger.node_matched["cyberloc_probe"] == {}
+
+
 def test_the_run_waits_for_every_node_to_report_its_publishers_matched() -> None:
     from cyberloc_ros.runtime import unmatched_publishers, wait_ready
 
