@@ -22,7 +22,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -109,17 +109,21 @@ def analyse_run(report: Mapping[str, Any], due_stamps: Sequence[int], *, block_s
     rate = float(report["rate"])
     start = int((report.get("replay") or {}).get("start_ns") or min(due_stamps))
 
-    def block_of(stamp: int) -> int:
-        return int(max(0, stamp - start) / 1e9 / rate // block_s)
+    span_s = (max(due_stamps) - start) / 1e9 / rate if due_stamps else 0.0
+    # The last lap overruns the soak by up to a lap: a tail shorter than a quarter block joins the block before
+    n_blocks = max(1, int(span_s / block_s + 0.75)) if due_stamps else 0
 
-    n_blocks = max(block_of(s) for s in due_stamps) + 1 if due_stamps else 0
-    blocks = [{"block": b, "from_min": round(b * block_s / 60, 2), "to_min": round((b + 1) * block_s / 60, 2),
+    def block_of(stamp: int) -> int:
+        return min(int(max(0, stamp - start) / 1e9 / rate // block_s), n_blocks - 1)
+
+    blocks = [{"block": b, "from_min": round(b * block_s / 60, 2),
+               "to_min": round((b + 1 if b < n_blocks - 1 else max(b + 1, span_s / block_s)) * block_s / 60, 2),
                "due": 0, "in_graph": 0, "posed": 0, "failed": 0, "lost": 0, "rejected": 0, "backfilled": 0,
                "latency": []} for b in range(n_blocks)]
     for s in due_stamps:
         blocks[block_of(s)]["due"] += 1
     for f in report.get("frames", []):
-        b = blocks[min(block_of(int(f["stamp_ns"])), n_blocks - 1)]
+        b = blocks[block_of(int(f["stamp_ns"]))]
         b["in_graph"] += 1
         status = f["status"]
         if status == "localized":
@@ -133,7 +137,7 @@ def analyse_run(report: Mapping[str, Any], due_stamps: Sequence[int], *, block_s
         else:
             b["lost"] += 1
     for r in report.get("rejected", []):
-        b = blocks[min(block_of(int(r["stamp_ns"])), n_blocks - 1)]
+        b = blocks[block_of(int(r["stamp_ns"]))]
         b["in_graph"] += 1
         b["rejected"] += 1
     by_process = report.get("rss_mb_series_by_process") or {}
@@ -141,7 +145,7 @@ def analyse_run(report: Mapping[str, Any], due_stamps: Sequence[int], *, block_s
         lat = b.pop("latency")
         b["not_in_graph"] = b["due"] - b["in_graph"]
         b["latency_s"] = {"p50": _pct(lat, 50), "p95": _pct(lat, 95), "max": round(max(lat), 4) if lat else None}
-        lo, hi = b["block"] * block_s, (b["block"] + 1) * block_s
+        lo, hi = b["block"] * block_s, (b["block"] + 1) * block_s if b["block"] < n_blocks - 1 else float("inf")
         b["rss_median_mb"] = {}
         for name, series in sorted(by_process.items()):
             vals = [float(mb) for t, mb in series if lo <= float(t) < hi]

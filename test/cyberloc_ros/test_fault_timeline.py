@@ -102,3 +102,10 @@ def test_injections_name_the_bad_action_event_or_stall() -> None:
     with pytest.raises(InjectionError, match="stall_s=0"):
         Injection(action="stall", target="replay", stall_s=0)
     assert Injection(action="kill", target="refiner", on="done").module == "cyberloc_ros.nodes.refiner"
+
+
+def test_the_bench_command_offers_exactly_the_fault_groups_of_the_matrix() -> None:
+    from cyberloc_ros.bench.faults import GROUPS
+    from cyberloc_ros.commands.bench import FAULT_GROUPS
+
+    assert FAULT_GROUPS == GROUPS

@@ -56,6 +56,16 @@ def test_a_steady_run_is_cut_into_blocks_by_replay_time_and_passes(rng: np.rando
     assert v.passed and v.blocks == 3 and v.latency_p95_last_s <= 1.2 * v.latency_p95_first_s
 
 
+def test_the_tail_of_the_last_lap_joins_the_last_block_rather_than_judging_a_few_frames() -> None:
+    report, due = _report(6.05, 1.0, latency=lambda t: 0.2 if t < 360 else 5.0, node_mb=lambda t: 800.0)
+    a = analyse_run(report, due, block_s=120.0, warmup_s=120.0)
+    assert len(a["blocks"]) == 3 and a["blocks"][-1]["due"] == 1200 + 30 and a["blocks"][-1]["to_min"] == 6.05
+    assert sum(b["due"] for b in a["blocks"]) == len(due)
+    assert judge(a).latency_p95_last_s == pytest.approx(0.2)  # 20 slow frames of 800 do not make its p95
+    report, due = _report(7.2, 1.0, latency=lambda t: 0.2, node_mb=lambda t: 800.0)
+    assert len(analyse_run(report, due, block_s=120.0, warmup_s=120.0)["blocks"]) == 4  # 0.6 of a block is one
+
+
 def test_latency_growing_by_more_than_a_fifth_fails_the_soak() -> None:
     report, due = _report(6, 1.0, latency=lambda t: 0.2 + 0.0005 * t, node_mb=lambda t: 800.0)
     v = judge(analyse_run(report, due, block_s=120.0, warmup_s=120.0))
