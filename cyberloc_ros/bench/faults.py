@@ -731,7 +731,8 @@ def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, rate
     obs = run_observed(_localize_args(maps, bag, run, _rate_args(rate), isolated=False,
                                       stall_timeout_s=stall_timeout_s), run.parent / f"{run.name}.log", inj)
     when = (f"the moment the pnp node asks for a keyframe (at or after frame {at_frame})" if on == "keyframe" else
-            f"when frame {at_frame} is finished (the refiner's 30-frame window holding the frames before it)")
+            f"when frame {at_frame} is finished" + (" (its 30-frame window holding the frames before it)"
+                                                     if node == "refiner" else " (its window holding the next frames)"))
     where = _where(rate, frames)
     row = judge_run(FaultRow(group="kill", scenario=f"SIGKILL the {node} node {when} ({where})",
                              expected="restarted (up to 3 restarts, 0.5 s back-off), others keep running; frames in "

@@ -168,7 +168,12 @@ def analyse_run(report: Mapping[str, Any], due_stamps: Sequence[int], *, block_s
     totals["uncounted_at_replay"] = totals["due"] - published - dropped
     totals["uncounted_in_graph"] = published - (totals["posed"] + totals["failed"] + totals["lost"]
                                                 + totals["rejected"])
+    # The orchestrator's ledger keeps one record per frame (report.json lists them): its growth per frame taken
+    per_frame = None
+    if slopes.get(ORCHESTRATOR) is not None and totals["in_graph"] and span_s > 0:
+        per_frame = round(slopes[ORCHESTRATOR] * 2**20 / (totals["in_graph"] * 600.0 / span_s))
     return {"blocks": blocks, "totals": totals, "rss_slope_mb_per_10min": slopes,
+            "orchestrator_bytes_per_frame": per_frame,
             "restarts": report.get("restarts", []), "peak_rss_mb": report.get("peak_rss_mb"),
             "latency_live_s": report.get("latency_live_s"), "run_s": report.get("run_s")}
 
@@ -255,7 +260,10 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                       f"{t['lost']} lost (counted), {t['rejected']} rejected; uncounted: {t['uncounted_at_replay']} "
                       f"at the replay, {t['uncounted_in_graph']} in the graph. Restarts: {len(a['restarts'])}.",
                   "", "RSS slope after warm-up (MiB per 10 min, Theil-Sen): "
-                      + ", ".join(f"{k} {_fmt(s, '+.2f')}" for k, s in slopes.items()) + ".", "",
+                      + ", ".join(f"{k} {_fmt(s, '+.2f')}" for k, s in slopes.items())
+                      + (f" (the orchestrator holds the run's ledger, one record per frame by design: about "
+                         f"{a['orchestrator_bytes_per_frame']} bytes per frame taken; it is not judged with the graph)"
+                         if a.get("orchestrator_bytes_per_frame") is not None else "") + ".", "",
                   f"Verdict: uncounted loss {'none' if v['no_uncounted_loss'] else 'YES'}; latency p95 first block "
                   f"{_fmt(v['latency_p95_first_s'])} s, last {_fmt(v['latency_p95_last_s'])} s "
                   f"({'ok' if v['latency_ok'] else 'NOT ok'}: at most +{100 * LATENCY_P95_GROWTH_MAX:.0f} %); graph RSS "
