@@ -750,7 +750,8 @@ def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, rate
     # for a keyframe trigger: was the very keyframe whose request set it off still unanswered at the kill
     trigger_outstanding = rec.event_stamp_ns is not None and rec.event_stamp_ns in outstanding
     row.details.update(injection=rec.to_dict(), restarted=restarted, other_restarts=others,
-                       recovery=recovery.to_dict() if recovery else None, keyframe_outstanding_at_kill=bool(outstanding),
+                       recovery=recovery.to_dict() if recovery else None,
+                       keyframe_outstanding_at_kill=bool(outstanding),
                        triggering_keyframe_outstanding=trigger_outstanding, domain_id=obs.domain_id)
     fired = rec.fired and rec.error is None and rec.t_s is not None
     row.observed = ("; ".join(filter(None, [

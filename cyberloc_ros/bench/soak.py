@@ -266,7 +266,8 @@ def format_markdown(result: Mapping[str, Any]) -> str:
                          if a.get("orchestrator_bytes_per_frame") is not None else "") + ".", "",
                   f"Verdict: uncounted loss {'none' if v['no_uncounted_loss'] else 'YES'}; latency p95 first block "
                   f"{_fmt(v['latency_p95_first_s'])} s, last {_fmt(v['latency_p95_last_s'])} s "
-                  f"({'ok' if v['latency_ok'] else 'NOT ok'}: at most +{100 * LATENCY_P95_GROWTH_MAX:.0f} %); graph RSS "
+                  f"({'ok' if v['latency_ok'] else 'NOT ok'}: at most +{100 * LATENCY_P95_GROWTH_MAX:.0f} %); "
+                  "graph RSS "
                   f"slope {_fmt(v['rss_slope_graph_mb_per_10min'], '+.2f')} MiB / 10 min "
                   f"({'ok' if v['rss_ok'] else 'NOT ok'}: under {RSS_SLOPE_MAX_MB_PER_10MIN:g}): "
                   f"**{'pass' if v['passed'] else 'FAIL'}**", ""]

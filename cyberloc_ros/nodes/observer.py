@@ -1,8 +1,9 @@
 """Observer node (inside ``cyberloc bench faults``): a run's graph seen from outside, for fault injection.
 
-Subscribes ``/cam0/image_rect`` (the frames entering the graph), ``/cyberloc/keyframes`` (the pnp node's requests), ``/cyberloc/keyframe_candidates``
-(their full results), ``/cyberloc/pose``, ``/cyberloc/frame_done`` (raw CDR: only the header stamp
-is read) and ``/diagnostics`` (each node's process id), and records the arrival times into a
+Subscribes ``/cam0/image_rect`` (the frames entering the graph), ``/cyberloc/keyframes`` (the pnp
+node's requests), ``/cyberloc/keyframe_candidates`` (their full results), ``/cyberloc/pose`` and
+``/cyberloc/frame_done`` (raw CDR: only the header stamp is read), and ``/diagnostics`` (each node's
+process id), and records the arrival times into a
 :class:`~cyberloc_ros.bench.timeline.RunTimeline`. `on_event(kind, stamp_ns, t_s)` is called after
 each recorded message (kind "image", "keyframe", "keyframe_result", "pose" or "done"), in the executor's
 thread, so a fault can be injected at the instant a keyframe is asked. It publishes nothing.

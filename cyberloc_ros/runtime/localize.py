@@ -29,9 +29,9 @@ from cyberloc_ros.runtime.domain import DomainChoice
 from cyberloc_ros.runtime.readiness import READY_SUBSCRIPTIONS, READY_SUBSCRIPTIONS_TRACKING
 from cyberloc_ros.tables import FRAME_DONE, IMAGE0, POSE
 
-__all__ = ["KEYFRAME_CAMERAS", "OUTPUT_TOPICS", "REPLAYED_TOPICS", "REPLAY_RELEASE", "LocalizeConfig", "LocalizeError",
-           "LocalizeResult", "RunProgress", "format_start_banner", "node_params", "ready_subscriptions",
-           "run_localization"]
+__all__ = ["KEYFRAME_CAMERAS", "OUTPUT_TOPICS", "REPLAYED_TOPICS", "REPLAY_RELEASE", "LocalizeConfig",
+           "LocalizeError", "LocalizeResult", "RunProgress", "format_start_banner", "node_params",
+           "ready_subscriptions", "run_localization"]
 
 # The run tells the replay which unacknowledged frames the graph lost (in a crashed node, once it is back).
 REPLAY_RELEASE = "/cyberloc/replay_release"
@@ -352,7 +352,6 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
-
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Header
 
@@ -360,8 +359,8 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
     from cyberloc_ros.nodes.collector import CollectorNode
     from cyberloc_ros.orchestrator import GRAPH_NODES, NodeProcess, ProcessGraph, RestartPolicy, RestartWatch
     from cyberloc_ros.runtime.readiness import unmatched_publishers, wait_ready
-    from msg_bridges import make_header
     from cyberloc_ros.runtime.resources import RssMonitor
+    from msg_bridges import make_header
 
     out = config.out
     ctx = Context()
