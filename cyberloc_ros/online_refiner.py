@@ -237,7 +237,11 @@ class OdometryScale:
     is about that of the two global poses, whatever its length, so a ratio's variance falls with
     the chord squared), once the weights sum to ``min_weight_m`` squared (e.g. one 7 m chord),
     else 1. Fixes (and their pairs) older than `max_baseline_m` of odometry chord from the newest
-    are dropped, so the estimate follows a scale error that changes along the drive.
+    are dropped, so the estimate follows a scale error that changes along the drive; beyond
+    `max_fixes` (default: the fixes of a straight `max_baseline_m`, one per `spacing_m`) the oldest
+    go too, so a drive that stays near where it was (a loop, circling a block, a looped replay)
+    keeps memory and time per fix bounded (without it: 969 fixes and 1.4 M pairs after 50 laps of a
+    22 m loop, and growing).
 
     With 1-2 cm global poses (keyframe results) one 7 m chord is good to about 0.2-0.4 %; a VIO
     0.35 % off in scale is 4 cm off 1.5 s (11 m) after the last global pose, so the estimate is
@@ -248,10 +252,15 @@ class OdometryScale:
     """
 
     def __init__(self, min_baseline_m: float = 5.0, max_baseline_m: float = 150.0, max_correction: float = 0.03,
-                 min_weight_m: float = 7.0, spacing_m: float = 1.0) -> None:
+                 min_weight_m: float = 7.0, spacing_m: float = 1.0, max_fixes: int | None = None) -> None:
         if not (0 < min_baseline_m < max_baseline_m and 0 < max_correction < 1 and min_weight_m > 0):
             raise RefineError(f"invalid odometry scale settings: baselines {min_baseline_m}-{max_baseline_m} m, "
                               f"max_correction {max_correction}, min_weight_m {min_weight_m}")
+        if max_fixes is None:
+            max_fixes = max(2, math.ceil(max_baseline_m / spacing_m) + 1)
+        if max_fixes < 2:
+            raise RefineError(f"invalid odometry scale settings: max_fixes {max_fixes}; a chord needs 2 fixes")
+        self.max_fixes = int(max_fixes)
         self.min_baseline_m, self.max_baseline_m = float(min_baseline_m), float(max_baseline_m)
         self.max_correction, self.min_weight_m, self.spacing_m = float(max_correction), float(min_weight_m), spacing_m
         self._fixes: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (id, odometry xyz, map xyz)
@@ -297,6 +306,8 @@ class OdometryScale:
                     return  # fixes are kept about a metre apart
         self._fixes.append((self._next_id, o, m))
         self._next_id += 1
+        while len(self._fixes) > self.max_fixes:  # a drive that stays near where it was: the oldest go
+            self._fixes.popleft()  # (their pairs at the next fix)
 
     def _update(self) -> None:
         r, w = self._pair_ratio, self._pair_weight

@@ -438,6 +438,26 @@ def test_odometry_scale_is_estimated_from_distant_global_poses_and_ignores_a_wro
         OdometryScale(min_baseline_m=0.0)
 
 
+def test_odometry_scale_keeps_bounded_fixes_and_pairs_on_a_drive_that_loops_and_still_estimates_the_scale():
+    from cyberloc_ros.online_refiner import OdometryScale
+
+    rng = np.random.default_rng(6)
+    lap = np.column_stack([np.linspace(0.0, 22.0, 60), np.zeros(60), np.zeros(60)])  # a 22 m loop, driven again
+    est = OdometryScale()
+    assert est.max_fixes == 151  # the 1 m-spaced fixes of a straight 150 m
+    sizes = []
+    for _ in range(40):
+        for m in lap:
+            est.add_fix(0.99 * m, m + rng.normal(0, 0.02, 3))  # the VIO is 1 % short
+        sizes.append((len(est._fixes), est.samples))
+    assert max(f for f, _ in sizes) == len(est._fixes) == 151
+    pairs = [p for _, p in sizes]
+    assert max(pairs[-10:]) <= 1.01 * max(pairs[10:20])  # bounded: no longer growing, lap after lap
+    assert abs(est.value * 0.99 - 1.0) < 0.002, est.value
+    with pytest.raises(RefineError, match="max_fixes 1"):
+        OdometryScale(max_fixes=1)
+
+
 def test_a_new_scale_estimate_rescales_the_odometry_links_still_in_the_window(monkeypatch):
     import cyberloc_ros.online_refiner as online
 
