@@ -270,12 +270,14 @@ class KeyframeController:
         return req
 
     def on_frame(self, tracked: TrackedFrame, odom_from_cam0: np.ndarray | None, tracker: "MapTracker", *,
-                 eligible: bool | None = None) -> FrameDecision:
+                 eligible: bool | None = None, odometry_expected: bool = True) -> FrameDecision:
         """One frame tracked by `tracker` (its SLAM pose `odom_from_cam0`, None without): checks, anchor, keyframe.
 
         `eligible`: whether the frame may be a keyframe (default: held, or it has odometry; at a real
         rate a late result must anchor the odometry prior, so in a drive with odometry a frame without
-        it is skipped; a caller that knows the drive has none passes True).
+        it is skipped; a caller that knows the drive has none passes True). `odometry_expected` False
+        (a drive without odometry): tracked poses are published even when ``real_time_tracked_poses``
+        is off, since the refiner then has nothing to carry the late keyframe results to later frames.
         """
         cfg = self.config
         stamp = int(tracked.stamp_ns)
@@ -306,7 +308,7 @@ class KeyframeController:
         if request is not None and self.hold:
             return FrameDecision(stamp_ns=stamp, candidates=None, request=request, tracked_ok=tracked_ok)
         out = cands
-        if not self.hold and not cfg.real_time_tracked_poses:
+        if not self.hold and not cfg.real_time_tracked_poses and odometry_expected:
             out = withhold_tracked(out)
         carried = 0
         if self._carry:

@@ -3,8 +3,9 @@
 Subscribes the query images (raw CDR: only the header and size fields are read), ``/cam0/camera_info``,
 ``/cyberloc/pose``, ``/cyberloc/frame_done`` (std_msgs/Header; ``frame_id`` = "ok" or "no_pose: <reason>")
 and ``/diagnostics`` (per-stage times as ``time_<stage>_ms_last`` values; each publisher's matched
-subscriptions as ``matched:<topic>``, which the run waits on before replaying). Images go through the
-graph entry's own :class:`~cyberloc_ros.nodes.common.ImageCheck` (then the ledger's stamp gate), so the
+subscriptions as ``matched:<topic>``, which the run waits on before replaying, and each subscription's
+matched publishers as ``subscribed:<topic>``, which it waits on before a restarted node gets frames).
+Images go through the graph entry's own :class:`~cyberloc_ros.nodes.common.ImageCheck` (then the ledger's stamp gate), so the
 ledger counts as frames what the graph takes; a refused image is a rejected frame once its camera_info
 is seen (:meth:`~cyberloc_ros.ledger.FrameLedger.malformed_image`).
 """
@@ -18,7 +19,7 @@ from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from cyberloc_ros.bagio import BagError
 from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
 from cyberloc_ros.ledger import FrameLedger
-from cyberloc_ros.nodes.common import MATCHED_PREFIX, ImageCheck
+from cyberloc_ros.nodes.common import MATCHED_PREFIX, SUBSCRIBED_PREFIX, ImageCheck
 from cyberloc_ros.tables import FRAME_DONE, IMAGE0, INFO0, POSE
 
 __all__ = ["CollectorNode"]
@@ -85,16 +86,18 @@ class CollectorNode(Node):
 
     def _on_diag(self, msg: object) -> None:
         for st in getattr(msg, "status", []):
-            self.ledger.counters(str(st.hardware_id), {kv.key: kv.value for kv in st.values
-                                                       if not kv.key.startswith(("time_", MATCHED_PREFIX))})
-            matched = {}
-            for kv in st.values:
-                if kv.key.startswith(MATCHED_PREFIX):
-                    try:
-                        matched[kv.key[len(MATCHED_PREFIX):]] = int(kv.value)
-                    except ValueError:
-                        continue
-            self.ledger.node_matched[str(st.hardware_id)] = matched
+            self.ledger.counters(str(st.hardware_id), {kv.key: kv.value for kv in st.values if not kv.key.startswith(
+                ("time_", MATCHED_PREFIX, SUBSCRIBED_PREFIX))})
+            for prefix, into in ((MATCHED_PREFIX, self.ledger.node_matched),
+                                 (SUBSCRIBED_PREFIX, self.ledger.node_subscribed)):
+                counts = {}
+                for kv in st.values:
+                    if kv.key.startswith(prefix):
+                        try:
+                            counts[kv.key[len(prefix):]] = int(kv.value)
+                        except ValueError:
+                            continue
+                into[str(st.hardware_id)] = counts
             for kv in st.values:
                 # Nodes report `time_<stage>_ms_last` (see nodes.common.Diagnostics).
                 if kv.key.startswith("time_") and kv.key.endswith("_ms_last"):

@@ -43,9 +43,10 @@ the batch pipeline drives too; ``keyframes_for_<reason>`` counts the keyframes b
   driven) since its tracks were seeded (:class:`~cyberloc_ros.tracking.TrackDrift`).
   Tracked poses are not published at a real rate unless ``publish_tracked_poses`` is true (their
   frames' rows fail, "tracked pose not published"): chained seeds slide, and the refiner does better
-  with the late keyframe results and the odometry alone. They still give the keyframes' priors, so a
-  late result seeds at most ``max_track_seeds`` tracks per map and camera (150, spread over the image;
-  the flow through the buffered images costs per track).
+  with the late keyframe results and the odometry alone; in a drive without odometry (3 frames in a
+  row without it) they are published, since the refiner then has nothing to carry the results with.
+  They still give the keyframes' priors, so a late result seeds at most ``max_track_seeds`` tracks
+  per map and camera (150, spread over the image; the flow through the buffered images costs per track).
 
 A keyframe's prior is each map's tracked pose or, when no map is tracked, the newest map pose
 carried to the frame by ``/slam/odometry`` (:class:`~cyberloc_ros.tracking.OdometryAnchor`);
@@ -489,7 +490,8 @@ class PnPNode(PipelineNode):
             return
         odom = group.items.get("odom")
         eligible = self._wait or odom is not None or not self._odom_expected
-        decision = self._control.on_frame(tracked, odom, self._tracker, eligible=eligible)
+        decision = self._control.on_frame(tracked, odom, self._tracker, eligible=eligible,
+                                          odometry_expected=self._odom_expected)
         self.diagnostics.count("tracked_poses_off_the_keyframe_odometry", len(decision.dropped))
         self.diagnostics.count("tracked_poses_drifted", len(decision.drifted))
         self.diagnostics.count("candidates_tracked", decision.tracked_ok)
