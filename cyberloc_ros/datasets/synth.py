@@ -68,6 +68,9 @@ from cyberloc_ros.datasets.synth_scene import (
 from cyberloc_ros.geometry import geodetic_from_ecef, invert_transform, quat_xyzw_from_rotmat
 
 __all__ = [
+    "BLIND_TRANSFORMS",
+    "DRIVE_VERSION",
+    "GROUND_TRUTH_DIR",
     "PRESETS",
     "SCENE_FILE",
     "Scene",
@@ -77,6 +80,7 @@ __all__ = [
     "antenna_enu",
     "cast_rays",
     "generate",
+    "ground_truth_folder",
     "hard_stretches",
     "hood_mask",
     "load_scene",
@@ -88,6 +92,8 @@ __all__ = [
 ]
 
 SCENE_FILE = "scene.json"
+GROUND_TRUTH_DIR = "ground_truth"  # <scene>/ground_truth/<recording>/: the truth of each blind query
+DRIVE_VERSION = 1  # the drive family's layout and look (the street family's is GENERATOR_VERSION)
 GNSS_HEADER = "# timestamp_ns, tran_x, tran_y, tran_z, quat_x, quat_y, quat_z, quat_w, scale, fusion_quality, v3"
 NMEA_NOISE_STD_M = {"east": 0.02, "north": 0.02, "up": 0.03}
 _TRANSFORM_ORDER = ("transform_S_AS", "TS_cam_imu", "transform_w_gpsw", "transform_gps_imu", "transform_e_gpsw")
@@ -191,10 +197,10 @@ def _write_times(scene: Scene, plan: SessionPlan, path: Path) -> None:
     _write_text(path, "\n".join(lines) + "\n")
 
 
-def _write_gnss_poses(scene: Scene, plan: SessionPlan, path: Path) -> None:
+def _write_gnss_poses(scene: Scene, plan: SessionPlan, path: Path, *, poses: bool = True) -> None:
     world_from_enu = invert_transform(plan.enu_from_world)
     lines = [GNSS_HEADER]
-    for k in plan.keyframes:
+    for k in plan.keyframes if poses else ():
         w = world_from_enu @ plan.enu_from_cam0[k]
         t = w[:3, 3] / plan.gnss_scale
         q = quat_xyzw_from_rotmat(w[:3, :3])
@@ -203,22 +209,29 @@ def _write_gnss_poses(scene: Scene, plan: SessionPlan, path: Path) -> None:
     _write_text(path, "\n".join(lines) + "\n")
 
 
-def _write_result(scene: Scene, plan: SessionPlan, path: Path) -> None:
+def _write_result(scene: Scene, plan: SessionPlan, path: Path, *, scale: float | None = None) -> None:
     traj = _vio_trajectory(scene, plan)
+    scale = plan.gnss_scale if scale is None else scale
     lines = []
     for k in plan.vio_frames:
-        t = traj[k, :3, 3] / plan.gnss_scale
+        t = traj[k, :3, 3] / scale
         q = quat_xyzw_from_rotmat(traj[k, :3, :3])
         lines.append(f"{_g15(int(plan.frame_ns[k]) / 1e9)} {_eigen_row(t)} {' '.join(_g15(float(v)) for v in q)}")
     _write_text(path, "\n".join(lines) + "\n")
 
 
-def _write_transformations(plan: SessionPlan, path: Path) -> None:
+_IDENTITY_TQ = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+# What a recording without GNSS leaves of the Transformations.txt blocks: the rig's camera-IMU
+# calibration only; the GNSS alignment blocks are identities and the GNSS scale 1.
+BLIND_TRANSFORMS = ("transform_S_AS", "transform_w_gpsw", "transform_e_gpsw")
+
+
+def _write_transformations(plan: SessionPlan, path: Path, *, blind: bool = False) -> None:
     parts = []
     for name in _TRANSFORM_ORDER:
-        t, q = plan.transforms_tq[name]
+        t, q = _IDENTITY_TQ if blind and name in BLIND_TRANSFORMS else plan.transforms_tq[name]
         parts.append(f"# {name}: translation vector, rotation quaternion\n" + ",".join(f"{v:.6f}" for v in (*t, *q)))
-    parts.append(f"# GNSS scale\n{plan.gnss_scale:.6f}")
+    parts.append(f"# GNSS scale\n{1.0 if blind else plan.gnss_scale:.6f}")
     _write_text(path, "\n\n".join(parts) + "\n\n")
 
 
@@ -355,9 +368,19 @@ def _scene_dict(scene: Scene) -> dict[str, Any]:
             "vio_drift": {"distance_m": dist, "final_position_error_m": float(err)},
             "check_enu_from_cam0_first": plan.enu_from_cam0[0].tolist(),
         })
+        if cfg.family == "drive" or plan.blind:
+            sessions[-1].update(_drive_session_dict(plan))
+    extra: dict[str, Any] = {}
+    if cfg.family == "drive":
+        extra["drive_version"] = DRIVE_VERSION
+    if cfg.family == "drive" or any(p.blind for p in scene.sessions):
+        queries = [scene.sessions[i] for i in cfg.query_indices()]
+        extra["queries"] = [p.name for p in queries]
+        extra["ground_truth"] = {p.name: ground_truth_folder(p) for p in queries if p.blind}
     return {
         "format": "cyberloc-synth-scene",
         "generator_version": GENERATOR_VERSION,
+        **extra,
         "config": {k: v for k, v in cfg.to_dict().items() if k not in ("workers", "progress")},
         "anchor": scene.anchor.to_dict(),
         "route": scene.route.to_dict(),
@@ -383,6 +406,32 @@ def _scene_dict(scene: Scene) -> dict[str, Any]:
     }
 
 
+def ground_truth_folder(plan: SessionPlan) -> str:
+    """Where (relative to the scene folder) the ground truth of a blind query is written."""
+    return f"{GROUND_TRUTH_DIR}/{plan.name}"
+
+
+def _drive_session_dict(plan: SessionPlan) -> dict[str, Any]:
+    """scene.json keys of a drive-family or blind session: speeds, frame gaps, GNSS, where its truth is."""
+    gaps = np.diff(plan.frame_ns)
+    period = int(np.min(gaps)) if len(gaps) else 0
+    out: dict[str, Any] = {
+        "blind": plan.blind,
+        "ground_truth": ground_truth_folder(plan) if plan.blind else plan.name,
+        "speed_mps": {"mean": float(np.mean(plan.speed_mps)), "min": float(np.min(plan.speed_mps)),
+                      "max": float(np.max(plan.speed_mps))},
+        "speed_profile": plan.speed_profile,
+        "duration_s": float((int(plan.frame_ns[-1]) - int(plan.frame_ns[0])) / 1e9),
+        "dropped_frames": int(np.sum(gaps > 1.5 * period)) if period else 0,
+        "keyframe_gap_frames_mean": float(np.mean(np.diff(plan.keyframes))) if len(plan.keyframes) > 1 else None,
+    }
+    if plan.sun_visible is not None:
+        out["sun"] = {"azimuth_deg": math.degrees(plan.sun_azimuth_rad),
+                      "elevation_deg": math.degrees(plan.sun_elevation_rad),
+                      "visible_frames": _ranges(plan.sun_visible)}
+    return out
+
+
 def load_scene(out_dir: Path | str) -> Scene:
     """Rebuild the exact scene geometry of a generated folder from its scene.json."""
     path = Path(out_dir) / SCENE_FILE
@@ -396,6 +445,9 @@ def load_scene(out_dir: Path | str) -> Scene:
         raise SynthError(f"{path}: format {d.get('format')!r} version {d.get('generator_version')!r}, this "
                          f"generator reads version {GENERATOR_VERSION}; regenerate the scene")
     cfg = SynthConfig.from_dict(d["config"])
+    if cfg.family == "drive" and d.get("drive_version") != DRIVE_VERSION:
+        raise SynthError(f"{path}: drive family version {d.get('drive_version')!r}, this generator writes version "
+                         f"{DRIVE_VERSION}; regenerate the scene")
     scene = build_scene(cfg, Route.from_dict(d["route"]))
     for plan, stored in zip(scene.sessions, d["sessions"]):
         same = (plan.name == stored["name"] and plan.num_frames == stored["frames"]
@@ -491,11 +543,33 @@ def _render_sessions(scene: Scene, out: Path, workers: int, progress: bool) -> N
             _WORKER.clear()
 
 
+def _write_blind_recording(scene: Scene, plan: SessionPlan, rec: Path) -> None:
+    """A query as a drive without GNSS records it: a header-only GNSSPoses.txt, no septentrio.nmea, the
+    GNSS blocks of Transformations.txt identities (scale 1, so result.txt is the metric VIO)."""
+    _write_gnss_poses(scene, plan, rec / "GNSSPoses.txt", poses=False)
+    _write_result(scene, plan, rec / "result.txt", scale=1.0)
+    _write_transformations(plan, rec / "Transformations.txt", blind=True)
+
+
+def _write_ground_truth_folder(scene: Scene, plan: SessionPlan, out: Path) -> None:
+    """The blind query's truth as a 4Seasons recording without images: times.txt, GNSSPoses.txt (keyframes),
+    Transformations.txt (the chain to ECEF), result.txt; `cyberloc convert --no-images` makes it a bag."""
+    gt = out / ground_truth_folder(plan)
+    gt.mkdir(parents=True)
+    if not (gt.parent / "calibration").is_dir():
+        write_calibration(gt.parent / "calibration")
+    _write_times(scene, plan, gt / "times.txt")
+    _write_gnss_poses(scene, plan, gt / "GNSSPoses.txt")
+    _write_result(scene, plan, gt / "result.txt")
+    _write_transformations(plan, gt / "Transformations.txt")
+
+
 def _prepare_out(out: Path, overwrite: bool) -> None:
     """Create `out`, or clear what a previous run wrote there (only with `overwrite`)."""
     if out.exists() and not out.is_dir():
         raise SynthError(f"--out {out} is a file; give a folder")
-    ours = [p for p in out.glob("recording_*") if p.is_dir()] + [out / "calibration", out / SCENE_FILE]
+    ours = [p for p in out.glob("recording_*") if p.is_dir()] + [out / "calibration", out / SCENE_FILE,
+                                                                  out / GROUND_TRUTH_DIR]
     present = [p for p in ours if p.exists()]
     if present and not overwrite:
         raise SynthError(f"--out {out} already holds a scene ({present[0].name}); pass --overwrite or another folder")
@@ -515,6 +589,10 @@ def generate(config: SynthConfig, out_dir: Path | str, *, overwrite: bool = Fals
         rec = out / plan.name
         rec.mkdir()
         _write_times(scene, plan, rec / "times.txt")
+        if plan.blind:
+            _write_blind_recording(scene, plan, rec)
+            _write_ground_truth_folder(scene, plan, out)
+            continue
         _write_gnss_poses(scene, plan, rec / "GNSSPoses.txt")
         _write_result(scene, plan, rec / "result.txt")
         _write_transformations(plan, rec / "Transformations.txt")

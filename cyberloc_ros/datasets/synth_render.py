@@ -28,6 +28,7 @@ TEXEL_M = 0.03
 CAR_TEXEL_M = 0.02
 FACADE_TEX_HEIGHT_M = 20.0
 _R_LOOK, _R_BUILDING, _R_GROUND, _R_CARTEX, _R_SKY, _R_NOISE = 101, 102, 103, 104, 105, 106
+_R_DRIVE_LOOK, _R_DRIVE_GROUND, _R_WEATHER, _R_AE = 107, 108, 109, 110
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,6 +51,19 @@ class Lighting:
     emission: float = 1.0
     snow: bool = False
     flakes: int = 0
+    vignette: float = 0.22
+    # Weather and camera effects of the drive family's conditions (off in the street family's five).
+    fog_visibility_m: float = 0.0  # distance at which fog leaves 1/e of a surface's contrast (0: clear air)
+    fog_airlight: float = 0.0      # radiance of the fog itself (what a distant surface fades to)
+    wet: float = 0.0               # road wetness: darker asphalt that mirrors the street (0..1)
+    rain_streaks: int = 0          # falling drops caught in one exposure
+    droplets_per_s: float = 0.0    # drops landing on the windscreen in front of each camera
+    snowfall: int = 0              # flakes between the camera and ~12 m, streaked by the car's speed
+    sun_flare: float = 0.0         # veiling glare at a low sun standing in the open sky (grey levels)
+    bloom: float = 0.0             # halo around light sources
+    oncoming_per_10s: float = 0.0  # oncoming cars whose headlights shine into the camera
+    column_noise: float = 0.0      # fixed pattern: a grey-level offset per sensor column
+    row_noise: float = 0.0         # per-frame offset per row (read-out banding)
 
 
 LIGHTING: dict[str, Lighting] = {
@@ -65,6 +79,21 @@ LIGHTING: dict[str, Lighting] = {
                       emission=0.5),
     "snow": Lighting(ambient=0.9, sky_horizon=226, sky_zenith=212, clouds=8, gain=0.95, read_noise=1.3,
                      shot_noise=0.08, exposure_ms=0.9, snow=True, flakes=160),
+    # The drive family's conditions.
+    "low-sun": Lighting(ambient=0.36, sun=1.0, sky_horizon=205, sky_zenith=140, clouds=22, gain=1.15,
+                        read_noise=1.2, shot_noise=0.07, exposure_ms=0.3, vignette=0.32, sun_flare=1600.0),
+    "rain": Lighting(ambient=0.6, sky_horizon=178, sky_zenith=150, clouds=16, gain=1.3, read_noise=2.0,
+                     shot_noise=0.12, exposure_ms=3.0, vignette=0.3, fog_visibility_m=450.0, fog_airlight=150.0,
+                     wet=0.9, rain_streaks=90, droplets_per_s=28.0),
+    "fog": Lighting(ambient=0.86, sky_horizon=214, sky_zenith=206, clouds=4, gain=1.05, read_noise=1.4,
+                    shot_noise=0.09, exposure_ms=2.2, vignette=0.28, fog_visibility_m=120.0, fog_airlight=200.0),
+    "winter": Lighting(ambient=0.86, sky_horizon=222, sky_zenith=208, clouds=8, gain=0.95, read_noise=1.6,
+                       shot_noise=0.09, exposure_ms=1.2, snow=True, vignette=0.3, fog_visibility_m=240.0,
+                       fog_airlight=212.0, snowfall=420),
+    "night-traffic": Lighting(ambient=0.03, sky_horizon=14, sky_zenith=4, clouds=3, lit_windows=0.35, lamps=0.42,
+                              headlights=1.7, gain=1.6, gamma=1.3, read_noise=4.5, shot_noise=0.45,
+                              exposure_ms=16.0, emission=0.55, vignette=0.38, bloom=0.5, oncoming_per_10s=3.0,
+                              column_noise=2.5, row_noise=1.5),
 }
 
 
@@ -352,14 +381,19 @@ def _building(cv: _Canvas, x0: float, x1: float, height: float, layout: np.rando
     # Drainpipe at the building's left edge.
     cv.fill(x0 + 0.05, 0.0, x0 + 0.16, top, look.uniform(40, 110))
     if light.snow:
-        v = cv.view(x0, 0.0, x1, 0.9)
-        if v.size:
-            h = v.shape[0]
-            edge = (0.35 + 0.2 * _noise((1, v.shape[1]), 20.0, sess)[0]) / cv.texel
-            rows = (h - np.arange(h))[:, None]
-            snow = rows < edge[None, :]
-            v[...] = np.where(snow, 228.0 + 6.0 * sess.standard_normal(v.shape).astype(np.float32), v)
+        _plinth_snow(cv, x0, x1, sess)
         cv.fill(x0, top - 0.35, x1, top - 0.25, 236.0)
+
+
+def _plinth_snow(cv: _Canvas, x0: float, x1: float, sess: np.random.Generator) -> None:
+    """Snow piled against the foot of a wall, 0.15-0.55 m high with a wavy edge."""
+    v = cv.view(x0, 0.0, x1, 0.9)
+    if v.size:
+        h = v.shape[0]
+        edge = (0.35 + 0.2 * _noise((1, v.shape[1]), 20.0, sess)[0]) / cv.texel
+        rows = (h - np.arange(h))[:, None]
+        snow = rows < edge[None, :]
+        v[...] = np.where(snow, 228.0 + 6.0 * sess.standard_normal(v.shape).astype(np.float32), v)
 
 
 def _construction(cv: _Canvas, x0: float, x1: float, rng: np.random.Generator) -> None:
@@ -480,13 +514,28 @@ def _wall_texture(scene: Scene, plan: SessionPlan, light: Lighting, end: int) ->
 # ----------------------------------------------------------------------------- ground
 
 
-def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture:
-    """Radiance texture of the street surface (columns: s, rows: l from the left facade)."""
-    route, cfg = scene.route, scene.config
+@dataclass
+class _Street:
+    """The street surface being built: the albedo image and its coordinates (rows l, columns s)."""
+
+    img: np.ndarray
+    l: np.ndarray      # (h, 1) lateral offset of each row (m)
+    s: np.ndarray      # (1, w) arc length of each column (m)
+    road: np.ndarray   # (h, 1) bool: the carriageway
+    paver: np.ndarray  # (h, w) the sidewalk's paving
+    wl: float
+    wr: float
+
+    def px(self, sv: float, lv: float) -> tuple[int, int]:
+        """Texel (column, row) of route coordinates (s, l)."""
+        return int(round(sv / TEXEL_M)), int(round((self.wl - lv) / TEXEL_M))
+
+
+def _street_surface(route: sc.Route, rng: np.random.Generator) -> _Street:
+    """Asphalt, sidewalk pavers, curbs and gutters."""
     wl, wr = route.half_width_left_m, route.half_width_right_m
     h = int(math.ceil((wl + wr) / TEXEL_M)) + 2
     w = int(math.ceil((route.length_m + 1.0) / TEXEL_M))
-    rng = rng_stream(cfg.seed, _R_GROUND)
     l = (wl - (np.arange(h) + 0.5) * TEXEL_M).astype(np.float32)[:, None]
     s = ((np.arange(w) + 0.5) * TEXEL_M).astype(np.float32)[None, :]
     al = np.abs(l)
@@ -505,12 +554,12 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
     tex = np.where(curb, 165.0 + 10.0 * np.sin(s * 6.0) + rng.normal(0, 5, (h, w)).astype(np.float32), tex)
     gutter = (al >= sc.ROAD_HALF_M - 0.3) & (al < sc.ROAD_HALF_M)
     tex = np.where(gutter, tex * 0.85, tex)
-    img = tex.astype(np.float32)
+    return _Street(img=tex.astype(np.float32), l=l, s=s, road=road, paver=paver, wl=wl, wr=wr)
 
-    def px(sv: float, lv: float) -> tuple[int, int]:
-        return int(round(sv / TEXEL_M)), int(round((wl - lv) / TEXEL_M))
 
-    # Patches, cracks and manholes.
+def _street_wear(st: _Street, route: sc.Route, rng: np.random.Generator) -> None:
+    """Patches, cracks and manholes."""
+    img, px = st.img, st.px
     for _ in range(int(route.length_m / 12)):
         s0, l0 = rng.uniform(0, route.length_m), rng.uniform(-sc.ROAD_HALF_M, sc.ROAD_HALF_M)
         p0 = px(s0, l0)
@@ -527,7 +576,11 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
         cv2.circle(img, c, int(0.32 / TEXEL_M), 110.0, 2, cv2.LINE_AA)
         for k in range(-3, 4):
             cv2.line(img, (c[0] - 9, c[1] + 3 * k), (c[0] + 9, c[1] + 3 * k), 95.0, 1)
-    # Lane markings: centre dashes (3 m / 6 m), edge lines, zebra crossings with stop lines.
+
+
+def _street_markings(st: _Street, route: sc.Route, rng: np.random.Generator) -> None:
+    """Lane markings: centre dashes (3 m / 6 m), edge lines, zebra crossings with stop lines."""
+    img, px, w = st.img, st.px, st.img.shape[1]
     paint = 205.0
     wear = lambda shape: 1.0 - 0.25 * np.clip(_noise(shape, 8.0, rng), 0, 2)  # noqa: E731
     lw = int(round(0.12 / TEXEL_M))
@@ -545,42 +598,51 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
             cv2.rectangle(img, p0, p1, paint, -1)
         stop0, stop1 = px(s0 - 1.5, 0.0), px(s0 - 1.0, -sc.LANE_EDGE_M)
         cv2.rectangle(img, stop0, stop1, paint, -1)
-    # Parked cars' contact shadows move with the cars (per session).
+
+
+def _car_occlusion(st: _Street, route: sc.Route, plan: SessionPlan) -> np.ndarray:
+    """Parked cars' contact shadows (they move with the cars, per session)."""
     objs = plan.objects
-    occlusion = np.ones((h, w), np.float32)
+    occlusion = np.ones(st.img.shape, np.float32)
     if objs.num_boxes:
         cs, cl = route.locate(objs.box_center)
         for s_c, l_c, a, b in zip(cs, cl, objs.box_half_length, objs.box_half_width):
-            p0, p1 = px(s_c - a - 0.1, l_c + b + 0.1), px(s_c + a + 0.1, l_c - b - 0.1)
+            p0, p1 = st.px(s_c - a - 0.1, l_c + b + 0.1), st.px(s_c + a + 0.1, l_c - b - 0.1)
             cv2.rectangle(occlusion, p0, p1, 0.35, -1)
         occlusion = cv2.GaussianBlur(occlusion, (0, 0), 0.25 / TEXEL_M)
-    srng = rng_stream(cfg.seed, _R_GROUND, 1000 + plan.index)
-    if plan.hard_stretch_s_m is not None:  # road works: fresh asphalt, temporary markings
-        c0, c1 = px(plan.hard_stretch_s_m[0], 0)[0], px(plan.hard_stretch_s_m[1], 0)[0]
-        sub = img[:, c0:c1]
-        fresh = 48.0 + 5.0 * _noise(sub.shape, 30.0, srng) + srng.normal(0, 7.0, sub.shape).astype(np.float32)
-        sub[...] = np.where(road[:, :1], fresh, sub)
-        for s0 in np.arange(plan.hard_stretch_s_m[0], plan.hard_stretch_s_m[1], 4.0):
-            p0, p1 = px(s0, srng.uniform(-1.0, 1.0)), px(s0 + 2.0, srng.uniform(-1.0, 1.0) - 0.15)
-            cv2.rectangle(img, p0, p1, 230.0, -1)
-    if light.snow:
-        snow = 218.0 + 7.0 * _noise((h, w), 30.0, srng) + srng.normal(0, 4.0, (h, w)).astype(np.float32)
-        tracks = np.zeros((h, w), np.float32)
-        for lane in (sc.RIGHT_LANE_L_M, -sc.RIGHT_LANE_L_M):
-            wobble = 0.15 * _noise((1, w), 300.0, srng)[0]
-            for off in (-0.8, 0.8):
-                d = np.abs(l - (lane + off + wobble[None, :]))
-                tracks = np.maximum(tracks, np.clip(1.0 - d / 0.22, 0, 1))
-        tracks *= np.clip(0.7 + 0.3 * _noise((h, w), 25.0, srng), 0, 1)
-        slush = 0.65 * img + 45.0
-        img = (snow * (1 - tracks) + slush * tracks).astype(np.float32)
-        side = al > sc.ROAD_HALF_M + 0.15
-        path = side & (np.abs(al - (sc.ROAD_HALF_M + 0.15 + wl) / 2) < 0.45)
-        img = np.where(path, 0.5 * img + 0.5 * (paver * 0.8 + 30), img)
-        for _ in range(int(route.length_m * 3)):
-            c = px(srng.uniform(0, route.length_m), srng.uniform(sc.ROAD_HALF_M, wl) * srng.choice([-1, 1]))
-            cv2.ellipse(img, c, (4, 2), float(srng.uniform(0, 180)), 0, 360, 185.0, -1)
-    # Static light: ambient, sun with the buildings' shadows, lamp pools.
+    return occlusion
+
+
+def _street_snow(st: _Street, route: sc.Route, srng: np.random.Generator) -> None:
+    """Snow cover with slushy wheel tracks in both lanes, a trodden path and footprints on the sidewalks."""
+    img, px, l, wl = st.img, st.px, st.l, st.wl
+    h, w = img.shape
+    al = np.abs(l)
+    snow = 218.0 + 7.0 * _noise((h, w), 30.0, srng) + srng.normal(0, 4.0, (h, w)).astype(np.float32)
+    tracks = np.zeros((h, w), np.float32)
+    for lane in (sc.RIGHT_LANE_L_M, -sc.RIGHT_LANE_L_M):
+        wobble = 0.15 * _noise((1, w), 300.0, srng)[0]
+        for off in (-0.8, 0.8):
+            d = np.abs(l - (lane + off + wobble[None, :]))
+            tracks = np.maximum(tracks, np.clip(1.0 - d / 0.22, 0, 1))
+    tracks *= np.clip(0.7 + 0.3 * _noise((h, w), 25.0, srng), 0, 1)
+    slush = 0.65 * img + 45.0
+    img = (snow * (1 - tracks) + slush * tracks).astype(np.float32)
+    side = al > sc.ROAD_HALF_M + 0.15
+    path = side & (np.abs(al - (sc.ROAD_HALF_M + 0.15 + wl) / 2) < 0.45)
+    img = np.where(path, 0.5 * img + 0.5 * (st.paver * 0.8 + 30), img)
+    for _ in range(int(route.length_m * 3)):
+        c = px(srng.uniform(0, route.length_m), srng.uniform(sc.ROAD_HALF_M, wl) * srng.choice([-1, 1]))
+        cv2.ellipse(img, c, (4, 2), float(srng.uniform(0, 180)), 0, 360, 185.0, -1)
+    st.img = img
+
+
+def _street_light(st: _Street, scene: Scene, plan: SessionPlan, light: Lighting,
+                  occlusion: np.ndarray) -> Texture:
+    """Static light on the street: ambient, sun with the buildings' shadows, lamp pools; the radiance texture."""
+    route = scene.route
+    wl, wr = st.wl, st.wr
+    h, w = st.img.shape
     step = 8
     s_c = (np.arange(0, w, step) + 0.5) * TEXEL_M
     l_c = wl - (np.arange(0, h, step) + 0.5) * TEXEL_M
@@ -604,7 +666,30 @@ def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture
             r2 = (s_c[None, :] - s_k) ** 2 + (l_c[:, None] - l_k * 0.7) ** 2
             illum += light.lamps * 1.6 * np.exp(-r2 / (2 * 4.5 ** 2))
     illum = cv2.resize(illum, (w, h), interpolation=cv2.INTER_LINEAR) * occlusion
-    return Texture(np.clip(img, 0, 255) * illum, TEXEL_M)
+    return Texture(np.clip(st.img, 0, 255) * illum, TEXEL_M)
+
+
+def _ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture:
+    """Radiance texture of the street surface (columns: s, rows: l from the left facade)."""
+    route, cfg = scene.route, scene.config
+    rng = rng_stream(cfg.seed, _R_GROUND)
+    st = _street_surface(route, rng)
+    _street_wear(st, route, rng)
+    _street_markings(st, route, rng)
+    occlusion = _car_occlusion(st, route, plan)
+    srng = rng_stream(cfg.seed, _R_GROUND, 1000 + plan.index)
+    if plan.hard_stretch_s_m is not None:  # road works: fresh asphalt, temporary markings
+        img, px = st.img, st.px
+        c0, c1 = px(plan.hard_stretch_s_m[0], 0)[0], px(plan.hard_stretch_s_m[1], 0)[0]
+        sub = img[:, c0:c1]
+        fresh = 48.0 + 5.0 * _noise(sub.shape, 30.0, srng) + srng.normal(0, 7.0, sub.shape).astype(np.float32)
+        sub[...] = np.where(st.road[:, :1], fresh, sub)
+        for s0 in np.arange(plan.hard_stretch_s_m[0], plan.hard_stretch_s_m[1], 4.0):
+            p0, p1 = px(s0, srng.uniform(-1.0, 1.0)), px(s0 + 2.0, srng.uniform(-1.0, 1.0) - 0.15)
+            cv2.rectangle(img, p0, p1, 230.0, -1)
+    if light.snow:
+        _street_snow(st, route, srng)
+    return _street_light(st, scene, plan, light, occlusion)
 
 
 # ----------------------------------------------------------------------------- cars and sky
@@ -802,6 +887,409 @@ def _sky_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture:
     return Texture(img, 1.0, levels=1)
 
 
+# ----------------------------------------------------------------------------- drive family: facades
+
+
+def _brick_wall(cv: _Canvas, rng: np.random.Generator, base: float, x0: float, x1: float, z0: float, z1: float,
+                bond: int) -> None:
+    """Brick in running (0), Flemish (1) or English (2) bond: 65 mm courses, a shade per brick, light mortar."""
+    v = cv.view(x0, z0, x1, z1)
+    if not v.size:
+        return
+    h, w = v.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32) * cv.texel
+    course = 0.075
+    row = np.floor(yy / course)
+    if bond == 1:  # stretcher (0.24 m) and header (0.115 m) alternate in every course
+        xs = xx + 0.18 * (row % 2)
+        xm = xs % 0.36
+        col = np.floor(xs / 0.36) * 2 + (xm >= 0.24)
+        joint_x = (xm < 0.012) | ((xm >= 0.24) & (xm < 0.252))
+    elif bond == 2:  # a course of stretchers, a course of headers
+        length = np.where(row % 2 == 0, 0.24, 0.12)
+        xs = xx + 0.06 * (row % 2)
+        col = np.floor(xs / length)
+        joint_x = (xs % length) < 0.012
+    else:
+        xs = xx + 0.12 * (row % 2)
+        col = np.floor(xs / 0.24)
+        joint_x = (xs % 0.24) < 0.012
+    jitter = ((np.sin(row * 12.9898 + col * 78.233) * 43758.5453) % 1.0 - 0.5) * rng.uniform(30.0, 60.0)
+    mortar = ((yy % course) < 0.012) | joint_x
+    tex = base + jitter + 6.0 * _noise((h, w), 40.0, rng) + 3.0 * _noise((h, w), 4.0, rng)
+    v[...] = np.where(mortar, base + rng.uniform(35.0, 70.0), tex) + rng.normal(0.0, 3.0, (h, w)).astype(np.float32)
+
+
+def _brick_building(cv: _Canvas, x0: float, x1: float, height: float, layout: np.random.Generator,
+                    look: np.random.Generator, ground: np.random.Generator, sess: np.random.Generator,
+                    light: Lighting) -> None:
+    """A brick block: one of three bonds, white or dark frames, soldier-course lintels, shop or doors below."""
+    top = min(height, cv.top)
+    base = look.uniform(55.0, 125.0)
+    _brick_wall(cv, look, base, x0, x1, 0.0, top, int(layout.integers(3)))
+    cv.fill(x0, top, x1, cv.top, base * 0.9)
+    cv.fill(x0, top - 0.3, x1, top, base + 60.0)  # coping
+    g = layout.uniform(3.4, 4.2)
+    floor_h = layout.uniform(3.0, 3.5)
+    bay = layout.uniform(2.0, 3.0)
+    n_bays = max(1, int((x1 - x0 - 0.6) / bay))
+    margin = (x1 - x0 - n_bays * bay) / 2
+    ww = layout.uniform(0.85, min(1.3, bay - 0.5))
+    wh = layout.uniform(1.4, min(1.9, floor_h - 0.9))
+    frame_val = float(look.choice([look.uniform(200, 240), look.uniform(40, 80)]))
+    style = int(layout.integers(4))
+    for i in range(max(1, int((top - g - 0.7) / floor_h))):
+        zw = g + i * floor_h + 0.8
+        if zw + wh > top - 0.5:
+            break
+        for b in range(n_bays):
+            wx = x0 + margin + b * bay + (bay - ww) / 2
+            _window(cv, look, sess, wx, zw, ww, wh, frame_val, style, light.lit_windows, light.snow, False)
+            cv.fill(wx - 0.12, zw + wh + 0.07, wx + ww + 0.12, zw + wh + 0.3, base - 30.0)  # soldier course
+    if ground.random() < 0.5:
+        _shop_front(cv, ground, sess, x0, x1, g, light.lit_windows)
+    else:
+        for b in range(n_bays):
+            bx = x0 + margin + b * bay
+            if ground.random() < 0.3:
+                cv.fill(bx + bay / 2 - 0.55, 0.0, bx + bay / 2 + 0.55, 2.4, ground.uniform(25, 90))
+            else:
+                _window(cv, look, sess, bx + (bay - ww) / 2, 1.0, ww, min(wh, g - 1.5), frame_val, style,
+                        light.lit_windows, light.snow, False)
+    if light.snow:
+        _plinth_snow(cv, x0, x1, sess)
+
+
+def _glass_building(cv: _Canvas, gloss: np.ndarray, x0: float, x1: float, height: float,
+                    layout: np.random.Generator, look: np.random.Generator, ground: np.random.Generator,
+                    sess: np.random.Generator, light: Lighting) -> None:
+    """A glass curtain wall: a regular grid of panels and mullions, floor spandrels, a lobby; `gloss` gets
+    the reflectance (glass mirrors the street, see _glass_reflections), office lights at night."""
+    top = min(height, cv.top)
+    panel = layout.uniform(1.3, 1.9)
+    floor_h = layout.uniform(3.3, 4.0)
+    lobby = layout.uniform(3.8, 5.0)
+    spandrel = layout.uniform(0.6, 1.1)
+    glass_spandrel = layout.random() < 0.5
+    mull = layout.uniform(0.05, 0.1)
+    mull_val = look.uniform(60.0, 160.0)
+    tint = look.uniform(25.0, 60.0)
+    r0, r1, c0, c1 = cv.r(top), cv.r(0.0), cv.c(x0), cv.c(x1)
+    v, gv = cv.albedo[r0:r1, c0:c1], gloss[r0:r1, c0:c1]
+    h, w = v.shape
+    if not v.size:
+        return
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32) * cv.texel
+    zz = top - yy
+    pcol = np.floor(xx / panel)
+    floor = np.floor(np.maximum(zz - lobby, 0.0) / floor_h)
+    panel_shade = ((np.sin(pcol * 3.7 + floor * 11.1) * 9137.77) % 1.0 - 0.5) * 16.0
+    v[...] = tint + panel_shade + 10.0 * (1.0 - (zz - lobby - floor * floor_h) / floor_h)
+    gv[...] = 0.85
+    in_band = (zz > lobby) & (((zz - lobby) % floor_h) < spandrel)
+    v[...] = np.where(in_band, look.uniform(40.0, 200.0) if not glass_spandrel else tint * 0.7, v)
+    gv[...] = np.where(in_band, 0.4 if glass_spandrel else 0.05, gv)
+    frame = ((xx % panel) < mull) | (np.abs(((zz - lobby) % floor_h) - spandrel) < 0.5 * mull)
+    v[...] = np.where(frame, mull_val, v)
+    gv[...] = np.where(frame, 0.05, gv)
+    # Blinds behind some panels (per session), lit offices at night.
+    n_floors = max(1, int((top - lobby) / floor_h) + 1)
+    n_cols = max(1, int(w * cv.texel / panel) + 1)
+    blinds = sess.random((n_floors, n_cols)) < 0.25
+    lit = sess.random((n_floors, n_cols)) < light.lit_windows
+    fi, ci = np.clip(floor.astype(np.int64), 0, n_floors - 1), np.clip(pcol.astype(np.int64), 0, n_cols - 1)
+    glass = ~frame & ~in_band & (zz > lobby)
+    down = glass & blinds[fi, ci] & (((zz - lobby) % floor_h) > floor_h * sess.uniform(0.3, 0.8))
+    v[...] = np.where(down, 110.0 + 20.0 * ((yy / 0.04).astype(np.int64) % 2), v)
+    gv[...] = np.where(down, 0.45, gv)
+    if light.lit_windows > 0:
+        e = cv.emission[r0:r1, c0:c1]
+        e[...] = np.where(glass & lit[fi, ci], sess.uniform(110.0, 190.0), e)
+    # Lobby: tall glass, entrance doors, the company's name.
+    cv.fill(x0, lobby - 0.35, x1, lobby, mull_val * 0.8)
+    door = ground.uniform(x0 + 1.0, max(x0 + 1.1, x1 - 3.5))
+    cv.fill(door, 0.0, door + 2.4, 2.6, 35.0)
+    cv.fill(door + 1.18, 0.0, door + 1.22, 2.6, mull_val)
+    word = _SHOP_WORDS[int(ground.integers(len(_SHOP_WORDS)))] + " " + str(int(ground.integers(1, 40)))
+    cv.text(word, door + 2.6, lobby - 1.0, min(x1 - 0.2, door + 9.0), lobby - 0.4, 235.0, ground,
+            emission=150.0 if light.lit_windows > 0 else 0.0)
+    cv.fill(x0, top - 0.6, x1, top, mull_val * 0.7 + 40.0)  # parapet
+    g = gloss[cv.r(top):cv.r(top - 0.6), c0:c1]
+    g[...] = 0.0
+    cv.fill(x0, top, x1, cv.top, mull_val * 0.7)
+    if light.snow:
+        _plinth_snow(cv, x0, x1, sess)
+        gloss[cv.r(0.9):r1, c0:c1] *= 0.3
+
+
+def _plaster_building(cv: _Canvas, x0: float, x1: float, height: float, layout: np.random.Generator,
+                      look: np.random.Generator, ground: np.random.Generator, sess: np.random.Generator,
+                      light: Lighting) -> None:
+    """Smooth plaster, few windows far apart in deep reveals, garage doors or a mural: little texture."""
+    top = min(height, cv.top)
+    base = look.uniform(150.0, 225.0)
+    v = cv.view(x0, 0.0, x1, top)
+    if not v.size:
+        return
+    h, w = v.shape
+    stain = np.clip(1.0 - (np.arange(h)[::-1] * cv.texel) / 1.2, 0.0, 1.0)[:, None]
+    v[...] = base + 4.0 * _noise((h, w), 60.0, look) + _rng_noise(look, (h, w), 1.5) - 18.0 * stain
+    cv.fill(x0, top, x1, cv.top, base * 0.85)
+    cv.fill(x0, top - 0.25, x1, top, base - 35.0)
+    floor_h = layout.uniform(2.9, 3.3)
+    bay = layout.uniform(3.5, 5.0)
+    n_bays = max(1, int((x1 - x0 - 0.6) / bay))
+    margin = (x1 - x0 - n_bays * bay) / 2
+    ww, wh = layout.uniform(1.0, 1.4), layout.uniform(1.3, 1.6)
+    shutters = layout.random() < 0.4
+    frame_val = float(look.uniform(180, 240))
+    for i in range(max(1, int((top - 3.2) / floor_h))):
+        zw = 3.2 + i * floor_h + 0.8
+        if zw + wh > top - 0.4:
+            break
+        for b in range(n_bays):
+            wx = x0 + margin + b * bay + (bay - ww) / 2
+            cv.fill(wx - 0.12, zw - 0.12, wx + ww + 0.12, zw + wh + 0.12, base - 45.0)  # reveal
+            _window(cv, look, sess, wx, zw, ww, wh, frame_val, 1, light.lit_windows, light.snow, shutters)
+    for b in range(n_bays):
+        bx = x0 + margin + b * bay
+        if ground.random() < 0.45:  # a garage door: horizontal ribs
+            g = cv.view(bx + 0.4, 0.0, bx + bay - 0.4, 2.3)
+            if g.size:
+                g[...] = ground.uniform(70, 190) + 18.0 * ((np.arange(g.shape[0]) // 4) % 2)[:, None]
+        else:
+            cv.fill(bx + bay / 2 - 0.5, 0.0, bx + bay / 2 + 0.5, 2.3, ground.uniform(30, 110))
+    if ground.random() < 0.2:  # a painted mural
+        _poster(cv, ground, x0 + 0.3, 0.6, min(6.0, x1 - x0 - 0.6), min(4.0, top - 1.0))
+    if light.snow:
+        _plinth_snow(cv, x0, x1, sess)
+
+
+def _rng_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> np.ndarray:
+    """Per-texel N(0, sigma) noise as float32."""
+    return rng.normal(0.0, sigma, shape).astype(np.float32)
+
+
+def _hedge(cv: _Canvas, x0: float, x1: float, height: float, look: np.random.Generator,
+           sess: np.random.Generator, light: Lighting) -> None:
+    """A clipped hedge: leaves at three scales, dark gaps, its foot in shadow; snow on top in winter."""
+    top = min(height, cv.top)
+    cv.fill(x0, top, x1, cv.top, 70.0)  # never seen (the sky is above a hedge); keeps coarse levels dark
+    v = cv.view(x0, 0.0, x1, top)
+    if not v.size:
+        return
+    h, w = v.shape
+    fine, mid, coarse = _noise((h, w), 2.5, look), _noise((h, w), 8.0, look), _noise((h, w), 40.0, look)
+    leaf = 62.0 + 20.0 * mid + 12.0 * coarse + 26.0 * np.clip(fine, 0.0, 2.0) - 30.0 * (fine < -1.0)
+    foot = np.clip((np.arange(h)[::-1] * cv.texel) / 0.5, 0.35, 1.0)[:, None]
+    v[...] = leaf * foot
+    if light.snow:
+        cap = cv.view(x0, top - 0.14, x1, top)
+        if cap.size:
+            cap[...] = 225.0 + 8.0 * _noise(cap.shape, 6.0, sess)
+        speck = sess.random((h, w)) < 0.04
+        v[...] = np.where(speck, 215.0, v)
+
+
+def _low_wall(cv: _Canvas, x0: float, x1: float, height: float, look: np.random.Generator,
+              ground: np.random.Generator, sess: np.random.Generator, light: Lighting) -> None:
+    """A low concrete or stone wall in front of an open lot: a coping stone, posts, graffiti."""
+    top = min(height, cv.top)
+    cv.fill(x0, top, x1, cv.top, 120.0)
+    _wall(cv, look, int(look.choice([2, 3])), look.uniform(110.0, 180.0), x0, x1, 0.0, top)
+    cv.fill(x0, top - 0.08, x1, top, look.uniform(170.0, 220.0))
+    for px_ in np.arange(x0 + look.uniform(0.5, 2.5), x1, look.uniform(2.5, 5.0)):
+        cv.fill(px_, 0.0, px_ + 0.12, top, look.uniform(60.0, 120.0))
+    v = cv.view(x0, 0.0, x1, top)
+    if ground.random() < 0.5 and v.size > 500:
+        for _ in range(int(ground.integers(2, 6))):
+            pts = np.stack([ground.uniform(0, v.shape[1], 6), ground.uniform(0, v.shape[0], 6)], 1).astype(np.int32)
+            cv2.polylines(v, [pts], False, float(ground.uniform(0, 255)), int(ground.integers(2, 5)), cv2.LINE_AA)
+    if light.snow:
+        cap = cv.view(x0, top - 0.1, x1, top)
+        if cap.size:
+            cap[...] = 230.0
+        _plinth_snow(cv, x0, x1, sess)
+
+
+def _drive_facade_texture(scene: Scene, plan: SessionPlan, light: Lighting, side: int) -> tuple[Texture, Texture | None]:
+    """Radiance and glass reflectance textures of one facade side of the drive family (columns s, rows height)."""
+    route, cfg = scene.route, scene.config
+    cv = _Canvas(route.length_m + 1.0, FACADE_TEX_HEIGHT_M, TEXEL_M)
+    gloss = np.zeros_like(cv.albedo)
+    starts, heights, kinds = scene.building_s0[side], scene.building_height[side], scene.building_kind[side]
+    ends = np.append(starts[1:], route.length_m + 30.0)
+    sess_seed = (cfg.seed, _R_LOOK, plan.index, side)
+    for b, (a, e, hgt, kind) in enumerate(zip(starts, ends, heights, kinds)):
+        a0, e0 = max(a, 0.0), min(e, route.length_m + 1.0)
+        if e0 <= a0:
+            continue
+        sub = _Canvas(e - a, FACADE_TEX_HEIGHT_M, TEXEL_M)
+        sub_gloss = np.zeros_like(sub.albedo)
+        key = (cfg.seed, _R_BUILDING, side, b)
+        change = rng_stream(*sess_seed, b, 0).random(2)
+        look = rng_stream(*key, 1, plan.index) if change[0] < 0.06 else rng_stream(*key, 1)
+        gseed = rng_stream(*key, 2, plan.index) if change[1] < 0.22 else rng_stream(*key, 2)
+        layout, sess = rng_stream(*key, 0), rng_stream(*sess_seed, b, 1)
+        length = e - a
+        if kind == sc.BLOCK_BRICK:
+            _brick_building(sub, 0.0, length, float(hgt), layout, look, gseed, sess, light)
+        elif kind == sc.BLOCK_GLASS:
+            _glass_building(sub, sub_gloss, 0.0, length, float(hgt), layout, look, gseed, sess, light)
+        elif kind == sc.BLOCK_PLASTER:
+            _plaster_building(sub, 0.0, length, float(hgt), layout, look, gseed, sess, light)
+        elif kind == sc.BLOCK_HEDGE:
+            _hedge(sub, 0.0, length, float(hgt), look, sess, light)
+        elif kind == sc.BLOCK_OPEN:
+            _low_wall(sub, 0.0, length, float(hgt), look, gseed, sess, light)
+        else:
+            _building(sub, 0.0, length, float(hgt), layout, look, gseed, sess, light)
+        alb, emi, glo = sub.albedo, sub.emission, sub_gloss
+        if side == 1:  # the right facade is seen with s decreasing to the right: mirror so text reads
+            alb, emi, glo = alb[:, ::-1], emi[:, ::-1], glo[:, ::-1]
+        c_from = cv.c(a0)
+        k0 = int(round((a0 - a) / TEXEL_M))
+        n = min(cv.w - c_from, alb.shape[1] - k0)
+        cv.albedo[:, c_from:c_from + n] = alb[:, k0:k0 + n]
+        cv.emission[:, c_from:c_from + n] = emi[:, k0:k0 + n]
+        gloss[:, c_from:c_from + n] = glo[:, k0:k0 + n]
+    step = 8
+    s = (np.arange(0, cv.w, step) + 0.5) * TEXEL_M
+    z = cv.top - (np.arange(0, cv.h, step) + 0.5) * TEXEL_M
+    illum = cv2.resize(_facade_lighting(scene, plan, light, side, s, z), (cv.w, cv.h), interpolation=cv2.INTER_LINEAR)
+    radiance = Texture(np.clip(cv.albedo, 0, 255) * illum + light.emission * cv.emission, TEXEL_M)
+    return radiance, (Texture(gloss * 255.0, TEXEL_M) if np.any(gloss > 0) else None)
+
+
+# ----------------------------------------------------------------------------- drive family: ground, sky
+
+
+def _drive_road_materials(st: _Street, scene: Scene, rng: np.random.Generator) -> None:
+    """Stretches of cobblestone setts or concrete slabs between the asphalt, tram rails on wide roads and
+    grass verges in front of parks and open lots."""
+    route = scene.route
+    wide = route.half_width_left_m >= sc.WIDE_STREET_HALF_WIDTH_M
+    img, l, road = st.img, st.l, st.road
+    p_mat = (0.6, 0.1, 0.3) if wide else (0.5, 0.35, 0.15)
+    s0 = rng.uniform(0.0, 30.0)
+    while s0 < route.length_m:
+        seg = rng.uniform(35.0, 110.0)
+        mat = int(rng.choice(3, p=p_mat))
+        c0, c1 = st.px(s0, 0.0)[0], min(st.px(s0 + seg, 0.0)[0], img.shape[1])
+        s0 += seg
+        if c1 <= c0 or mat == 0:
+            continue
+        ss = st.s[:, c0:c1]
+        sub = img[:, c0:c1]
+        if mat == 1:  # setts 0.10 m across, 0.14 m along, rows staggered
+            r = np.floor((l + 20.0) / 0.10)
+            xs = ss + 0.07 * (r % 2)
+            c = np.floor(xs / 0.14)
+            shade = ((np.sin(r * 12.9898 + c * 78.233) * 43758.5453) % 1.0 - 0.5) * 56.0
+            joint = (((l + 20.0) % 0.10) < 0.016) | ((xs % 0.14) < 0.016)
+            val = np.where(joint, 50.0, 104.0 + shade) + 6.0 * _noise(sub.shape, 50.0, rng)
+        else:  # concrete slabs, a joint every 4.5 m and along the lane lines; stains
+            joint = ((ss % 4.5) < 0.03) | (np.abs(np.abs(l) - sc.LANE_EDGE_M) < 0.02) | (np.abs(l) < 0.02)
+            val = np.where(joint, 70.0, 128.0 + 7.0 * _noise(sub.shape, 30.0, rng)
+                           - 14.0 * np.clip(_noise(sub.shape, 80.0, rng), 0.0, 2.0))
+        sub[...] = np.where(road, val + rng.normal(0.0, 4.0, sub.shape).astype(np.float32), sub)
+    if wide:  # tram rails in the left lane: a dark groove beside a bright head, both rails
+        for rail in (-sc.RIGHT_LANE_L_M - 0.72, -sc.RIGHT_LANE_L_M + 0.72):
+            groove = np.abs(l - rail) < 0.02
+            head = np.abs(l - (rail + 0.045)) < 0.018
+            img[...] = np.where(groove, 35.0, np.where(head, 195.0, img))
+    kinds, starts = scene.building_kind, scene.building_s0
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        ends = np.append(starts[side][1:], route.length_m)
+        for a, e, k in zip(starts[side], ends, kinds[side]):
+            if k not in sc.OPEN_BLOCKS:
+                continue
+            c0, c1 = st.px(max(a, 0.0), 0.0)[0], min(st.px(e, 0.0)[0], img.shape[1])
+            if c1 <= c0:
+                continue
+            verge = (sign * l > sc.ROAD_HALF_M + 1.6)
+            sub = img[:, c0:c1]
+            grass = 78.0 + 16.0 * _noise(sub.shape, 3.0, rng) + 10.0 * _noise(sub.shape, 25.0, rng)
+            sub[...] = np.where(verge, grass, sub)
+
+
+def _drive_ground_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture:
+    """Radiance texture of the drive family's street (the street family's, plus its road materials)."""
+    route, cfg = scene.route, scene.config
+    rng = rng_stream(cfg.seed, _R_GROUND)
+    st = _street_surface(route, rng)
+    _drive_road_materials(st, scene, rng_stream(cfg.seed, _R_DRIVE_GROUND))
+    _street_wear(st, route, rng)
+    _street_markings(st, route, rng)
+    occlusion = _car_occlusion(st, route, plan)
+    if light.snow:
+        _street_snow(st, route, rng_stream(cfg.seed, _R_GROUND, 1000 + plan.index))
+    return _street_light(st, scene, plan, light, occlusion)
+
+
+WET_TEXEL_M = 0.1
+
+
+def _wet_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture:
+    """Wetness (0..255) of the street: wet asphalt, wetter wheel ruts and gutters, puddles; drier sidewalks."""
+    route = scene.route
+    wl, wr = route.half_width_left_m, route.half_width_right_m
+    h = int(math.ceil((wl + wr) / WET_TEXEL_M)) + 2
+    w = int(math.ceil((route.length_m + 1.0) / WET_TEXEL_M))
+    rng = rng_stream(scene.config.seed, _R_DRIVE_GROUND, 2000 + plan.index)
+    l = (wl - (np.arange(h) + 0.5) * WET_TEXEL_M).astype(np.float32)[:, None]
+    road = np.abs(l) < sc.ROAD_HALF_M
+    wet = np.where(road, 0.45 + 0.1 * _noise((h, w), 30.0, rng), 0.25 + 0.05 * _noise((h, w), 20.0, rng))
+    for lane in (sc.RIGHT_LANE_L_M, -sc.RIGHT_LANE_L_M):
+        for off in (-0.8, 0.8):
+            wet = wet + 0.25 * np.exp(-((l - lane - off) / 0.25) ** 2)
+    puddle = _noise((h, w), 25.0, rng) + 0.5 * _noise((h, w), 8.0, rng)
+    wet = np.maximum(wet, np.clip((puddle - 1.1) * 3.0, 0.0, 1.0) * (road | (np.abs(l) > sc.ROAD_HALF_M + 0.2)))
+    gutter = (np.abs(l) >= sc.ROAD_HALF_M - 0.4) & (np.abs(l) < sc.ROAD_HALF_M)
+    wet = np.where(gutter, 0.9, wet)
+    return Texture(np.clip(wet * light.wet, 0.0, 1.0) * 255.0, WET_TEXEL_M, levels=4)
+
+
+def _drive_sky_texture(scene: Scene, plan: SessionPlan, light: Lighting) -> Texture:
+    """The sky panorama (as _sky_texture) with the glow around a low sun."""
+    rng = rng_stream(scene.config.seed, _R_SKY, plan.index)
+    w, h = 721, 181
+    el = np.linspace(90, 0, h, dtype=np.float32)[:, None] / 90.0
+    base = light.sky_zenith + (light.sky_horizon - light.sky_zenith) * (1 - el) ** 2
+    clouds = np.clip(_noise((h, w), 18.0, rng) + 0.4 * _noise((h, w), 5.0, rng), -0.3, 2.0)
+    img = base + light.clouds * clouds
+    if plan.condition in sc.LOW_SUN_CONDITIONS:
+        az = np.radians(np.linspace(-180.0, 180.0, w))[None, :]
+        elr = np.radians(np.linspace(90.0, 0.0, h))[:, None]
+        cos_a = (np.sin(elr) * math.sin(plan.sun_elevation_rad)
+                 + np.cos(elr) * math.cos(plan.sun_elevation_rad) * np.cos(az - plan.sun_azimuth_rad))
+        ang = np.degrees(np.arccos(np.clip(cos_a, -1.0, 1.0)))
+        img = img + 70.0 * np.exp(-0.5 * (ang / 15.0) ** 2) + 25.0 * np.exp(-0.5 * (ang / 45.0) ** 2)
+    img[:, -1] = img[:, 0]
+    return Texture(img, 1.0, levels=1)
+
+
+def _windscreen_drops(plan: SessionPlan, light: Lighting, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Rain drops landing on the windscreen in front of each camera, and the wiper that clears them."""
+    span = (int(plan.frame_ns[-1]) - int(plan.frame_ns[0])) / 1e9 + 1.0
+    out: dict[str, np.ndarray] = {"wiper": np.array([rng.uniform(1.4, 2.2), 0.0])}
+    out["wiper"][1] = rng.uniform(0.0, out["wiper"][0])
+    for cam in ("cam0", "cam1"):
+        n = int(rng.poisson(light.droplets_per_s * span))
+        out[cam] = np.stack([rng.uniform(-1.0, span, n), rng.uniform(0, sc.IMAGE_WIDTH, n),
+                             rng.uniform(0, 0.92 * sc.IMAGE_HEIGHT, n), 2.5 + 10.0 * rng.beta(1.5, 4.0, n)], axis=1)
+    return out
+
+
+def _oncoming_cars(plan: SessionPlan, light: Lighting, rng: np.random.Generator) -> np.ndarray:
+    """(K, 3): when each oncoming car is 70 m ahead (s), its closing speed (m/s) and lateral offset (m)."""
+    span = (int(plan.frame_ns[-1]) - int(plan.frame_ns[0])) / 1e9
+    n = int(rng.poisson(light.oncoming_per_10s * (span + 4.0) / 10.0))
+    mean_v = float(np.mean(plan.speed_mps))
+    return np.stack([rng.uniform(-4.0, span, n), mean_v + rng.uniform(8.0, 16.0, n),
+                     -sc.RIGHT_LANE_L_M + rng.uniform(-0.3, 0.3, n)], axis=1).reshape(-1, 3)
+
+
 # ----------------------------------------------------------------------------- session look
 
 
@@ -820,6 +1308,13 @@ class SessionLook:
     vignette: np.ndarray = field(repr=False)
     hot_pixels: np.ndarray = field(repr=False)
     noise_bank: np.ndarray = field(repr=False)  # N(0, 1) samples; each image reads a window at a seeded offset
+    # Drive family only (None in the street family): glass reflectance per facade side, road wetness,
+    # the sensor's column pattern, the windscreen's rain drops and the oncoming cars of the session.
+    gloss: tuple[Texture | None, Texture | None] | None = field(default=None, repr=False)
+    wet: Texture | None = field(default=None, repr=False)
+    column_pattern: np.ndarray | None = field(default=None, repr=False)
+    droplets: dict[str, np.ndarray] | None = field(default=None, repr=False)
+    oncoming: np.ndarray | None = field(default=None, repr=False)
 
 
 def _hood(camera_name: str, light: Lighting) -> tuple[np.ndarray, np.ndarray]:
@@ -841,12 +1336,14 @@ def build_look(scene: Scene, plan: SessionPlan) -> SessionLook:
     cam = sc.rig().cam0
     u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
     r2 = ((u - cam.cx) ** 2 + (v - cam.cy) ** 2) / (0.5 * cam.width) ** 2
-    vignette = (1.0 - 0.22 * r2).astype(np.float32)
+    vignette = (1.0 - light.vignette * r2).astype(np.float32)
     rng = rng_stream(scene.config.seed, _R_NOISE, plan.index)
     hot = np.zeros((cam.height, cam.width), np.float32)
     if light.gain > 1.5:  # a high gain shows the sensor's hot pixels (same in every frame)
         idx = rng.choice(hot.size, 120, replace=False)
         hot.ravel()[idx] = rng.uniform(30, 120, 120)
+    if scene.config.family == "drive":
+        return _drive_look(scene, plan, light, cars, origins, vignette, hot, rng)
     return SessionLook(
         lighting=light, facades=(_facade_texture(scene, plan, light, 0), _facade_texture(scene, plan, light, 1)),
         walls=(_wall_texture(scene, plan, light, 0), _wall_texture(scene, plan, light, 1)),
@@ -855,25 +1352,78 @@ def build_look(scene: Scene, plan: SessionPlan) -> SessionLook:
         vignette=vignette, hot_pixels=hot, noise_bank=rng.standard_normal(1 << 21, dtype=np.float32))
 
 
+def _drive_look(scene: Scene, plan: SessionPlan, light: Lighting, cars: Texture | None, origins: np.ndarray,
+                vignette: np.ndarray, hot: np.ndarray, rng: np.random.Generator) -> SessionLook:
+    """The drive family's look: its block families, road materials, wet roads, sky glow, sensor pattern."""
+    (fac0, gloss0), (fac1, gloss1) = (_drive_facade_texture(scene, plan, light, side) for side in (0, 1))
+    drng = rng_stream(scene.config.seed, _R_DRIVE_LOOK, plan.index)
+    return SessionLook(
+        lighting=light, facades=(fac0, fac1),
+        walls=(_wall_texture(scene, plan, light, 0), _wall_texture(scene, plan, light, 1)),
+        ground=_drive_ground_texture(scene, plan, light), cars=cars, car_origins=origins,
+        sky=_drive_sky_texture(scene, plan, light), hood={c: _hood(c, light) for c in ("cam0", "cam1")},
+        vignette=vignette, hot_pixels=hot, noise_bank=rng.standard_normal(1 << 21, dtype=np.float32),
+        gloss=(gloss0, gloss1) if gloss0 is not None or gloss1 is not None else None,
+        wet=_wet_texture(scene, plan, light) if light.wet > 0 else None,
+        column_pattern=drng.normal(0.0, light.column_noise, sc.IMAGE_WIDTH).astype(np.float32)
+        if light.column_noise > 0 else None,
+        droplets=_windscreen_drops(plan, light, drng) if light.droplets_per_s > 0 else None,
+        oncoming=_oncoming_cars(plan, light, drng) if light.oncoming_per_10s > 0 else None)
+
+
 # ----------------------------------------------------------------------------- image formation
 
 
-def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: np.ndarray,
-              camera: PinholeCamera, frame: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free radiance (H, W) float32 of the scene and its z-depth (inf: sky)."""
+@dataclass(frozen=True)
+class _Trace:
+    """The surfaces seen by one camera: rays, horizontal crossings and the nearest surface per pixel."""
+
+    objects: sc.ObjectSet
+    d: np.ndarray        # (W, 2) horizontal direction per column
+    dz: np.ndarray       # (H, 1) rise per unit depth per row
+    dn: np.ndarray       # (W,) float32 |d|
+    origin: np.ndarray   # (2,) camera xy
+    cz: float            # camera height
+    hits: sc.HorizontalHits
+    t: np.ndarray        # (H, W) float32 z-depth (inf: sky)
+    kind: np.ndarray     # (H, W) KIND_*
+    layer: np.ndarray    # (H, W) object layer of `hits` (-1: not an object)
+
+
+def _trace(scene: Scene, plan: SessionPlan, enu_from_cam: np.ndarray, camera: PinholeCamera,
+           frame: int | None) -> _Trace:
+    """Trace the level camera's rays (per column) to the nearest surfaces."""
     objects = plan.objects_with_truck(frame)
     d, dz = sc.image_rays(camera, enu_from_cam)
     origin = enu_from_cam[:2, 3]
     cz = float(enu_from_cam[2, 3])
     hits = sc.horizontal_hits(scene, objects, origin, d)
     t, kind, layer = sc.nearest_surfaces(hits, cz, dz, np.float32)
+    return _Trace(objects=objects, d=d, dz=dz, dn=np.linalg.norm(d, axis=1).astype(np.float32), origin=origin,
+                  cz=cz, hits=hits, t=t, kind=kind, layer=layer)
+
+
+def _shade(scene: Scene, look: SessionLook, tr: _Trace, camera: PinholeCamera, t: np.ndarray, kind: np.ndarray,
+           layer: np.ndarray, cz: float, dz: np.ndarray, subset: np.ndarray | None = None,
+           ground: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """Radiance (H, W) float32 of the surfaces (t, kind, layer) seen along the rays of `tr` from height `cz`.
+
+    `cz`, `dz` are the trace's for the camera itself; the mirrored (-cz, -dz) shade what a wet road
+    reflects. `subset` (flat pixel indices) limits the shading to those pixels (zero elsewhere);
+    `ground`, when given, receives the ground pixels' flat indices and route coordinates.
+    """
+    objects, d, origin, hits, dn = tr.objects, tr.d, tr.origin, tr.hits, tr.dn
     out = np.zeros(t.shape, np.float32)
-    dn = np.linalg.norm(d, axis=1).astype(np.float32)
     route = scene.route
     flat_kind = kind.ravel()
     out_f, t_f, layer_f, dz_r = out.ravel(), t.ravel(), layer.ravel(), dz[:, 0]
-    order = np.argsort(flat_kind, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(flat_kind, minlength=sc.KIND_CYL + 1))])
+    if subset is None:
+        order = np.argsort(flat_kind, kind="stable")
+        bounds = np.concatenate([[0], np.cumsum(np.bincount(flat_kind, minlength=sc.KIND_CYL + 1))])
+    else:
+        sub_kind = flat_kind[subset]
+        order = subset[np.argsort(sub_kind, kind="stable")]
+        bounds = np.concatenate([[0], np.cumsum(np.bincount(sub_kind, minlength=sc.KIND_CYL + 1))])
     for k in (sc.KIND_GROUND, sc.KIND_FACADE, sc.KIND_WALL, sc.KIND_BOX, sc.KIND_ROOF, sc.KIND_CYL, sc.KIND_SKY):
         idx = order[bounds[k]:bounds[k + 1]]
         if len(idx) == 0:
@@ -885,6 +1435,8 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
             s, l = sc.ground_coords(scene, origin, d, cols, tt)
             fp = np.sqrt(dist / camera.fx * dist * tt / (cz * camera.fy))
             out_f[idx] = look.ground.sample(s, route.half_width_left_m - l, fp)
+            if ground is not None:
+                ground.update(idx=idx, s=s, l=l, fp=fp)
         elif k == sc.KIND_FACADE:
             side = hits.facade_side[cols]
             z = cz + tt * dz_r[rows]
@@ -894,6 +1446,8 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
                 m = side == sd
                 if np.any(m):
                     out_f[idx[m]] = look.facades[sd].sample(hits.facade_coord[cols[m]], y[m], fp[m])
+            if look.gloss is not None:
+                _glass_reflections(scene, look, tr, out_f, idx, rows, cols, z, y, fp, dz_r)
         elif k == sc.KIND_WALL:
             side = hits.facade_side[cols]
             z = cz + tt * dz_r[rows]
@@ -930,7 +1484,12 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
             z = cz + tt * dz_r[rows]
             ang = hits.obj_coord[lay, cols] / objects.cyl_radius[oid]
             alb = objects.cyl_style[oid, 1] * (0.8 + 0.2 * np.cos(ang))
-            alb = np.where((z % 1.3) < 0.05, alb * 0.6, alb)
+            tree = objects.cyl_style[oid, 0] == sc.TREE_KIND
+            if np.any(tree):  # bark: furrows along the trunk, no paint bands
+                bark = 0.72 + 0.28 * np.sin(ang * 9.0 + 1.7 * np.sin(z * 2.3 + ang * 3.0)) * np.cos(z * 5.1 + ang)
+                alb = np.where(tree, objects.cyl_style[oid, 1] * bark, np.where((z % 1.3) < 0.05, alb * 0.6, alb))
+            else:
+                alb = np.where((z % 1.3) < 0.05, alb * 0.6, alb)
             val = alb * look.lighting.ambient * 1.2
             lamp_head = (objects.cyl_style[oid, 0] == 0) & (z > objects.cyl_height[oid] - 0.45)
             val = np.where(lamp_head, val + 260.0 * look.lighting.lamps, val)
@@ -939,7 +1498,107 @@ def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: 
             az = np.arctan2(d[cols, 1], d[cols, 0])
             el = np.arctan2(dz_r[rows], dn[cols])
             out_f[idx] = look.sky.sample((np.degrees(az) + 180.0) * 2.0, (90.0 - np.degrees(el)) * 2.0, 1.0)
-    return out, t
+    return out
+
+
+def _radiance(scene: Scene, plan: SessionPlan, look: SessionLook, enu_from_cam: np.ndarray,
+              camera: PinholeCamera, frame: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free radiance (H, W) float32 of the scene and its z-depth (inf: sky)."""
+    tr = _trace(scene, plan, enu_from_cam, camera, frame)
+    if look.wet is None:
+        return _shade(scene, look, tr, camera, tr.t, tr.kind, tr.layer, tr.cz, tr.dz), tr.t
+    ground: dict[str, np.ndarray] = {}
+    out = _shade(scene, look, tr, camera, tr.t, tr.kind, tr.layer, tr.cz, tr.dz, ground=ground)
+    if ground:
+        _wet_road(scene, look, tr, camera, out, ground)
+    return out, tr.t
+
+
+def _glass_reflections(scene: Scene, look: SessionLook, tr: _Trace, out_f: np.ndarray, idx: np.ndarray,
+                       rows: np.ndarray, cols: np.ndarray, z: np.ndarray, y: np.ndarray, fp: np.ndarray,
+                       dz_r: np.ndarray) -> None:
+    """Mirror the street in the glass of facade pixels `idx` (in place in `out_f`).
+
+    The ray reflected at the facade crosses the street (locally straight) to the opposite facade:
+    it keeps its rise per metre and its component along the street, so it lands ``width * tan(i)``
+    further along at the height the rise gives; above that building it sees the sky in the
+    mirrored direction, below the ground a dark road. What the glass shows so depends on where
+    the camera is, as real reflections do.
+    """
+    route, hits = scene.route, tr.hits
+    side = hits.facade_side[cols]
+    g = np.zeros(len(idx), np.float32)
+    for sd in (0, 1):
+        m = side == sd
+        if look.gloss[sd] is not None and np.any(m):
+            g[m] = look.gloss[sd].sample(hits.facade_coord[cols[m]], y[m], fp[m]) / 255.0
+    sel = g > 0.02
+    if not np.any(sel):
+        return
+    idx, rows, cols, z, g, side, fp = idx[sel], rows[sel], cols[sel], z[sel], g[sel], side[sel], fp[sel]
+    s_hit = hits.facade_coord[cols].astype(np.float64)
+    c = np.maximum(hits.facade_cos[cols], 0.05)
+    tan_i = np.sqrt(np.maximum(1.0 - c * c, 0.0)) / c
+    ucols, where = np.unique(cols, return_inverse=True)  # the facade point is the same down a column
+    _, th, _ = route.frame_at(hits.facade_coord[ucols].astype(np.float64), np.zeros(len(ucols)))
+    tangent = np.stack([np.cos(th), np.sin(th)], axis=1)[where]
+    dd = tr.d[cols] / tr.dn[cols, None]
+    along = np.sign(np.einsum("ij,ij->i", dd, tangent))
+    width = route.half_width_left_m + route.half_width_right_m
+    s2 = s_hit + along * width * tan_i
+    z2 = z + dz_r[rows] / tr.dn[cols] * np.minimum(width / c, 400.0)
+    opp = 1 - side
+    inside = (s2 >= 0.0) & (s2 <= route.length_m)
+    h2 = scene.building_heights(opp, np.clip(s2, 0.0, route.length_m))
+    refl = np.empty(len(idx), np.float32)
+    facade = inside & (z2 >= 0.0) & (z2 <= h2)
+    for sd in (0, 1):
+        m = facade & (opp == sd)
+        if np.any(m):
+            refl[m] = look.facades[sd].sample(s2[m], FACADE_TEX_HEIGHT_M - z2[m], 2.0 * fp[m])
+    below = ~facade & (z2 < 0.0)
+    refl[below] = 70.0 * look.lighting.ambient
+    sky = ~facade & ~below
+    if np.any(sky):
+        normal = np.stack([-tangent[sky, 1], tangent[sky, 0]], axis=1)
+        mirrored = dd[sky] - 2.0 * np.einsum("ij,ij->i", dd[sky], normal)[:, None] * normal
+        az = np.arctan2(mirrored[:, 1], mirrored[:, 0])
+        el = np.arctan2(dz_r[rows[sky]], tr.dn[cols[sky]])
+        refl[sky] = look.sky.sample((np.degrees(az) + 180.0) * 2.0, (90.0 - np.degrees(el)) * 2.0, 1.0)
+    r = g * (0.3 + 0.6 * (1.0 - c) ** 2)
+    out_f[idx] = (1.0 - r) * out_f[idx] + r * refl
+
+
+def _wet_road(scene: Scene, look: SessionLook, tr: _Trace, camera: PinholeCamera, out: np.ndarray,
+              ground: dict[str, np.ndarray]) -> None:
+    """Darken the wet road and add what it mirrors (in place in `out`).
+
+    A wet road is a rough mirror: the ray reflected at the ground is the camera's ray seen from
+    the camera's mirror image below the ground (height -cz, rising where it fell), so the same
+    horizontal crossings shade it. Its weight is Schlick's Fresnel term for water times the
+    wetness: faint just ahead, strong towards the horizon and in puddles; blurred more along
+    the view than across, as on real asphalt.
+    """
+    route = scene.route
+    idx = ground["idx"]
+    wet = look.wet.sample(ground["s"], route.half_width_left_m - ground["l"], ground["fp"]) / 255.0
+    keep = wet > 0.02
+    if not np.any(keep):
+        return
+    idx, wet = idx[keep], wet[keep]
+    t2, kind2, layer2 = sc.nearest_surfaces(tr.hits, -tr.cz, -tr.dz, np.float32)
+    refl = _shade(scene, look, tr, camera, t2, kind2, layer2, -tr.cz, -tr.dz, subset=idx)
+    mask = np.zeros(out.shape, np.float32)
+    mask.ravel()[idx] = 1.0
+    blur = cv2.GaussianBlur(refl, (0, 0), sigmaX=1.2, sigmaY=4.0)
+    weight = cv2.GaussianBlur(mask, (0, 0), sigmaX=1.2, sigmaY=4.0)
+    refl = np.where(weight > 1e-3, blur / np.maximum(weight, 1e-3), 0.0)
+    rows, cols = np.divmod(idx, out.shape[1])
+    dz = tr.dz[rows, 0]
+    cos_i = np.abs(dz) / np.sqrt(dz * dz + tr.dn[cols] ** 2)
+    fresnel = 0.02 + 0.98 * (1.0 - cos_i) ** 5
+    flat = out.ravel()
+    flat[idx] = flat[idx] * (1.0 - 0.35 * wet) + wet * fresnel * refl.ravel()[idx]
 
 
 GLARE_PEAK = 2100.0      # veiling glare at the source (grey levels before clipping)
@@ -992,14 +1651,21 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
             beam = np.exp(-(u / 0.42) ** 2) * np.exp(-(np.maximum(-vrow, 0) / 0.12) ** 2)
             boost = light.headlights * beam / (1.0 + (depth / 11.0) ** 2)
         rad = rad * (1.0 + np.where(np.isfinite(depth), boost, 0.0)).astype(np.float32)
+    drive = scene.config.family == "drive"
+    exposure = exposure_drift(scene, plan, frame_index)
+    if drive:  # the air between the surfaces and the lens, then the car's motion during the exposure
+        if light.fog_visibility_m > 0:
+            rad = _fog(rad, depth, camera, light)
+        rad = _motion_blur(rad, depth, plan, frame_index, camera, 1e-3 * light.exposure_ms * exposure)
     mask, hood = look.hood[camera_name]
     rad = np.where(mask, hood, rad)
     frame_rng = rng_stream(scene.config.seed, _R_NOISE, plan.index, frame_index, 0 if camera_name == "cam0" else 1)
-    exposure = exposure_drift(scene, plan, frame_index)
     img = rad * (light.gain * exposure) * look.vignette
     veil = glare(plan, frame_index, pose, camera)
     if veil is not None:
         img = img + veil
+    if drive:
+        img = _drive_effects(img, scene, plan, look, frame_index, pose, camera, camera_name, exposure)
     if light.flakes:
         n = light.flakes
         ys, xs = frame_rng.integers(0, camera.height, n), frame_rng.integers(0, camera.width, n)
@@ -1013,6 +1679,10 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
         off = int(frame_rng.integers(0, look.noise_bank.size - img.size))
         img = img + sigma * look.noise_bank[off:off + img.size].reshape(img.shape)
         img = img + look.hot_pixels
+        if look.column_pattern is not None:  # fixed column pattern and this read-out's row banding
+            rows = rng_stream(scene.config.seed, _R_WEATHER, plan.index, frame_index, 2).normal(
+                0.0, light.row_noise, (img.shape[0], 1))
+            img = img + look.column_pattern[None, :] + rows
     # Gamma through a 1/16-level lookup table (exact to well under one grey level).
     lut = np.round(255.0 * (np.arange(4097) / 4096.0) ** (1.0 / light.gamma)).astype(np.uint8)
     return lut[np.round(np.clip(img, 0.0, 255.0) * (4096.0 / 255.0)).astype(np.int32)], depth
@@ -1020,9 +1690,246 @@ def render_image(scene: Scene, plan: SessionPlan, look: SessionLook, frame_index
 
 def exposure_drift(scene: Scene, plan: SessionPlan, frame_index: int) -> float:
     """Relative exposure of a frame (auto exposure adapting slowly, +-6 %; GLARE_EXPOSURE in glare)."""
+    if scene.config.family == "drive":
+        return _drive_exposure(scene, plan, frame_index)
     ph = rng_stream(scene.config.seed, _R_NOISE, plan.index, 77).uniform(0, 2 * np.pi, 2)
     t = frame_index / scene.config.frame_rate_hz
     e = 1.0 + 0.04 * math.sin(2 * np.pi * t / 9.0 + ph[0]) + 0.02 * math.sin(2 * np.pi * t / 3.1 + ph[1])
     if plan.glare_active is not None and plan.glare_active[frame_index]:
         e *= GLARE_EXPOSURE
     return float(e)
+
+
+# ----------------------------------------------------------------------------- drive family: camera and weather
+
+AE_LAG_S = 0.25  # how fast auto exposure follows a new setting
+
+
+def _drive_exposure(scene: Scene, plan: SessionPlan, frame_index: int) -> float:
+    """Relative exposure of a drive-family frame: slow drift, auto-exposure steps every ~4 s (0.8-1.25,
+    followed with a 0.25 s lag) and a closing-down by 0.6 while a visible low sun is within 35 deg of the view."""
+    rng = rng_stream(scene.config.seed, _R_AE, plan.index)
+    ph = rng.uniform(0, 2 * np.pi, 2)
+    span = (int(plan.frame_ns[-1]) - int(plan.frame_ns[0])) / 1e9
+    n = int(span / 4.0) + 2
+    step_t = np.sort(rng.uniform(-1.0, span + 1.0, n))
+    level = rng.uniform(0.8, 1.25, n + 1)
+    t = (int(plan.frame_ns[frame_index]) - int(plan.frame_ns[0])) / 1e9
+    e = 1.0 + 0.05 * math.sin(2 * np.pi * t / 7.3 + ph[0]) + 0.025 * math.sin(2 * np.pi * t / 2.1 + ph[1])
+    k = int(np.searchsorted(step_t, t))  # steps before t
+    if k > 0:
+        e *= level[k - 1] + (level[k] - level[k - 1]) * (1.0 - math.exp(-(t - step_t[k - 1]) / AE_LAG_S))
+    else:
+        e *= level[0]
+    if plan.sun_visible is not None and plan.sun_visible[frame_index]:
+        forward = plan.enu_from_cam0[frame_index, :3, 2]
+        if float(forward @ sc.sun_direction_enu(plan)) > math.cos(math.radians(35.0)):
+            e *= 0.6
+    return float(np.clip(e, 0.45, 1.8))
+
+
+_RAY_LENGTH: dict[str, np.ndarray] = {}
+
+
+def _ray_length(camera: PinholeCamera) -> np.ndarray:
+    """(H, W) distance per unit z-depth of each pixel's ray."""
+    key = f"{camera.width}x{camera.height}:{camera.fx}:{camera.cx}:{camera.cy}"
+    if key not in _RAY_LENGTH:
+        u = (np.arange(camera.width) - camera.cx) / camera.fx
+        v = (np.arange(camera.height) - camera.cy) / camera.fy
+        _RAY_LENGTH[key] = np.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2).astype(np.float32)
+    return _RAY_LENGTH[key]
+
+
+def _fog(rad: np.ndarray, depth: np.ndarray, camera: PinholeCamera, light: Lighting) -> np.ndarray:
+    """Koschmieder's law: a surface at distance r keeps exp(-r / V) of its radiance, the rest is airlight."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        keep = np.exp(-np.nan_to_num(depth, nan=np.inf) * _ray_length(camera) / light.fog_visibility_m)
+    return (rad * keep + light.fog_airlight * (1.0 - keep)).astype(np.float32)
+
+
+def _yaw_rate(plan: SessionPlan, i: int) -> float:
+    """Heading rate (rad/s, positive turning left) of cam0 at frame i (central difference)."""
+    a, b = max(i - 1, 0), min(i + 1, plan.num_frames - 1)
+    if a == b:
+        return 0.0
+    fa, fb = plan.enu_from_cam0[a, :3, 2], plan.enu_from_cam0[b, :3, 2]
+    d_yaw = (math.atan2(fb[1], fb[0]) - math.atan2(fa[1], fa[0]) + math.pi) % (2 * math.pi) - math.pi
+    return d_yaw / ((int(plan.frame_ns[b]) - int(plan.frame_ns[a])) / 1e9)
+
+
+def _motion_blur(rad: np.ndarray, depth: np.ndarray, plan: SessionPlan, i: int, camera: PinholeCamera,
+                 exposure_s: float) -> np.ndarray:
+    """Average of the radiance along each pixel's motion during the exposure (the frame's pose is mid-exposure).
+
+    Driving forward by v*T a point at depth z moves away from the principal point by (u - cx) * v*T / z
+    (and likewise in v); turning by w*T moves everything sideways by fx * (1 + x^2) * w*T.
+    """
+    travel = float(plan.speed_mps[i]) * exposure_s
+    turn = _yaw_rate(plan, i) * exposure_s
+    x = ((np.arange(camera.width) - camera.cx) / camera.fx).astype(np.float32)[None, :]
+    y = ((np.arange(camera.height) - camera.cy) / camera.fy).astype(np.float32)[:, None]
+    inv_z = np.where(np.isfinite(depth) & (depth > 0.3), 1.0 / np.maximum(depth, 0.3), 0.0).astype(np.float32)
+    du = camera.fx * x * travel * inv_z + camera.fx * (1.0 + x * x) * turn
+    dv = np.broadcast_to(camera.fy * y * travel * inv_z, du.shape)
+    length = float(np.percentile(np.hypot(du[::8, ::8], dv[::8, ::8]), 99))
+    if length < 0.5:
+        return rad
+    taps = int(np.clip(math.ceil(length), 2, 12))
+    uu, vv = np.meshgrid(np.arange(camera.width, dtype=np.float32), np.arange(camera.height, dtype=np.float32))
+    acc = np.zeros_like(rad)
+    for tau in np.linspace(-0.5, 0.5, taps, dtype=np.float32):
+        acc += cv2.remap(rad, uu + tau * du, vv + tau * dv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return acc / taps
+
+
+def _project(pose: np.ndarray, camera: PinholeCamera, points_enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixels and (N,) depths of ENU points seen by the camera at `pose` (enu_from_cam)."""
+    p = (points_enu - pose[:3, 3]) @ pose[:3, :3]
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([camera.cx + camera.fx * p[:, 0] / z, camera.cy + camera.fy * p[:, 1] / z], axis=1)
+    return uv, z
+
+
+def _halo(camera: PinholeCamera, uv: tuple[float, float], peak: float, core_px: float) -> np.ndarray:
+    """(H, W) Lorentzian halo peak / (1 + (r / core)^2) around a pixel."""
+    du = np.arange(camera.width, dtype=np.float32)[None, :] - np.float32(uv[0])
+    dv = np.arange(camera.height, dtype=np.float32)[:, None] - np.float32(uv[1])
+    return (peak / (1.0 + (du * du + dv * dv) / (core_px * core_px))).astype(np.float32)
+
+
+def _sun_flare(plan: SessionPlan, i: int, pose: np.ndarray, camera: PinholeCamera, light: Lighting,
+               exposure: float) -> np.ndarray | None:
+    """Veiling glare, a streak and lens ghosts of a low sun standing in the open sky in or near the view."""
+    if plan.sun_visible is None or not plan.sun_visible[i] or light.sun_flare <= 0:
+        return None
+    g = pose[:3, :3].T @ sc.sun_direction_enu(plan)
+    if g[2] < math.cos(math.radians(75.0)):
+        return None
+    u = ((np.arange(camera.width) - camera.cx) / camera.fx)[None, :]
+    v = ((np.arange(camera.height) - camera.cy) / camera.fy)[:, None]
+    cos_a = (u * g[0] + v * g[1] + g[2]) / np.sqrt(u * u + v * v + 1.0)
+    ang = np.degrees(np.arccos(np.clip(cos_a, -1.0, 1.0)))
+    peak = light.sun_flare * exposure
+    out = peak / (1.0 + (ang / 3.5) ** 2) + 0.12 * peak / (1.0 + (ang / 18.0) ** 2)
+    us, vs = camera.cx + camera.fx * g[0] / g[2], camera.cy + camera.fy * g[1] / g[2]
+    dv = np.arange(camera.height)[:, None] - vs
+    du = np.arange(camera.width)[None, :] - us
+    out = out + 160.0 * exposure * np.exp(-(dv / 3.0) ** 2) * np.exp(-np.abs(du) / 220.0)
+    ghosts = np.zeros((camera.height, camera.width), np.float32)
+    for f, radius, level in ((-0.35, 14, 30.0), (0.45, 26, 18.0), (0.9, 9, 40.0), (1.35, 38, 12.0)):
+        c = (int(round(camera.cx + (camera.cx - us) * f)), int(round(camera.cy + (camera.cy - vs) * f)))
+        if -radius <= c[0] < camera.width + radius and -radius <= c[1] < camera.height + radius:
+            cv2.circle(ghosts, c, radius, level * exposure, -1, cv2.LINE_AA)
+    return (out + cv2.GaussianBlur(ghosts, (0, 0), 2.0)).astype(np.float32)
+
+
+def _oncoming_lights(scene: Scene, plan: SessionPlan, look: SessionLook, i: int, pose: np.ndarray,
+                     camera: PinholeCamera) -> np.ndarray | None:
+    """Headlights of the oncoming cars 3-70 m ahead in the other lane: a burnt-out core and a halo each."""
+    if look.oncoming is None or len(look.oncoming) == 0:
+        return None
+    t = (int(plan.frame_ns[i]) - int(plan.frame_ns[0])) / 1e9
+    ahead = 70.0 - look.oncoming[:, 1] * (t - look.oncoming[:, 0])
+    active = (ahead > 3.0) & (ahead < 70.0)
+    if not np.any(active):
+        return None
+    out = np.zeros((camera.height, camera.width), np.float32)
+    for dist, lat in zip(ahead[active], look.oncoming[active, 2]):
+        s = np.clip(plan.s_m[i] + dist, 0.0, scene.route.length_m)
+        xy, _, _ = scene.route.frame_at(np.array([s, s]), np.array([lat - 0.75, lat + 0.75]))
+        lamps = np.concatenate([xy, np.full((2, 1), 0.7)], axis=1)
+        uv, z = _project(pose, camera, lamps)
+        rays = lamps - pose[:3, 3]
+        seen = sc._cast(scene, plan.objects, pose[:3, 3], rays) > 0.999  # not behind a parked car or a facade
+        for (uu, vv), zz, ok in zip(uv, z, seen):
+            if not ok or zz < 1.0 or not (-50 < uu < camera.width + 50 and -50 < vv < camera.height + 50):
+                continue
+            out += _halo(camera, (uu, vv), 900.0 * min(1.0, 15.0 / zz), 1.5 + 25.0 / zz)
+            out += _halo(camera, (uu, vv), 60.0 * min(1.0, 15.0 / zz), 40.0 + 300.0 / zz)
+    return out
+
+
+def _bloom(img: np.ndarray, amount: float) -> np.ndarray:
+    """Halos around what is brighter than the sensor's white (lamps, lit signs, headlights)."""
+    bright = np.maximum(img - 200.0, 0.0).astype(np.float32)
+    if not np.any(bright):
+        return img
+    return img + amount * (cv2.GaussianBlur(bright, (0, 0), 3.0) + 0.6 * cv2.GaussianBlur(bright, (0, 0), 12.0))
+
+
+def _falling(img: np.ndarray, plan: SessionPlan, i: int, camera: PinholeCamera, exposure_s: float, count: int,
+             fall_mps: float, size_m: float, value: float, opacity: float, rng: np.random.Generator,
+             near_m: float, far_m: float) -> np.ndarray:
+    """Snow flakes or rain drops between `near_m` and `far_m`: each a streak from where it is at the start
+    to where it is at the end of the exposure (the car drives into it, it falls, the wind drifts it)."""
+    z = near_m + (far_m - near_m) * np.sqrt(rng.random(count))
+    x = (rng.uniform(-60, camera.width + 60, count) - camera.cx) / camera.fx * z
+    y = (rng.uniform(-60, camera.height, count) - camera.cy) / camera.fy * z
+    v = float(plan.speed_mps[i])
+    drift = rng.normal(0.0, 0.6, count) * exposure_s
+    half = 0.5 * exposure_s
+    p0 = np.stack([x - drift / 2, y - fall_mps * half, z + v * half], axis=1)
+    p1 = np.stack([x + drift / 2, y + fall_mps * half, np.maximum(z - v * half, 0.2)], axis=1)
+    uv0 = np.stack([camera.cx + camera.fx * p0[:, 0] / p0[:, 2], camera.cy + camera.fy * p0[:, 1] / p0[:, 2]], 1)
+    uv1 = np.stack([camera.cx + camera.fx * p1[:, 0] / p1[:, 2], camera.cy + camera.fy * p1[:, 1] / p1[:, 2]], 1)
+    alpha = np.zeros((camera.height, camera.width), np.float32)
+    width_px = np.maximum(1, np.round(camera.fx * size_m / z)).astype(np.int64)
+    near = z < 1.5 * near_m + 0.5  # out of focus: wide and faint
+    a = np.where(near, 0.35, 1.0) * opacity
+    for (a0, b0), (a1, b1), wpx, ai, nr in zip(uv0, uv1, width_px, a, near):
+        cv2.line(alpha, (int(a0), int(b0)), (int(a1), int(b1)), float(ai), int(wpx * (3 if nr else 1)), cv2.LINE_AA)
+    alpha = np.clip(cv2.GaussianBlur(alpha, (0, 0), 0.8), 0.0, 1.0)
+    return img * (1.0 - alpha) + value * alpha
+
+
+def _windscreen(img: np.ndarray, look: SessionLook, plan: SessionPlan, i: int, camera_name: str) -> np.ndarray:
+    """Rain drops on the windscreen (blurred lenses with a dark rim) since the last wipe, and the wiper itself."""
+    drops, (period, phase) = look.droplets[camera_name], look.droplets["wiper"]
+    t = (int(plan.frame_ns[i]) - int(plan.frame_ns[0])) / 1e9
+    last_wipe = phase + math.floor((t - phase) / period) * period
+    on = drops[(drops[:, 0] > last_wipe) & (drops[:, 0] <= t)]
+    h, w = img.shape
+    if len(on):
+        inside = np.zeros((h, w), np.float32)
+        rim = np.zeros((h, w), np.float32)
+        for _, x, y, r in on:
+            cv2.circle(inside, (int(x), int(y)), int(r), 1.0, -1, cv2.LINE_AA)
+            cv2.circle(rim, (int(x), int(y)), int(r), 1.0, 1, cv2.LINE_AA)
+        lens = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 4.5) * 1.06 + 5.0
+        img = img * (1.0 - inside) + lens * inside - 12.0 * rim
+    since = t - last_wipe
+    if since < 0.15:  # the wiper blade sweeps across the view, pivoting below the bottom left corner
+        blade = np.zeros((h, w), np.float32)
+        ang = math.radians(10.0 + 110.0 * since / 0.15)
+        pivot = (-120, h + 60)
+        tip = (int(pivot[0] + 1400 * math.cos(ang)), int(pivot[1] - 1400 * math.sin(ang)))
+        cv2.line(blade, pivot, tip, 1.0, 28, cv2.LINE_AA)
+        blade = cv2.GaussianBlur(blade, (0, 0), 6.0)
+        img = img * (1.0 - 0.85 * blade) + 8.0 * blade
+    return img
+
+
+def _drive_effects(img: np.ndarray, scene: Scene, plan: SessionPlan, look: SessionLook, i: int, pose: np.ndarray,
+                   camera: PinholeCamera, camera_name: str, exposure: float) -> np.ndarray:
+    """Light sources and weather in front of the lens, after the camera gain (grey levels before clipping)."""
+    light = look.lighting
+    wrng = rng_stream(scene.config.seed, _R_WEATHER, plan.index, i, 0 if camera_name == "cam0" else 1)
+    exposure_s = 1e-3 * light.exposure_ms * exposure
+    for extra in (_sun_flare(plan, i, pose, camera, light, exposure), _oncoming_lights(scene, plan, look, i, pose,
+                                                                                         camera)):
+        if extra is not None:
+            img = img + extra
+    if light.bloom > 0:
+        img = _bloom(img, light.bloom)
+    level = light.gain * exposure * light.ambient
+    if light.snowfall:
+        img = _falling(img, plan, i, camera, exposure_s, light.snowfall, 1.2, 0.004, 245.0 * level / 0.86, 0.9,
+                       wrng, 0.6, 12.0)
+    if light.rain_streaks:
+        img = _falling(img, plan, i, camera, exposure_s, light.rain_streaks, 8.0, 0.0015, 210.0 * level / 0.6, 0.35,
+                       wrng, 0.8, 8.0)
+    if look.droplets is not None:
+        img = _windscreen(img, look, plan, i, camera_name)
+    return img

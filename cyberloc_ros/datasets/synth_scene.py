@@ -74,12 +74,25 @@ ANTENNA_IN_CAM0_M = (-0.18, -0.15, -0.02)
 GEOID_SEPARATION_M = 47.5367  # EGM96 near Munich, as in the real septentrio.nmea
 GENERATOR_VERSION = 2  # 2: sun-glare stretch of day references
 
-CONDITIONS = ("day", "overcast", "dusk", "night", "snow")
+STREET_CONDITIONS = ("day", "overcast", "dusk", "night", "snow")
+# Conditions made for the drive family (synth_render.LIGHTING says what each one looks like).
+DRIVE_CONDITIONS = ("low-sun", "rain", "fog", "winter", "night-traffic")
+CONDITIONS = STREET_CONDITIONS + DRIVE_CONDITIONS
+# Conditions lit by a low sun that can stand in the view (per-frame visibility: SessionPlan.sun_visible).
+LOW_SUN_CONDITIONS = ("low-sun",)
 # Conditions whose construction stretch is also a glare stretch (sunlit sessions only; see _glare).
 GLARE_CONDITIONS = ("day",)
 GLARE_ELEVATION_DEG = 15.0  # the glare source: above the truck ahead, inside the 18.5 deg upper field of view
 _REFERENCE_CYCLE = ("day", "snow", "night", "dusk", "overcast")
 _QUERY_CONDITION = "overcast"
+_DRIVE_REFERENCE_CYCLE = ("low-sun", "rain", "dusk", "overcast")
+_DRIVE_QUERY_CYCLE = ("winter", "night-traffic", "fog")
+_DRIVE_REFERENCE_SPEEDS = (12.0, 9.0, 5.5, 15.0)
+_DRIVE_QUERY_SPEEDS = (28.0, 12.0, 18.0)
+
+FAMILIES = ("street", "drive")
+# Mean speeds a family allows: the street canyon of the demo, and real drives from walking pace to 108 km/h.
+SPEED_RANGE_MPS = {"street": (3.0, 15.0), "drive": (5.0, 30.0)}
 
 # Street cross-section (m, l > 0 is left of the direction of travel).
 ROAD_HALF_M = 5.25          # two 3.25 m lanes + a 2.0 m parking lane on each side
@@ -88,6 +101,9 @@ PARKING_L_M = 4.25          # centre of the parking lanes
 LAMP_L_M = 5.75             # lamp posts on the sidewalk, 0.5 m from the curb
 RIGHT_LANE_L_M = -1.625
 ROUTE_MARGIN_M = 30.0       # street before the first and after the last frame
+# Pieces of a route laid along an embedded real path (synth_routes): 20 m, neighbours whose curvature
+# differs by less than 1/400 m merged (the real path's bends stay, its long straights become one piece).
+REAL_ROUTE_PIECE_M, REAL_ROUTE_MERGE_PER_M = 20, 0.0025
 END_WALL_HEIGHT_M = 24.0
 
 
@@ -111,6 +127,13 @@ class SynthConfig:
     anchor_lon_deg: float = 11.6197
     anchor_height_m: float = 521.0
     trajectory: str | None = None
+    # The drive family (FAMILIES) and what only it, or only a scene with several or blind queries, sets.
+    # At their defaults these keys are left out of scene.json, so a street scene's file is what it was.
+    family: str = "street"
+    route_name: str | None = None
+    speeds_mps: tuple[float, ...] = ()
+    extra_queries: tuple[int, ...] = ()
+    blind_queries: bool = False
     write_depth: bool = False
     workers: int = 0
     progress: bool = True
@@ -129,8 +152,33 @@ class SynthConfig:
             raise bad("frames", self.frames, "use 10..20000 frames per full-coverage session")
         if not 1.0 <= self.frame_rate_hz <= 60.0:
             raise bad("frame_rate_hz", self.frame_rate_hz, "use a frame rate of 1..60 Hz")
-        if not 3.0 <= self.mean_speed_mps <= 15.0:
-            raise bad("mean_speed_mps", self.mean_speed_mps, "use a mean speed of 3..15 m/s")
+        if self.family not in FAMILIES:
+            raise bad("family", self.family, f"use one of {', '.join(FAMILIES)}")
+        lo, hi = SPEED_RANGE_MPS[self.family]
+        if not lo <= self.mean_speed_mps <= hi:
+            raise bad("mean_speed_mps", self.mean_speed_mps,
+                      f"use a mean speed of {lo:g}..{hi:g} m/s (the {self.family} family)")
+        if self.speeds_mps:
+            if self.family != "drive":
+                raise bad("speeds_mps", self.speeds_mps, "per-session speeds are for the drive family only")
+            if len(self.speeds_mps) != self.sessions:
+                raise bad("speeds_mps", self.speeds_mps, f"give exactly one speed per session ({self.sessions})")
+            if not all(lo <= v <= hi for v in self.speeds_mps):
+                raise bad("speeds_mps", self.speeds_mps, f"use speeds of {lo:g}..{hi:g} m/s")
+        queries = (self.query, *self.extra_queries)
+        if any(not isinstance(q, int) or not 0 <= q < self.sessions for q in self.extra_queries) \
+                or len(set(queries)) != len(queries):
+            raise bad("extra_queries", self.extra_queries,
+                      f"use distinct session indices in 0..{self.sessions - 1} other than the query {self.query}")
+        if self.extra_queries and len(queries) >= self.sessions:
+            raise bad("extra_queries", self.extra_queries, "leave at least one session as a reference")
+        if self.route_name is not None:
+            from cyberloc_ros.datasets.synth_routes import PATHS
+
+            if self.route_name not in PATHS:
+                raise bad("route_name", self.route_name, f"use one of {', '.join(sorted(PATHS))}")
+            if self.trajectory:
+                raise bad("route_name", self.route_name, "give a route name or a trajectory file, not both")
         if not 6.5 <= self.street_half_width_m <= 15.0:
             raise bad("street_half_width_m", self.street_half_width_m,
                       "use 6.5..15 m (the road alone is 2 x 5.25 m wide)")
@@ -149,23 +197,50 @@ class SynthConfig:
             raise bad("anchor", (self.anchor_lat_deg, self.anchor_lon_deg, self.anchor_height_m),
                       "use a latitude in -90..90 and a longitude in -180..180 degrees") from exc
 
+    def query_indices(self) -> tuple[int, ...]:
+        """Indices of the query sessions: the (main) query first, then the extra queries."""
+        return (self.query, *self.extra_queries)
+
     def session_conditions(self) -> tuple[str, ...]:
-        """Condition of every session: the explicit list, or the query overcast and references cycling."""
+        """Condition of every session: the explicit list, or the family's query and reference cycles."""
         if self.conditions:
             return tuple(self.conditions)
-        out, k = [], 0
+        if self.family == "drive":
+            query_cycle, ref_cycle = _DRIVE_QUERY_CYCLE, _DRIVE_REFERENCE_CYCLE
+        else:
+            query_cycle, ref_cycle = (_QUERY_CONDITION,), _REFERENCE_CYCLE
+        out, k, q = [], 0, 0
         for i in range(self.sessions):
-            if i == self.query:
-                out.append(_QUERY_CONDITION)
+            if i in self.query_indices():
+                out.append(query_cycle[q % len(query_cycle)])
+                q += 1
             else:
-                out.append(_REFERENCE_CYCLE[k % len(_REFERENCE_CYCLE)])
+                out.append(ref_cycle[k % len(ref_cycle)])
+                k += 1
+        return tuple(out)
+
+    def session_speeds(self) -> tuple[float, ...]:
+        """Mean speed (m/s) of every session of the drive family: the explicit list or the family's cycles."""
+        if self.speeds_mps:
+            return tuple(float(v) for v in self.speeds_mps)
+        out, k, q = [], 0, 0
+        for i in range(self.sessions):
+            if i in self.query_indices():
+                out.append(self.mean_speed_mps if q == 0 else _DRIVE_QUERY_SPEEDS[q % len(_DRIVE_QUERY_SPEEDS)])
+                q += 1
+            else:
+                out.append(_DRIVE_REFERENCE_SPEEDS[k % len(_DRIVE_REFERENCE_SPEEDS)])
                 k += 1
         return tuple(out)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form (stored in scene.json)."""
+        """JSON-ready form (stored in scene.json); the family keys only where they differ from their defaults."""
         d = asdict(self)
         d["conditions"] = list(self.conditions)
+        for f in fields(self):
+            if f.name in _OPTIONAL_KEYS and getattr(self, f.name) == f.default:
+                del d[f.name]
+        d.update({k: list(d[k]) for k in ("speeds_mps", "extra_queries") if k in d})
         return d
 
     @classmethod
@@ -176,15 +251,38 @@ class SynthConfig:
         if unknown:
             raise SynthError(f"scene.json config has unknown keys {sorted(unknown)}; written by a newer generator?")
         kw = dict(d)
-        if "conditions" in kw:
-            kw["conditions"] = tuple(kw["conditions"])
+        for key in ("conditions", "speeds_mps", "extra_queries"):
+            if key in kw:
+                kw[key] = tuple(kw[key])
         return cls(**kw)
 
+
+_OPTIONAL_KEYS = ("family", "route_name", "speeds_mps", "extra_queries", "blind_queries")
+
+# The drive family: the real 4Seasons frame period (33.0 ms, "30 Hz"), real paths and speed profiles,
+# blind queries. `frames` and `mean_speed_mps` set the route length as the main query drives it.
+DRIVE_FRAME_RATE_HZ = 1000.0 / 33.0
+_DRIVE = SynthConfig(family="drive", seed=11, frame_rate_hz=DRIVE_FRAME_RATE_HZ, mean_speed_mps=28.0,
+                     street_half_width_m=7.5, blind_queries=True)
 
 PRESETS: dict[str, SynthConfig] = {
     "tiny": SynthConfig(frames=30),
     "demo": SynthConfig(frames=240),
     "benchmark": SynthConfig(frames=1000),
+    # Old-town streets (a real 4Seasons path): a fast winter query, night and fog queries, references
+    # in a low summer sun, autumn rain and at dusk (the dusk one near walking pace, 5.5 m/s).
+    "drive": replace(_DRIVE, route_name="oldtown", frames=450, sessions=6, extra_queries=(4, 5),
+                     conditions=("winter", "low-sun", "rain", "dusk", "night-traffic", "fog"),
+                     speeds_mps=(28.0, 12.0, 9.0, 5.5, 12.0, 18.0)),
+    # The same sessions along a wide, fast city road (another real 4Seasons path).
+    "drive-city": replace(_DRIVE, seed=12, route_name="city", street_half_width_m=10.0, frames=450, sessions=6,
+                          extra_queries=(4, 5), conditions=("winter", "low-sun", "rain", "dusk", "night-traffic",
+                                                            "fog"),
+                          speeds_mps=(28.0, 14.0, 10.0, 6.0, 14.0, 20.0)),
+    # A short old-town path for tests: the fast winter query, a night query and two references.
+    "drive-tiny": replace(_DRIVE, seed=13, route_name="oldtown-short", frames=40, sessions=4, extra_queries=(3,),
+                          conditions=("winter", "low-sun", "rain", "night-traffic"),
+                          speeds_mps=(28.0, 18.0, 14.0, 20.0)),
 }
 
 
@@ -404,8 +502,6 @@ def route_from_trajectory(path: Path | str, cfg: SynthConfig, length_m: float) -
     of constant curvature; it is cropped where the street would run into itself and to the
     length the scene needs, and extended by straight margins at both ends.
     """
-    from scipy.ndimage import gaussian_filter1d
-
     p = Path(path)
     try:
         rows = np.loadtxt(p, comments="#", ndmin=2)
@@ -413,11 +509,27 @@ def route_from_trajectory(path: Path | str, cfg: SynthConfig, length_m: float) -
         raise SynthError(f"--trajectory {p}: cannot read a 't tx ty tz ...' table ({exc})") from exc
     if rows.shape[1] < 4 or rows.shape[0] < 10:
         raise SynthError(f"--trajectory {p}: expected at least 10 lines of 't tx ty tz ...', got {rows.shape}")
-    xy = rows[:, 1:3]
+    return route_from_path(rows[:, 1:3], cfg, length_m, source=f"--trajectory {p}")
+
+
+def route_from_path(xy: np.ndarray, cfg: SynthConfig, length_m: float, *, source: str = "path",
+                    piece_m: int = 10, merge_per_m: float = 0.0) -> Route:
+    """A route along the positions `xy` (N, 2) of a drive (metres); see :func:`route_from_trajectory`.
+
+    Headings come from the direction of travel between the positions, never from orientations.
+    `piece_m` is the length of the constant-curvature pieces; with `merge_per_m` > 0, neighbouring
+    pieces whose curvatures differ by less than that become one piece of their mean curvature
+    (the same total turn): fewer pieces, and the ray caster's cost grows with their number.
+    """
+    from scipy.ndimage import gaussian_filter1d
+
+    xy = np.asarray(xy, np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 10:
+        raise SynthError(f"{source}: {xy.shape=} but expected (N >= 10, 2) positions")
     step = np.hypot(*np.diff(xy, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(step)])
     if s[-1] < 50.0:
-        raise SynthError(f"--trajectory {p}: the path is only {s[-1]:.1f} m long; need at least 50 m")
+        raise SynthError(f"{source}: the path is only {s[-1]:.1f} m long; need at least 50 m")
     keep = np.concatenate([[True], step > 1e-6])
     s_u, xy_u = s[keep], xy[keep]
     grid = np.arange(0.0, s_u[-1], 1.0)
@@ -426,11 +538,22 @@ def route_from_trajectory(path: Path | str, cfg: SynthConfig, length_m: float) -
     heading = gaussian_filter1d(heading, 4.0, mode="nearest")
     w = cfg.street_half_width_m
     kmax = 1.0 / (w + 12.0)
-    piece = 10
+    piece = piece_m
     turn = np.clip((heading[piece::piece] - heading[:-piece:piece]) / piece, -kmax, kmax)
     n_pieces = min(len(turn), int(np.ceil((length_m - 2 * ROUTE_MARGIN_M) / piece)))
     lengths = [ROUTE_MARGIN_M] + [float(piece)] * n_pieces
     kappas = [0.0] + [float(k) for k in turn[:n_pieces]]
+    if merge_per_m > 0:
+        merged_l, merged_k = lengths[:1], kappas[:1]
+        for ln, k in zip(lengths[1:], kappas[1:]):
+            if len(merged_l) > 1 and abs(k - merged_k[-1]) < merge_per_m:
+                total = merged_l[-1] + ln
+                merged_k[-1] = (merged_k[-1] * merged_l[-1] + k * ln) / total
+                merged_l[-1] = total
+            else:
+                merged_l.append(ln)
+                merged_k.append(k)
+        lengths, kappas = merged_l, merged_k
     while True:  # crop the path before the street would run into an earlier part of itself
         route = Route(start_xy=(0.0, 0.0), start_heading_rad=float(heading[0]),
                       lengths_m=tuple(lengths + [ROUTE_MARGIN_M]), curvatures_per_m=tuple(kappas + [0.0]),
@@ -440,7 +563,7 @@ def route_from_trajectory(path: Path | str, cfg: SynthConfig, length_m: float) -
             break
         cut = int(np.searchsorted(route.s0, hit - ROUTE_MARGIN_M - 2 * w, side="right")) - 1
         if cut < 4 or cut >= len(lengths):
-            raise SynthError(f"--trajectory {p}: the path turns back onto itself within its first metres")
+            raise SynthError(f"{source}: the path turns back onto itself within its first metres")
         lengths, kappas = lengths[:cut], kappas[:cut]
     mid, _, _ = route.frame_at(np.array([0.5 * route.length_m]), np.zeros(1))
     return replace(route, start_xy=(float(-mid[0, 0]), float(-mid[0, 1])))
@@ -621,6 +744,11 @@ class SessionPlan:
     truck_heading: np.ndarray | None = field(default=None, repr=False)  # (F,)
     glare_active: np.ndarray | None = field(default=None, repr=False)  # (F,) bool: sun glare in the image
     glare_dir_enu: np.ndarray | None = field(default=None, repr=False)  # (3,) unit direction to the glare source
+    # Drive family: a query without GNSS files (its truth goes to a separate folder), the real speed
+    # profile the drive follows, and where a low sun stands in the open sky (not behind a building).
+    blind: bool = False
+    speed_profile: str | None = None
+    sun_visible: np.ndarray | None = field(default=None, repr=False)  # (F,) bool: the sun's ray reaches the sky
 
     @property
     def num_frames(self) -> int:
@@ -664,6 +792,11 @@ _CONDITION_TIME = {  # condition -> (year, month, first day, local hour range)
     "dusk": (2020, 12, 1, (16.2, 16.6)),
     "night": (2020, 11, 2, (19.5, 21.5)),
     "snow": (2021, 1, 5, (11.0, 13.0)),
+    "low-sun": (2020, 8, 3, (19.3, 19.9)),
+    "rain": (2020, 10, 5, (14.0, 16.5)),
+    "fog": (2020, 11, 2, (8.5, 10.0)),
+    "winter": (2021, 2, 1, (10.0, 12.5)),
+    "night-traffic": (2021, 3, 1, (20.0, 22.5)),
 }
 
 
@@ -699,6 +832,9 @@ def _coverage_and_stretch(k: int, drive: tuple[float, float]) -> tuple[tuple[flo
         c = (0.0, 1.0) if (k - 3) % 2 == 0 else (max(0.0, h[0] - 0.2), min(1.0, h[1] + 0.2))
     lerp = lambda f: a + f * (b - a)  # noqa: E731
     return (lerp(c[0]), lerp(c[1])), (lerp(h[0]), lerp(h[1]))
+
+
+_REF_LANE_OFFSETS = (0.9, -0.6, 1.6, 0.3, -0.3, 1.2)  # lane of the k-th reference, from the right lane's centre
 
 
 def _drive(cfg: SynthConfig, coverage: tuple[float, float], lane: float,
@@ -820,6 +956,7 @@ class Scene:
     building_height: tuple[np.ndarray, np.ndarray] = field(repr=False)  # left, right: heights (m)
     posts: ObjectSet = field(repr=False)
     sessions: tuple[SessionPlan, ...] = ()
+    building_kind: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)  # drive: BLOCK_* per block
 
     @property
     def drive_s_m(self) -> tuple[float, float]:
@@ -864,15 +1001,34 @@ def _buildings(cfg: SynthConfig, route: Route) -> tuple[tuple[np.ndarray, np.nda
     return (blocks[0][:, 0], blocks[1][:, 0]), (blocks[0][:, 1], blocks[1][:, 1])
 
 
+def _unique_session_start(index: int, condition: str, rng: np.random.Generator, names: set[str]) -> tuple[int, str]:
+    """`_session_start`, shifted by whole minutes until its recording name is not in `names` (then added)."""
+    start_ns, name = _session_start(index, condition, rng)
+    while name in names:  # two sessions in the same second: shift by a minute
+        start_ns += 60_000_000_000
+        name_time = _dt.datetime.strptime(name[10:], "%Y-%m-%d_%H-%M-%S") + _dt.timedelta(minutes=1)
+        name = "recording_" + name_time.strftime("%Y-%m-%d_%H-%M-%S")
+    names.add(name)
+    return start_ns, name
+
+
 def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
     """Lay out the whole scene and every session's drive from the config (deterministic)."""
     drive_len = cfg.frames / cfg.frame_rate_hz * cfg.mean_speed_mps
     if route is None:
         if cfg.trajectory:
             route = route_from_trajectory(cfg.trajectory, cfg, drive_len + 2 * ROUTE_MARGIN_M)
+        elif cfg.route_name:
+            from cyberloc_ros.datasets.synth_routes import path_xy
+
+            route = route_from_path(path_xy(cfg.route_name), cfg, drive_len + 2 * ROUTE_MARGIN_M,
+                                    source=f"route {cfg.route_name}", piece_m=REAL_ROUTE_PIECE_M,
+                                    merge_per_m=REAL_ROUTE_MERGE_PER_M)
         else:
             route = _procedural_route(cfg, drive_len + 2 * ROUTE_MARGIN_M)
     anchor = GeodeticAnchor(lat_deg=cfg.anchor_lat_deg, lon_deg=cfg.anchor_lon_deg, height_m=cfg.anchor_height_m)
+    if cfg.family == "drive":
+        return _build_drive_scene(cfg, route, anchor)
     b_s0, b_h = _buildings(cfg, route)
     posts = _posts(cfg, route)
     spots = _parking_spots(cfg, route)
@@ -882,20 +1038,14 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
     ref_k = 0
     for i in range(cfg.sessions):
         rng = rng_stream(cfg.seed, R_SESSION, i)
-        is_query = i == cfg.query
+        is_query = i in cfg.query_indices()
         if is_query:
             coverage, stretch, lane = drive, None, RIGHT_LANE_L_M + rng.uniform(-0.15, 0.15)
         else:
             coverage, stretch = _coverage_and_stretch(ref_k, drive)
-            offsets = (0.9, -0.6, 1.6, 0.3, -0.3, 1.2)
-            lane = RIGHT_LANE_L_M + offsets[ref_k % len(offsets)] + rng.uniform(-0.2, 0.2)
+            lane = RIGHT_LANE_L_M + _REF_LANE_OFFSETS[ref_k % len(_REF_LANE_OFFSETS)] + rng.uniform(-0.2, 0.2)
             ref_k += 1
-        start_ns, name = _session_start(i, conditions[i], rng)
-        while name in names:  # two sessions in the same second: shift by a minute
-            start_ns += 60_000_000_000
-            name_time = _dt.datetime.strptime(name[10:], "%Y-%m-%d_%H-%M-%S") + _dt.timedelta(minutes=1)
-            name = "recording_" + name_time.strftime("%Y-%m-%d_%H-%M-%S")
-        names.add(name)
+        start_ns, name = _unique_session_start(i, conditions[i], rng, names)
         t, s, l, speed = _drive(cfg, coverage, lane, rng)
         if len(t) < 4:
             raise SynthError(f"session {i} has only {len(t)} frames; raise --frames (route too short)")
@@ -925,7 +1075,7 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
             frame_ns=frame_ns, s_m=s, l_m=l, speed_mps=speed, enu_from_cam0=enu_from_cam0,
             keyframes=keyframes, vio_frames=vio, gnss_scale=scale, transforms_tq=blocks,
             enu_from_world=enu_from_world, objects=objects, sun_azimuth_rad=float(sun_az),
-            sun_elevation_rad=float(sun_el), **truck))
+            sun_elevation_rad=float(sun_el), blind=is_query and cfg.blind_queries, **truck))
     return Scene(config=cfg, anchor=anchor, route=route, building_s0=b_s0, building_height=b_h,
                  posts=posts, sessions=tuple(sessions))
 
@@ -934,6 +1084,261 @@ def true_poses(scene: Scene, session: int | str) -> dict[int, np.ndarray]:
     """True ENU pose of cam0 (enu_from_cam0, 4x4) for every frame of `session`, keyed by frame ns."""
     plan = scene.session(session)
     return {int(ns): plan.enu_from_cam0[i].copy() for i, ns in enumerate(plan.frame_ns)}
+
+
+# ----------------------------------------------------------------------------- the drive family
+
+# Facade blocks of the drive family (Scene.building_kind): what stands along the street there.
+BLOCK_CLASSIC, BLOCK_BRICK, BLOCK_GLASS, BLOCK_PLASTER, BLOCK_HEDGE, BLOCK_OPEN = range(6)
+BLOCK_NAMES = ("classic", "brick", "glass", "plaster", "hedge", "open")
+OPEN_BLOCKS = (BLOCK_HEDGE, BLOCK_OPEN)  # low: the sky shows above them (parks, lots, low walls)
+# kind -> (weight in narrow streets, weight in wide ones, block length range m, height range m)
+_BLOCK_TYPES = {
+    BLOCK_CLASSIC: (0.30, 0.14, (9.0, 26.0), (9.0, 19.0)),
+    BLOCK_BRICK: (0.24, 0.14, (8.0, 22.0), (8.0, 16.0)),
+    BLOCK_GLASS: (0.07, 0.26, (20.0, 45.0), (13.0, 20.0)),
+    BLOCK_PLASTER: (0.22, 0.14, (10.0, 30.0), (7.0, 15.0)),
+    BLOCK_HEDGE: (0.10, 0.16, (15.0, 40.0), (1.3, 2.4)),
+    BLOCK_OPEN: (0.07, 0.16, (12.0, 35.0), (0.8, 1.3)),
+}
+WIDE_STREET_HALF_WIDTH_M = 9.5
+TREE_KIND = 2.0  # cyl_style kind of a tree trunk (0 lamp, 1 sign)
+SPEED_MIN_MPS, SPEED_MAX_MPS = SPEED_RANGE_MPS["drive"]
+# Gaps between GNSS keyframes (frames) and how often each occurs in the real sample's GNSSPoses.txt
+# (2,874 keyframes over 10,030 frames of recording_2020-10-07_14-47-51: mean 3.5 frames).
+_REAL_KEYFRAME_GAPS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13)
+_REAL_KEYFRAME_GAP_COUNTS = (4, 373, 1375, 680, 318, 80, 20, 9, 7, 1, 4, 1, 1)
+# Frames the camera dropped (66 ms gaps in times.txt: 14 of 10,030) and frames without a VIO pose
+# besides the first (3 of 10,030) in the same sample.
+REAL_FRAME_DROP_RATE = 14 / 10030
+REAL_VIO_GAP_RATE = 3 / 10030
+R_DRIVE_BUILDINGS, R_DRIVE_TREES = 11, 12
+
+
+def _drive_buildings(cfg: SynthConfig, route: Route) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Block starts, heights and BLOCK_* kinds along each side (never two open blocks in a row)."""
+    wide = cfg.street_half_width_m >= WIDE_STREET_HALF_WIDTH_M
+    kinds = list(_BLOCK_TYPES)
+    weights = np.array([_BLOCK_TYPES[k][1 if wide else 0] for k in kinds])
+    weights = weights / weights.sum()
+    out = []
+    for side in (0, 1):
+        rng = rng_stream(cfg.seed, R_DRIVE_BUILDINGS, side)
+        s, rows, prev = -rng.uniform(0.0, 10.0), [], -1
+        while s < route.length_m:
+            k = int(rng.choice(kinds, p=weights))
+            if k in OPEN_BLOCKS and prev in OPEN_BLOCKS:
+                k = BLOCK_CLASSIC
+            (l0, l1), (h0, h1) = _BLOCK_TYPES[k][2], _BLOCK_TYPES[k][3]
+            rows.append((s, rng.uniform(h0, h1), float(k)))
+            s += rng.uniform(l0, l1)
+            prev = k
+        out.append(np.array(rows))
+    return ((out[0][:, 0], out[1][:, 0]), (out[0][:, 1], out[1][:, 1]),
+            (out[0][:, 2].astype(np.int64), out[1][:, 2].astype(np.int64)))
+
+
+def _drive_trees(cfg: SynthConfig, route: Route, starts: tuple[np.ndarray, np.ndarray],
+                 kinds: tuple[np.ndarray, np.ndarray]) -> ObjectSet:
+    """Young trees' trunks (2.2-3.4 m, no crown: the ray caster has none) before parks and lots, every 7-13 m."""
+    rng = rng_stream(cfg.seed, R_DRIVE_TREES)
+    rows = []
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        ends = np.append(starts[side][1:], route.length_m)
+        for a, e, k in zip(starts[side], ends, kinds[side]):
+            if k not in OPEN_BLOCKS:
+                continue
+            s = max(a, 2.0) + rng.uniform(2.0, 6.0)
+            while s < min(e, route.length_m - 2.0):
+                rows.append((s, sign * (ROAD_HALF_M + 1.1), rng.uniform(0.12, 0.22), rng.uniform(2.2, 3.4)))
+                s += rng.uniform(7.0, 13.0)
+    if not rows:
+        return ObjectSet()
+    r = np.array(rows)
+    xy, _, _ = route.frame_at(r[:, 0], r[:, 1])
+    style = np.stack([np.full(len(r), TREE_KIND), rng.uniform(70.0, 130.0, len(r))], axis=1)
+    return ObjectSet(cyl_center=xy, cyl_radius=r[:, 2], cyl_height=r[:, 3], cyl_style=style)
+
+
+def drive_speed_scale(profile: np.ndarray, target_mps: float) -> float:
+    """Exponent b of the speed `target * (v / mean v) ** b`: 1, or less so the profile's peak stays <= 30 m/s."""
+    p = np.maximum(np.asarray(profile, np.float64), 0.0) / max(float(np.mean(profile)), 1e-6)
+    peak = float(p.max())
+    if peak <= 1.0 + 1e-9:
+        return 1.0
+    return float(np.clip(math.log(SPEED_MAX_MPS / target_mps) / math.log(peak), 0.0, 1.0))
+
+
+def _real_speed_drive(cfg: SynthConfig, coverage: tuple[float, float], lane: float, target_mps: float,
+                      profile: str, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """Per-frame (frame index, t_s, s, l, speed) of a drive with a real speed profile, rescaled.
+
+    The profile (1 Hz samples of a real drive) is read back and forth from a seeded second so the
+    speed never jumps; the session drives `target * (v / mean v) ** b` clipped to 5..30 m/s
+    (`drive_speed_scale`: a fast session keeps its accelerations but not its peaks above 30 m/s, a
+    slow one crawls at 5 m/s where the real car stood). Frames dropped at the real sample's rate
+    leave gaps of two frame periods; the frame index counts the periods.
+    """
+    from cyberloc_ros.datasets.synth_routes import speed_profile
+
+    v_src = speed_profile(profile)
+    p = np.maximum(v_src, 0.0) / max(float(v_src.mean()), 1e-6)
+    b = drive_speed_scale(v_src, target_mps)
+    period = len(p) - 1
+    offset = rng.uniform(0.0, period)
+    dt = 1.0 / cfg.frame_rate_hz
+    n_max = int(np.ceil((coverage[1] - coverage[0]) / SPEED_MIN_MPS / dt)) + 2
+    t = np.arange(n_max) * dt
+    tau = np.mod(offset + t, 2.0 * period)
+    tau = np.where(tau > period, 2.0 * period - tau, tau)
+    speed = np.clip(target_mps * np.interp(tau, np.arange(len(p)), p) ** b, SPEED_MIN_MPS, SPEED_MAX_MPS)
+    s = coverage[0] + np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)])
+    idx = np.flatnonzero(s <= coverage[1])
+    n_drop = int(rng.binomial(len(idx), REAL_FRAME_DROP_RATE)) if len(idx) > 40 else 0
+    if n_drop:
+        idx = np.delete(idx, rng.choice(np.arange(10, len(idx) - 10), size=n_drop, replace=False))
+    t, s, speed = t[idx], s[idx], speed[idx]
+    w_amp, w_om, w_ph = rng.uniform(0.05, 0.15), 2 * np.pi / rng.uniform(8.0, 16.0), rng.uniform(0, 2 * np.pi)
+    return idx.astype(np.int64), t, s, lane + w_amp * np.sin(w_om * t + w_ph), speed
+
+
+def _real_keyframes_and_vio(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframes from frame 1 with the real sample's gaps (mostly 3); VIO on all frames but the first and a few."""
+    gaps = np.asarray(_REAL_KEYFRAME_GAPS)
+    prob = np.asarray(_REAL_KEYFRAME_GAP_COUNTS, np.float64) / sum(_REAL_KEYFRAME_GAP_COUNTS)
+    keys, k = [], 1
+    while k < n:
+        keys.append(k)
+        k += int(rng.choice(gaps, p=prob))
+    key_arr = np.array(keys, np.int64)
+    others = np.setdiff1d(np.arange(1, n), key_arr)
+    n_drop = min(len(others), int(rng.binomial(max(n - 1, 0), REAL_VIO_GAP_RATE)))
+    drop = rng.choice(others, size=n_drop, replace=False) if n_drop else np.zeros(0, np.int64)
+    return key_arr, np.setdiff1d(np.arange(1, n), drop).astype(np.int64)
+
+
+def _drive_sun(condition: str, route: Route, coverage: tuple[float, float],
+               rng: np.random.Generator) -> tuple[float, float]:
+    """(azimuth, elevation) of the sun: a low sun stands 5-10 degrees up, near the street's heading somewhere."""
+    if condition in LOW_SUN_CONDITIONS:
+        _, th, _ = route.frame_at(np.array([rng.uniform(*coverage)]), np.zeros(1))
+        return float(th[0] + math.radians(rng.uniform(-20.0, 20.0))), math.radians(rng.uniform(5.0, 10.0))
+    return float(rng.uniform(-np.pi, np.pi)), math.radians(rng.uniform(25.0, 50.0))
+
+
+def sun_direction_enu(plan: SessionPlan) -> np.ndarray:
+    """(3,) unit ENU direction towards the session's sun."""
+    az, el = plan.sun_azimuth_rad, plan.sun_elevation_rad
+    return np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
+
+
+def _facade_distance_many(scene: Scene, origins: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal distance (F,) from each origin (F, 2) along one unit direction d (2,) to the canyon's
+    boundary, and the height (F,) of what stands there (what _facade_hits gives, for many origins at once)."""
+    route = scene.route
+    n = len(origins)
+    best_t, best_h = np.full(n, np.inf), np.zeros(n)
+    for side, lat in ((0, route.half_width_left_m), (1, -route.half_width_right_m)):
+        for j in range(len(route.s0)):
+            k, th, p0 = route.kappa[j], route.th0[j], route.p0[j]
+            cands = []
+            if k == 0.0:
+                tvec, nvec = np.array([math.cos(th), math.sin(th)]), np.array([-math.sin(th), math.cos(th)])
+                den = float(d @ nvec)
+                if abs(den) < 1e-12:
+                    continue
+                t = ((p0 + lat * nvec - origins) @ nvec) / den
+                cands.append((t, (origins - p0) @ tvec + t * float(d @ tvec)))
+            else:
+                c = route.center[j]
+                rho = 1.0 / k - lat
+                o = origins - c
+                b = o @ d
+                disc = b * b - (np.einsum("ij,ij->i", o, o) - rho * rho)
+                sq = np.sqrt(np.maximum(disc, 0.0))
+                for root in (-1.0, 1.0):
+                    t = np.where(disc > 0, -b + root * sq, np.inf)
+                    v = (o + t[:, None] * d) / rho
+                    half = 0.5 * k * route.lengths[j]
+                    cands.append((t, (_wrap_pi(np.arctan2(v[:, 0], -v[:, 1]) - th - half) + half) / k))
+            for t, sig in cands:
+                ok = (t > _EPS) & (sig >= 0.0) & (sig <= route.lengths[j]) & (t < best_t)
+                if ok.any():
+                    best_t = np.where(ok, t, best_t)
+                    best_h = np.where(ok, scene.building_heights(np.full(n, side), route.s0[j] + sig), best_h)
+    ends_xy, ends_th, _ = route.frame_at(np.array([0.0, route.length_m - 1e-9]), np.zeros(2))
+    for p0, th in zip(ends_xy, ends_th):
+        tvec, nvec = np.array([math.cos(th), math.sin(th)]), np.array([-math.sin(th), math.cos(th)])
+        den = float(d @ tvec)
+        if abs(den) < 1e-12:
+            continue
+        t = ((p0 - origins) @ tvec) / den
+        lat = (origins - p0) @ nvec + t * float(d @ nvec)
+        ok = (t > _EPS) & (lat <= route.half_width_left_m) & (lat >= -route.half_width_right_m) & (t < best_t)
+        best_t = np.where(ok, t, best_t)
+        best_h = np.where(ok, END_WALL_HEIGHT_M, best_h)
+    return best_t, best_h
+
+
+def _sun_visibility(scene: Scene, plan: SessionPlan) -> np.ndarray:
+    """(F,) bool: the ray from cam0 towards the sun reaches the sky (no building, car or post in the way)."""
+    sun = sun_direction_enu(plan)
+    horiz = np.hypot(sun[0], sun[1])
+    d, rise = sun[:2] / horiz, sun[2] / horiz  # unit horizontal direction, rise per horizontal metre
+    origins, cz = plan.enu_from_cam0[:, :2, 3], plan.enu_from_cam0[:, 2, 3]
+    t_f, h_f = _facade_distance_many(scene, origins, d)
+    visible = ~(cz + t_f * rise <= h_f)
+    for i in np.flatnonzero(visible):  # parked cars and posts in the way (their side faces: the ray rises)
+        t_in, _, h, oid, _, _ = _object_hits(plan.objects, origins[i], d[None, :], t_f[i:i + 1])
+        z_in = cz[i] + t_in[:, 0] * rise
+        visible[i] = not np.any((oid[:, 0] >= 0) & np.isfinite(t_in[:, 0]) & (z_in >= 0.0) & (z_in <= h[:, 0]))
+    return visible
+
+
+def _build_drive_scene(cfg: SynthConfig, route: Route, anchor: GeodeticAnchor) -> Scene:
+    """The drive family: real-path route, varied blocks, real speed profiles and keyframe gaps, blind queries."""
+    from cyberloc_ros.datasets.synth_routes import SPEED_PROFILES
+
+    b_s0, b_h, b_kind = _drive_buildings(cfg, route)
+    posts = _merge(_posts(cfg, route), _drive_trees(cfg, route, b_s0, b_kind))
+    spots = _parking_spots(cfg, route)
+    drive = (ROUTE_MARGIN_M, route.length_m - ROUTE_MARGIN_M)
+    conditions, speeds, queries = cfg.session_conditions(), cfg.session_speeds(), cfg.query_indices()
+    profiles = sorted(SPEED_PROFILES)
+    period_ns = int(round(1e9 / cfg.frame_rate_hz))
+    sessions, names, ref_k = [], set(), 0
+    for i in range(cfg.sessions):
+        rng = rng_stream(cfg.seed, R_SESSION, i)
+        is_query = i in queries
+        if is_query:
+            coverage, lane = drive, RIGHT_LANE_L_M + rng.uniform(-0.15, 0.15)
+        else:
+            coverage, _ = _coverage_and_stretch(ref_k, drive)
+            lane = RIGHT_LANE_L_M + _REF_LANE_OFFSETS[ref_k % len(_REF_LANE_OFFSETS)] + rng.uniform(-0.2, 0.2)
+            ref_k += 1
+        start_ns, name = _unique_session_start(i, conditions[i], rng, names)
+        profile = profiles[(cfg.seed + i) % len(profiles)]
+        idx, t, s, l, speed = _real_speed_drive(cfg, coverage, lane, speeds[i], profile, rng)
+        if len(t) < 4:
+            raise SynthError(f"session {i} has only {len(t)} frames; raise --frames (route too short)")
+        cam_h = CAMERA_HEIGHT_M + 0.01 * np.sin(2 * np.pi * t / rng.uniform(2.0, 4.0))
+        enu_from_cam0 = _cam0_poses(route, t, s, l, speed, cam_h)
+        keyframes, vio = _real_keyframes_and_vio(len(t), rng)
+        scale, blocks, enu_from_world = _world_frame(anchor, enu_from_cam0[0], rng)
+        sun_az, sun_el = _drive_sun(conditions[i], route, coverage, rng)
+        sessions.append(SessionPlan(
+            index=i, name=name, role="query" if is_query else "reference", condition=conditions[i],
+            lane_offset_m=float(lane), coverage_s_m=(float(coverage[0]), float(coverage[1])), hard_stretch_s_m=None,
+            frame_ns=start_ns + idx * period_ns, s_m=s, l_m=l, speed_mps=speed, enu_from_cam0=enu_from_cam0,
+            keyframes=keyframes, vio_frames=vio, gnss_scale=scale, transforms_tq=blocks,
+            enu_from_world=enu_from_world, objects=_merge(posts, _session_cars(cfg, route, spots, i)),
+            sun_azimuth_rad=sun_az, sun_elevation_rad=sun_el, blind=is_query and cfg.blind_queries,
+            speed_profile=profile))
+    scene = Scene(config=cfg, anchor=anchor, route=route, building_s0=b_s0, building_height=b_h, posts=posts,
+                  sessions=tuple(sessions), building_kind=b_kind)
+    lit = tuple(replace(p, sun_visible=_sun_visibility(scene, p)) if p.condition in LOW_SUN_CONDITIONS else p
+                for p in scene.sessions)
+    return replace(scene, sessions=lit)
 
 
 # ----------------------------------------------------------------------------- ray casting

@@ -560,7 +560,7 @@ def test_cli_writes_a_scene_and_refuses_to_overwrite_it(tmp_path: Path, capsys: 
     ({"sessions": 0}, "sessions"),
     ({"sessions": 2, "query": 2}, "query"),
     ({"sessions": 2, "conditions": ("day",)}, "conditions"),
-    ({"conditions": ("day", "fog", "night", "snow")}, "conditions"),
+    ({"conditions": ("day", "hail", "night", "snow")}, "conditions"),
     ({"seed": -1}, "seed"),
     ({"anchor_lat_deg": 123.0}, "anchor"),
 ])
