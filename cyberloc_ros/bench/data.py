@@ -1,7 +1,8 @@
 """The synthetic benchmark data: scene -> bags (real converter) -> maps, built once and reused."""
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import json
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +11,12 @@ __all__ = ["SyntheticData", "prepare_synthetic"]
 
 @dataclass(frozen=True)
 class SyntheticData:
-    """Where everything of one synthetic benchmark lives."""
+    """Where everything of one synthetic benchmark lives.
+
+    `query` is the main query; `queries` every query (main first). `ground_truth[q]` is the bag
+    whose /ground_truth/pose scores query q: the query's own bag, or for a blind query (the drive
+    family: no GNSS in its recording) the bag converted from its ground-truth folder.
+    """
 
     scene_dir: Path
     scene: Any
@@ -18,20 +24,45 @@ class SyntheticData:
     maps: list[Path]
     query: str
     references: list[str]
+    queries: list[str] = field(default_factory=list)
+    ground_truth: dict[str, Path] = field(default_factory=dict)
+
+
+def _bag_anchor(bag: Path) -> Any:
+    """The geodetic anchor a converted bag records."""
+    from cyberloc_ros.bagio import ANCHOR_KEY, open_bag
+    from cyberloc_ros.geometry import GeodeticAnchor
+
+    with open_bag(bag) as b:
+        return GeodeticAnchor.from_dict(json.loads(b.custom_data[ANCHOR_KEY]))
+
+
+def _same_config(a: Any, b: Any) -> bool:
+    """Two SynthConfigs that render the same scene (workers and progress do not change the bytes)."""
+    strip = ("workers", "progress")
+    return {k: v for k, v in a.to_dict().items() if k not in strip} == \
+        {k: v for k, v in b.to_dict().items() if k not in strip}
 
 
 def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str, ...] = ("sfm", "slam", "dense",
                                                                                         "disparity"),
                       seed: int | None = None, progress: bool = True, log: Any = print) -> SyntheticData:
-    """Render (or reuse) the scene, convert every session, map every reference; idempotent."""
+    """Render (or reuse) the scene of a synth preset (street or drive family), convert every session and the
+    ground truth of its blind queries, map every reference; idempotent.
+
+    A blind query is converted with the first reference's geodetic anchor (its recording has no GNSS
+    to anchor a map frame of its own; the localizer never reads it) and without ground truth.
+    """
     from cyberloc_ros.datasets.convert import ConvertConfig, convert_recording
     from cyberloc_ros.datasets.synth import PRESETS as SYNTH_PRESETS
-    from cyberloc_ros.datasets.synth import SynthError, generate, load_scene
+    from cyberloc_ros.datasets.synth import SynthError, generate, ground_truth_folder, load_scene
     from cyberloc_ros.mapping import PRESETS as MAP_PRESETS
     from cyberloc_ros.mapping import build_map
     from cyberloc_ros.mapstore import MapError, MapStore
     from cyberloc_ros.session import load_session
 
+    if preset not in SYNTH_PRESETS:
+        raise SynthError(f"synthetic preset {preset!r} is unknown; use one of {', '.join(SYNTH_PRESETS)}")
     scene_dir = data_dir / f"scene_{preset}"
     cfg = replace(SYNTH_PRESETS[preset], progress=progress)
     if seed is not None:
@@ -42,7 +73,7 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
             scene = load_scene(scene_dir)
         except SynthError as exc:  # written by another generator version: render it again
             log(f"synthetic scene: {exc}")
-        if scene is not None and (scene.config.seed != cfg.seed or scene.config.frames != cfg.frames):
+        if scene is not None and not _same_config(scene.config, cfg):
             scene = None
     fresh = scene is None  # a new rendering: the bags and maps of an old one are stale
     if fresh:
@@ -50,14 +81,29 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
         log(f"synthetic scene: {len(scene.sessions)} sessions rendered into {scene_dir}")
     else:
         log(f"synthetic scene: reusing {scene_dir}")
-    bags = {}
-    for plan in scene.sessions:
-        bag = data_dir / "bags" / preset / plan.name
+    bag_dir = data_dir / "bags" / preset
+    bags: dict[str, Path] = {}
+    ground_truth: dict[str, Path] = {}
+    # References first: a blind query takes the first reference's anchor.
+    first_ref = next((p.name for p in scene.sessions if p.role == "reference"), None)
+    for plan in sorted(scene.sessions, key=lambda p: p.blind):
+        bag = bag_dir / plan.name
         if fresh or not (bag / "metadata.yaml").is_file():
+            anchor = _bag_anchor(bags[first_ref]) if plan.blind and first_ref in bags else None
             convert_recording(scene_dir / plan.name, scene_dir / "calibration", bag,
-                              ConvertConfig(progress=progress, overwrite=True))
+                              ConvertConfig(progress=progress, overwrite=True, anchor=anchor))
         bags[plan.name] = bag
-    log(f"bags: {len(bags)} sessions converted into {data_dir / 'bags' / preset}")
+        ground_truth[plan.name] = bag
+        if plan.blind:
+            gt_bag = bag_dir / ground_truth_folder(plan)
+            if fresh or not (gt_bag / "metadata.yaml").is_file():
+                convert_recording(scene_dir / ground_truth_folder(plan), scene_dir / "calibration", gt_bag,
+                                  ConvertConfig(images=False, progress=progress, overwrite=True))
+            ground_truth[plan.name] = gt_bag
+    bags = {p.name: bags[p.name] for p in scene.sessions}
+    log(f"bags: {len(bags)} sessions converted into {bag_dir}"
+        + (f" (+ {sum(p.blind for p in scene.sessions)} ground-truth bags of blind queries)"
+           if any(p.blind for p in scene.sessions) else ""))
     refs = [p.name for p in scene.sessions if p.role == "reference"]
     maps = []
     for name in refs:
@@ -71,5 +117,6 @@ def prepare_synthetic(data_dir: Path, preset: str = "demo", *, kinds: tuple[str,
                       overwrite=True)
         maps.append(mdir)
     log(f"maps: {len(maps)} reference sessions mapped ({', '.join(kinds)})")
-    query = next(p.name for p in scene.sessions if p.role == "query")
-    return SyntheticData(scene_dir=scene_dir, scene=scene, bags=bags, maps=maps, query=query, references=refs)
+    queries = [scene.sessions[i].name for i in scene.config.query_indices()]
+    return SyntheticData(scene_dir=scene_dir, scene=scene, bags=bags, maps=maps, query=queries[0], references=refs,
+                         queries=queries, ground_truth={q: ground_truth[q] for q in queries})

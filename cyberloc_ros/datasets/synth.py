@@ -22,6 +22,19 @@ while another reference's map does not; ``scene.json`` lists those frames per se
 The GNSS antenna is ``ANTENNA_IN_CAM0_M`` = (-0.18, -0.15, -0.02) m in cam0 (0.24 m, as
 measured on the real sample). Poses are exact to the files' decimals: GNSS-scaled keyframes
 through the Transformations chain equal the true ENU poses to 1e-6 m.
+
+Two scene families (``SynthConfig.family``). The street family above is the demo's (presets
+tiny, demo, benchmark). The drive family (presets drive, drive-city, drive-tiny) lays the street
+along a real 4Seasons path at the real 33 ms frame period, drives every session with a real
+speed profile rescaled into 5..30 m/s, draws GNSS keyframes with the real sample's gaps, has no
+construction stretches, and renders other block families, road materials, weather and camera
+effects (synth_scene, synth_render). A blind query (every query of the drive family, or any with
+``blind_queries``) is written as a drive without GNSS: a header-only ``GNSSPoses.txt``, no
+``septentrio.nmea``, identity GNSS blocks and scale 1 in ``Transformations.txt`` (so its
+``result.txt`` is the metric VIO); its truth goes to ``ground_truth/<recording>/`` (times.txt,
+GNSSPoses.txt, Transformations.txt, result.txt; calibration beside it), which
+``cyberloc convert --no-images`` turns into a ground-truth bag. ``scene.json`` lists the queries
+and which folder holds each one's truth.
 """
 from __future__ import annotations
 

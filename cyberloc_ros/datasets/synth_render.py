@@ -9,6 +9,16 @@ session also the sun glare of :func:`glare`, which burns out the view down the s
 that does not move with the vehicle is baked into the session's textures; an image is the
 traced surface's texture value, times the headlights, through a camera response (gain,
 gamma, vignetting, noise).
+
+The drive family adds, per condition (LIGHTING: low-sun, rain, fog, winter, night-traffic) and
+in its camera: brick in three bonds, glass curtain walls that mirror the street
+(:func:`_glass_reflections`), plain plaster, hedges and low walls; cobblestone and concrete
+stretches, tram rails, grass verges; a wet road that mirrors the street (:func:`_wet_road`),
+rain streaks, drops on the windscreen and the wiper; fog by distance (Koschmieder); falling snow
+streaked by the speed; a low sun's glare and lens ghosts; oncoming headlights and bloom; motion
+blur from the speed and turn during the exposure; auto-exposure steps; a sensor column pattern
+and row banding. Random draws of these use their own streams, so the street family's images are
+unchanged.
 """
 from __future__ import annotations
 
@@ -1112,7 +1122,8 @@ def _low_wall(cv: _Canvas, x0: float, x1: float, height: float, look: np.random.
         _plinth_snow(cv, x0, x1, sess)
 
 
-def _drive_facade_texture(scene: Scene, plan: SessionPlan, light: Lighting, side: int) -> tuple[Texture, Texture | None]:
+def _drive_facade_texture(scene: Scene, plan: SessionPlan, light: Lighting,
+                          side: int) -> tuple[Texture, Texture | None]:
     """Radiance and glass reflectance textures of one facade side of the drive family (columns s, rows height)."""
     route, cfg = scene.route, scene.config
     cv = _Canvas(route.length_m + 1.0, FACADE_TEX_HEIGHT_M, TEXEL_M)

@@ -12,6 +12,13 @@ by an end wall at each end of the route; buildings are blocks of constant height
 Parked cars (oriented boxes) differ per session, lamp and sign posts (vertical cylinders)
 are static. Rays leave the canyon only over a roof: behind the first facade crossing
 nothing is modelled, so every camera inside the canyon sees one consistent world.
+
+The drive family (``family="drive"``, see :func:`_build_drive_scene`) keeps this geometry and
+changes what is laid on it: a route along an embedded real 4Seasons path (synth_routes), blocks
+of six kinds (BLOCK_*: classic, brick, glass, plaster, and low hedges and walls with the sky
+above them), young trees before the open blocks, per-session drives with real speed profiles
+rescaled into 5..30 m/s, the real sample's keyframe gaps and dropped frames, a low sun whose
+visibility is traced per frame, and queries without GNSS.
 """
 from __future__ import annotations
 
@@ -38,7 +45,11 @@ from cyberloc_ros.geometry import (
 )
 
 __all__ = [
+    "BLOCK_NAMES",
     "CONDITIONS",
+    "DRIVE_CONDITIONS",
+    "FAMILIES",
+    "STREET_CONDITIONS",
     "GLARE_CONDITIONS",
     "PRESETS",
     "HorizontalHits",
@@ -58,7 +69,9 @@ __all__ = [
     "render_depth",
     "rig",
     "rng_stream",
+    "route_from_path",
     "route_from_trajectory",
+    "sun_direction_enu",
     "true_poses",
 ]
 
@@ -282,7 +295,7 @@ PRESETS: dict[str, SynthConfig] = {
     # A short old-town path for tests: the fast winter query, a night query and two references.
     "drive-tiny": replace(_DRIVE, seed=13, route_name="oldtown-short", frames=40, sessions=4, extra_queries=(3,),
                           conditions=("winter", "low-sun", "rain", "night-traffic"),
-                          speeds_mps=(28.0, 18.0, 14.0, 20.0)),
+                          speeds_mps=(28.0, 20.0, 16.0, 24.0)),
 }
 
 
@@ -1160,7 +1173,7 @@ def _drive_trees(cfg: SynthConfig, route: Route, starts: tuple[np.ndarray, np.nd
     return ObjectSet(cyl_center=xy, cyl_radius=r[:, 2], cyl_height=r[:, 3], cyl_style=style)
 
 
-def drive_speed_scale(profile: np.ndarray, target_mps: float) -> float:
+def _drive_speed_exponent(profile: np.ndarray, target_mps: float) -> float:
     """Exponent b of the speed `target * (v / mean v) ** b`: 1, or less so the profile's peak stays <= 30 m/s."""
     p = np.maximum(np.asarray(profile, np.float64), 0.0) / max(float(np.mean(profile)), 1e-6)
     peak = float(p.max())
@@ -1175,7 +1188,7 @@ def _real_speed_drive(cfg: SynthConfig, coverage: tuple[float, float], lane: flo
 
     The profile (1 Hz samples of a real drive) is read back and forth from a seeded second so the
     speed never jumps; the session drives `target * (v / mean v) ** b` clipped to 5..30 m/s
-    (`drive_speed_scale`: a fast session keeps its accelerations but not its peaks above 30 m/s, a
+    (`_drive_speed_exponent`: a fast session keeps its accelerations but not its peaks above 30 m/s, a
     slow one crawls at 5 m/s where the real car stood). Frames dropped at the real sample's rate
     leave gaps of two frame periods; the frame index counts the periods.
     """
@@ -1183,7 +1196,7 @@ def _real_speed_drive(cfg: SynthConfig, coverage: tuple[float, float], lane: flo
 
     v_src = speed_profile(profile)
     p = np.maximum(v_src, 0.0) / max(float(v_src.mean()), 1e-6)
-    b = drive_speed_scale(v_src, target_mps)
+    b = _drive_speed_exponent(v_src, target_mps)
     period = len(p) - 1
     offset = rng.uniform(0.0, period)
     dt = 1.0 / cfg.frame_rate_hz

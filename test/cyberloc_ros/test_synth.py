@@ -544,6 +544,21 @@ def _cli(argv: list[str]) -> int:
     return cmd.run(parser.parse_args(argv))
 
 
+# sha256 over (relative path, sha256 of the bytes) of every file `generate(PRESETS["tiny"])` writes, recorded
+# before the drive family joined the generator (pinned requirements.lock, x86-64): the street family's
+# scenes, the demo's among them, are what they were, byte for byte.
+TINY_STREET_DIGEST = "1b92acf8e445f5562235879238c5583c21f33e1238befeaab3ee46680aabf63d"
+
+
+def test_the_street_presets_render_byte_identically_to_the_recorded_tiny_scene(synthetic_tiny: dict) -> None:
+    folder = synthetic_tiny["scene_dir"]
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    h = hashlib.sha256()
+    for p in files:
+        h.update(str(p.relative_to(folder)).encode() + b"\0" + hashlib.sha256(p.read_bytes()).digest())
+    assert len(files) == 234 and h.hexdigest() == TINY_STREET_DIGEST
+
+
 def test_cli_writes_a_scene_and_refuses_to_overwrite_it(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "cli"
     assert _cli(["--out", str(out), "--preset", "tiny", "--frames", "10", "--sessions", "1", "--quiet"]) == 0
