@@ -309,27 +309,48 @@ def test_a_blind_query_converts_with_an_anchor_and_carries_only_images_and_odome
 # ----------------------------------------------------------------------------- looks
 
 
-def _mean_of(scene_dir: Path, plan, rows: slice = slice(None)) -> float:
+def _images(scene_dir: Path, plan) -> np.ndarray:
     rec = scene_dir / plan.name / "undistorted_images" / "cam0"
-    return float(np.mean([cv2.imread(str(rec / f"{int(ns)}.png"), cv2.IMREAD_UNCHANGED)[rows].mean()
-                          for ns in plan.frame_ns[::4]]))
+    return np.stack([cv2.imread(str(rec / f"{int(ns)}.png"), cv2.IMREAD_UNCHANGED) for ns in plan.frame_ns[::4]])
 
 
 def test_drive_conditions_differ_like_weather_and_light(scene_dir: Path, scene) -> None:
     by = {p.condition: p for p in scene.sessions}
-    mean = {c: _mean_of(scene_dir, p) for c, p in by.items()}
-    road = {c: _mean_of(scene_dir, p, slice(260, 340)) for c, p in by.items()}  # the street just ahead
-    assert mean["night-traffic"] < 0.4 * min(mean["winter"], mean["rain"], mean["low-sun"])
+    imgs = {c: _images(scene_dir, p).astype(np.float32) for c, p in by.items()}
+    mean = {c: float(a.mean()) for c, a in imgs.items()}
+    dark = {c: float(np.mean(a < 30)) for c, a in imgs.items()}
+    road = {c: float(a[:, 260:340].mean()) for c, a in imgs.items()}  # the street just ahead
+    # Night: the darkest, most of the image black (lamps, lit windows and the headlights' pool apart).
+    assert mean["night-traffic"] < min(mean.values()) + 1e-6 and mean["night-traffic"] < 0.45 * mean["rain"]
+    assert dark["night-traffic"] > 0.4 and max(dark["winter"], dark["rain"]) < 0.1
     assert road["winter"] > road["rain"] + 50 and road["winter"] > road["low-sun"] + 50  # snow on the road
-    # The low sun stands in the open sky in some frames only, and burns out the view around it there.
-    sun = by["low-sun"]
-    assert 0 < sun.sun_visible.sum() < sun.num_frames
-    rec = scene_dir / sun.name / "undistorted_images" / "cam0"
+
+
+def test_a_low_sun_in_the_open_sky_burns_out_the_view_around_it(built) -> None:
+    scene = built["drive"]
+    sun = next(p for p in scene.sessions if p.condition == "low-sun")
+    assert 0.05 < sun.sun_visible.mean() < 0.95  # behind the buildings most of the way, in the sky in places
+    direction = synth_scene.sun_direction_enu(sun)
     facing = [i for i in np.flatnonzero(sun.sun_visible)
-              if (sun.enu_from_cam0[i, :3, :3].T @ synth_scene.sun_direction_enu(sun))[2] > math.cos(math.radians(25))]
-    if facing:
-        img = cv2.imread(str(rec / f"{int(sun.frame_ns[facing[0]])}.png"), cv2.IMREAD_UNCHANGED)
-        assert np.mean(img >= 250) > 0.02
+              if (sun.enu_from_cam0[i, :3, :3].T @ direction)[2] > math.cos(math.radians(20.0))]
+    assert facing
+    i = facing[len(facing) // 2]
+    cam, pose, light = synth_scene.rig().cam0, sun.enu_from_cam0[i], synth_render.LIGHTING["low-sun"]
+    flare = synth_render._sun_flare(sun, i, pose, cam, light, 1.0)
+    g = pose[:3, :3].T @ direction
+    u, v = int(round(cam.cx + cam.fx * g[0] / g[2])), int(round(cam.cy + cam.fy * g[1] / g[2]))
+    x, y = np.meshgrid((np.arange(cam.width) - cam.cx) / cam.fx, (np.arange(cam.height) - cam.cy) / cam.fy)
+    ang = np.degrees(np.arccos(np.clip((x * g[0] + y * g[1] + g[2]) / np.sqrt(x * x + y * y + 1.0), -1.0, 1.0)))
+    if 0 <= u < cam.width and 0 <= v < cam.height:
+        assert flare[v, u] > 1000.0
+    assert np.all(flare[ang > 40.0] < 100.0)  # a halo, not a wash over the whole image
+    hidden = replace(sun, sun_visible=np.zeros(sun.num_frames, bool))
+    assert synth_render._sun_flare(hidden, i, pose, cam, light, 1.0) is None  # behind a building: no glare
+    img, _ = synth_render.render_image(scene, sun, synth_render.build_look(scene, sun), i, "cam0")
+    assert np.mean(img[ang < 4.0] >= 250) > 0.95
+    # Auto exposure closes down while the sun is in view.
+    assert synth_render.exposure_drift(scene, sun, i) < synth_render.exposure_drift(
+        scene, replace(sun, sun_visible=None), i)
 
 
 def test_motion_blur_grows_with_speed(scene) -> None:
