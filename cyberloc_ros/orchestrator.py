@@ -58,6 +58,53 @@ def write_params_file(path: Path, params: dict[str, dict[str, object]]) -> Path:
     return path
 
 
+# The pid of the process that runs the graph, in each node process's environment: a node whose parent
+# is gone (killed with SIGKILL, or crashed) stops itself instead of running on as an orphan in its own
+# session (nodes are started with start_new_session, so no signal to the parent's group reaches them).
+PARENT_PID_ENV = "CYBERLOC_PARENT_PID"
+
+
+def watch_parent(environ: Mapping[str, str] | None = None, *, period_s: float = 1.0,
+                 on_orphaned: Callable[[], None] | None = None, grace_s: float = 5.0) -> bool:
+    """In a node process: once the process named by ``$CYBERLOC_PARENT_PID`` is no longer this process's
+    parent, call `on_orphaned` from a daemon thread. The default ends the process as Ctrl-C does (SIGINT), and
+    with SIGKILL if it is still running `grace_s` later (a callback that does not return to the executor never
+    sees the shutdown; with the parent gone nobody waits for its output). Returns whether a watch was started:
+    not without the variable, nor when the process it names is alive but not this one's parent (the variable
+    inherited by a process the graph did not start); a parent already gone counts as orphaned."""
+    import threading
+
+    value = (os.environ if environ is None else environ).get(PARENT_PID_ENV)
+    try:
+        parent = int(value) if value else 0
+    except ValueError:
+        parent = 0
+    if parent <= 0:
+        return False
+    if os.getppid() != parent:
+        try:  # the variable came down to a process the graph did not start: not ours to watch
+            os.kill(parent, 0)
+            return False
+        except ProcessLookupError:
+            pass  # the parent was gone before the watch started (killed while this process was starting)
+        except PermissionError:
+            return False
+    def end() -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(grace_s)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    act = on_orphaned or end
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        act()
+
+    threading.Thread(target=watch, name="cyberloc-parent-watch", daemon=True).start()
+    return True
+
+
 @dataclass
 class NodeProcess:
     """One supervised node process."""

@@ -55,7 +55,8 @@ def test_undecodable_images_fail_their_frames_with_a_diagnostic_and_the_frames_a
         query: Path, maps: list[Path], tmp_path: Path) -> None:
     row = run_bag_scenario(_scenario("image: undecodable CDR (truncated message)"), query, maps, tmp_path)
     assert row.accounted == row.frames_in == 8 and row.silent_losses == 0 and row.fabricated == 0, row.observed
-    assert row.details["counters"].get("pnp.errors_frame", 0) >= 2, row.observed  # each bad image diagnosed
+    # each bad image refused by name at the graph's entry, before it can become a frame
+    assert row.details["counters"].get("pnp.rejected_cam0_image_rect_cdr", 0) >= 2, row.observed
     assert row.details["posed_from_resume_frame"] >= 2, row.observed
     assert row.ok
 
@@ -73,7 +74,7 @@ def test_odometry_with_a_nan_quaternion_is_rejected_with_a_diagnostic_and_every_
         query: Path, maps: list[Path], tmp_path: Path) -> None:
     row = run_bag_scenario(_scenario("odometry: NaN quaternion"), query, maps, tmp_path)
     assert row.accounted == row.frames_in == 8 and row.fabricated == 0, row.observed
-    assert any(k.endswith("errors_odometry") for k in row.details["counters"]), row.details["counters"]
+    assert row.details["counters"].get("pnp.rejected_slam_odometry_pose", 0) >= 2, row.details["counters"]
     assert row.poses_out >= 6 and row.ok, row.observed
 
 

@@ -42,9 +42,12 @@ def _run_localize(map_dirs: Sequence[Path], bag: Path, run_dir: Path, rate: floa
 
 def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path, *, rate: float = 1.0,
                         every: int = 1, batch: bool = True, stall_timeout_s: float = 20.0,
-                        tracking: bool = True, full_batch: bool = True,
+                        tracking: bool = True, full_batch: bool = True, ground_truth: Path | None = None,
                         echo: Callable[[str], None] | None = print) -> dict[str, Any]:
     """Run the graph at `rate`, evaluate its streamed poses and the batch pipeline's; write graph.json/.md.
+
+    `ground_truth`: the bag holding the query's /ground_truth/pose (a query without GNSS has its ground
+    truth in a bag of its own); default the query bag.
 
     The batch references: the same mode as the graph (tracked keyframes over every frame the graph
     was given, or full localization of each), and with `full_batch` also full per-frame
@@ -69,7 +72,9 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
         "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
         "images_in_bag": images, "bag_duration_s": duration_s,
     }
-    result.update(evaluate_graph_run(run_dir, query_bag, map_dirs, batch=batch, full_batch=full_batch))
+    result["ground_truth_bag"] = str(ground_truth if ground_truth is not None else query_bag)
+    result.update(evaluate_graph_run(run_dir, query_bag, map_dirs, batch=batch, full_batch=full_batch,
+                                     ground_truth=ground_truth))
     result["targets"] = _check_targets(result)
     text = format_markdown(result)
     write_result(out_dir / "graph.json", result, markdown=text,
@@ -82,7 +87,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
 
 
 def evaluate_graph_run(run_dir: Path, query_bag: Path, map_dirs: Sequence[Path], *, batch: bool = True,
-                       full_batch: bool = True) -> dict[str, Any]:
+                       full_batch: bool = True, ground_truth: Path | None = None) -> dict[str, Any]:
     """The figures of a finished ``cyberloc localize`` run in `run_dir` against the query's ground truth.
 
     ``streamed``: the recall of poses.tum over the ground-truth frames the graph was given (a frame
@@ -104,7 +109,8 @@ def evaluate_graph_run(run_dir: Path, query_bag: Path, map_dirs: Sequence[Path],
     tracking = rep.get("tracking") is not None
     # Streamed poses against ground truth, over every frame the graph was given (no pose = a miss).
     anchor = GeodeticAnchor.from_dict(rep["geodetic_anchor"])
-    gt_all = load_session(query_bag, images=False, anchor=anchor).map_from_cam0_gt
+    gt_all = load_session(ground_truth if ground_truth is not None else query_bag, images=False,
+                          anchor=anchor).map_from_cam0_gt
     given = sorted(int(f["stamp_ns"]) for f in rep.get("frames", []) if int(f["stamp_ns"]) in gt_all)
     gt = {k: gt_all[k] for k in given}
     poses = read_tum(run_dir / "poses.tum")
@@ -164,7 +170,9 @@ def streamed_sigma_coverage(frames: Sequence[dict[str, Any]], poses: dict[int, n
                             gt: dict[int, np.ndarray]) -> dict[str, Any] | None:
     """How often the published 1-sigma bound (report.json ``sigma_xyz_m``, map axes) holds the true
     translation error, over the ground-truth frames with a pose and a covariance: all axes and per axis
-    (a Gaussian: 68.3 %), with the median sigma and the median absolute error per axis."""
+    (a Gaussian: 68.3 %), with the median sigma and the median absolute error per axis, and the rank
+    (Spearman) correlation between each frame's published sigma and its true error (norms over the axes):
+    whether a larger sigma marks a worse pose, which coverage alone does not say."""
     sig = {int(f["stamp_ns"]): np.asarray(f["sigma_xyz_m"], np.float64) for f in frames
            if f.get("sigma_xyz_m") is not None}
     keys = [k for k in sorted(gt) if k in poses and k in sig]
@@ -175,7 +183,24 @@ def streamed_sigma_coverage(frames: Sequence[dict[str, Any]], poses: dict[int, n
     inside = err <= s
     return {"frames": len(keys), "all_axes": float(inside.mean()), "per_axis_xyz": inside.mean(axis=0).tolist(),
             "median_sigma_xyz_m": np.median(s, axis=0).tolist(),
-            "median_abs_error_xyz_m": np.median(err, axis=0).tolist()}
+            "median_abs_error_xyz_m": np.median(err, axis=0).tolist(),
+            "rank_correlation": rank_correlation(np.linalg.norm(s, axis=1), np.linalg.norm(err, axis=1))}
+
+
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Spearman's rank correlation of two samples (ties get their mean rank); None below 3 values or when one
+    sample is constant."""
+    a, b = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+    if len(a) != len(b):
+        raise ValueError(f"rank correlation of samples of {len(a)} and {len(b)} values")
+    if len(a) < 3:
+        return None
+    from scipy.stats import rankdata
+
+    ra, rb = rankdata(a), rankdata(b)
+    if np.ptp(ra) == 0 or np.ptp(rb) == 0:
+        return None
+    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 def _map_source_images(map_dirs: Sequence[Path]) -> dict[str, int | None]:
@@ -280,7 +305,8 @@ def format_markdown(r: dict[str, Any]) -> str:
                       f"{100 * cov['all_axes']:.1f}% of (frame, axis) pairs over {cov['frames']} frames (Gaussian: "
                       f"68.3%); x / y / z {' / '.join(f'{100 * v:.0f}%' for v in cov['per_axis_xyz'])}, median sigma "
                       f"{' / '.join(f'{100 * v:.1f}' for v in cov['median_sigma_xyz_m'])} cm, median |error| "
-                      f"{' / '.join(f'{100 * v:.1f}' for v in cov['median_abs_error_xyz_m'])} cm"]
+                      f"{' / '.join(f'{100 * v:.1f}' for v in cov['median_abs_error_xyz_m'])} cm; rank correlation "
+                      f"of sigma and error {fmt(cov.get('rank_correlation'), '.2f')}"]
     lines += ["", "| target | measured | met |", "|---|---|---|"]
     for name, t in r["targets"].items():
         v = t["value"]

@@ -61,14 +61,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the document to write (default docs/benchmarks.md)")
     peer = parser.add_argument_group("peer", "the hloc-style pycolmap peer beside the node graph, on the same frames")
     peer.add_argument("--preset", metavar="NAME",
-                      help="the synthetic scene family to prepare in --data when no bags are given (tiny | demo | "
-                           "benchmark; default demo, tiny with --quick)")
+                      help="peer, graph, localization, tracking, ablation: the synthetic scene preset to prepare in "
+                           "--data when no bags are given (`cyberloc synth --help` lists them: the street family's "
+                           "tiny | demo | benchmark, the drive family's; default demo, tiny with --quick)")
     peer.add_argument("--references", nargs="+", type=Path, metavar="BAG",
                       help="reference bags with ground truth (the known poses); the first one's map frame is the "
                            "common frame")
     peer.add_argument("--query", type=Path, metavar="BAG", help="the query bag (its cam0 images are localized)")
     peer.add_argument("--ground-truth", type=Path, metavar="BAG",
-                      help="the bag holding the query's /ground_truth/pose (default: the query bag)")
+                      help="peer, graph: the bag holding the query's /ground_truth/pose (default: the query bag; a "
+                           "query without GNSS has its ground truth in a bag of its own)")
     peer.add_argument("--graph-run", type=Path, metavar="RUN_DIR",
                       help="score this finished `cyberloc localize` run as the graph's row instead of running "
                            "`cyberloc localize --rate 0` on --maps")
@@ -94,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
     data_dir = args.data or args.out / "data"
-    preset = "tiny" if args.quick else "demo"
+    preset = args.preset or ("tiny" if args.quick else "demo")
     if args.bench in ("consensus", "refinement", "ablation"):
         # The recall tables on the synthetic benchmark (one pipeline run), then the solver timings.
         from cyberloc_ros.bench.ablation import run_ablation
@@ -139,12 +141,12 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 2
         if args.maps:
-            maps, bag = list(args.maps), args.bag
+            maps, bag, gt = list(args.maps), args.bag, args.ground_truth
         else:
             data = prepare_synthetic(data_dir, preset)
-            maps, bag = data.maps, data.bags[data.query]
+            maps, bag, gt = data.maps, data.bags[data.query], data.ground_truth[data.query]
         run_graph_benchmark(maps, bag, args.out, rate=args.rate, tracking=not args.no_tracking,
-                            batch=not args.no_batch)
+                            batch=not args.no_batch, ground_truth=gt)
         return 0
     if args.bench == "peer":
         return _run_peer(args, data_dir)

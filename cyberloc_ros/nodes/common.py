@@ -647,7 +647,10 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None, *,
 
     Returns 0 on a normal or interrupted end, 2 when the node cannot start (bad parameters or maps).
     """
+    from cyberloc_ros.orchestrator import watch_parent
+
     rclpy.init(args=args)
+    watch_parent()  # a graph process killed outright takes its nodes with it
     node: Node | None = None
     try:
         node = factory()

@@ -429,7 +429,10 @@ def main(args: Sequence[str] | None = None) -> int:
     except ReplayError as err:
         print(f"cyberloc_replay: error: {err}", file=sys.stderr)
         return 2
+    from cyberloc_ros.orchestrator import watch_parent
+
     rclpy.init(args=argv)
+    watch_parent()  # a graph process killed outright takes its replay with it
     node: ReplayNode | None = None
     try:
         node = ReplayNode(config=config)

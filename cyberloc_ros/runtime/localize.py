@@ -13,13 +13,15 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
@@ -255,10 +257,36 @@ def run_localization(config: LocalizeConfig, *, progress: Callable[[RunProgress]
 
     `progress` is called about once per ``config.progress_period_s`` while the replay runs and once at the
     end; `echo` gets the lines a user reads (the start banner, readiness, the summary). LocalizeError on bad
-    input (before anything starts) or when the graph does not become ready.
+    input (before anything starts) or when the graph does not become ready. SIGTERM ends the run as Ctrl-C
+    does (KeyboardInterrupt, after the node processes are stopped).
     """
+    with _sigterm_as_interrupt():
+        return _run_localization(config, progress, echo)
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (a service manager, `kill`, a CI timeout) ends the run as Ctrl-C does, through the clean-up that
+    stops the node processes and closes the recording; Python's default would exit without it. Main thread only
+    (where signal handlers can be set); elsewhere the caller's handling stands."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run_localization(config: LocalizeConfig, progress: Callable[[RunProgress], None] | None,
+                      echo: Callable[[str], None] | None) -> LocalizeResult:
     from cyberloc_ros.evaluation import write_tum
-    from cyberloc_ros.orchestrator import write_params_file
+    from cyberloc_ros.orchestrator import PARENT_PID_ENV, write_params_file
     from cyberloc_ros.recording import RecordingError, RunRecorder
     from cyberloc_ros.runtime.domain import DomainError, choose_domain
     from cyberloc_ros.runtime.resources import node_environment
@@ -287,6 +315,7 @@ def run_localization(config: LocalizeConfig, *, progress: Callable[[RunProgress]
                 raise LocalizeError(str(exc)) from exc
         env = node_environment(os.environ)
         env["ROS_DOMAIN_ID"] = str(domain.domain_id)  # the node and replay processes join the run's domain
+        env[PARENT_PID_ENV] = str(os.getpid())  # they stop when this process is gone
         say(format_start_banner(domain, recording=config.recording))
         try:
             report = _run_graph(config, domain, params, env, bag_topics, recorder, progress, say)

@@ -222,3 +222,15 @@ def test_bag_storage_paths_from_metadata_never_leave_the_bag_directory(tmp_path:
         "topics_with_message_count": [], "compression_format": "", "compression_mode": ""}}))
     with pytest.raises(BagError, match="lists the storage file secret.mcap .* missing"):
         open_bag(bag)  # looked for inside the bag only, never at ../secret.mcap
+
+
+def test_the_graph_bench_ranks_the_published_sigma_against_the_true_error() -> None:
+    from cyberloc_ros.bench.graph import rank_correlation
+
+    assert rank_correlation([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert rank_correlation([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert rank_correlation([1, 2, 3, 4], [1, 100, 2, 3]) == pytest.approx(0.4)  # monotone in rank, not value
+    assert rank_correlation([1, 1, 1], [1, 2, 3]) is None  # a constant sigma says nothing
+    assert rank_correlation([1, 2], [1, 2]) is None
+    with pytest.raises(ValueError, match="3 and 2"):
+        rank_correlation([1, 2, 3], [1, 2])

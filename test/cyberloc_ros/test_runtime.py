@@ -95,12 +95,14 @@ def test_node_parameters_follow_the_config_and_extra_parameters_override_them(tm
     assert p["/**"]["maps"] == [str((tmp_path / "m0").resolve()), str((tmp_path / "m1").resolve())]
     assert p["/**"]["tracking"] is True and p["/**"]["keyframe_interval_s"] == 1.0
     assert p["/cyberloc_matcher"] == {"keyframe_stereo": False}  # auto at a real rate: cam0 keyframes
-    assert p["/cyberloc_pnp"] == {"keyframe_wait": False, "keyframe_timeout_s": 5.0}
+    policy = {"keyframe_distance_m": 8.0, "keyframe_rotation_deg": 10.0, "keyframe_min_track_fraction": 0.0}
+    assert p["/cyberloc_pnp"] == {"keyframe_wait": False, "keyframe_timeout_s": 5.0, **policy}
     extra = node_params(_config(tmp_path, node_parameters={"/cyberloc_pnp": {"keyframe_wait": True, "x": 2},
                                                            "/cyberloc_new": {"y": 1}}))
-    assert extra["/cyberloc_pnp"] == {"keyframe_wait": True, "keyframe_timeout_s": 15.0, "x": 2}
+    assert extra["/cyberloc_pnp"] == {"keyframe_wait": True, "keyframe_timeout_s": 15.0, "x": 2, **policy}
     assert extra["/cyberloc_new"] == {"y": 1}
-    assert node_params(_config(tmp_path, tracking=False))["/**"].get("keyframe_interval_s") is None
+    untracked = node_params(_config(tmp_path, tracking=False))
+    assert untracked["/**"].get("keyframe_interval_s") is None and "keyframe_distance_m" not in untracked["/cyberloc_pnp"]
 
 
 def test_the_recorder_adds_its_subscriptions_to_what_the_replay_waits_for(tmp_path: Path) -> None:
