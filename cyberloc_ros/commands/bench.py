@@ -29,8 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-tracking", action="store_true",
                         help="graph: localize every frame fully instead of keyframes + map tracking")
     parser.add_argument("--maps", nargs="+", type=Path, metavar="MAP_DIR",
-                        help="graph, tracking, soak: run on these maps (with --bag) instead of the synthetic benchmark's, "
-                             "e.g. the three 1,000-frame maps `bench mapping` builds; peer: the maps `cyberloc map` "
+                        help="graph, tracking, soak: run on these maps (with --bag) instead of the synthetic "
+                             "benchmark's, e.g. the three 1,000-frame maps `bench mapping` builds; peer: the maps `cyberloc map` "
                              "built from the --references bags, for the graph's row")
     parser.add_argument("--bag", type=Path, metavar="QUERY_BAG", help="graph, tracking, soak: the query bag for --maps")
     parser.add_argument("--rates", nargs="+", type=float, default=None, metavar="X",

@@ -102,7 +102,8 @@ def test_node_parameters_follow_the_config_and_extra_parameters_override_them(tm
     assert extra["/cyberloc_pnp"] == {"keyframe_wait": True, "keyframe_timeout_s": 15.0, "x": 2, **policy}
     assert extra["/cyberloc_new"] == {"y": 1}
     untracked = node_params(_config(tmp_path, tracking=False))
-    assert untracked["/**"].get("keyframe_interval_s") is None and "keyframe_distance_m" not in untracked["/cyberloc_pnp"]
+    assert untracked["/**"].get("keyframe_interval_s") is None
+    assert "keyframe_distance_m" not in untracked["/cyberloc_pnp"]
 
 
 def test_the_recorder_adds_its_subscriptions_to_what_the_replay_waits_for(tmp_path: Path) -> None:
