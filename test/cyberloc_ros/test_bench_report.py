@@ -52,3 +52,40 @@ def test_the_command_line_reads_as_the_user_typed_it() -> None:
     assert command_line(["/usr/lib/python3.11/cyberloc_ros/cli.py", "bench"]) == "cyberloc bench"
     assert render([], command="c").startswith("# Benchmarks")
     assert set(provenance(["cyberloc"])) >= {"command", "commit", "machine", "utc"}
+
+
+def _result(path: Path, *, title: str, commit: str, utc: str, command: str = "cyberloc bench soak") -> None:
+    """A bench result as write_result stores it, with a chosen commit and time."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"bench": {"title": title, "markdown": f"| {utc} |"},
+                                "provenance": {"command": command, "commit": commit, "utc": utc,
+                                               "machine": {"cpus": 2, "cpu_model": "CPU X", "memory_gib": 8.0,
+                                                           "system": "Linux 6", "python": "3.11.7"},
+                                               "load_average_1_5_15": [1.5, 1.0, 0.5]}}))
+
+
+def test_each_section_states_command_commit_machine_and_utc_time_and_a_dirty_checkout_says_so(tmp_path: Path) -> None:
+    _result(tmp_path / "a.json", title="Soak", commit="0123456789abcdef0123-dirty", utc="2026-01-02T03:04:05+00:00",
+            command="cyberloc bench soak --rates 1 | tee")
+    text = render(collect([tmp_path]), command="cyberloc bench report")
+    section = text[text.index("## Soak"):]
+    assert "- command: `cyberloc bench soak --rates 1 | tee`" in section
+    assert "- commit: `0123456789ab` with uncommitted changes" in section
+    assert "- finished: 2026-01-02T03:04:05+00:00 (UTC)" in section
+    assert "- machine: 2 cores (CPU X), 8.0 GiB, Linux 6, Python 3.11.7; load average (1 min) when it finished 1.50" \
+        in section
+    # the contents table links the section and escapes the pipe of the command inside the table
+    assert "| [Soak](#soak) | `cyberloc bench soak --rates 1 \\| tee` | `0123456789ab` with uncommitted changes |" in text
+    clean = render(collect([tmp_path]), command="c").replace("with uncommitted changes", "")
+    assert "-dirty" not in clean
+
+
+def test_results_of_one_bench_are_listed_newest_first_with_distinct_anchors(tmp_path: Path) -> None:
+    _result(tmp_path / "old" / "soak.json", title="Soak", commit="a" * 40, utc="2026-01-01T00:00:00+00:00")
+    _result(tmp_path / "new" / "soak.json", title="Soak", commit="b" * 40, utc="2026-02-01T00:00:00+00:00")
+    _result(tmp_path / "faults.json", title="Fault matrix", commit="c" * 40, utc="2026-03-01T00:00:00+00:00")
+    text = render(collect([tmp_path]), command="c")
+    body = text[text.index("\n## "):]  # the sections, after the contents table
+    assert body.index("## Fault matrix") < body.index("| 2026-02-01") < body.index("| 2026-01-01")
+    assert "(#soak)" in text and "(#soak-1)" in text and "(#fault-matrix)" in text
+    assert text.count("## Soak") == 2
