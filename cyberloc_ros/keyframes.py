@@ -53,8 +53,8 @@ REASONS = ("first", "lost", "interval", "distance", "rotation", "tracks")
 
 def tracker_config(config: TrackingConfig, *, hold: bool) -> TrackingConfig:
     """The MapTracker's settings for a run: at a real rate with tracked poses withheld (the default) the tracks
-    only give the keyframe priors and the checks, so they are not aligned to their keyframe patches (about
-    0.02 s a frame the pnp node needs to keep up)."""
+    only give the keyframe priors and the checks, so they are not aligned to their keyframe patches (CPU the
+    pnp node needs to keep up with the frames)."""
     if hold or config.real_time_tracked_poses:
         return config
     return replace(config, align_to_keyframe=False)

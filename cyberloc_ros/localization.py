@@ -114,14 +114,14 @@ class LocalizationConfig:
     prior_gate_px: float | None = 30.0
     prior_top_k: int = 4  # of the retrieved frames, match the ones nearest the prior
     # A tracked keyframe without a prior (a drive's first, or after tracking and odometry were both lost)
-    # matches only its most similar retrieved frames per map (None: all top_k). On the demo that is about a
-    # third of the matching and PnP CPU (0.46-0.78 s -> 0.15-0.27 s, one thread) for as good a best-map pose,
-    # so the first keyframe result, which every pose of a drive's first seconds hangs on, comes back sooner.
+    # matches only its most similar retrieved frames per map (None: all top_k): matching and PnP cost grows
+    # with the frames matched, the best-map pose comes from the most similar frames anyway, and the first
+    # keyframe result, which every pose of a drive's first seconds hangs on, comes back sooner.
     unguided_keyframe_top_k: int | None = 4
     # ... and tries its maps one at a time, in the order of their best retrieval similarity, until one is
-    # solved with at least this many inliers (None: every map). Unguided, only the most similar map was solved
-    # on the demo (the others' poses were metres off, with at most 37 inliers against 237-359), so the first
-    # keyframe's result comes back without the other maps' matching and full RANSAC runs.
+    # solved with at least this many inliers (None: every map). Unguided, a less similar map (another season
+    # seen from afar) seldom gives a usable pose, and a solved map with this many inliers is reliable, so the
+    # first keyframe's result comes back without the other maps' matching and full RANSAC runs.
     unguided_keyframe_stop_inliers: int | None = 100
     # Tracked mode's keyframes also extract and match cam1 (generalized camera); False: cam0 only, about
     # half a keyframe's CPU, so a real-rate graph's keyframes come back sooner. Frames localized one by
@@ -309,8 +309,8 @@ def make_query_features(stamp_ns: int, cam0: Features, cam1: Features | None, ma
     """QueryFeatures from extracted local features: VLAD of cam0's descriptors in each map's vocabulary.
 
     `with_vlad` False: the descriptors are checked against every vocabulary but no VLAD is computed
-    (a stage that matches against retrieval results computed elsewhere, as the matcher node; VLAD was
-    about 15 % of its CPU there)."""
+    (a stage that matches against retrieval results computed elsewhere, as the matcher node, need not
+    pay for it)."""
     t0 = time.perf_counter()
     vecs = {}
     for m in maps:

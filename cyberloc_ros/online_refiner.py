@@ -53,9 +53,8 @@ class OnlineRefinerConfig:
     # 2D-2D matches k-1 -> k farther than this Sampson distance (px) from the epipolar geometry of the
     # odometry's own step are dropped before they enter the window (None = kept as they come). Over a short
     # step VIO's rotation and direction of travel are far better than a pixel; the tracks' own
-    # essential-matrix check can settle on a wrong model instead. On the demo, across two dropped frames
-    # 12-21 % of the tracks it kept were 2-8 px off the true geometry in one stretch of road, and the stream
-    # followed them 3-5 cm off vertically until the next keyframe results.
+    # essential-matrix check can settle on a wrong model instead (most easily across dropped frames, on a
+    # repetitive stretch of road), and the stream would follow those tracks until the next keyframe result.
     odometry_epipolar_gate_px: float | None = 2.0
     # Fewer matches than this left by the gate: the frame pair gets none (its step is the odometry's).
     min_gated_matches: int = 8
@@ -103,9 +102,8 @@ class KeyframeScatter:
     them is smooth in the distance D driven, so a quadratic in D is fitted per axis and the residual
     variance (``SSR / (n - 3)``) is what the fixes scatter by themselves. The newest fix's own error
     is common to every comparison and goes into the fit's constant. :attr:`variance` is the median of
-    the last `estimates` such values (None before `min_fixes` fixes). On the demo's keyframe results
-    (emulated 9 / 12 frames late) it gives 1.2 / 0.5 / 1.2 and 2.4 / 0.9 / 1.8 cm across / vertical /
-    along the road against their true standard deviations of 1.7 / 0.5 / 1.0 and 2.4 / 0.7 / 1.1 cm.
+    the last `estimates` such values (None before `min_fixes` fixes): the median, because one wrong
+    keyframe result in a fit would otherwise inflate the estimate for the next `fit_fixes` fixes.
     """
 
     def __init__(self, min_fixes: int = 8, fit_fixes: int = 12, estimates: int = 20) -> None:
@@ -159,8 +157,8 @@ class CovarianceScale:
     The keyframe result's own error is in ``e`` too: ``Var(e) = Var(published) + Var(keyframe)``.
     Given that variance per axis (:meth:`set_keyframe_variance`, from :class:`KeyframeScatter`),
     each factor is cut by the share of the innovations' variance (``median(e^2) / 0.455``) it
-    explains, to no less than `min_share` of it. Without it the factors err on the large side
-    (on the demo the bound held 77-93 % of the errors instead of 68 %).
+    explains, to no less than `min_share` of it. Without it the factors err on the large side: they
+    would make the published bound hold the keyframe results' error as well as the pose's own.
     """
 
     def __init__(self, min_samples: int = 5, samples: int = 50, limits: tuple[float, float] = (1e-3, 1e3),
@@ -240,15 +238,15 @@ class OdometryScale:
     are dropped, so the estimate follows a scale error that changes along the drive; beyond
     `max_fixes` (default: the fixes of a straight `max_baseline_m`, one per `spacing_m`) the oldest
     go too, so a drive that stays near where it was (a loop, circling a block, a looped replay)
-    keeps memory and time per fix bounded (without it: 969 fixes and 1.4 M pairs after 50 laps of a
-    22 m loop, and growing).
+    keeps memory and time per fix bounded (without it the fixes, and their pairs quadratically, would
+    grow with every lap).
 
     With 1-2 cm global poses (keyframe results) one 7 m chord is good to about 0.2-0.4 %; a VIO
     0.35 % off in scale is 4 cm off 1.5 s (11 m) after the last global pose, so the estimate is
-    used from the second keyframe result of a drive on. At the demo's 9 m/s the first two results
-    (about 0.9 s apart) are 8 m apart: with 10 m the estimate waited for the third, and the
-    drive's 0.05 m misses 2.6-4.0 s in went from 14 to 8 over six runs side by side (under a
-    background load, where the keyframe results come late).
+    used from the second keyframe result of a drive on. The minimum baseline (5 m) and the weight
+    of one 7 m chord are below the keyframe distance (8 m), so on a drive fast enough for the
+    distance trigger the first two keyframe results already give an estimate, and the drive's first
+    seconds, where the raw odometry's scale error hurts most, are corrected.
     """
 
     def __init__(self, min_baseline_m: float = 5.0, max_baseline_m: float = 150.0, max_correction: float = 0.03,

@@ -78,10 +78,9 @@ class NodeProcess:
         self._log = self.log_path.open("a")
         self._log.write(f"--- start {time.strftime('%H:%M:%S')} ---\n")
         self._log.flush()
-        # Every node at the same CPU priority. Keyframe localization (retrieval, matcher) used to run at nice 10:
-        # under the kernel's per-session autogroup scheduling (common; each node is a session of its own) that
-        # had no effect, and where it took effect (two demo runs) keyframe results came later (p50 0.94 against
-        # 0.74-0.89 s), and with them the first poses of a drive (0.05 m recall 97.4 and 100 % against 100 %).
+        # Every node at the same CPU priority: the sooner a keyframe result comes, the better the poses around
+        # it, so keyframe localization (retrieval, matcher) must not yield to the tracker. (A lower priority has
+        # no effect anyway under the kernel's per-session autogroup scheduling: each node is a session.)
         cmd = [sys.executable, "-m", self.module, *self.argv]
         self.proc = subprocess.Popen(cmd, env=self.env,
                                      stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

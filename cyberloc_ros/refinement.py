@@ -125,11 +125,12 @@ class RefineConfig:
     warm_start_pgo: bool = True           # batch: run the PGO EM first, then the variant's EM from its poses
     online_em_iterations: int = 1         # EM iterations per FixedLagRefiner.push
     online_lm_iterations: int = 1         # one warm-started LM step per push; each frame gets `window` of them
-    covariance: str = "design"            # "design": raw marginals of the M-step graph (conservative: about 2x too
-                                          # large on the demo benchmark); "calibrated": noise levels estimated per
+    covariance: str = "design"            # "design": raw marginals of the M-step graph (conservative: the design
+                                          # noise levels are upper bounds); "calibrated": noise levels estimated per
                                           # term group from the residuals (refinement_covariance) plus each frame's
                                           # map-error term (the share of its 2D-3D residual that repeats on the same
-                                          # map points frame to frame); still too small on the demo (README)
+                                          # map points frame to frame); not the default, because map errors smooth
+                                          # over many metres move the pose without leaving a residual
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -615,7 +616,7 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
 
     Not ``gtsam.LevenbergMarquardtOptimizer``: inside it every Python CustomFactor callback
     receives the optimizer's internal Values, which pybind11 copies (no Python owner), so an
-    iteration costs O(frames^2) (1.8 s instead of 0.5 s at 2,000 frames). Linearising and
+    iteration costs O(frames^2) instead of O(frames). Linearising and
     evaluating Python-owned Values here avoids the copy.
     """
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)

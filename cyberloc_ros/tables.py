@@ -141,7 +141,7 @@ class TableError(ValueError):
 # the extractor's max_keypoints rows (nodes refuse a max_keypoints above MAX_KEYPOINTS); a candidates or
 # keyframes table one row per map (at most MAX_MAPS maps); a correspondence table one row per
 # (map, kind, camera, retrieved frame, query keypoint) that passed the mutual ratio test, which stays
-# far below MAX_TABLE_ROWS (the 4Seasons demo's largest is a few 10^4); no table has more.
+# far below MAX_TABLE_ROWS (the ratio test keeps at most a few per query keypoint); no table has more.
 MAX_KEYPOINTS = 65_536
 MAX_MAPS = 1024
 MAX_TABLE_ROWS = 1 << 21

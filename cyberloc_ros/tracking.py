@@ -68,8 +68,8 @@ class TrackingConfig:
     # odometry; the tracked pose without it), when fewer than `keyframe_min_track_fraction` of the best map's
     # tracks survive, when tracking is lost, and at the latest `keyframe_interval_s` of stamps after the last
     # one (0 = every frame a keyframe). Distance, not time: the tracks die with the metres driven, whatever
-    # the frame rate and the speed (a per-second schedule gave one keyframe per 30 m at 30 m/s). Below 8 m/s
-    # the second decides, as it always did on the demo's 7.5 m/s drive. None / 0 turns a trigger off.
+    # the frame rate and the speed (a per-second schedule is one keyframe per 30 m at 30 m/s). Below 8 m/s
+    # the interval decides, so a slow drive keeps a keyframe a second. None / 0 turns a trigger off.
     keyframe_interval_s: float = 1.0
     keyframe_distance_m: float | None = 8.0
     keyframe_rotation_deg: float | None = 10.0
@@ -80,8 +80,8 @@ class TrackingConfig:
     seed_max_error_px: float = 3.0  # keyframe correspondences within this of the candidate pose start tracks
     # ... of these map kinds, a query keypoint's point of an earlier kind first (None: every kind, least error
     # first). Multi-view points before stereo ones: a disparity point's depth error (quadratic in the depth)
-    # is invisible at the keyframe and grows into the tracked pose as the car drives towards it (30 Hz demo
-    # drive, 6-9 m after the keyframe: 100 % of the tracked poses within 5 cm with this order, 96 % without).
+    # is invisible at the keyframe and grows into the tracked pose as the car drives towards it, while a
+    # multi-view point's error does not grow with the depth that way.
     seed_kinds: tuple[str, ...] | None = ("sfm", "slam", "disparity", "dense")
     min_inliers: int = 15  # a tracked candidate needs this many PnP inliers among its tracks
     corners: int = 200  # extra Shi-Tomasi corners per frame for the k-1 -> k 2D-2D matches
@@ -89,7 +89,7 @@ class TrackingConfig:
     buffer_frames: int = 60  # images kept to re-base a late keyframe onto the newest frame (6 s at 10 Hz)
     # A late keyframe's seeds are moved through up to this many buffered images one frame at a time; an
     # older result is projected straight onto the newest frame from its predicted pose (one flow step
-    # across a large change of view: at --rate 1 on the demo, 27 % recall at 0.1 m instead of 68 %).
+    # across a large change of view, which loses far more tracks than the frame-by-frame chain).
     chain_frames: int = 30
     hood_rows: int = 40  # bottom rows without corners (the car hood)
     # Real-time graph (keyframe results come late, tracks live for seconds): a tracked pose farther than this
@@ -104,17 +104,17 @@ class TrackingConfig:
     max_drift_m: float | None = 0.04
     drift_per_m: float = 0.005
     # Real time only: tracked poses are published as the frame's global pose candidates. Off by default:
-    # seeds chained through a late result's buffered frames slide, and even the tracked poses that pass the
-    # checks (3 to 11 cm off on the demo) pulled the streamed pose away from what the late keyframe results
-    # and the odometry give (without them, and without carried copies, `cyberloc bench tracking` streams
-    # 100 % at 0.05 m with results 9 frames late on the demo). They still give the keyframes' priors and the
-    # checks; held keyframes (--rate 0, the batch pipeline) always publish them.
+    # seeds chained through a late result's buffered frames slide, so even the tracked poses that pass the
+    # checks are centimetres off and pull the streamed pose away from what the late keyframe results (in the
+    # refiner's window at their own frames) and the scale-corrected odometry give; `cyberloc bench tracking`
+    # measures both. They still give the keyframes' priors and the checks; held keyframes (--rate 0, the
+    # batch pipeline) always publish them.
     real_time_tracked_poses: bool = False
     # Real time only: a late keyframe result is also published on the next frame, as its pose moved there by
     # the odometry, for the maps without a tracked pose. Off by default: the refiner takes each late result
-    # at its own frame (OnlineRefiner.add_late_global), and the carried copy counted it twice, moved by the
-    # raw odometry (unscaled) from an anchor the tracked poses also move: on the demo such copies were 3 to
-    # 12 cm off along the road and pulled the streamed pose. On for a refiner without late keyframes.
+    # at its own frame (OnlineRefiner.add_late_global), and the carried copy would count it twice, moved by
+    # the raw odometry (unscaled) from an anchor the tracked poses also move, so its scale error pulls the
+    # streamed pose along the road. On for a refiner without late keyframes.
     carry_keyframe_poses: bool = False
     # Real time only: a keyframe result seeds at most this many tracks per map and camera, spread over the
     # image (:func:`spread_rows`); None = every correspondence that fits the pose. At a real rate the tracked
@@ -123,8 +123,8 @@ class TrackingConfig:
     real_time_max_seeds: int | None = 150
     # Each track's flow position is refined by aligning its keyframe patch onto the frame, once the tracked pose
     # has moved `align_every_m` since the last alignment (MapTracker._align_to_keyframe): without it the flow's
-    # sub-pixel errors add up frame after frame (at 30 Hz three times as many per metre as at 10 Hz; 30 Hz,
-    # 15 m/s demo drive, 6-9 m after the keyframe: 100 % of the tracked poses within 5 cm aligned, 58 % not).
+    # sub-pixel errors add up frame after frame (at 30 Hz three times as many per metre as at 10 Hz), while an
+    # alignment to the keyframe patch has the error of one step, however far the track has come.
     # A track is dropped when its patch moves more than `align_max_shift_px` from the flow's position or
     # matches worse than `align_min_ncc`.
     align_to_keyframe: bool = True
@@ -203,8 +203,8 @@ class OdometryAnchor:
     """The newest map poses seen, carried to a later frame by the SLAM odometry: a keyframe's prior
     when no map is tracked (after a loss, or a keyframe result too late to carry its tracks).
 
-    Over a few seconds VIO drifts by centimetres (demo query: 0.08 m and 0.1 deg median after 3 s,
-    0.28 m and 0.15 deg after 10 s), well within the guided matching radius and the prior gate.
+    Over a few seconds VIO drifts by centimetres to decimetres and a fraction of a degree, well within
+    the guided matching radius and the prior gate.
     """
 
     def __init__(self, min_inliers: int, max_age_s: float = 30.0) -> None:
@@ -307,9 +307,9 @@ def check_against_keyframe(candidates: Sequence[Candidate], keyframe: OdometryAn
 class TrackDrift:
     """Real time: fails tracked poses whose tracks drifted since they were seeded.
 
-    Tracks slide a little every frame and the slide accumulates (demo at ``--rate 1``: tracked poses
-    10-50 cm off one to two seconds after a reseed, while the keyframe pose carried by the odometry
-    stays within 2-5 cm). Per map, the reference is the offset between the seeds' own pose at their
+    Tracks slide a little every frame and the slide accumulates over the seconds after a late reseed,
+    faster than the keyframe pose carried by the odometry drifts. Per map, the reference is the offset
+    between the seeds' own pose at their
     keyframe (:meth:`MapTracker.seed_pose`, before they were moved onto later frames) and that
     keyframe's result; a tracked pose fails, and that map's tracks must go, when its offset from the
     keyframe moved here by the odometry differs from the reference by more than ``max_drift_m`` +

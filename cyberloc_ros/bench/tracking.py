@@ -7,7 +7,7 @@ keyframe results applied at once as ``cyberloc localize --rate 0`` does) and onc
 per second of stamps only (the policy's distance and rotation off), for comparison. The real-time
 modes emulate the graph at the recorded rate: each keyframe's result is applied a fixed number of
 frames after its own (``BatchConfig.keyframe_delay_frames``: 0.9 and 1.2 s in frames of the query's
-rate; the graph measured about 0.8-1.1 s on the demo), with the real-time checks of tracked poses,
+rate, about how late the graph's keyframe results come on two cores), with the real-time checks of tracked poses,
 so a change of the real-time logic can be measured deterministically, without the graph's timing
 noise. ``streamed`` is what the graph publishes at once (online consensus window and
 fixed-lag refiner, :func:`cyberloc_ros.pipeline.stream_poses`).

@@ -700,7 +700,7 @@ def warm_up(node: Node, maps: Sequence[LoadedMap], config: LocalizationConfig, d
             corr = match_to_maps(qf, ret, maps, config)
             solve_candidates(corr, rig, maps, config, retrieval=ret)
             # ... and guided by a prior pose (a map frame's own), as every keyframe after a drive's first: its
-            # first call imported scipy.spatial and took 0.8 s on the demo against 0.3-0.4 s for the next ones.
+            # first call imports scipy.spatial, which would otherwise delay the drive's second keyframe result.
             prior = {m.map_id: m.common_from_map @ np.asarray(m.store.array("frames/map_from_cam0")[0], np.float64)
                      for m in maps if m.num_frames}
             if prior:

@@ -17,8 +17,8 @@ def node_environment(base: Mapping[str, str]) -> dict[str, str]:
       numpy temporaries (the matcher's distance matrices) stay on the heap and RSS ratchets up in steps; a
       fixed threshold returns them to the OS at once.
     - ``OPENBLAS_NUM_THREADS=1``: the graph's processes share the cores, and OpenBLAS's worker threads spin
-      while they wait for one (the retrieval node's VLAD took about three times as long with two, p50 over
-      demo runs; README).
+      while they wait for one, so a BLAS call with more threads than free cores (the retrieval node's VLAD)
+      gets slower, not faster.
     """
     env = dict(base)
     env.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP_THRESHOLD))
