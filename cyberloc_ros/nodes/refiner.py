@@ -3,7 +3,7 @@
 Subscribes ``/cyberloc/selected`` + ``/cyberloc/selected_inliers`` + ``/cyberloc/tracks`` (joined by
 stamp), ``/slam/odometry`` and ``/cam0/camera_info``. Publishes, for every frame it can refine,
 ``/cyberloc/pose`` (geometry_msgs/PoseWithCovarianceStamped, frame ``map``, stamp = the image's,
-RELIABLE, ROS-order covariance: parameter ``covariance``, README), ``/cyberloc/odometry``
+RELIABLE, ROS-order covariance: parameter ``covariance``, see ``RefineConfig``), ``/cyberloc/odometry``
 (nav_msgs/Odometry), ``/cyberloc/path`` (nav_msgs/Path); for every frame ``/cyberloc/frame_done``
 (std_msgs/Header, frame_id "ok" or "no_pose: <reason>": the replay's back-pressure ack); and
 ``/diagnostics``. Frames refined before their segment's first global pose (the drive's first
