@@ -125,7 +125,11 @@ def run_ablation(out_json: Path, *, data_dir: Path, preset: str = "demo", every:
     out.update({"preset": preset, "every": every, "query": data.query, "timings_s": res.timings_s})
     print(out["markdown"])
     print("\nchecks:", json.dumps(out["checks"]))
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(out, indent=1, default=float))
+    from cyberloc_ros.bench.provenance import write_result
+
+    # numpy scalars as numbers (provenance's writer would turn what json cannot encode into strings)
+    plain = json.loads(json.dumps(out, default=float))
+    write_result(out_json, plain, title=f"Localization, consensus and refinement tables: {preset} scene, every {every}",
+                 markdown=out["markdown"])
     print(f"\nwrote {out_json}")
     return out

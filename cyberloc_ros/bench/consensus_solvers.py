@@ -8,7 +8,6 @@ confident failures greedy falls for) and keep ~3 % of the matches; 3 % of candid
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -177,10 +176,12 @@ def run_solver_benchmark(out_json: Path, *, quick: bool = False, seed: int = 0) 
         "solver": _bench_solvers(rng, sizes, dp_repeats=3 if quick else 7),
         "online": _bench_online(rng, 1000 if quick else 5000, n_matches=300),
     }
-    print(_markdown(result))
-    out_json = Path(out_json)
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(result, indent=2) + "\n")
+    from cyberloc_ros.bench.provenance import write_result
+
+    text = _markdown(result)
+    print(text)
+    out_json = write_result(out_json, result, title="Consensus solvers: CBC against DP" + (" (quick)" if quick else ""),
+                            markdown=text)
     print(f"\nwrote {out_json}")
     return result
 

@@ -14,7 +14,6 @@ read from the reference bags for scoring only.
 """
 from __future__ import annotations
 
-import json
 import re
 import statistics
 import time
@@ -191,8 +190,10 @@ def run_localization_benchmark(map_dirs: Sequence[Path | str], query_bag: Path |
     if echo is not None:
         echo(format_markdown(result))
     if out_json is not None:
-        Path(out_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(out_json).write_text(json.dumps(result, indent=1, default=str))
+        from cyberloc_ros.bench.provenance import write_result
+
+        write_result(out_json, result, title=f"Single-image localization of {Path(query_bag).name}",
+                     markdown=format_markdown(result))
     return result
 
 
@@ -310,8 +311,9 @@ def run_synthetic_localization_benchmark(out_json: Path | str, *, data_dir: Path
                                         reference_bags=[data.bags[n] for n in data.references])
     result["hard_stretches"] = stretch_breakdown(result, data.scene)
     echo("\n" + format_breakdown(result["hard_stretches"]))
-    out = Path(out_json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1, default=str))
+    from cyberloc_ros.bench.provenance import write_result
+
+    out = write_result(out_json, result, title=f"Single-image localization: {preset} scene",
+                       markdown=format_markdown(result) + "\n\n" + format_breakdown(result["hard_stretches"]))
     echo(f"\nwrote {out}")
     return result

@@ -111,9 +111,12 @@ def run_mapping_benchmark(out_json: Path, *, data_dir: Path, quick: bool = False
     results["map_set_load_rss_mb"] = round(load["maxrss_kb"] / 1024.0, 1)
     results["targets"] = dict(TARGETS)
     results["checks"] = target_checks(results)
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(results, indent=1))
-    print(_table(results))
+    from cyberloc_ros.bench.provenance import write_result
+
+    table = _table(results)
+    write_result(out_json, results, markdown=table,
+                 title=f"Mapping: {results['preset']} scene, {results.get('map_preset', 'default')} map preset")
+    print(table)
     print(f"\nwrote {out_json}")
     return results
 

@@ -11,7 +11,6 @@ window. The paper's C++/ceres times were 26.7 s, 102.0 s, 2486.7 s and 2245.0 s.
 from __future__ import annotations
 
 import argparse
-import json
 from importlib import metadata
 import os
 import platform
@@ -140,10 +139,12 @@ def run_timing_benchmark(out_json: Path, quick: bool = False, *, seed: int = 0, 
         "batch": _bench_batch(problem, covariance=True),
         "online": _bench_online(problem, window),
     }
-    print(_markdown(result))
-    out_json = Path(out_json)
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(result, indent=2) + "\n")
+    from cyberloc_ros.bench.provenance import write_result
+
+    text = _markdown(result)
+    print(text)
+    out_json = write_result(out_json, result, title="Refinement timing per variant" + (" (quick)" if quick else ""),
+                            markdown=text)
     print(f"\nwrote {out_json}")
     return result
 

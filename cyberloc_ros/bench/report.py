@@ -70,6 +70,17 @@ def _anchor(title: str, used: dict[str, int]) -> str:
     return slug if n == 0 else f"{slug}-{n}"
 
 
+def _nested(markdown: str) -> str:
+    """A bench's markdown one heading level down, so its headings sit inside its section of the document."""
+    out, fenced = [], False
+    for line in markdown.splitlines():
+        if line.startswith("```"):
+            fenced = not fenced
+        out.append("#" + line if not fenced and line.startswith("#") and line.lstrip("#").startswith(" ")
+                   and len(line) - len(line.lstrip("#")) < 6 else line)
+    return "\n".join(out)
+
+
 def render(results: Sequence[tuple[Path, dict[str, Any]]], *, command: str) -> str:
     """The markdown document: a contents table, then one section per result with its command, commit, machine
     and UTC time (all from the result's ``provenance``, written when the bench finished), then its own table."""
@@ -95,7 +106,7 @@ def render(results: Sequence[tuple[Path, dict[str, Any]]], *, command: str) -> s
                   f"- finished: {p.get('utc', 'unknown')} (UTC)",
                   f"- machine: {_machine_line(p.get('machine', {}))}"
                   + (f"; load average (1 min) when it finished {load[0]:.2f}" if load else ""), "",
-                  str(b.get("markdown", "")).rstrip(), ""]
+                  _nested(str(b.get("markdown", ""))).rstrip(), ""]
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -28,7 +28,6 @@ maps and query bag. Timings depend on the machine's load: the JSON records the l
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections import Counter
@@ -299,9 +298,11 @@ def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "dem
         queries.append({"query_bag": str(query), "frame_rate_hz": 1.0 / period_s, "modes": modes})
     result = {"maps": [str(m) for m in map_dirs], "preset": preset, "queries": queries,
               "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())}}
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(result, indent=1))
+    from cyberloc_ros.bench.provenance import write_result
+
     md = format_markdown(result)
+    write_result(out_json, result, title=f"Tracking against full localization: {preset} scene"
+                 + (f", {len(queries)} queries" if len(queries) > 1 else ""), markdown=md)
     out_json.with_suffix(".md").write_text(md + "\n")
     if echo:
         echo(md)

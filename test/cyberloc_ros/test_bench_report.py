@@ -89,3 +89,37 @@ def test_results_of_one_bench_are_listed_newest_first_with_distinct_anchors(tmp_
     assert body.index("## Fault matrix") < body.index("| 2026-02-01") < body.index("| 2026-01-01")
     assert "(#soak)" in text and "(#soak-1)" in text and "(#fault-matrix)" in text
     assert text.count("## Soak") == 2
+
+
+def test_the_solver_and_refinement_benches_write_results_the_document_includes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from types import SimpleNamespace
+
+    from cyberloc_ros.bench import consensus_solvers, refinement_timing
+
+    # The measurements themselves are replaced: this checks what the benches write, not their timings.
+    monkeypatch.setattr(consensus_solvers, "_bench_solvers", lambda *a, **k: [])
+    monkeypatch.setattr(consensus_solvers, "_bench_online", lambda *a, **k: [])
+    monkeypatch.setattr(consensus_solvers, "_markdown", lambda r: "| solver table |")
+    monkeypatch.setattr(refinement_timing, "make_synthetic_problem",
+                        lambda *a, **k: SimpleNamespace(raw_poses=lambda: {}, world_from_cam0_true={}))
+    for name in ("_errors", "_accuracy", "_bench_batch", "_bench_online"):
+        monkeypatch.setattr(refinement_timing, name, lambda *a, **k: {})
+    monkeypatch.setattr(refinement_timing, "_markdown", lambda r: "| refinement table |")
+    consensus_solvers.run_solver_benchmark(tmp_path / "consensus.json", quick=True)
+    refinement_timing.run_timing_benchmark(tmp_path / "refinement_timing.json", quick=True)
+    titles = {doc["bench"]["title"]: doc for _, doc in collect([tmp_path])}
+    assert set(titles) == {"Consensus solvers: CBC against DP (quick)", "Refinement timing per variant (quick)"}
+    assert all(doc["provenance"]["commit"] and doc["provenance"]["machine"]["cpus"] for doc in titles.values())
+    assert titles["Consensus solvers: CBC against DP (quick)"]["quick"] is True  # the bench's own fields stay
+    text = render(collect([tmp_path]), command="c")
+    assert "| solver table |" in text and "| refinement table |" in text
+
+
+def test_a_benchs_own_headings_move_one_level_down_inside_its_section(tmp_path: Path) -> None:
+    write_result(tmp_path / "m.json", {}, title="Mapping", argv=["cyberloc", "bench", "mapping"],
+                 markdown="## Mapping benchmark\n\n| a |\n\n### Rate 1\n\n```\n# not a heading\n```\n#hashtag")
+    text = render(collect([tmp_path]), command="c")
+    assert "\n### Mapping benchmark\n" in text and "\n#### Rate 1\n" in text
+    assert "\n# not a heading\n" in text and "\n#hashtag" in text
+    assert [line for line in text.splitlines() if line.startswith("## ")] == ["## Mapping"]
