@@ -20,7 +20,7 @@ README = ROOT / "README.md"
 MAX_README_BYTES = 12_000
 HISTORY = re.compile(r"\bsessions? \d+|\bissue #", re.IGNORECASE)
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
-OTHER_TOOLS_FLAGS = {"--packages-select"}  # colcon's, in the workspace instructions
+OTHER_TOOLS_FLAGS = {"--packages-select", "--ros-args"}  # colcon's and ROS 2's, not cyberloc's
 
 
 def _readme() -> str:
