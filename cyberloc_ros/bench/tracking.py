@@ -7,7 +7,7 @@ keyframe results applied at once as ``cyberloc localize --rate 0`` does) and onc
 per second of stamps only (the policy's distance and rotation off), for comparison. The real-time
 modes emulate the graph at the recorded rate: each keyframe's result is applied a fixed number of
 frames after its own (``BatchConfig.keyframe_delay_frames``: 0.9 and 1.2 s in frames of the query's
-rate; the graph measured about 0.8-1.1 s on the demo), with the real-time checks of tracked poses,
+rate, about how late the graph's keyframe results come on two cores), with the real-time checks of tracked poses,
 so a change of the real-time logic can be measured deterministically, without the graph's timing
 noise. ``streamed`` is what the graph publishes at once (online consensus window and
 fixed-lag refiner, :func:`cyberloc_ros.pipeline.stream_poses`).
@@ -28,7 +28,6 @@ maps and query bag. Timings depend on the machine's load: the JSON records the l
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections import Counter
@@ -299,9 +298,11 @@ def run_tracking_benchmark(out_json: Path, *, data_dir: Path, preset: str = "dem
         queries.append({"query_bag": str(query), "frame_rate_hz": 1.0 / period_s, "modes": modes})
     result = {"maps": [str(m) for m in map_dirs], "preset": preset, "queries": queries,
               "load_average_1_5_15": {"before": list(load_before), "after": list(os.getloadavg())}}
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(result, indent=1))
+    from cyberloc_ros.bench.provenance import write_result
+
     md = format_markdown(result)
+    write_result(out_json, result, title=f"Tracking against full localization: {preset} scene"
+                 + (f", {len(queries)} queries" if len(queries) > 1 else ""), markdown=md)
     out_json.with_suffix(".md").write_text(md + "\n")
     if echo:
         echo(md)
