@@ -58,11 +58,27 @@ class OnlineRefinerConfig:
     odometry_epipolar_gate_px: float | None = 2.0
     # Fewer matches than this left by the gate: the frame pair gets none (its step is the odometry's).
     min_gated_matches: int = 8
+    # Relocalization (RelocalizationVote): global poses farther than `relocalize_gate_m` from the pose
+    # refined for their frame disagree with the trajectory. Once `relocalize_min_votes` of them, each at
+    # least `relocalize_vote_spacing_m` of odometry from the next, place the odometry in the map the same
+    # way and outnumber twice over the global poses that agree with the trajectory over the same stretch,
+    # the window restarts from the newest of them: a wrong first fix (a look-alike place) would otherwise
+    # hold the whole drive, since the fixed-lag window treats every later correct pose as an outlier.
+    relocalize: bool = True
+    relocalize_gate_m: float = 1.0
+    relocalize_min_votes: int = 3
+    relocalize_vote_spacing_m: float = 3.0
+    relocalize_span_m: float = 300.0  # votes older than this much odometry path are forgotten
 
     def __post_init__(self) -> None:
         if self.odometry_epipolar_gate_px is not None and self.odometry_epipolar_gate_px <= 0:
             raise RefineError(f"invalid odometry_epipolar_gate_px={self.odometry_epipolar_gate_px}: must be > 0 "
                               "(or None: no gate)")
+        if not (self.relocalize_gate_m > 0 and self.relocalize_min_votes >= 2 and self.relocalize_vote_spacing_m >= 0
+                and self.relocalize_span_m > 0):
+            raise RefineError(f"invalid relocalization settings: gate {self.relocalize_gate_m} m (> 0), min_votes "
+                              f"{self.relocalize_min_votes} (>= 2), vote spacing {self.relocalize_vote_spacing_m} m "
+                              f"(>= 0), span {self.relocalize_span_m} m (> 0)")
         if not (self.window >= 2 and self.late_global_gate_m > 0 and self.scale_max_correction > 0
                 and 0 < self.scale_min_baseline_m < self.scale_max_baseline_m):
             raise RefineError(f"invalid online refiner settings: window {self.window} (>= 2), late_global_gate_m "
@@ -87,6 +103,11 @@ class OnlineResult:
 # A new odometry scale estimate re-scales the window's odometry links when it moved by more than this.
 SCALE_UPDATE_TOLERANCE = 1e-4
 CHI2_1_MEDIAN = 0.454936  # median of a chi-square variable with 1 degree of freedom
+
+
+def had_global_input(selected: Candidate | None) -> bool:
+    """Whether a frame came with a global pose (a selected candidate with a pose)."""
+    return selected is not None and selected.ok
 
 
 def _geometric_mean(values: np.ndarray) -> float:
@@ -327,6 +348,72 @@ class OdometryScale:
         return len(self._pair_ratio)
 
 
+class RelocalizationVote:
+    """Whether the global poses say the trajectory is in the wrong place, and where it is.
+
+    Each global pose of a frame with odometry places the odometry frame in the map
+    (``map_from_odom = map_from_cam0 @ inv(odom_from_cam0)``). A pose farther than `gate_m` from the
+    pose refined for its frame disagrees with the trajectory. Two disagreeing poses agree with each
+    other when their ``map_from_odom`` differ by at most ``0.3 m + 1 %`` of the odometry path between
+    them (the VIO's drift) and 3 degrees. Poses closer than `spacing_m` along the odometry count as
+    one vote (a tracked stretch is one observation, not one per frame). :meth:`add` returns True when
+    the newest pose and those agreeing with it reach `min_votes` and at least twice the votes of the
+    poses that agreed with the trajectory over the same stretch (a correct trajectory keeps its own
+    poses agreeing, and look-alike places rarely place the odometry the same way several times).
+    """
+
+    TOLERANCE_M = 0.3
+    TOLERANCE_DRIFT = 0.01
+    TOLERANCE_DEG = 3.0
+
+    def __init__(self, *, gate_m: float = 1.0, min_votes: int = 3, spacing_m: float = 3.0,
+                 span_m: float = 300.0) -> None:
+        self.gate_m, self.min_votes, self.spacing_m, self.span_m = gate_m, min_votes, spacing_m, span_m
+        self._fixes: deque[tuple[float, np.ndarray, bool]] = deque()  # (odometry path m, map_from_odom, agrees)
+        self._path_m = 0.0
+        self._last_odom: np.ndarray | None = None
+
+    def restart(self) -> None:
+        """Forget every vote (a relocalization happened, or the stream restarted)."""
+        self._fixes.clear()
+
+    def add(self, odom_from_cam0: np.ndarray, fix_world_from_cam0: np.ndarray | None,
+            refined_world_from_cam0: np.ndarray | None) -> bool:
+        """One frame's odometry, its global pose (None: none) and the pose refined for it; True = relocalize."""
+        odo = np.asarray(odom_from_cam0, np.float64)
+        if self._last_odom is not None:
+            self._path_m += float(np.linalg.norm(odo[:3, 3] - self._last_odom[:3, 3]))
+        self._last_odom = odo
+        while self._fixes and self._fixes[0][0] < self._path_m - self.span_m:
+            self._fixes.popleft()
+        if fix_world_from_cam0 is None or refined_world_from_cam0 is None:
+            return False
+        agrees = bool(np.linalg.norm(fix_world_from_cam0[:3, 3] - refined_world_from_cam0[:3, 3]) <= self.gate_m)
+        t_new = fix_world_from_cam0 @ invert_transform(odo)
+        self._fixes.append((self._path_m, t_new, agrees))
+        if agrees:
+            return False
+        cluster = [d for d, t, a in self._fixes if not a and self._consistent(t, t_new, self._path_m - d)]
+        votes = self._votes(cluster)
+        if votes < self.min_votes:
+            return False
+        support = self._votes([d for d, _, a in self._fixes if a and d >= min(cluster)])
+        return votes >= 2 * support
+
+    def _consistent(self, a: np.ndarray, b: np.ndarray, path_m: float) -> bool:
+        d = invert_transform(a) @ b
+        angle = math.degrees(math.acos(float(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+        return (float(np.linalg.norm(d[:3, 3])) <= self.TOLERANCE_M + self.TOLERANCE_DRIFT * abs(path_m)
+                and angle <= self.TOLERANCE_DEG)
+
+    def _votes(self, path_positions: Sequence[float]) -> int:
+        votes, last = 0, -math.inf
+        for d in sorted(path_positions):
+            if d - last >= self.spacing_m:
+                votes, last = votes + 1, d
+        return votes
+
+
 class OnlineRefiner:
     """Assembles RefineFrames from per-frame inputs and runs the fixed-lag refiner."""
 
@@ -349,6 +436,9 @@ class OnlineRefiner:
         self._last_odom: tuple[int, np.ndarray] | None = None  # the newest refined frame with odometry
         self.gated_matches = 0  # 2D-2D matches dropped by the odometry's epipolar gate
         self.gated_pairs = 0    # frame pairs left with too few of them (no 2D-2D term)
+        self.relocalization = RelocalizationVote(gate_m=c.relocalize_gate_m, min_votes=c.relocalize_min_votes,
+                                                 spacing_m=c.relocalize_vote_spacing_m, span_m=c.relocalize_span_m)
+        self.relocalizations = 0  # restarts of the window the global poses voted for
 
     def _new_refiner(self) -> FixedLagRefiner:
         return FixedLagRefiner(self.config.refine, window=self.config.window,
@@ -486,6 +576,16 @@ class OnlineRefiner:
         except RefineError:
             # A frame the window cannot take (e.g. inconsistent inputs): restart from it.
             self.reset()
+            did_reset = True
+            waiting = []
+            pose = self._refiner.push(RefineFrame.from_candidate(stamp_ns, selected, self.camera))
+        if (self.config.relocalize and odo is not None
+                and self.relocalization.add(odo, selected.world_from_cam0 if had_global_input(selected) else None,
+                                            pose.world_from_cam0)):
+            # The global poses place the drive elsewhere, consistently: start over from this frame's.
+            self.reset()
+            self.relocalization.restart()
+            self.relocalizations += 1
             did_reset = True
             waiting = []
             pose = self._refiner.push(RefineFrame.from_candidate(stamp_ns, selected, self.camera))

@@ -205,6 +205,7 @@ class RefinerNode(Node):
                 out["keyframe_noise_sigma_xyz_m"] = " ".join(f"{v:.4g}" for v in np.sqrt(kf))
             out["tracks_gated_by_odometry"] = str(self.refiner.gated_matches)
             out["track_pairs_gated_out"] = str(self.refiner.gated_pairs)
+            out["relocalizations"] = str(self.refiner.relocalizations)  # restarts the global poses voted for
             out.update({k: f"{v:.4g}" for k, v in self.refiner.variance_factors.items()})
         return out
 

@@ -743,3 +743,70 @@ def test_keyframe_scatter_recovers_the_global_poses_own_error_per_camera_axis_un
     assert scatter.variance is not None
     with pytest.raises(RefineError, match="keyframe scatter"):
         KeyframeScatter(min_fixes=3)
+
+
+def _shifted(f, shift_m, map_id="look-alike"):
+    """The frame's candidate placed `shift_m` along the map's x axis, its 2D-3D points with it (a look-alike place)."""
+    t = np.eye(4)
+    t[:3, 3] = [shift_m, 0.0, 0.0]
+    return Candidate(map_id=map_id, world_from_cam0=t @ f.world_from_cam0, num_inliers=len(f.uv_inliers),
+                     uv_inliers=f.uv_inliers, points_in_world=f.points_in_world + t[:3, 3])
+
+
+def _drive_with_a_wrong_first_fix(relocalize: bool, fixes_every: int = 6) -> tuple[list, object, object]:
+    from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
+
+    prob = make_synthetic_problem(70, np.random.default_rng(31), no_pose_fraction=0.0, outlier_fraction=0.0,
+                                  odom_scale_bias=0.0)
+    refiner = OnlineRefiner(CAM, OnlineRefinerConfig(relocalize=relocalize, estimate_odometry_scale=False))
+    odom = np.eye(4)
+    for k, f in enumerate(prob.frames):
+        if k:
+            odom = odom @ f.cam_prev_from_cam
+        refiner.add_odometry(f.stamp_ns, odom)
+    errors = []
+    for k, f in enumerate(prob.frames):
+        # The drive starts on a look-alike place 70 m off; later, full localizations every few frames are right.
+        selected = _shifted(f, 70.0) if k == 0 else _candidate(f) if k % fixes_every == 0 else None
+        pose = refiner.add_frame(f.stamp_ns, selected, None).pose
+        errors.append(np.linalg.norm(pose.world_from_cam0[:3, 3] - f.world_from_cam0[:3, 3]))
+    return errors, refiner, prob
+
+
+def test_a_wrong_first_fix_is_left_once_several_later_global_poses_place_the_drive_elsewhere_consistently():
+    stuck, _, _ = _drive_with_a_wrong_first_fix(relocalize=False)
+    assert min(stuck[30:]) > 10.0  # without it, every correct pose is an outlier to the window: the drive stays off
+    errors, refiner, _ = _drive_with_a_wrong_first_fix(relocalize=True)
+    assert refiner.relocalizations == 1
+    assert max(errors[30:]) < 0.3, np.round(errors, 2)  # the synthetic fixes and odometry are a few cm off
+    # The vote needs 3 places 3 m apart (fixes every 6 m here): the third correct fix, frame 18, restarts it.
+    assert min(errors[:18]) > 10.0 and errors[18] < 0.3
+
+
+def test_look_alike_fixes_that_agree_with_each_other_do_not_move_a_trajectory_its_own_poses_support():
+    from cyberloc_ros.online_refiner import OnlineRefiner
+
+    prob = make_synthetic_problem(80, np.random.default_rng(32), no_pose_fraction=0.0, outlier_fraction=0.0)
+    refiner = OnlineRefiner(CAM)
+    odom = np.eye(4)
+    for k, f in enumerate(prob.frames):
+        if k:
+            odom = odom @ f.cam_prev_from_cam
+        refiner.add_odometry(f.stamp_ns, odom)
+    errors = []
+    for k, f in enumerate(prob.frames):
+        # Right fixes every 2 frames; every 7th frame a repeating facade 12 m on gives a fix just as consistent.
+        selected = _shifted(f, 12.0) if k % 7 == 6 else _candidate(f) if k % 2 == 0 else None
+        pose = refiner.add_frame(f.stamp_ns, selected, None).pose
+        errors.append(np.linalg.norm(pose.world_from_cam0[:3, 3] - f.world_from_cam0[:3, 3]))
+    assert refiner.relocalizations == 0
+    assert max(errors) < 1.0
+
+
+def test_relocalization_vote_settings_are_checked():
+    from cyberloc_ros.online_refiner import OnlineRefinerConfig
+
+    with pytest.raises(RefineError, match="relocalization settings"):
+        OnlineRefinerConfig(relocalize_min_votes=1)
+    with pytest.raises(RefineError, match="relocalization settings"):
+        OnlineRefinerConfig(relocalize_gate_m=0.0)
