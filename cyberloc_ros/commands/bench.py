@@ -1,4 +1,7 @@
-"""``cyberloc bench``: benchmarks that print markdown tables and write JSON (never timed tests)."""
+"""``cyberloc bench``: benchmarks that print markdown tables and write JSON (never timed tests).
+
+This module declares the flags; :func:`cyberloc_ros.bench.suite.run_bench` runs the benchmark.
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,6 +10,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run"]
 
+# = bench.suite.BENCHES (a test checks), written out so that `cyberloc --help` imports nothing heavy
 BENCHES = ("mapping", "localization", "consensus", "refinement", "ablation", "faults", "graph", "tracking", "soak",
            "peer", "report")
 FAULT_GROUPS = ("files", "inputs", "gaps", "kill", "stall", "determinism", "overload")  # = bench.faults.GROUPS
@@ -30,8 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="graph: localize every frame fully instead of keyframes + map tracking")
     parser.add_argument("--maps", nargs="+", type=Path, metavar="MAP_DIR",
                         help="graph, tracking, soak: run on these maps (with --bag) instead of the synthetic "
-                             "benchmark's, e.g. the three 1,000-frame maps `bench mapping` builds; peer: the maps `cyberloc map` "
-                             "built from the --references bags, for the graph's row")
+                             "benchmark's, e.g. the three 1,000-frame maps `bench mapping` builds; peer: the maps "
+                             "`cyberloc map` built from the --references bags, for the graph's row")
     parser.add_argument("--bag", type=Path, metavar="QUERY_BAG", help="graph, tracking, soak: the query bag for --maps")
     parser.add_argument("--rates", nargs="+", type=float, default=None, metavar="X",
                         help="tracking: the benchmark's query drive rendered at these frame rates in Hz (with "
@@ -82,150 +86,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run one benchmark."""
-    if args.bench == "report":
-        from cyberloc_ros.bench.provenance import command_line
-        from cyberloc_ros.bench.report import BenchReportError, write_report
+    """Run one benchmark; exit 2 with one line on options that do not fit together."""
+    from cyberloc_ros.bench.provenance import command_line
+    from cyberloc_ros.bench.suite import BenchOptions, BenchUsageError, run_bench
 
-        try:
-            doc = write_report(args.sources or [args.out], args.doc, command=command_line())
-        except BenchReportError as exc:
-            print(f"cyberloc bench report: error: {exc}", file=sys.stderr)
-            return 2
-        print(f"wrote {doc}")
-        return 0
-    args.out.mkdir(parents=True, exist_ok=True)
-    data_dir = args.data or args.out / "data"
-    preset = args.preset or ("tiny" if args.quick else "demo")
-    if args.bench in ("consensus", "refinement", "ablation"):
-        # The recall tables on the synthetic benchmark (one pipeline run), then the solver timings.
-        from cyberloc_ros.bench.ablation import run_ablation
-
-        run_ablation(args.out / f"{args.bench}_tables.json", data_dir=data_dir, preset=preset)
-    if args.bench == "consensus":
-        from cyberloc_ros.bench.consensus_solvers import run_solver_benchmark
-
-        run_solver_benchmark(args.out / "consensus.json", quick=args.quick)
-    if args.bench == "refinement":
-        from cyberloc_ros.bench.refinement_timing import run_timing_benchmark
-
-        run_timing_benchmark(args.out / "refinement_timing.json", quick=args.quick)
-    if args.bench in ("consensus", "refinement", "ablation"):
-        return 0
-    if args.bench == "localization":
-        from cyberloc_ros.bench.localization import run_synthetic_localization_benchmark
-
-        run_synthetic_localization_benchmark(args.out / "localization.json", data_dir=data_dir, preset=preset)
-        return 0
-    if args.bench == "tracking":
-        from cyberloc_ros.bench.tracking import run_tracking_benchmark
-
-        if bool(args.maps) != bool(args.bag) or bool(args.rates) != bool(args.speeds):
-            print("cyberloc bench tracking: --maps and --bag go together, and so do --rates and --speeds",
-                  file=sys.stderr)
-            return 2
-        run_tracking_benchmark(args.out / "tracking.json", data_dir=data_dir, preset=preset, rates=args.rates or (),
-                               speeds=args.speeds, maps=args.maps, bag=args.bag)
-        return 0
-    if args.bench == "faults":
-        from cyberloc_ros.bench.faults import run_faults_benchmark
-
-        rows = run_faults_benchmark(args.out, data_dir, quick=args.quick, only=args.only)
-        return 0 if all(r.ok for r in rows) else 1
-    if args.bench == "graph":
-        from cyberloc_ros.bench.data import prepare_synthetic
-        from cyberloc_ros.bench.graph import run_graph_benchmark
-
-        if bool(args.maps) != bool(args.bag):
-            print("cyberloc bench graph: --maps and --bag go together (the maps, and the query bag to localize)",
-                  file=sys.stderr)
-            return 2
-        if args.maps:
-            maps, bag, gt = list(args.maps), args.bag, args.ground_truth
-        else:
-            data = prepare_synthetic(data_dir, preset)
-            maps, bag, gt = data.maps, data.bags[data.query], data.ground_truth[data.query]
-        run_graph_benchmark(maps, bag, args.out, rate=args.rate, tracking=not args.no_tracking,
-                            batch=not args.no_batch, ground_truth=gt)
-        return 0
-    if args.bench == "peer":
-        return _run_peer(args, data_dir)
-    if args.bench == "soak":
-        from cyberloc_ros.bench.soak import SoakConfig, SoakError, run_soak_benchmark
-
-        if bool(args.maps) != bool(args.bag):
-            print("cyberloc bench soak: --maps and --bag go together (the maps, and the query bag to loop)",
-                  file=sys.stderr)
-            return 2
-        try:
-            cfg = SoakConfig(minutes=args.minutes or (3.0 if args.quick else 30.0),
-                             block_minutes=args.block_minutes or (1.0 if args.quick else 5.0),
-                             rates=tuple(args.rates or (1.0, 2.0, 4.0)), record=args.record)
-        except SoakError as exc:
-            print(f"cyberloc bench soak: error: {exc}", file=sys.stderr)
-            return 2
-        if args.maps:
-            maps, bag = list(args.maps), args.bag
-        else:
-            from cyberloc_ros.bench.data import prepare_synthetic
-
-            data = prepare_synthetic(data_dir, args.scene, frame_rate_hz=args.frame_rate)
-            maps, bag = data.maps, data.bags[data.query]
-        result = run_soak_benchmark(maps, bag, args.out, cfg)
-        return 0 if result["passed"] else 1
-    if args.bench == "mapping":
-        from cyberloc_ros.bench.mapping import run_mapping_benchmark
-
-        run_mapping_benchmark(args.out / "mapping.json", data_dir=data_dir, quick=args.quick,
-                              map_preset=args.map_preset)
-        return 0
-    print(f"cyberloc bench: unknown benchmark {args.bench}", file=sys.stderr)
-    return 2
-
-
-def _run_peer(args: argparse.Namespace, data_dir: Path) -> int:
-    """`cyberloc bench peer`: explicit bags, or the synthetic family `--preset` prepared in `data_dir`."""
-    from cyberloc_ros.bagio import BagError
-    from cyberloc_ros.bench.peer import PeerConfig, PeerError, run_peer_benchmark
-    from cyberloc_ros.session import SessionError
-
-    def fail(msg: str) -> int:
-        print(f"cyberloc bench peer: error: {msg}", file=sys.stderr)
-        return 2
-
-    explicit = args.references or args.query
-    if explicit and not (args.references and args.query):
-        return fail("--references and --query go together (the reference bags with ground truth, and the query bag)")
-    if args.graph_run and args.no_graph:
-        return fail("--graph-run and --no-graph contradict each other; give one")
-    if args.bag:
-        return fail("the peer's query bag is --query (--bag is the graph benchmark's)")
-    extra: dict[str, object] = {}
-    if explicit:
-        if args.preset:
-            return fail("--preset names a synthetic family to prepare; with --references/--query leave it out")
-        references, query, maps = list(args.references), args.query, list(args.maps or [])
-        if not (maps or args.graph_run or args.no_graph):
-            return fail("the graph's row needs --maps (built by `cyberloc map` from the --references bags) or "
-                        "--graph-run RUN_DIR; or pass --no-graph")
-    else:
-        from cyberloc_ros.bench.data import prepare_synthetic
-        from cyberloc_ros.datasets.synth import PRESETS as SYNTH_PRESETS
-
-        preset = args.preset or ("tiny" if args.quick else "demo")
-        if preset not in SYNTH_PRESETS:
-            return fail(f"--preset {preset!r} is not a synthetic family; choose from {', '.join(SYNTH_PRESETS)}")
-        if args.maps:
-            return fail("--maps goes with --references/--query; a prepared --preset brings its own maps")
-        data = prepare_synthetic(data_dir, preset)
-        references = [data.bags[n] for n in data.references]
-        query, maps = data.bags[data.query], data.maps
-        extra = {"preset": preset, "data": str(data_dir)}
+    opts = BenchOptions(
+        out=args.out, quick=args.quick, data=args.data, only=tuple(args.only), rate=args.rate,
+        map_preset=args.map_preset, tracking=not args.no_tracking, maps=tuple(args.maps or ()), bag=args.bag,
+        rates=tuple(args.rates or ()), speeds=tuple(args.speeds), minutes=args.minutes,
+        block_minutes=args.block_minutes, frame_rate=args.frame_rate, scene=args.scene, record=args.record,
+        batch=not args.no_batch, sources=tuple(args.sources or ()), doc=args.doc, preset=args.preset,
+        references=tuple(args.references or ()), query=args.query, ground_truth=args.ground_truth,
+        graph_run=args.graph_run, graph=not args.no_graph, every=args.every, max_frames=args.max_frames,
+        domain_id=args.domain_id)
     try:
-        config = PeerConfig(every=args.every, max_frames=args.max_frames)
-        run_peer_benchmark(references, query, args.out, ground_truth=args.ground_truth, maps=maps,
-                           graph_run=args.graph_run, graph=not args.no_graph, domain_id=args.domain_id,
-                           config=config, extra=extra)
-    except (PeerError, BagError, SessionError) as exc:
-        return fail(str(exc))
-    return 0
+        return run_bench(args.bench, opts, command=command_line())
+    except BenchUsageError as exc:
+        print(f"cyberloc bench {args.bench}: error: {exc}", file=sys.stderr)
+        return 2
