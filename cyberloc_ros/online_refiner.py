@@ -379,15 +379,23 @@ class RelocalizationVote:
 
     def add(self, odom_from_cam0: np.ndarray, fix_world_from_cam0: np.ndarray | None,
             refined_world_from_cam0: np.ndarray | None) -> bool:
-        """One frame's odometry, its global pose (None: none) and the pose refined for it; True = relocalize."""
+        """The newest frame's odometry (the path goes on), its global pose (None: none) and the pose refined
+        for it; True = relocalize."""
         odo = np.asarray(odom_from_cam0, np.float64)
         if self._last_odom is not None:
             self._path_m += float(np.linalg.norm(odo[:3, 3] - self._last_odom[:3, 3]))
         self._last_odom = odo
         while self._fixes and self._fixes[0][0] < self._path_m - self.span_m:
             self._fixes.popleft()
+        return self.vote(odo, fix_world_from_cam0, refined_world_from_cam0)
+
+    def vote(self, odom_from_cam0: np.ndarray, fix_world_from_cam0: np.ndarray | None,
+             refined_world_from_cam0: np.ndarray | None) -> bool:
+        """A global pose of a recent frame (a late keyframe result: its odometry, the pose refined for it), at
+        the path's current position; True = relocalize."""
         if fix_world_from_cam0 is None or refined_world_from_cam0 is None:
             return False
+        odo = np.asarray(odom_from_cam0, np.float64)
         agrees = bool(np.linalg.norm(fix_world_from_cam0[:3, 3] - refined_world_from_cam0[:3, 3]) <= self.gate_m)
         t_new = fix_world_from_cam0 @ invert_transform(odo)
         self._fixes.append((self._path_m, t_new, agrees))
@@ -525,6 +533,11 @@ class OnlineRefiner:
             return None
         est = self._refiner.estimate(stamp_ns)
         ok = [c for c in candidates if c.ok and len(c.uv_inliers)]
+        odo = self.odometry_at(stamp_ns)
+        if self.config.relocalize and ok and est is not None and odo is not None:
+            strongest = max(ok, key=lambda c: max(c.num_inliers, len(c.uv_inliers)))
+            if self.relocalization.vote(odo, strongest.world_from_cam0, est):
+                return self._relocalize_late(int(stamp_ns), strongest, odo)
         if est is not None:
             ok = [c for c in ok if np.linalg.norm(c.world_from_cam0[:3, 3] - est[:3, 3])
                   <= self.config.late_global_gate_m]
@@ -535,7 +548,6 @@ class OnlineRefiner:
         if published is not None:
             t, r, cov = published
             self.covariance_scale.add(r.T @ (best.world_from_cam0[:3, 3] - t), r.T @ cov @ r)
-        odo = self.odometry_at(stamp_ns)
         if odo is not None:
             self.scale.add_fix(odo[:3, 3], best.world_from_cam0[:3, 3])
             if self.config.subtract_keyframe_noise:
@@ -544,6 +556,16 @@ class OnlineRefiner:
         done = self._refiner.update_global(stamp_ns, best.world_from_cam0, best.uv_inliers, best.points_in_world,
                                            max(best.num_inliers, len(best.uv_inliers)))
         return best if done else None
+
+    def _relocalize_late(self, stamp_ns: int, fix: Candidate, odo: np.ndarray) -> Candidate:
+        """Restart the window from a late global pose the relocalization vote chose: the next frame chains from
+        it by the odometry (the frames published since keep what they got)."""
+        self.reset()
+        self.relocalization.restart()
+        self.relocalizations += 1
+        self._refiner.push(RefineFrame.from_candidate(stamp_ns, fix, self.camera))
+        self._prev_stamp, self._prev_odom, self._last_odom = stamp_ns, odo, (stamp_ns, odo)
+        return fix
 
     def add_frame(self, stamp_ns: int, selected: Candidate | None, tracks: TwoViewMatches | None) -> OnlineResult:
         """Refine frame `stamp_ns`; a stamp not after the previous one resets the window first."""

@@ -810,3 +810,26 @@ def test_relocalization_vote_settings_are_checked():
         OnlineRefinerConfig(relocalize_min_votes=1)
     with pytest.raises(RefineError, match="relocalization settings"):
         OnlineRefinerConfig(relocalize_gate_m=0.0)
+
+
+def test_at_a_real_rate_late_keyframe_results_vote_too_and_the_drive_continues_from_the_one_that_relocalizes():
+    from cyberloc_ros.online_refiner import OnlineRefiner
+
+    prob = make_synthetic_problem(70, np.random.default_rng(33), no_pose_fraction=0.0, outlier_fraction=0.0,
+                                  odom_scale_bias=0.0)
+    refiner = OnlineRefiner(CAM)
+    odom = np.eye(4)
+    for k, f in enumerate(prob.frames):
+        if k:
+            odom = odom @ f.cam_prev_from_cam
+        refiner.add_odometry(f.stamp_ns, odom)
+    errors, used = [], []
+    for k, f in enumerate(prob.frames):
+        if k >= 9 and k % 6 == 3:  # the full localization of frame k - 3 comes now, right (the first fix was not)
+            used.append(refiner.add_late_global(prob.frames[k - 3].stamp_ns, [_candidate(prob.frames[k - 3])]))
+        pose = refiner.add_frame(f.stamp_ns, _shifted(f, 70.0) if k == 0 else None, None).pose
+        errors.append(np.linalg.norm(pose.world_from_cam0[:3, 3] - f.world_from_cam0[:3, 3]))
+    assert refiner.relocalizations == 1
+    assert all(u is None for u in used[:2]) and used[2] is not None  # the third vote relocalizes (frame 18)
+    # from there on the odometry (2 cm a frame of noise here) chains it between the late results
+    assert min(errors[:21]) > 10.0 and max(errors[21:]) < 0.5, np.round(errors, 2)
