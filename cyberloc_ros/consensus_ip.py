@@ -16,13 +16,13 @@ import numpy as np
 import pulp
 from pulp.apis import coin_api
 
-from cyberloc_ros.consensus import (
+from cyberloc_ros.consensus_chain import (
     ChainProblem,
     ChainSolution,
     ConsensusError,
-    _best_single,
-    _segment_scores,
+    best_single,
     chain_segments,
+    segment_scores,
 )
 
 __all__ = ["solve_paper_ip", "solve_skip_ip"]
@@ -65,7 +65,7 @@ def _solve(model: pulp.LpProblem, threads: int, time_limit_s: float | None,
 
 def _finish(problem: ChainProblem, choice: np.ndarray, objective: float,
             segs: tuple[tuple[int, int], ...]) -> ChainSolution:
-    seg_scores = _segment_scores(problem, choice, segs)
+    seg_scores = segment_scores(problem, choice, segs)
     score = float(sum(seg_scores))
     if abs(score + objective) > 1e-6 * max(1.0, abs(score)):
         raise ConsensusError(f"IP objective {-objective} disagrees with its selection's score {score}")
@@ -85,7 +85,7 @@ def solve_paper_ip(problem: ChainProblem, *, threads: int = 1, time_limit_s: flo
     edges: dict[int, list[tuple[int, int, pulp.LpVariable]]] = {}
     for a, b in segs:
         if b - a == 1:
-            choice[a] = _best_single(problem, a)
+            choice[a] = best_single(problem, a)
             continue
         for k in range(a, b - 1):
             vi, vj = np.flatnonzero(problem.valid[k]), np.flatnonzero(problem.valid[k + 1])
@@ -127,7 +127,7 @@ def solve_skip_ip(problem: ChainProblem, *, threads: int = 1, time_limit_s: floa
     in_ip = np.zeros(problem.num_frames, dtype=bool)
     for a, b in segs:
         if sum(problem.valid[k].any() for k in range(a, b)) == 1:
-            choice[a] = _best_single(problem, a)
+            choice[a] = best_single(problem, a)
             continue
         for k in range(a, b):
             vk = np.flatnonzero(problem.valid[k])
