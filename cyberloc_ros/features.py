@@ -20,7 +20,6 @@ __all__ = [
     "OnnxFeatureExtractor",
     "OnnxPairMatcher",
     "PairMatches",
-    "PairwiseMatcher",
     "PreprocessConfig",
     "Preprocessed",
     "RootSiftExtractor",
@@ -462,16 +461,6 @@ class PairMatches:
 
     def __len__(self) -> int:
         return int(self.uv_a.shape[0])
-
-
-class PairwiseMatcher(Protocol):
-    """Two images in, correspondences out (detector-free / dense matchers)."""
-
-    name: str
-
-    def match(self, image_a: np.ndarray, image_b: np.ndarray) -> PairMatches:
-        """Match two mono8 images; pixels in each image's original coordinates."""
-        ...
 
 
 class OnnxPairMatcher:

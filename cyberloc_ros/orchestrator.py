@@ -144,10 +144,6 @@ class ProcessGraph:
             restarted.append(n.name)
         return restarted
 
-    def all_alive(self) -> bool:
-        """Whether every node process runs."""
-        return all(n.alive for n in self.nodes)
-
     def stop(self) -> dict[str, int | None]:
         """Stop every node (reverse data-flow order so producers stop last)."""
         return {n.name: n.stop() for n in reversed(self.nodes)}

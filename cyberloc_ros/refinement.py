@@ -309,10 +309,6 @@ class RefinedPoses:
             covariance_ros=(self.covariances_ros[i].copy() if ok and self.covariances_ros is not None else None),
             failure=None if ok else "not connected by odometry to any global pose")
 
-    def to_list(self) -> list[RefinedPose]:
-        """All frames as RefinedPose records."""
-        return [self.pose(i) for i in range(len(self))]
-
 
 def ros_covariance_from_gtsam(world_from_cam: np.ndarray, cov_gtsam: np.ndarray) -> np.ndarray:
     """ROS-order [x y z roll pitch yaw] map-frame covariance of a gtsam Pose3 marginal ([rot, trans], body frame).

@@ -1,4 +1,4 @@
-"""Global descriptors and image retrieval: VLAD over RootSIFT (default) or a user ONNX model.
+"""Global descriptors and image retrieval: VLAD over RootSIFT.
 
 The VLAD vocabulary is learnt from the reference session's own descriptors (k-means), with
 intra-normalisation and signed square-root (power) normalisation, which keeps it discriminative
@@ -7,14 +7,10 @@ under the appearance change between seasons.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from cyberloc_ros.features import FeatureError, Preprocessed, _OnnxModel
-
 __all__ = [
-    "OnnxGlobalDescriptor",
     "RetrievalDatabase",
     "RetrievalError",
     "VladVocabulary",
@@ -76,30 +72,6 @@ def vlad(descriptors: np.ndarray, vocabulary: VladVocabulary) -> np.ndarray:
     v = np.sign(v) * np.sqrt(np.abs(v))
     n = float(np.linalg.norm(v))
     return (v / n if n > 0 else v).astype(np.float32)
-
-
-class OnnxGlobalDescriptor:
-    """A global-descriptor ONNX model: input (1,1,H,W) or (1,3,H,W) float [0,1] -> (1, D)."""
-
-    def __init__(self, path: str | Path) -> None:
-        self.model = _OnnxModel(path, "global descriptor")
-
-    def describe(self, pre: Preprocessed) -> np.ndarray:
-        """L2-normalised descriptor of the global-size image."""
-        import cv2
-
-        shape = self.model.inputs[0].shape
-        channels = shape[1] if isinstance(shape[1], int) else 1
-        h_in, w_in = self.model.input_hw()
-        img = pre.global_image
-        if h_in and w_in and (h_in, w_in) != img.shape:
-            img = cv2.resize(img, (w_in, h_in), interpolation=cv2.INTER_AREA)
-        x = np.repeat(img.astype(np.float32)[None, None] / 255.0, channels, axis=1)
-        out = np.asarray(next(iter(self.model.run({self.model.inputs[0].name: x}).values())), np.float32)
-        v = out.reshape(-1)
-        if not np.all(np.isfinite(v)):
-            raise FeatureError(f"global descriptor model {self.model.path} returned non-finite values")
-        return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
 @dataclass(frozen=True)

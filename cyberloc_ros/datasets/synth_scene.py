@@ -971,11 +971,6 @@ class Scene:
     sessions: tuple[SessionPlan, ...] = ()
     building_kind: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)  # drive: BLOCK_* per block
 
-    @property
-    def drive_s_m(self) -> tuple[float, float]:
-        """Arc-length interval the full-coverage sessions drive."""
-        return ROUTE_MARGIN_M, self.route.length_m - ROUTE_MARGIN_M
-
     def session(self, key: int | str) -> SessionPlan:
         """A session by index or recording name."""
         if isinstance(key, (int, np.integer)):
