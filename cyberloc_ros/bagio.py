@@ -32,9 +32,9 @@ __all__ = [
     "OpenBag",
     "TopicSummary",
     "bag_summary",
+    "cdr_header_stamp_ns",
     "decode_geodetic_anchor",
     "format_summary",
-    "header_stamp_ns",
     "iter_raw_messages",
     "msgtype_has_header",
     "open_bag",
@@ -333,12 +333,15 @@ def iter_raw_messages(path: str | Path, topics: Iterable[str] | None = None, sta
     return MessageStream(bag, bag.messages(topics, start_ns, stop_ns))
 
 
-def header_stamp_ns(data: bytes) -> int:
-    """The std_msgs/Header stamp (ns) of a CDR message whose first field is a Header."""
-    if len(data) < 12:
-        raise BagError(f"a {len(data)}-byte CDR message is too short to start with a std_msgs/Header")
-    endian = "<" if data[1] & 1 else ">"
-    sec, nanosec = struct.unpack_from(f"{endian}iI", data, 4)
+def cdr_header_stamp_ns(raw: bytes) -> int:
+    """The std_msgs/Header stamp (ns) of a raw CDR message whose first field is a Header.
+
+    For a deserialized message object use :func:`msg_bridges.msg_stamp_ns` on its header.
+    """
+    if len(raw) < 12:
+        raise BagError(f"a {len(raw)}-byte CDR message is too short to start with a std_msgs/Header")
+    endian = "<" if raw[1] & 1 else ">"
+    sec, nanosec = struct.unpack_from(f"{endian}iI", raw, 4)
     return sec * 1_000_000_000 + nanosec
 
 

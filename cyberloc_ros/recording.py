@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from cyberloc_ros.bagio import ANCHOR_KEY, BagError, header_stamp_ns, iter_raw_messages, open_bag
+from cyberloc_ros.bagio import ANCHOR_KEY, BagError, cdr_header_stamp_ns, iter_raw_messages, open_bag
 from cyberloc_ros.geometry import GeodeticAnchor
 from cyberloc_ros.tables import (
     DIAGNOSTICS,
@@ -205,7 +205,7 @@ class RunRecorder:
             return
         if log_time_ns is None:
             try:
-                log_time_ns = header_stamp_ns(raw)
+                log_time_ns = cdr_header_stamp_ns(raw)
             except BagError:
                 log_time_ns = 0
         with self._lock:
@@ -280,7 +280,7 @@ def read_recording(path: Path) -> RecordedRun:
     from rosbags.typesys import Stores, get_typestore
 
     from msg_bridges import BridgeError, pose_to_transform, pose_with_covariance_stamped_to_record
-    from msg_bridges import header_stamp_ns as msg_stamp_ns
+    from msg_bridges import msg_stamp_ns
 
     if not is_recording(path):
         raise RecordingError(f"{path} is not a cyberloc recording (a rosbag2 folder whose metadata has "

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from cyberloc_ros.bagio import BagMessage, BagSummary, header_stamp_ns, msgtype_has_header, shift_header_stamp
+from cyberloc_ros.bagio import BagMessage, BagSummary, cdr_header_stamp_ns, msgtype_has_header, shift_header_stamp
 
 __all__ = [
     "DEFAULT_PACE_TOPIC",
@@ -187,7 +187,7 @@ class ReplayPlan:
 
     def frame_stamp_ns(self, message: BagMessage) -> int:
         """The stamp an acknowledgement of this frame carries: its header stamp, else its log time."""
-        return header_stamp_ns(message.data) if self.frame_stamp_from_header else message.log_time_ns
+        return cdr_header_stamp_ns(message.data) if self.frame_stamp_from_header else message.log_time_ns
 
 
 def plan_replay(config: ReplayConfig, summary: BagSummary) -> ReplayPlan:
@@ -290,7 +290,7 @@ class LoopedMessages:
         if self.loop == 0:
             self.messages_in_first_loop += 1
             if self.loops > 1 and msgtype_has_header(msg.msgtype):
-                stamp = header_stamp_ns(msg.data)
+                stamp = cdr_header_stamp_ns(msg.data)
                 if stamp:
                     lo, hi = self._stamp_range.get(msg.topic, (stamp, stamp))
                     self._stamp_range[msg.topic] = (min(lo, stamp), max(hi, stamp))
@@ -343,7 +343,7 @@ def decimate_frames(messages: Iterable[BagMessage], every: int, frame_topics: It
         if m.topic not in topics or not msgtype_has_header(m.msgtype):
             yield m
             continue
-        stamp = header_stamp_ns(m.data)
+        stamp = cdr_header_stamp_ns(m.data)
         keep = decided.get(stamp)
         if keep is None:
             keep = decided[stamp] = count % every == 0
@@ -520,7 +520,7 @@ class ReplayScheduler:
         fewer than max_in_flight frames are unacknowledged; every message of a dropped frame is skipped."""
         if msg.topic not in self._frame_topics or not msgtype_has_header(msg.msgtype):
             return True
-        stamp = header_stamp_ns(msg.data)
+        stamp = cdr_header_stamp_ns(msg.data)
         keep = self._kept.get(stamp)
         if keep is None:
             keep = self._kept[stamp] = len(self._in_flight) < self.max_in_flight

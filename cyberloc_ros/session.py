@@ -74,7 +74,7 @@ def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = T
     from msg_bridges import (
         BridgeError,
         camera_infos_to_stereo_rig,
-        header_stamp_ns,
+        msg_stamp_ns,
         image_to_numpy,
         odometry_to_record,
         pose_to_transform,
@@ -105,7 +105,7 @@ def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = T
                 skipped.append((msg.topic, msg.log_time_ns, f"undecodable CDR: {exc}"))
                 continue
             try:
-                stamp = header_stamp_ns(m.header)
+                stamp = msg_stamp_ns(m.header)
                 if msg.topic in INFO_TOPICS:
                     infos.setdefault(msg.topic, m)
                 elif msg.topic == IMAGE_TOPICS[0]:

@@ -43,7 +43,7 @@ from msg_bridges.pose import (
     transform_to_pose,
 )
 from msg_bridges.tables import TableMessage, table_from_pointcloud2
-from msg_bridges.time import clock_to_ns, header_stamp_ns, make_header, ns_to_clock, ns_to_time, time_to_ns
+from msg_bridges.time import clock_to_ns, make_header, msg_stamp_ns, ns_to_clock, ns_to_time, time_to_ns
 from msg_bridges.types import MessageTypes, rclpy_types, rosbags_types
 
 __all__ = [
@@ -67,11 +67,11 @@ __all__ = [
     "check_image_layout",
     "clock_to_ns",
     "gtsam_covariance_from_ros",
-    "header_stamp_ns",
     "image_layout",
     "image_layout_from_cdr",
     "image_to_numpy",
     "make_header",
+    "msg_stamp_ns",
     "ns_to_clock",
     "ns_to_time",
     "numpy_to_image",

@@ -12,7 +12,7 @@ import numpy as np
 
 from cyberloc_ros.geometry import GeometryError, check_transform, tq_from_transform, transform_from_tq
 from msg_bridges.errors import PoseBridgeError
-from msg_bridges.time import check_stamp_ns, header_stamp_ns, make_header
+from msg_bridges.time import check_stamp_ns, msg_stamp_ns, make_header
 from msg_bridges.types import MessageTypes, resolve_types
 
 __all__ = [
@@ -229,7 +229,7 @@ def _vector3(types: MessageTypes, v: np.ndarray) -> Any:
 
 def pose_stamped_to_record(msg: Any, child_frame: str) -> StampedTransform:
     """StampedTransform of a PoseStamped (which does not name its child frame, hence `child_frame`)."""
-    return StampedTransform(stamp_ns=header_stamp_ns(msg.header), parent_frame=msg.header.frame_id,
+    return StampedTransform(stamp_ns=msg_stamp_ns(msg.header), parent_frame=msg.header.frame_id,
                             child_frame=child_frame,
                             parent_from_child=_pose_to_transform(msg.pose, "PoseStamped.pose"))
 
@@ -245,7 +245,7 @@ def pose_with_covariance_stamped_to_record(msg: Any, child_frame: str) -> Stampe
     """StampedPoseWithCovariance of a PoseWithCovarianceStamped, covariance kept in ROS order."""
     what = "PoseWithCovarianceStamped.pose"
     return StampedPoseWithCovariance(
-        stamp_ns=header_stamp_ns(msg.header), parent_frame=msg.header.frame_id, child_frame=child_frame,
+        stamp_ns=msg_stamp_ns(msg.header), parent_frame=msg.header.frame_id, child_frame=child_frame,
         parent_from_child=_pose_to_transform(msg.pose.pose, f"{what}.pose"),
         covariance_ros=check_covariance(msg.pose.covariance, f"{what}.covariance"))
 
@@ -264,7 +264,7 @@ def odometry_to_record(msg: Any) -> OdometryRecord:
     """OdometryRecord of a nav_msgs/Odometry."""
     lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
     return OdometryRecord(
-        stamp_ns=header_stamp_ns(msg.header), parent_frame=msg.header.frame_id, child_frame=msg.child_frame_id,
+        stamp_ns=msg_stamp_ns(msg.header), parent_frame=msg.header.frame_id, child_frame=msg.child_frame_id,
         parent_from_child=_pose_to_transform(msg.pose.pose, "Odometry.pose.pose"),
         pose_covariance_ros=check_covariance(msg.pose.covariance, "Odometry.pose.covariance"),
         linear_velocity=_finite([lin.x, lin.y, lin.z], "Odometry.twist.twist.linear", (3,)),

@@ -16,7 +16,7 @@ import numpy as np
 from cyberloc_ros.tables import TABLE_TOPICS, TableError, TableLimits, check_table, table_dtypes, table_row_cap
 from msg_bridges.errors import BridgeError
 from msg_bridges.pointcloud import pointcloud2_to_table
-from msg_bridges.time import header_stamp_ns
+from msg_bridges.time import msg_stamp_ns
 
 __all__ = ["TableMessage", "table_from_pointcloud2"]
 
@@ -52,7 +52,7 @@ def table_from_pointcloud2(msg: Any, topic: str, limits: TableLimits = TableLimi
     if topic not in TABLE_TOPICS:
         raise TableError(f"{topic!r} is not a table topic of the graph", topic=topic, reason="topic")
     try:
-        stamp = header_stamp_ns(msg.header)
+        stamp = msg_stamp_ns(msg.header)
         if stamp == 0:
             raise TableError(f"{topic}: header stamp is zero (not set); every table carries its frame's stamp",
                              topic=topic, field="header.stamp", reason="stamp")

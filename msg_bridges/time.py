@@ -11,8 +11,8 @@ from msg_bridges.types import MessageTypes, resolve_types
 __all__ = [
     "check_stamp_ns",
     "clock_to_ns",
-    "header_stamp_ns",
     "make_header",
+    "msg_stamp_ns",
     "ns_to_clock",
     "ns_to_time",
     "time_to_ns",
@@ -72,6 +72,6 @@ def make_header(stamp_ns: int, frame_id: str, types: MessageTypes | None = None)
     return t.Header(stamp=ns_to_time(stamp_ns, t), frame_id=frame_id)
 
 
-def header_stamp_ns(header: Any) -> int:
-    """Integer nanoseconds of a std_msgs/Header's stamp."""
+def msg_stamp_ns(header: Any) -> int:
+    """Integer nanoseconds of a std_msgs/Header message's stamp (raw CDR bytes: ``bagio.cdr_header_stamp_ns``)."""
     return time_to_ns(header.stamp)

@@ -97,9 +97,9 @@ def _set_stamp(obj: Any, stamp_ns: int) -> None:
 
 
 def _stamp_of(msg: BagMessage) -> int:
-    from cyberloc_ros.bagio import header_stamp_ns
+    from cyberloc_ros.bagio import cdr_header_stamp_ns
 
-    return header_stamp_ns(msg.data)
+    return cdr_header_stamp_ns(msg.data)
 
 
 # ---------------------------------------------------------------------------- bad-input bags

@@ -17,7 +17,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
 from cyberloc_ros.bagio import BagError
-from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
+from cyberloc_ros.bagio import cdr_header_stamp_ns
 from cyberloc_ros.ledger import FrameLedger
 from cyberloc_ros.nodes.common import MATCHED_PREFIX, SUBSCRIBED_PREFIX, ImageCheck
 from cyberloc_ros.tables import FRAME_DONE, IMAGE0, INFO0, POSE
@@ -53,17 +53,17 @@ class CollectorNode(Node):
         stamp = layout.stamp_ns if layout is not None else None
         if stamp is None:
             try:
-                stamp = raw_header_stamp_ns(raw)
+                stamp = cdr_header_stamp_ns(raw)
             except BagError:
                 stamp = None
         self.ledger.malformed_image(stamp, f"image refused ({err.reason}): {err}")
 
     def _on_info(self, msg: object) -> None:
-        from msg_bridges import BridgeError, header_stamp_ns
+        from msg_bridges import BridgeError, msg_stamp_ns
 
         if self._check.on_camera_info(msg) is None:
             try:
-                self.ledger.camera_info(header_stamp_ns(msg.header))  # type: ignore[attr-defined]
+                self.ledger.camera_info(msg_stamp_ns(msg.header))  # type: ignore[attr-defined]
             except BridgeError:
                 return
 
@@ -78,10 +78,10 @@ class CollectorNode(Node):
         self.ledger.pose(rec.stamp_ns, time.monotonic(), rec.parent_from_child, rec.covariance_ros)
 
     def _on_done(self, msg: object) -> None:
-        from msg_bridges import header_stamp_ns
+        from msg_bridges import msg_stamp_ns
 
         status = str(getattr(msg, "frame_id", ""))
-        self.ledger.done(header_stamp_ns(msg), time.monotonic(),
+        self.ledger.done(msg_stamp_ns(msg), time.monotonic(),
                          None if status in ("", "ok") else status.removeprefix("no_pose:").strip())
 
     def _on_diag(self, msg: object) -> None:

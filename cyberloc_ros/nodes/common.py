@@ -47,7 +47,7 @@ from rclpy.qos import (
 from cyberloc_ros import tables
 from cyberloc_ros.camera import CameraError, StereoRig
 from cyberloc_ros.consensus import ConsensusError
-from cyberloc_ros.features import FeatureError, Features
+from cyberloc_ros.features import FeatureError
 from cyberloc_ros.geometry import GeometryError
 from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
 from cyberloc_ros.localization import (
@@ -84,7 +84,7 @@ from msg_bridges import (
     camera_info_to_pinhole,
     camera_infos_to_stereo_rig,
     check_image_layout,
-    header_stamp_ns,
+    msg_stamp_ns,
     image_layout_from_cdr,
     structured_to_pointcloud2,
     table_from_pointcloud2,
@@ -109,7 +109,6 @@ __all__ = [
     "declare_parameter",
     "declare_tracking",
     "decode_table",
-    "features_from_table",
     "features_to_table",
     "publish_table",
     "retrieval_from_table",
@@ -529,7 +528,7 @@ class StampSync:
     def add_message(self, key: str, msg: Any) -> None:
         """Add a message under its header stamp; a bad stamp is counted as error ``stamp_<key>`` and dropped."""
         try:
-            stamp = header_stamp_ns(msg.header)
+            stamp = msg_stamp_ns(msg.header)
         except BridgeError as err:
             self._diagnostics.error(f"stamp_{key}", err)
             return
@@ -585,19 +584,6 @@ def decode_table(msg: Any, dtype: np.dtype, topic: str) -> np.ndarray:
 def publish_table(publisher: Any, table: np.ndarray, stamp_ns: int, frame_id: str) -> None:
     """Publish a table as PointCloud2 with the given header."""
     publisher.publish(structured_to_pointcloud2(table, stamp_ns, frame_id))
-
-
-def features_from_table(msg: Any, topic: str, limits: TableLimits | None = None) -> Features:
-    """Features of a features table message (see :func:`cyberloc_ros.tables.features_from_table`).
-
-    A PointCloud2 is checked now, with `limits` (default: the descriptor size it carries).
-    """
-    if not isinstance(msg, TableMessage):
-        if limits is None:
-            size = next((int(f.count) for f in msg.fields if str(f.name) == "desc"), 0)
-            limits = TableLimits(descriptor_size=size)
-        msg = table_from_pointcloud2(msg, topic, limits)
-    return tables.features_from_table(msg.table, topic, limits)
 
 
 # ---------------------------------------------------------------------------- images

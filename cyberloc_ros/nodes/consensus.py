@@ -58,7 +58,7 @@ from cyberloc_ros.tables import (
     candidates_from_tables,
     tracks_from_table,
 )
-from msg_bridges import BridgeError, camera_info_to_pinhole, header_stamp_ns, make_header, rclpy_types
+from msg_bridges import BridgeError, camera_info_to_pinhole, msg_stamp_ns, make_header, rclpy_types
 
 __all__ = ["ConsensusNode", "main"]
 
@@ -120,7 +120,7 @@ class ConsensusNode(PipelineNode):
 
     def _add(self, key: str, msg: Any) -> None:
         try:
-            stamp = header_stamp_ns(msg.header)
+            stamp = msg_stamp_ns(msg.header)
         except BridgeError as err:
             self.diagnostics.error(f"stamp_{key}", err)
             return

@@ -50,7 +50,6 @@ from cyberloc_ros.nodes.common import (
     declare_tracking,
     RigFromInfos,
     decode_table,
-    features_from_table,
     publish_table,
     retrieval_from_table,
     run_node,
@@ -76,10 +75,11 @@ from cyberloc_ros.tables import (
     TRACKS,
     TableLimits,
     candidates_to_tables,
+    features_from_table,
     prior_from_table,
     tracks_to_table,
 )
-from msg_bridges import BridgeError, camera_info_to_pinhole, header_stamp_ns, image_to_numpy
+from msg_bridges import BridgeError, camera_info_to_pinhole, msg_stamp_ns, image_to_numpy
 
 __all__ = ["MatcherNode", "main"]
 
@@ -127,7 +127,7 @@ class MatcherNode(PipelineNode):
 
     def _add(self, key: str, msg: Any) -> None:
         try:
-            stamp = header_stamp_ns(msg.header)
+            stamp = msg_stamp_ns(msg.header)
         except BridgeError as err:
             self.diagnostics.error(f"stamp_{key}", err)
             return
@@ -177,7 +177,7 @@ class MatcherNode(PipelineNode):
             if "features" not in group.items or "retrieval" not in group.items:
                 raise NodeInputError(f"frame {stamp}: no {' or '.join(group.missing)} within the sync bounds "
                                      f"({group.reason})")
-            cam0 = features_from_table(group.items["features"], FEATURES)
+            cam0 = features_from_table(group.items["features"].table, FEATURES)
             retrieval = retrieval_from_table(decode_table(group.items["retrieval"], RETRIEVAL_DTYPE, RETRIEVAL),
                                              self.maps, RETRIEVAL)
             cam1 = None

@@ -17,7 +17,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
 from cyberloc_ros.bagio import BagError
-from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
+from cyberloc_ros.bagio import cdr_header_stamp_ns
 from cyberloc_ros.bench.timeline import RunTimeline
 from cyberloc_ros.tables import FRAME_DONE, IMAGE0, KEYFRAME_CANDIDATES, KEYFRAMES, POSE
 
@@ -53,7 +53,7 @@ class ObserverNode(Node):
     def _on_raw(self, kind: str, record: Callable[[int, float], None], raw: bytes) -> None:
         t = time.monotonic()
         try:
-            stamp = raw_header_stamp_ns(raw)
+            stamp = cdr_header_stamp_ns(raw)
         except BagError:
             self.undecodable += 1
             return

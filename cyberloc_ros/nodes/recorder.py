@@ -12,7 +12,7 @@ from typing import Sequence
 from rclpy.node import Node
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
-from cyberloc_ros.bagio import BagError, header_stamp_ns
+from cyberloc_ros.bagio import BagError, cdr_header_stamp_ns
 from cyberloc_ros.recording import RecordedTopic, RunRecorder
 from cyberloc_ros.nodes.replay import message_class
 
@@ -38,6 +38,6 @@ class RecorderNode(Node):
 
     def _on_clock(self, raw: bytes) -> None:
         try:
-            self.recorder.note_time(header_stamp_ns(raw))  # Clock's first field is its Time, as a Header's
+            self.recorder.note_time(cdr_header_stamp_ns(raw))  # Clock's first field is its Time, as a Header's
         except BagError:
             return

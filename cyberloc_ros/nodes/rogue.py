@@ -243,7 +243,7 @@ def run(*, duration_s: float, rate_hz: float, match_stamps: bool, large_every: i
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo
 
-    from msg_bridges import header_stamp_ns
+    from msg_bridges import msg_stamp_ns
 
     rclpy.init()
     node = rclpy.create_node("cyberloc_rogue")
@@ -251,7 +251,7 @@ def run(*, duration_s: float, rate_hz: float, match_stamps: bool, large_every: i
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     pubs = {t: node.create_publisher(_message_class(t), t, qos) for t in topics}
     seen: list[int] = []
-    node.create_subscription(CameraInfo, T.INFO0, lambda m: seen.append(header_stamp_ns(m.header)), qos)
+    node.create_subscription(CameraInfo, T.INFO0, lambda m: seen.append(msg_stamp_ns(m.header)), qos)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + duration_s

@@ -14,7 +14,7 @@ from cyberloc_ros.bagio import (
     BagMessage,
     bag_summary,
     format_summary,
-    header_stamp_ns,
+    cdr_header_stamp_ns,
     iter_raw_messages,
     msgtype_has_header,
     open_bag,
@@ -173,16 +173,16 @@ def test_format_summary_shows_one_row_per_topic_with_count_and_rate(bag) -> None
 def test_header_stamp_is_read_from_raw_cdr_of_stamped_messages(bag) -> None:
     for m in bag.messages:
         assert msgtype_has_header(m.msgtype)
-        assert header_stamp_ns(m.data) == m.log_time_ns
+        assert cdr_header_stamp_ns(m.data) == m.log_time_ns
     assert not msgtype_has_header("std_msgs/msg/String")
     assert not msgtype_has_header("no_such_msgs/msg/Thing")
     with pytest.raises(BagError, match="too short"):
-        header_stamp_ns(b"\x00\x01\x00\x00")
+        cdr_header_stamp_ns(b"\x00\x01\x00\x00")
 
 
 def test_big_endian_header_stamp_is_decoded() -> None:
     raw = b"\x00\x00\x00\x00" + (7).to_bytes(4, "big") + (9).to_bytes(4, "big")
-    assert header_stamp_ns(raw) == 7_000_000_009
+    assert cdr_header_stamp_ns(raw) == 7_000_000_009
 
 
 # ---------------------------------------------------------------- errors: path, metadata, storage

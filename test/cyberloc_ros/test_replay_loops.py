@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bagtools import FRAME_PERIOD_NS, START_NS, write_bag, write_test_bag
-from cyberloc_ros.bagio import BagError, BagMessage, bag_summary, header_stamp_ns, iter_raw_messages, shift_header_stamp
+from cyberloc_ros.bagio import BagError, BagMessage, bag_summary, cdr_header_stamp_ns, iter_raw_messages, shift_header_stamp
 from cyberloc_ros.replay import (
     LoopedMessages,
     ReplayConfig,
@@ -67,7 +67,7 @@ def test_shifted_image_cdr_deserialises_with_the_new_stamp_and_nothing_else_chan
     assert len(shifted) == len(raw) and shifted[:4] == raw[:4] and shifted[12:] == raw[12:]
     back = ts.deserialize_cdr(shifted, "sensor_msgs/msg/Image")
     assert (back.header.stamp.sec, back.header.stamp.nanosec) == (1_601_715_703, 60_000_000)
-    assert header_stamp_ns(shifted) == _stamp(image) + 3_100_000_000
+    assert cdr_header_stamp_ns(shifted) == _stamp(image) + 3_100_000_000
     assert back.header.frame_id == "cam0_optical" and (back.height, back.width, back.encoding) == (2, 3, "mono8")
     np.testing.assert_array_equal(back.data, np.arange(6, dtype=np.uint8))
 
@@ -92,7 +92,7 @@ def test_a_zero_stamp_means_unset_and_stays_zero() -> None:
     header = ts.types["std_msgs/msg/Header"](stamp=ts.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
                                              frame_id="x")
     raw = bytes(ts.serialize_cdr(header, "std_msgs/msg/Header"))
-    assert header_stamp_ns(shift_header_stamp(raw, 5 * S)) == 0
+    assert cdr_header_stamp_ns(shift_header_stamp(raw, 5 * S)) == 0
 
 
 def test_shifting_a_type_without_a_leading_header_is_refused_with_the_type_named() -> None:
@@ -160,13 +160,13 @@ def test_looped_stream_repeats_the_bag_with_log_times_and_stamps_shifted_per_loo
         for orig, out in zip(bag.messages, got[k * n:(k + 1) * n]):
             assert (out.topic, out.msgtype) == (orig.topic, orig.msgtype)
             assert out.log_time_ns == orig.log_time_ns + k * plan.loop_shift_ns
-            assert header_stamp_ns(out.data) == header_stamp_ns(orig.data) + k * plan.loop_shift_ns
+            assert cdr_header_stamp_ns(out.data) == cdr_header_stamp_ns(orig.data) + k * plan.loop_shift_ns
             assert out.data[12:] == orig.data[12:]
     assert [m.data for m in got[:n]] == [m.data for m in bag.messages]  # loop 0 is the bag as recorded
     logs = [m.log_time_ns for m in got]
     assert logs == sorted(logs)
     for topic in bag.counts():  # every topic's stamps strictly increase across the loops
-        stamps = [header_stamp_ns(m.data) for m in got if m.topic == topic]
+        stamps = [cdr_header_stamp_ns(m.data) for m in got if m.topic == topic]
         assert all(b > a for a, b in zip(stamps, stamps[1:])), topic
     assert stream.loop == 2
 
@@ -211,7 +211,7 @@ def test_the_scheduler_counts_frames_and_drops_of_every_loop(tmp_path: Path) -> 
     assert sched.frames_dispatched == len(frames)
     assert sched.frames_dispatched + sched.frames_dropped == 4 * 5  # every frame of every loop accounted for
     assert sched.frames_dropped > 0
-    stamps = [header_stamp_ns(m.data) for m in frames]
+    stamps = [cdr_header_stamp_ns(m.data) for m in frames]
     assert stamps == sorted(set(stamps)) and stamps[-1] > START_NS + 3 * plan.loop_shift_ns
     clocks = [m.log_time_ns for m in published]
     assert clocks == sorted(clocks)

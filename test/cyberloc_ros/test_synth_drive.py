@@ -63,7 +63,7 @@ def _bag_poses(bag: Path, topic: str) -> dict[int, np.ndarray]:
     from rosbags.typesys import Stores, get_typestore
 
     from cyberloc_ros.bagio import open_bag
-    from msg_bridges import header_stamp_ns, pose_to_transform
+    from msg_bridges import msg_stamp_ns, pose_to_transform
 
     ts = get_typestore(Stores.ROS2_JAZZY)
     out = {}
@@ -72,7 +72,7 @@ def _bag_poses(bag: Path, topic: str) -> dict[int, np.ndarray]:
             return out
         for msg in b.messages([topic]):
             m = ts.deserialize_cdr(msg.data, msg.msgtype)
-            out[header_stamp_ns(m.header)] = pose_to_transform(m.pose)
+            out[msg_stamp_ns(m.header)] = pose_to_transform(m.pose)
     return out
 
 

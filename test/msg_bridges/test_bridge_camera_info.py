@@ -10,7 +10,7 @@ from msg_bridges import (
     CameraInfoBridgeError,
     camera_info_to_pinhole,
     camera_infos_to_stereo_rig,
-    header_stamp_ns,
+    msg_stamp_ns,
     pinhole_to_camera_info,
     stereo_rig_to_camera_infos,
 )
@@ -21,7 +21,7 @@ STAMP_NS = 1_585_312_345_123_456_789
 def test_pinhole_camera_info_round_trip_is_exact(types, fourseasons_cam) -> None:
     msg = pinhole_to_camera_info(fourseasons_cam, STAMP_NS, "cam0", types)
     assert camera_info_to_pinhole(msg) == fourseasons_cam
-    assert msg.header.frame_id == "cam0" and header_stamp_ns(msg.header) == STAMP_NS
+    assert msg.header.frame_id == "cam0" and msg_stamp_ns(msg.header) == STAMP_NS
 
 
 def test_camera_info_is_plumb_bob_with_zero_d_identity_r_and_p_equal_to_k(types, fourseasons_cam) -> None:

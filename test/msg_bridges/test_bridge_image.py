@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from msg_bridges import ImageBridgeError, header_stamp_ns, image_to_numpy, numpy_to_image
+from msg_bridges import ImageBridgeError, msg_stamp_ns, image_to_numpy, numpy_to_image
 from msg_bridges.time import make_header
 from msg_bridges.types import byte_buffer
 
@@ -42,7 +42,7 @@ def test_image_round_trips_exactly_for_each_encoding_with_and_without_row_paddin
     msg = numpy_to_image(arr, encoding, 1_585_312_345_123_456_789, "cam0", types, step=row_bytes + pad)
     assert (msg.height, msg.width, msg.step, msg.encoding) == (4, 5, row_bytes + pad, encoding)
     assert msg.is_bigendian == 0 and len(msg.data) == 4 * (row_bytes + pad)
-    assert msg.header.frame_id == "cam0" and header_stamp_ns(msg.header) == 1_585_312_345_123_456_789
+    assert msg.header.frame_id == "cam0" and msg_stamp_ns(msg.header) == 1_585_312_345_123_456_789
     out = image_to_numpy(msg)
     assert out.dtype == arr.dtype and out.shape == arr.shape
     np.testing.assert_array_equal(out, arr)

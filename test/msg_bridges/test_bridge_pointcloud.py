@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from msg_bridges import PointCloudBridgeError, header_stamp_ns, pointcloud2_to_structured, structured_to_pointcloud2
+from msg_bridges import PointCloudBridgeError, msg_stamp_ns, pointcloud2_to_structured, structured_to_pointcloud2
 from msg_bridges.time import make_header
 from msg_bridges.types import byte_buffer
 
@@ -55,7 +55,7 @@ def test_a_correspondence_table_round_trips_with_its_layout(types, rng) -> None:
     msg = structured_to_pointcloud2(table, 1_585_312_345_123_456_789, "map", types)
     assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 17, 41, 17 * 41)
     assert msg.is_bigendian is False and msg.is_dense is True
-    assert msg.header.frame_id == "map" and header_stamp_ns(msg.header) == 1_585_312_345_123_456_789
+    assert msg.header.frame_id == "map" and msg_stamp_ns(msg.header) == 1_585_312_345_123_456_789
     assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
         ("u", 0, 7, 1), ("v", 4, 7, 1), ("xyz", 8, 8, 3), ("point_id", 32, 6, 1), ("score", 36, 7, 1),
         ("map_index", 40, 2, 1)]

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import msg_bridges as mb
 from cyberloc_ros.bagio import BagError
-from cyberloc_ros.bagio import header_stamp_ns as raw_header_stamp_ns
+from cyberloc_ros.bagio import cdr_header_stamp_ns
 from cyberloc_ros.camera import PinholeCamera, StereoRig
 from cyberloc_ros.geometry import make_transform, rotmat_from_quat_xyzw
 from msg_bridges.types import rclpy_types, rosbags_types
@@ -167,7 +167,7 @@ def test_odometry_with_a_bad_quaternion_is_an_odometry_error_never_a_pose(types:
 @given(data=st.binary(max_size=300))
 def test_raw_header_stamp_of_any_bytes_is_an_int_or_a_bag_error(data: bytes) -> None:
     try:
-        stamp = raw_header_stamp_ns(data)
+        stamp = cdr_header_stamp_ns(data)
     except BagError:
         assert len(data) < 12
         return
@@ -204,7 +204,7 @@ def test_pose_with_covariance_survives_cdr_between_rclpy_and_rosbags(stamp: int,
                                        covariance_ros=np.eye(6))
     raw = bytes(ts.serialize_cdr(mb.record_to_pose_with_covariance_stamped(rec, rosbags_types(ts)),
                                  "geometry_msgs/msg/PoseWithCovarianceStamped"))
-    assert raw_header_stamp_ns(raw) == stamp
+    assert cdr_header_stamp_ns(raw) == stamp
     cls = type(mb.record_to_pose_with_covariance_stamped(rec, rclpy_types()))
     back = mb.pose_with_covariance_stamped_to_record(deserialize_message(raw, cls), "cam0")
     assert back.stamp_ns == stamp and back.parent_frame == frame

@@ -45,7 +45,7 @@ def test_images_decode_to_the_same_array_after_crossing(crossing, rng, encoding,
     arr = rng.integers(0, np.iinfo(dtype).max, size=shape, dtype=dtype, endpoint=True)
     msg = cross(mb.numpy_to_image(arr, encoding, STAMP_NS, "cam0", types, step=shape[1] * arr[0, 0].nbytes + 6))
     np.testing.assert_array_equal(mb.image_to_numpy(msg), arr)
-    assert mb.header_stamp_ns(msg.header) == STAMP_NS and msg.header.frame_id == "cam0"
+    assert mb.msg_stamp_ns(msg.header) == STAMP_NS and msg.header.frame_id == "cam0"
 
 
 def test_a_deserialised_rosbags_image_decodes_as_a_zero_copy_view(typestore, rng) -> None:

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from msg_bridges import (
     TimeBridgeError,
     clock_to_ns,
-    header_stamp_ns,
+    msg_stamp_ns,
     make_header,
     ns_to_clock,
     ns_to_time,
@@ -67,7 +67,7 @@ def test_clock_round_trips(types) -> None:
 
 def test_header_carries_stamp_and_frame_id(types) -> None:
     header = make_header(STAMP_2020_NS, "cam0", types)
-    assert header.frame_id == "cam0" and header_stamp_ns(header) == STAMP_2020_NS
+    assert header.frame_id == "cam0" and msg_stamp_ns(header) == STAMP_2020_NS
 
 
 def test_make_header_rejects_a_non_string_frame_id(types) -> None:
@@ -80,4 +80,4 @@ def test_make_header_rejects_a_non_string_frame_id(types) -> None:
 def test_any_valid_stamp_round_trips_through_time_clock_and_header(types, ns: int) -> None:
     assert time_to_ns(ns_to_time(ns, types)) == ns
     assert clock_to_ns(ns_to_clock(ns, types)) == ns
-    assert header_stamp_ns(make_header(ns, "map", types)) == ns
+    assert msg_stamp_ns(make_header(ns, "map", types)) == ns

@@ -36,7 +36,7 @@ from cyberloc_ros.tables import (  # noqa: E402
     tracks_to_table,
 )
 from msg_bridges import (  # noqa: E402
-    header_stamp_ns,
+    msg_stamp_ns,
     pinhole_to_camera_info,
     pointcloud2_to_structured,
     rclpy_types,
@@ -64,13 +64,13 @@ class Harness:
         self.acks: list[int] = []
         self.node.create_subscription(PointCloud2, SELECTED, self._on_selected, RELIABLE)
         self.node.create_subscription(PointCloud2, SELECTED_INLIERS, self._on_inliers, RELIABLE)
-        self.node.create_subscription(Header, FRAME_DONE, lambda h: self.acks.append(header_stamp_ns(h)), RELIABLE)
+        self.node.create_subscription(Header, FRAME_DONE, lambda h: self.acks.append(msg_stamp_ns(h)), RELIABLE)
 
     def _on_selected(self, msg: Any) -> None:
-        self.selected.append((header_stamp_ns(msg.header), np.array(pointcloud2_to_structured(msg))))
+        self.selected.append((msg_stamp_ns(msg.header), np.array(pointcloud2_to_structured(msg))))
 
     def _on_inliers(self, msg: Any) -> None:
-        self.inliers[header_stamp_ns(msg.header)] = np.array(pointcloud2_to_structured(msg))
+        self.inliers[msg_stamp_ns(msg.header)] = np.array(pointcloud2_to_structured(msg))
 
     def send(self, stamp: int, candidates: np.ndarray, inliers: np.ndarray, tracks: np.ndarray | None) -> None:
         self.pubs[CANDIDATES].publish(structured_to_pointcloud2(candidates, stamp, "cam0"))

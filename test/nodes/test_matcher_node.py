@@ -29,16 +29,24 @@ from cyberloc_ros.localization import (  # noqa: E402
 )
 from cyberloc_ros.nodes.common import (  # noqa: E402
     correspondences_to_table,
-    features_from_table,
     features_to_table,
     retrieval_to_table,
 )
 from cyberloc_ros.nodes.matcher import MatcherNode  # noqa: E402
 from cyberloc_ros.session import load_session  # noqa: E402
-from cyberloc_ros.tables import CORRESPONDENCES, FEATURES, IMAGE1, INFO0, RETRIEVAL, TRACKS, tracks_to_table  # noqa: E402
+from cyberloc_ros.tables import (  # noqa: E402
+    CORRESPONDENCES,
+    FEATURES,
+    IMAGE1,
+    INFO0,
+    RETRIEVAL,
+    TRACKS,
+    features_from_table,
+    tracks_to_table,
+)
 from cyberloc_ros.twoview import sampson_errors_px  # noqa: E402
 from msg_bridges import (  # noqa: E402
-    header_stamp_ns,
+    msg_stamp_ns,
     numpy_to_image,
     pointcloud2_to_structured,
     rclpy_types,
@@ -66,7 +74,7 @@ class Harness:
 
     def _recorder(self, topic: str) -> Callable[[Any], None]:
         def record(msg: Any) -> None:
-            self.got[topic][header_stamp_ns(msg.header)] = np.array(pointcloud2_to_structured(msg))
+            self.got[topic][msg_stamp_ns(msg.header)] = np.array(pointcloud2_to_structured(msg))
         return record
 
     def connected(self) -> bool:
@@ -97,7 +105,7 @@ def frames(synthetic_tiny: dict[str, Any], tiny_maps: dict[str, Any]) -> dict[st
         retrieval = retrieve(qf0, maps, CONFIG)
         out["inputs"][ns] = (features, retrieval_to_table(retrieval))
         # What the node must compute: cam0 as carried by the table (uint8), cam1 extracted from the image.
-        cam0 = features_from_table(structured_to_pointcloud2(features, ns, "cam0"), FEATURES)
+        cam0 = features_from_table(features, FEATURES)
         cam1 = extractor.extract(preprocess(session.images1[ns], CONFIG.features.preprocess))
         qf = make_query_features(ns, cam0, cam1, maps)
         out["corr"][ns] = correspondences_to_table(match_to_maps(qf, retrieval, maps, CONFIG))

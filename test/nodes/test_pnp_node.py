@@ -51,7 +51,7 @@ from cyberloc_ros.tables import (  # noqa: E402
 from msg_bridges import (  # noqa: E402
     OdometryRecord,
     record_to_odometry,
-    header_stamp_ns,
+    msg_stamp_ns,
     numpy_to_image,
     pointcloud2_to_structured,
     rclpy_types,
@@ -77,7 +77,7 @@ class Harness:
 
     def _recorder(self, topic: str) -> Callable[[Any], None]:
         def record(msg: Any) -> None:
-            self.got[topic][header_stamp_ns(msg.header)] = np.array(pointcloud2_to_structured(msg))
+            self.got[topic][msg_stamp_ns(msg.header)] = np.array(pointcloud2_to_structured(msg))
         return record
 
     def send(self, stamp: int, correspondences: np.ndarray, retrieval: np.ndarray) -> None:

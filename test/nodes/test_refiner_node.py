@@ -94,14 +94,14 @@ def _drive(executor: Any, spin: Any, src: Any, got: dict[str, list], n: int, rng
 
 def test_refiner_publishes_a_map_pose_with_covariance_for_every_frame(ros_context: Any, executor: Any, spin: Any,
                                                                      rng: np.random.Generator) -> None:
-    from msg_bridges import header_stamp_ns, pose_with_covariance_stamped_to_record
+    from msg_bridges import msg_stamp_ns, pose_with_covariance_stamped_to_record
 
     refiner, src, got = _make_nodes(ros_context, [])
     executor.add_node(refiner)
     executor.add_node(src)
     truth = _drive(executor, spin, src, got, 12, rng, missing={5, 6})
     assert spin(executor, lambda: len(got["pose"]) >= 12, 10.0)
-    assert [header_stamp_ns(d) for d in got["done"]] == [T0 + k * DT for k in range(12)]
+    assert [msg_stamp_ns(d) for d in got["done"]] == [T0 + k * DT for k in range(12)]
     assert all(d.frame_id == "ok" for d in got["done"])
     for msg in got["pose"]:
         rec = pose_with_covariance_stamped_to_record(msg, "cam0")
@@ -111,7 +111,7 @@ def test_refiner_publishes_a_map_pose_with_covariance_for_every_frame(ros_contex
         cov = rec.covariance_ros
         assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
     # Frames 5 and 6 had no global pose: bridged by odometry, still published.
-    assert {(header_stamp_ns(m.header) - T0) // DT for m in got["pose"]} >= {5, 6}
+    assert {(msg_stamp_ns(m.header) - T0) // DT for m in got["pose"]} >= {5, 6}
     assert spin(executor, lambda: len(got["path"]) >= 12, 10.0)
     assert len(got["path"][-1].poses) == len(got["pose"])
     assert got["odom"][-1].child_frame_id == "cam0"
@@ -151,7 +151,7 @@ def test_frames_before_the_first_global_pose_are_published_once_it_exists_in_sta
         ros_context: Any, executor: Any, spin: Any, rng: np.random.Generator, backfill: bool) -> None:
     from rclpy.parameter import Parameter
 
-    from msg_bridges import header_stamp_ns, pose_with_covariance_stamped_to_record
+    from msg_bridges import msg_stamp_ns, pose_with_covariance_stamped_to_record
 
     refiner, src, got = _make_nodes(ros_context, [Parameter("backfill", value=backfill)])
     executor.add_node(refiner)
@@ -160,7 +160,7 @@ def test_frames_before_the_first_global_pose_are_published_once_it_exists_in_sta
     assert all(d.frame_id.startswith("no_pose") for d in got["done"][:3])  # no pose when they were done
     want = 8 if backfill else 5
     assert spin(executor, lambda: len(got["pose"]) >= want, 10.0)
-    stamps = [header_stamp_ns(m.header) for m in got["pose"]]
+    stamps = [msg_stamp_ns(m.header) for m in got["pose"]]
     assert stamps == sorted(stamps) and len(stamps) == want
     assert stamps[0] == T0 + (0 if backfill else 3) * DT
     for msg in got["pose"]:
@@ -234,7 +234,7 @@ def _garbage_selections(stamp: int, pose: np.ndarray) -> list[Any]:
 
 def test_a_frame_whose_selection_was_replaced_by_garbage_gets_no_pose_and_the_drive_goes_on(
         ros_context: Any, executor: Any, spin: Any, rng: np.random.Generator) -> None:
-    from msg_bridges import (OdometryRecord, header_stamp_ns, pinhole_to_camera_info, record_to_odometry,
+    from msg_bridges import (OdometryRecord, msg_stamp_ns, pinhole_to_camera_info, record_to_odometry,
                              structured_to_pointcloud2)
 
     refiner, src, got = _make_nodes(ros_context, [])
@@ -262,10 +262,10 @@ def test_a_frame_whose_selection_was_replaced_by_garbage_gets_no_pose_and_the_dr
         src.pubs["tracks"].publish(structured_to_pointcloud2(np.zeros(0, TRACK_DTYPE), stamp, "cam0"))
         assert spin(executor, lambda: len(got["done"]) >= k + (k != bad), 20.0), f"frame {k} never finished"
     assert spin(executor, lambda: len(got["done"]) >= n, 20.0)
-    done = {header_stamp_ns(d): d.frame_id for d in got["done"]}
+    done = {msg_stamp_ns(d): d.frame_id for d in got["done"]}
     assert sorted(done) == [T0 + k * DT for k in range(n)]
     assert done[T0 + bad * DT].startswith("no_pose") and "selection never arrived" in done[T0 + bad * DT]
-    posed = {header_stamp_ns(m.header): m for m in got["pose"]}
+    posed = {msg_stamp_ns(m.header): m for m in got["pose"]}
     assert T0 + bad * DT not in posed and set(posed) == {T0 + k * DT for k in range(n) if k != bad}
     c = refiner.diag.counts
     assert c["rejected_messages"] == len(garbage)

@@ -93,7 +93,7 @@ def test_replay_delivers_every_message_in_order_byte_identical_and_drives_sim_ti
 
 def test_two_loops_publish_every_frame_twice_with_stamps_and_clock_always_increasing(
         ros_context: Any, executor: Any, spin: Callable[..., bool], tmp_path: Path) -> None:
-    from cyberloc_ros.bagio import header_stamp_ns
+    from cyberloc_ros.bagio import cdr_header_stamp_ns
 
     bag = write_test_bag(tmp_path / "bag", frames=4, stereo=True)
     topics = {m.topic: m.msgtype for m in bag.messages if m.topic != "/ground_truth/pose"}
@@ -113,8 +113,8 @@ def test_two_loops_publish_every_frame_twice_with_stamps_and_clock_always_increa
     assert report.published == twice and report.frames == 8 and report.frames_dropped == 0
     assert (report.loops, report.loop_shift_ns) == (2, shift)
     for topic in topics:
-        stamps = [header_stamp_ns(raw) for raw in recorder.raw[topic]]
-        recorded = [header_stamp_ns(m.data) for m in bag.on(topic)]
+        stamps = [cdr_header_stamp_ns(raw) for raw in recorder.raw[topic]]
+        recorded = [cdr_header_stamp_ns(m.data) for m in bag.on(topic)]
         assert stamps == recorded + [s + shift for s in recorded], topic
         assert recorder.raw[topic][:once[topic]] == [m.data for m in bag.on(topic)]  # loop 1 byte-identical
     seen = recorder.clock_seen

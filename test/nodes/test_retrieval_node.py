@@ -29,7 +29,7 @@ from cyberloc_ros.nodes.common import NodeConfigError  # noqa: E402
 from cyberloc_ros.nodes.retrieval import RetrievalNode  # noqa: E402
 from cyberloc_ros.session import load_session  # noqa: E402
 from cyberloc_ros.tables import FEATURES, IMAGE0, RETRIEVAL  # noqa: E402
-from msg_bridges import header_stamp_ns, numpy_to_image, pointcloud2_to_structured, rclpy_types  # noqa: E402
+from msg_bridges import msg_stamp_ns, numpy_to_image, pointcloud2_to_structured, rclpy_types  # noqa: E402
 
 TIMEOUT_S = 20.0
 S = 1_000_000_000
@@ -50,7 +50,7 @@ class Harness:
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, RELIABLE)
 
     def _recorder(self, topic: str) -> Callable[[Any], None]:
-        return lambda msg: self.got[topic].__setitem__(header_stamp_ns(msg.header), msg)
+        return lambda msg: self.got[topic].__setitem__(msg_stamp_ns(msg.header), msg)
 
     def both(self, stamp: int) -> bool:
         return all(stamp in v for v in self.got.values())
