@@ -18,11 +18,11 @@ from typing import Any, NamedTuple
 import yaml
 
 from cyberloc_ros.geometry import GeodeticAnchor, GeometryError
+from cyberloc_ros.tables import GROUND_TRUTH
 
 __all__ = [
     "ANCHOR_KEY",
     "GEOREFERENCE_KEY",
-    "GROUND_TRUTH_TOPIC",
     "SOURCE_KEY",
     "SUPPORTED_STORAGE",
     "BagError",
@@ -47,7 +47,6 @@ SOURCE_KEY = "cyberloc.source"
 # JSON written by the converter for every bag: where the anchor came from ("recording", "given" or
 # null: a recording without GNSS has none of its own), the ground-truth pose count, the ECEF tie.
 GEOREFERENCE_KEY = "cyberloc.georeference"
-GROUND_TRUTH_TOPIC = "/ground_truth/pose"
 SUPPORTED_STORAGE: Mapping[str, str] = {"mcap": ".mcap", "sqlite3": ".db3"}
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _MCAP_OP_MESSAGE_INDEX = 0x07
@@ -113,7 +112,7 @@ class BagSummary:
     @property
     def ground_truth_poses(self) -> int:
         """Messages on /ground_truth/pose (0 for a query converted from a recording without GNSS)."""
-        return next((t.count for t in self.topics if t.name == GROUND_TRUTH_TOPIC), 0)
+        return next((t.count for t in self.topics if t.name == GROUND_TRUTH), 0)
 
     @property
     def duration_ns(self) -> int:
@@ -569,8 +568,8 @@ def format_summary(summary: BagSummary) -> str:
         lines.append("Geodetic anchor:   none (the bag has no map frame of its own; the maps it is localized "
                      "against define it)")
     n_gt = summary.ground_truth_poses
-    lines.append(f"Ground truth:      {n_gt} poses on {GROUND_TRUTH_TOPIC}" if n_gt else
-                 f"Ground truth:      no ground truth (no {GROUND_TRUTH_TOPIC} poses); the bag can be localized, "
+    lines.append(f"Ground truth:      {n_gt} poses on {GROUND_TRUTH}" if n_gt else
+                 f"Ground truth:      no ground truth (no {GROUND_TRUTH} poses); the bag can be localized, "
                  "not evaluated")
     if summary.source is not None:
         lines.append(f"Source:            {json.dumps(summary.source, sort_keys=True)}")

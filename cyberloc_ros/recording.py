@@ -29,6 +29,7 @@ from cyberloc_ros.tables import (
     DIAGNOSTICS,
     DIAGNOSTICS_QOS_DEPTH,
     FRAME_DONE,
+    GROUND_TRUTH,
     IMAGE0,
     POSE,
     POSE_ODOMETRY,
@@ -37,7 +38,6 @@ from cyberloc_ros.tables import (
 )
 
 __all__ = [
-    "GROUND_TRUTH_TOPIC",
     "IMAGE_TOPIC",
     "RECORDED_TOPICS",
     "RECORDING_KEY",
@@ -52,7 +52,6 @@ __all__ = [
 ]
 
 RECORDING_KEY = "cyberloc.recording"  # custom data of the bag: what was run (JSON); marks a cyberloc recording
-GROUND_TRUTH_TOPIC = "/ground_truth/pose"
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}  # rosbag2's "infinite" duration in metadata.yaml
 
 
@@ -294,7 +293,7 @@ def read_recording(path: Path) -> RecordedRun:
     try:
         with open_bag(path) as b:
             custom = dict(b.custom_data)
-            wanted = [t for t in (POSE, FRAME_DONE, GROUND_TRUTH_TOPIC) if t in b.topics]
+            wanted = [t for t in (POSE, FRAME_DONE, GROUND_TRUTH) if t in b.topics]
             for msg in b.messages(wanted):
                 counts[msg.topic] = counts.get(msg.topic, 0) + 1
                 m = ts.deserialize_cdr(msg.data, msg.msgtype)

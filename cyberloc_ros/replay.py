@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from cyberloc_ros.bagio import BagMessage, BagSummary, cdr_header_stamp_ns, msgtype_has_header, shift_header_stamp
+from cyberloc_ros.tables import CLOCK, IMAGE0, IMAGE_TOPICS, INFO_TOPICS
 
 __all__ = [
     "DEFAULT_PACE_TOPIC",
@@ -41,7 +42,7 @@ __all__ = [
     "write_report",
 ]
 
-DEFAULT_PACE_TOPIC = "/cam0/image_rect"
+DEFAULT_PACE_TOPIC = IMAGE0
 _NS = 1_000_000_000
 
 
@@ -51,7 +52,7 @@ class ReplayError(ValueError):
 
 def _check_topic_name(name: str, what: str) -> None:
     if not name or any(c.isspace() for c in name):
-        raise ReplayError(f"{what} {name!r} is not a valid topic name; give a name like '/cam0/image_rect'")
+        raise ReplayError(f"{what} {name!r} is not a valid topic name; give a name like {DEFAULT_PACE_TOPIC!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -74,7 +75,7 @@ class ReplayConfig:
     stop_ns: int | None = None
     topics: tuple[str, ...] = ()
     publish_clock: bool = True
-    clock_topic: str = "/clock"
+    clock_topic: str = CLOCK
     pace_topic: str = DEFAULT_PACE_TOPIC
     ack_topic: str | None = None
     max_in_flight: int = 2
@@ -85,8 +86,7 @@ class ReplayConfig:
     max_batch: int = 64
     summary_path: Path | None = None
     every: int = 1  # replay every N-th frame of the frame topics (images and camera infos) only
-    frame_topics: tuple[str, ...] = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info",
-                                     "/cam1/camera_info")
+    frame_topics: tuple[str, ...] = (*IMAGE_TOPICS, *INFO_TOPICS)
     # (topic, n): with wait_for_subscribers, wait until `topic` has n subscribers, not just one (e.g. a
     # recorder next to the consumer: starting when only one matched loses the other's first frames).
     min_subscribers: tuple[tuple[str, int], ...] = ()

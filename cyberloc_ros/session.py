@@ -12,16 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cyberloc_ros.bagio import GROUND_TRUTH_TOPIC, BagError, decode_geodetic_anchor, open_bag
+from cyberloc_ros.bagio import BagError, decode_geodetic_anchor, open_bag
 from cyberloc_ros.camera import StereoRig
 from cyberloc_ros.geometry import GeodeticAnchor, vio_interpolated_poses
+from cyberloc_ros.tables import GROUND_TRUTH, IMAGE_TOPICS, INFO_TOPICS, ODOMETRY
 
 __all__ = ["SessionData", "SessionError", "load_session"]
-
-IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
-INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
-ODOM_TOPIC = "/slam/odometry"
-GT_TOPIC = GROUND_TRUTH_TOPIC
 
 
 class SessionError(ValueError):
@@ -87,8 +83,8 @@ def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = T
             bag_anchor = decode_geodetic_anchor(b.custom_data, path)
         except BagError as exc:
             raise SessionError(str(exc)) from exc
-        read_gt = ground_truth and GT_TOPIC in b.topics
-        wanted = [t for t in (*INFO_TOPICS, ODOM_TOPIC, *((GT_TOPIC,) if read_gt else ()),
+        read_gt = ground_truth and GROUND_TRUTH in b.topics
+        wanted = [t for t in (*INFO_TOPICS, ODOMETRY, *((GROUND_TRUTH,) if read_gt else ()),
                               *(IMAGE_TOPICS if images else ())) if t in b.topics]
         if images and not all(t in b.topics for t in (*IMAGE_TOPICS, *INFO_TOPICS)):
             raise SessionError(f"bag {path} lacks stereo images or camera_info (has {sorted(b.topics)})")
@@ -112,9 +108,9 @@ def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = T
                     im0[stamp] = np.array(image_to_numpy(m), copy=True)
                 elif msg.topic == IMAGE_TOPICS[1]:
                     im1[stamp] = np.array(image_to_numpy(m), copy=True)
-                elif msg.topic == ODOM_TOPIC:
+                elif msg.topic == ODOMETRY:
                     odom[stamp] = odometry_to_record(m).parent_from_child
-                elif msg.topic == GT_TOPIC:
+                elif msg.topic == GROUND_TRUTH:
                     gt[stamp] = pose_to_transform(m.pose)
             except BridgeError as exc:
                 skipped.append((msg.topic, msg.log_time_ns, str(exc)))
@@ -128,7 +124,7 @@ def load_session(bag: Path | str, *, images: bool = True, ground_truth: bool = T
             raise SessionError(f"bag {path}: missing {exc.args[0]}") from exc
     frames = np.array(sorted(set(im0) & set(im1)) if images else sorted(odom), np.int64)
     if gt and bag_anchor is None:
-        raise SessionError(f"bag {path} has {len(gt)} {GT_TOPIC} poses but no cyberloc.geodetic_anchor in its "
+        raise SessionError(f"bag {path} has {len(gt)} {GROUND_TRUTH} poses but no cyberloc.geodetic_anchor in its "
                            "metadata, so their map frame is unknown; re-create it with `cyberloc convert`")
     if anchor is not None and bag_anchor is not None and anchor != bag_anchor:
         t = anchor.map_from_other(bag_anchor)

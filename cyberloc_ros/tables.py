@@ -21,6 +21,7 @@ __all__ = [
     "CANDIDATES",
     "CANDIDATE_DTYPE",
     "CANDIDATE_INLIERS",
+    "CLOCK",
     "CORRESPONDENCES",
     "CORRESPONDENCE_DTYPE",
     "DIAGNOSTICS",
@@ -28,26 +29,40 @@ __all__ = [
     "FAILURE_CODES",
     "FEATURES",
     "FRAME_DONE",
+    "GNSS_FIX",
+    "GROUND_TRUTH",
+    "GROUND_TRUTH_INTERPOLATED",
+    "IMAGE0",
+    "IMAGE1",
+    "IMAGE_TOPICS",
+    "IMU",
+    "INFO0",
+    "INFO1",
+    "INFO_TOPICS",
     "INLIER_DTYPE",
     "KEYFRAMES",
     "KEYFRAME_CANDIDATES",
-    "KEYFRAME_INLIERS",
     "KEYFRAME_DTYPE",
+    "KEYFRAME_INLIERS",
     "KIND_CODES",
     "MAX_KEYPOINTS",
     "MAX_MAPS",
     "MAX_TABLE_ROWS",
+    "ODOMETRY",
     "POSE",
     "POSE_ODOMETRY",
     "POSE_PATH",
+    "REPLAY_RELEASE",
     "RETRIEVAL",
     "RETRIEVAL_DTYPE",
     "SELECTED",
     "SELECTED_DTYPE",
     "SELECTED_INLIERS",
     "TABLE_QOS_DEPTH",
-    "TRACKS",
     "TABLE_TOPICS",
+    "TF",
+    "TF_STATIC",
+    "TRACKS",
     "TRACK_DTYPE",
     "TableError",
     "TableLimits",
@@ -97,6 +112,17 @@ KEYFRAMES = "/cyberloc/keyframes"
 KEYFRAME_CANDIDATES = "/cyberloc/keyframe_candidates"
 KEYFRAME_INLIERS = "/cyberloc/keyframe_inliers"
 FRAME_DONE = "/cyberloc/frame_done"  # std_msgs/Header per finished frame: the replay's back-pressure ack
+# The run tells the replay which unacknowledged frames the graph lost (in a crashed node, once it is back).
+REPLAY_RELEASE = "/cyberloc/replay_release"
+IMAGE_TOPICS, INFO_TOPICS = (IMAGE0, IMAGE1), (INFO0, INFO1)
+# What else a converted bag carries: ground truth (keyframes; every frame), IMU, GNSS fixes
+GROUND_TRUTH = "/ground_truth/pose"
+GROUND_TRUTH_INTERPOLATED = "/ground_truth/pose_interpolated"
+IMU = "/imu"
+GNSS_FIX = "/gnss/fix"
+# ROS topics the graph publishes or reads: the replay's clock, the refiner's map -> odom transform
+CLOCK = "/clock"
+TF, TF_STATIC = "/tf", "/tf_static"
 
 KIND_CODES = {"sfm": 0, "slam": 1, "dense": 2, "disparity": 3}
 FAILURE_CODES = {None: 0, "no retrieval match": 1, "too few 2D-3D matches": 2, "PnP failed": 3, "other": 4}

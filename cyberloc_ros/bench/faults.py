@@ -23,16 +23,14 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from cyberloc_ros.bagio import ANCHOR_KEY, BagMessage, bag_summary, iter_raw_messages
+from cyberloc_ros.tables import IMAGE0, IMAGE_TOPICS, INFO_TOPICS, ODOMETRY
 
 __all__ = ["GROUPS", "KILL_NODES", "BagScenario", "FaultRow", "RssVerdict", "bag_scenarios", "first_error_line",
            "format_table", "gap_scenarios", "judge_rss", "judge_run", "overload_loops", "rewrite_bag",
            "run_bag_scenario", "run_determinism_row", "run_faults_benchmark", "run_kill_row", "run_overload_row",
            "run_refusal_rows", "run_stall_row", "view_coverage"]
 
-IMAGE_TOPICS = ("/cam0/image_rect", "/cam1/image_rect")
-INFO_TOPICS = ("/cam0/camera_info", "/cam1/camera_info")
 FRAME_TOPICS = (*IMAGE_TOPICS, *INFO_TOPICS)
-ODOMETRY = "/slam/odometry"
 _NS = 1_000_000_000
 
 # A message transform: (message, index of its frame among cam0 images) -> messages to write instead.
@@ -70,7 +68,7 @@ def rewrite_bag(src: Path, dst: Path, *, frames: int | None = None, transform: T
                 writer.set_custom_data(key, value)
             conns: dict[str, Any] = {}
             for msg in stream:
-                if msg.topic == "/cam0/image_rect":
+                if msg.topic == IMAGE0:
                     frame += 1
                 if frames is not None and frame >= frames:
                     break
@@ -109,14 +107,14 @@ FRAMES = 8
 FAULT_FRAMES = (3, 4)
 
 
-def _image_fault(change: Callable[[Any], None], topics: Sequence[str] = ("/cam0/image_rect",)) -> Transform:
+def _image_fault(change: Callable[[Any], None], topics: Sequence[str] = (IMAGE0,)) -> Transform:
     def t(msg: BagMessage, k: int) -> Iterable[BagMessage]:
         yield _edit(msg, change) if (msg.topic in topics and k in FAULT_FRAMES) else msg
     return t
 
 
 def _corrupt_cdr(msg: BagMessage, k: int) -> Iterable[BagMessage]:
-    if msg.topic == "/cam0/image_rect" and k in FAULT_FRAMES:
+    if msg.topic == IMAGE0 and k in FAULT_FRAMES:
         # the header survives, the image body is cut off mid-way: the CDR cannot be deserialised
         yield msg._replace(data=msg.data[:64])
     else:
@@ -329,7 +327,7 @@ def _cli(args: Sequence[str], log: Path, *, timeout_s: float = 900.0,
 
 def _published_image_stamps(bag: Path, loops: int = 1, loop_shift_ns: int = 0) -> list[int]:
     """The cam0 stamps the replay can publish: the bag's, and with loops each loop's shifted copy."""
-    with iter_raw_messages(bag, topics=["/cam0/image_rect"]) as stream:
+    with iter_raw_messages(bag, topics=[IMAGE0]) as stream:
         stamps = [_stamp_of(m) for m in stream]
     return [s + k * loop_shift_ns if s else s for k in range(loops) for s in stamps]
 
@@ -344,7 +342,7 @@ def _looped_stamps(bag: Path, loops: int) -> list[int]:
 
 
 def _cam0_stamps_by_frame(bag: Path) -> dict[int, int]:
-    with iter_raw_messages(bag, topics=["/cam0/image_rect"]) as stream:
+    with iter_raw_messages(bag, topics=[IMAGE0]) as stream:
         return {k: _stamp_of(m) for k, m in enumerate(stream)}
 
 
@@ -651,7 +649,7 @@ def run_onnx_row(src: Path, work: Path) -> FaultRow:
                    expected="FeatureError naming the model and the shapes; no features, no pose", frames_in=1)
     model = _wrong_shape_onnx(work / "wrong_shape.onnx")
     ts = _typestore()
-    with iter_raw_messages(src, topics=["/cam0/image_rect"]) as stream:
+    with iter_raw_messages(src, topics=[IMAGE0]) as stream:
         msg = next(iter(stream))
     image = np.ascontiguousarray(image_to_numpy(ts.deserialize_cdr(msg.data, msg.msgtype)))
     try:

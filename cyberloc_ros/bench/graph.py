@@ -20,6 +20,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from cyberloc_ros.bench.provenance import write_result
+from cyberloc_ros.tables import IMAGE0
 
 __all__ = ["TARGETS", "evaluate_graph_run", "format_markdown", "run_graph_benchmark", "streamed_sigma_coverage"]
 
@@ -60,7 +61,7 @@ def run_graph_benchmark(map_dirs: Sequence[Path], query_bag: Path, out_dir: Path
     if not (run_dir / "report.json").is_file():
         raise RuntimeError(f"cyberloc localize exited with {rc} and wrote no report; see {out_dir / 'localize.log'}")
     summary = bag_summary(query_bag)
-    images = next((t.count for t in summary.topics if t.name == "/cam0/image_rect"), 0)
+    images = next((t.count for t in summary.topics if t.name == IMAGE0), 0)
     duration_s = ((summary.end_ns - summary.start_ns) / 1e9 if summary.start_ns is not None
                   and summary.end_ns is not None else None)
     result: dict[str, Any] = {
@@ -189,7 +190,7 @@ def _map_source_images(map_dirs: Sequence[Path]) -> dict[str, int | None]:
         try:
             src = MapStore.open(m, verify_checksums=False).manifest.get("meta", {}).get("source_bag")
             if src and Path(src).is_dir():
-                n = next((t.count for t in bag_summary(Path(src)).topics if t.name == "/cam0/image_rect"), None)
+                n = next((t.count for t in bag_summary(Path(src)).topics if t.name == IMAGE0), None)
         except (MapError, BagError, OSError):
             n = None
         out[str(m)] = n

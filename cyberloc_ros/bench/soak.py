@@ -28,6 +28,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from cyberloc_ros.tables import IMAGE0
+
 __all__ = ["SoakConfig", "SoakError", "SoakVerdict", "analyse_run", "format_markdown", "judge", "loops_for",
            "rss_slope_mb_per_10min", "run_soak_benchmark"]
 
@@ -76,8 +78,8 @@ def loops_for(bag: Path, rate: float, minutes: float) -> tuple[int, int, int]:
     from cyberloc_ros.replay import loop_shift_ns
 
     s = bag_summary(bag)
-    shift = loop_shift_ns(s, s.start_ns or 0, None, "/cam0/image_rect")
-    frames = next((t.count for t in s.topics if t.name == "/cam0/image_rect"), 0)
+    shift = loop_shift_ns(s, s.start_ns or 0, None, IMAGE0)
+    frames = next((t.count for t in s.topics if t.name == IMAGE0), 0)
     if not frames:
         raise SoakError(f"bag {bag} has no /cam0/image_rect frames to soak with; give a query bag")
     return max(1, math.ceil(minutes * 60.0 * rate * 1e9 / shift)), shift, frames

@@ -88,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from cyberloc_ros.mapstore import MapStore
     from cyberloc_ros.runtime import LocalizeConfig, LocalizeError, ProgressPrinter, run_localization
     from cyberloc_ros.session import load_session
+    from cyberloc_ros.tables import IMAGE0
 
     out: Path = args.out
     progress = not args.quiet
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     run_dir = out / "run"
     config = LocalizeConfig(maps=tuple(data.maps), bag=query_bag, out=run_dir, rate=args.rate, every=args.every,
                             domain_id=args.domain_id, isolated=args.isolated)
-    images = next((t.count for t in bag_summary(query_bag).topics if t.name == "/cam0/image_rect"), 0)
+    images = next((t.count for t in bag_summary(query_bag).topics if t.name == IMAGE0), 0)
     anchor = MapStore.open(data.maps[0], verify_checksums=False).anchor  # the run's map frame (its first map's)
     ground_truth = load_session(query_bag, images=False, anchor=anchor).map_from_cam0_gt
     print(f"[4/5] node graph: {len(data.maps)} maps, query {data.query} ({images} frames, "

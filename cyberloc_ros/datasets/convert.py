@@ -33,6 +33,17 @@ from cyberloc_ros import __version__
 from cyberloc_ros.bagio import ANCHOR_KEY, GEOREFERENCE_KEY, SOURCE_KEY
 from cyberloc_ros.datasets.fourseasons import FourSeasonsError, Recording, read_recording
 from cyberloc_ros.geometry import GeodeticAnchor
+from cyberloc_ros.tables import (
+    GNSS_FIX,
+    GROUND_TRUTH,
+    GROUND_TRUTH_INTERPOLATED,
+    IMAGE0,
+    IMAGE1,
+    IMU,
+    INFO0,
+    INFO1,
+    ODOMETRY,
+)
 
 __all__ = [
     "ANCHOR_KEY",
@@ -49,15 +60,15 @@ __all__ = [
 ECEF_FROM_ODOM_KEY = "cyberloc.ecef_from_odom"
 
 TOPICS: dict[str, str] = {
-    "/cam0/image_rect": "sensor_msgs/msg/Image",
-    "/cam1/image_rect": "sensor_msgs/msg/Image",
-    "/cam0/camera_info": "sensor_msgs/msg/CameraInfo",
-    "/cam1/camera_info": "sensor_msgs/msg/CameraInfo",
-    "/slam/odometry": "nav_msgs/msg/Odometry",
-    "/ground_truth/pose": "geometry_msgs/msg/PoseStamped",
-    "/ground_truth/pose_interpolated": "geometry_msgs/msg/PoseStamped",
-    "/imu": "sensor_msgs/msg/Imu",
-    "/gnss/fix": "sensor_msgs/msg/NavSatFix",
+    IMAGE0: "sensor_msgs/msg/Image",
+    IMAGE1: "sensor_msgs/msg/Image",
+    INFO0: "sensor_msgs/msg/CameraInfo",
+    INFO1: "sensor_msgs/msg/CameraInfo",
+    ODOMETRY: "nav_msgs/msg/Odometry",
+    GROUND_TRUTH: "geometry_msgs/msg/PoseStamped",
+    GROUND_TRUTH_INTERPOLATED: "geometry_msgs/msg/PoseStamped",
+    IMU: "sensor_msgs/msg/Imu",
+    GNSS_FIX: "sensor_msgs/msg/NavSatFix",
 }
 MAP_FRAME, ODOM_FRAME = "map", "odom"
 CAMERA_FRAMES = ("cam0", "cam1")
@@ -173,27 +184,27 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
 
     for i in np.flatnonzero(gt_sel):
         assert map_from_odom is not None  # ground truth implies the ECEF tie and an anchor
-        events.append((int(gt.frame_ns[i]), 3, "/ground_truth/pose", map_from_odom @ gt.world_from_cam0[i]))
+        events.append((int(gt.frame_ns[i]), 3, GROUND_TRUTH, map_from_odom @ gt.world_from_cam0[i]))
     if cfg.interpolated_ground_truth:
         all_gt, _ = rec.ground_truth_all_frames()
         sel = np.isin(all_gt.frame_ns, frames)
         for i in np.flatnonzero(sel):
             assert map_from_odom is not None
-            events.append((int(all_gt.frame_ns[i]), 4, "/ground_truth/pose_interpolated",
+            events.append((int(all_gt.frame_ns[i]), 4, GROUND_TRUTH_INTERPOLATED,
                            map_from_odom @ all_gt.world_from_cam0[i]))
     for ns in frames:
         ns = int(ns)
         if cfg.images:
             events.append((ns, 0, "frame", None))
         if ns in vio_idx:
-            events.append((ns, 2, "/slam/odometry", rec.vio.world_from_cam0[vio_idx[ns]]))
+            events.append((ns, 2, ODOMETRY, rec.vio.world_from_cam0[vio_idx[ns]]))
     if rec.imu is not None:
         sel = (rec.imu.stamp_ns >= first) & (rec.imu.stamp_ns <= last)
         for i in np.flatnonzero(sel):
-            events.append((int(rec.imu.stamp_ns[i]), 5, "/imu", i))
+            events.append((int(rec.imu.stamp_ns[i]), 5, IMU, i))
     for fix in rec.gnss_fixes:
         if first <= fix.stamp_ns <= last:
-            events.append((fix.stamp_ns, 6, "/gnss/fix", fix))
+            events.append((fix.stamp_ns, 6, GNSS_FIX, fix))
     events.sort(key=lambda e: (e[0], e[1]))
 
     source = {
@@ -220,23 +231,23 @@ def convert_recording(recording_dir: Path | str, calibration_dir: Path | str | N
 
     used_topics = {e[2] for e in events}
     if cfg.images:
-        used_topics |= {"/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info"}
+        used_topics |= {IMAGE0, IMAGE1, INFO0, INFO1}
     used_topics.discard("frame")
 
     def build(topic: str, stamp: int, payload: Any) -> Any:
-        if topic in ("/ground_truth/pose", "/ground_truth/pose_interpolated"):
+        if topic in (GROUND_TRUTH, GROUND_TRUTH_INTERPOLATED):
             return record_to_pose_stamped(StampedTransform(stamp_ns=stamp, parent_frame=MAP_FRAME,
                                                            child_frame="cam0", parent_from_child=payload), types)
-        if topic == "/slam/odometry":
+        if topic == ODOMETRY:
             zeros = np.zeros((6, 6))
             return record_to_odometry(OdometryRecord(
                 stamp_ns=stamp, parent_frame=ODOM_FRAME, child_frame="cam0", parent_from_child=payload,
                 pose_covariance_ros=zeros, linear_velocity=np.zeros(3), angular_velocity=np.zeros(3),
                 twist_covariance_ros=zeros), types)
-        if topic == "/imu":
+        if topic == IMU:
             return _imu_msg(types, make_header(stamp, "imu", types), rec.imu.angular_velocity[payload],
                             rec.imu.linear_acceleration[payload])
-        if topic == "/gnss/fix":
+        if topic == GNSS_FIX:
             return _navsatfix_msg(types, make_header(stamp, "gnss", types), payload)
         raise AssertionError(topic)
 

@@ -20,7 +20,7 @@ from cyberloc_ros.bagio import BagError
 from cyberloc_ros.bagio import cdr_header_stamp_ns
 from cyberloc_ros.ledger import FrameLedger
 from cyberloc_ros.nodes.common import MATCHED_PREFIX, SUBSCRIBED_PREFIX, ImageCheck
-from cyberloc_ros.tables import FRAME_DONE, IMAGE0, INFO0, POSE
+from cyberloc_ros.tables import DIAGNOSTICS, FRAME_DONE, IMAGE0, INFO0, POSE
 
 __all__ = ["CollectorNode"]
 
@@ -43,7 +43,7 @@ class CollectorNode(Node):
         self.create_subscription(CameraInfo, INFO0, self._on_info, RELIABLE)
         self.create_subscription(PoseWithCovarianceStamped, POSE, self._on_pose, RELIABLE)
         self.create_subscription(Header, FRAME_DONE, self._on_done, RELIABLE)
-        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE)
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diag, RELIABLE)
 
     def _on_image(self, raw: bytes) -> None:
         layout, err = self._check.check(raw)

@@ -302,13 +302,13 @@ def topic_key(topic: str) -> str:
 
 MATCHED_PREFIX = "matched:"  # /diagnostics keys: subscriptions matched per publisher (Diagnostics.matched)
 SUBSCRIBED_PREFIX = "subscribed:"  # /diagnostics keys: publishers matched per subscription (Diagnostics.matched)
-MATCH_IGNORED_TOPICS = frozenset({"/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static"})
+MATCH_IGNORED_TOPICS = frozenset({tables.DIAGNOSTICS, "/rosout", "/parameter_events", tables.TF, tables.TF_STATIC})
 
 
 class Diagnostics:
     """One node's counters, per-stage timings and last error, published as a DiagnosticArray."""
 
-    def __init__(self, node: Node, *, period_s: float = 1.0, topic: str = "/diagnostics") -> None:
+    def __init__(self, node: Node, *, period_s: float = 1.0, topic: str = tables.DIAGNOSTICS) -> None:
         self._node = node
         self.counts: Counter[str] = Counter()
         self.timings: dict[str, _Timing] = {}
@@ -458,7 +458,7 @@ class RigFromInfos:
                 self._rig = rig
             self._stale = False
         if self._rig is None:
-            need = ("/cam0/camera_info and /cam1/camera_info" if self.stereo else tables.INFO0)
+            need = (f"{tables.INFO0} and {tables.INFO1}" if self.stereo else tables.INFO0)
             raise NodeInputError(f"no valid {need} received yet; cannot solve PnP")
         return self._rig
 

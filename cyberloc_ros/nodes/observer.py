@@ -19,7 +19,7 @@ from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from cyberloc_ros.bagio import BagError
 from cyberloc_ros.bagio import cdr_header_stamp_ns
 from cyberloc_ros.bench.timeline import RunTimeline
-from cyberloc_ros.tables import FRAME_DONE, IMAGE0, KEYFRAME_CANDIDATES, KEYFRAMES, POSE
+from cyberloc_ros.tables import DIAGNOSTICS, FRAME_DONE, IMAGE0, KEYFRAMES, KEYFRAME_CANDIDATES, POSE
 
 __all__ = ["ObserverNode"]
 
@@ -48,7 +48,7 @@ class ObserverNode(Node):
                 (FRAME_DONE, Header, "done", timeline.frame_done)):
             self.create_subscription(msgtype, topic, lambda raw, k=kind, r=record: self._on_raw(k, r, raw),
                                      RELIABLE, raw=True)
-        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, RELIABLE)
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diag, RELIABLE)
 
     def _on_raw(self, kind: str, record: Callable[[int, float], None], raw: bytes) -> None:
         t = time.monotonic()

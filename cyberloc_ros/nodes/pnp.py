@@ -442,7 +442,7 @@ class PnPNode(PipelineNode):
         size = (rig.cam0.height, rig.cam0.width)
         if image0.shape != size:
             raise NodeInputError(f"{IMAGE0} at {stamp} ns is {image0.shape[1]}x{image0.shape[0]} but "
-                                 f"/cam0/camera_info says {size[1]}x{size[0]}")
+                                 f"{INFO0} says {size[1]}x{size[0]}")
         image1 = None
         if self.config.use_stereo_generalized:
             msg1 = group.items.get("image1")
@@ -453,7 +453,7 @@ class PnPNode(PipelineNode):
                     image1 = gray8(image_to_numpy(msg1), f"{IMAGE1} at {stamp} ns")
                     if image1.shape != (rig.cam1.height, rig.cam1.width):
                         raise NodeInputError(f"{IMAGE1} at {stamp} ns is {image1.shape[1]}x{image1.shape[0]} but "
-                                             f"/cam1/camera_info says {rig.cam1.width}x{rig.cam1.height}")
+                                             f"{INFO1} says {rig.cam1.width}x{rig.cam1.height}")
                 except PIPELINE_ERRORS as err:
                     self.diagnostics.error("image1", err)
                     image1 = None

@@ -15,6 +15,7 @@ from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from cyberloc_ros.bagio import BagError, cdr_header_stamp_ns
 from cyberloc_ros.recording import RecordedTopic, RunRecorder
 from cyberloc_ros.nodes.replay import message_class
+from cyberloc_ros.tables import CLOCK
 
 __all__ = ["RecorderNode"]
 
@@ -34,7 +35,7 @@ class RecorderNode(Node):
                              depth=max(_DEPTH_FLOOR, t.depth))
             self.create_subscription(message_class(t.msgtype), t.name,
                                      lambda raw, name=t.name: self.recorder.write(name, raw), qos, raw=True)
-        self.create_subscription(Clock, "/clock", self._on_clock, QoSProfile(depth=10), raw=True)
+        self.create_subscription(Clock, CLOCK, self._on_clock, QoSProfile(depth=10), raw=True)
 
     def _on_clock(self, raw: bytes) -> None:
         try:

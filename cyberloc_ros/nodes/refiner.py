@@ -57,9 +57,9 @@ from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.sync import SyncGroup
 from msg_bridges import TableMessage
 from cyberloc_ros.tables import (
+    CANDIDATE_DTYPE,
     FRAME_DONE,
     INFO0,
-    CANDIDATE_DTYPE,
     INLIER_DTYPE,
     KEYFRAME_CANDIDATES,
     KEYFRAME_INLIERS,
@@ -70,8 +70,9 @@ from cyberloc_ros.tables import (
     SELECTED,
     SELECTED_DTYPE,
     SELECTED_INLIERS,
-    TRACK_DTYPE,
+    TF,
     TRACKS,
+    TRACK_DTYPE,
     TableLimits,
     candidates_from_tables,
     selected_from_tables,
@@ -191,7 +192,7 @@ class RefinerNode(Node):
         except ImportError:
             self.get_logger().warning("publish_tf: tf2_msgs is not importable here; /tf is not published")
             return None
-        return self.create_publisher(TFMessage, "/tf", 50)
+        return self.create_publisher(TFMessage, TF, 50)
 
     def _diag_values(self) -> dict[str, str]:
         out = {"last_weight": f"{self._last_weight:.3f}"}

@@ -51,6 +51,7 @@ from cyberloc_ros.replay import (
     plan_replay,
     write_report,
 )
+from cyberloc_ros.tables import CLOCK
 
 __all__ = ["ReplayNode", "build_arg_parser", "config_from_args", "main", "message_class", "parse_min_subscribers"]
 
@@ -68,7 +69,7 @@ _PARAMS: dict[str, tuple[Any, str]] = {
     "stop_ns": (-1, "absolute log time (ns) to stop before; -1 unset"),
     "topics": (None, "topics to play; unset or empty plays every topic"),
     "publish_clock": (True, "publish rosgraph_msgs/Clock before each new log time"),
-    "clock_topic": ("/clock", "topic of the published clock"),
+    "clock_topic": (CLOCK, "topic of the published clock"),
     "pace_topic": (DEFAULT_PACE_TOPIC, "topic whose messages count as frames for back-pressure"),
     "ack_topic": ("", "std_msgs/Header acknowledgements of processed frames; empty disables"),
     "max_in_flight": (2, "most frames published and not yet acknowledged"),
@@ -378,7 +379,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-ns", type=int, default=None, help="absolute log time (ns) to stop before")
     p.add_argument("--topics", nargs="+", default=(), metavar="TOPIC", help="play only these topics")
     p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
-    p.add_argument("--clock-topic", default="/clock")
+    p.add_argument("--clock-topic", default=CLOCK)
     p.add_argument("--pace-topic", default=DEFAULT_PACE_TOPIC, help="topic whose messages are frames")
     p.add_argument("--ack-topic", default=None, help="std_msgs/Header acks of processed frames (enables back-pressure)")
     p.add_argument("--max-in-flight", type=int, default=2, help="most unacknowledged frames (default 2)")

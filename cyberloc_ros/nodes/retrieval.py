@@ -134,7 +134,7 @@ class RetrievalNode(PipelineNode):
         try:
             msg = deserialize_message(raw, Image)
         except (RuntimeError, ValueError, TypeError) as err:  # rclpy raises untyped errors for bad CDR
-            self.diagnostics.error("undecodable", f"/cam0/image_rect at {stamp} ns: {len(raw)}-byte CDR: {err}")
+            self.diagnostics.error("undecodable", f"{IMAGE0} at {stamp} ns: {len(raw)}-byte CDR: {err}")
             self._publish_empty(stamp, "")
             return
         self._on_image(msg, stamp)
@@ -148,8 +148,8 @@ class RetrievalNode(PipelineNode):
         t0 = time.perf_counter()
         try:
             if self._image_size is not None and (int(msg.width), int(msg.height)) != self._image_size:
-                raise NodeInputError(f"/cam0/image_rect at {stamp} ns is {msg.width}x{msg.height} but "
-                                     f"/cam0/camera_info says {self._image_size[0]}x{self._image_size[1]}")
+                raise NodeInputError(f"{IMAGE0} at {stamp} ns is {msg.width}x{msg.height} but "
+                                     f"{INFO0} says {self._image_size[0]}x{self._image_size[1]}")
             image = np.ascontiguousarray(image_to_numpy(msg))
             qf = extract_query_features(QueryFrame(stamp_ns=stamp, image0=image), self.maps, self.config,
                                         extractor=self._extractor)

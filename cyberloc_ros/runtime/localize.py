@@ -24,18 +24,25 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from cyberloc_ros.bagio import ANCHOR_KEY
-from cyberloc_ros.recording import GROUND_TRUTH_TOPIC, IMAGE_TOPIC, RECORDED_TOPICS, RECORDING_KEY, RecordedTopic
+from cyberloc_ros.recording import IMAGE_TOPIC, RECORDED_TOPICS, RECORDING_KEY, RecordedTopic
 from cyberloc_ros.runtime.domain import DomainChoice
 from cyberloc_ros.runtime.readiness import READY_SUBSCRIPTIONS, READY_SUBSCRIPTIONS_TRACKING
-from cyberloc_ros.tables import FRAME_DONE, IMAGE0, POSE
+from cyberloc_ros.tables import (
+    FRAME_DONE,
+    GROUND_TRUTH,
+    IMAGE0,
+    IMAGE_TOPICS,
+    INFO_TOPICS,
+    ODOMETRY,
+    POSE,
+    REPLAY_RELEASE,
+)
 
-__all__ = ["KEYFRAME_CAMERAS", "OUTPUT_TOPICS", "REPLAYED_TOPICS", "REPLAY_RELEASE", "LocalizeConfig",
+__all__ = ["KEYFRAME_CAMERAS", "OUTPUT_TOPICS", "REPLAYED_TOPICS", "LocalizeConfig",
            "LocalizeError", "LocalizeResult", "RunProgress", "format_start_banner", "node_params",
            "ready_subscriptions", "run_localization"]
 
-# The run tells the replay which unacknowledged frames the graph lost (in a crashed node, once it is back).
-REPLAY_RELEASE = "/cyberloc/replay_release"
-REPLAYED_TOPICS = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info", "/cam1/camera_info", "/slam/odometry")
+REPLAYED_TOPICS = (*IMAGE_TOPICS, *INFO_TOPICS, ODOMETRY)
 KEYFRAME_CAMERAS = ("auto", "stereo", "cam0")
 # What the graph publishes for a user's stack: (topic and type from the recording's table, what it carries).
 OUTPUT_TOPICS: tuple[tuple[RecordedTopic, str], ...] = tuple(zip(RECORDED_TOPICS, (
@@ -297,9 +304,9 @@ def run_localization(config: LocalizeConfig, *, progress: Callable[[RunProgress]
     recording_summary = None
     if recorder is not None:
         gt_copied = 0
-        if GROUND_TRUTH_TOPIC in bag_topics:  # after the graph has stopped: it never saw these
-            gt_copied = recorder.copy_from_bag(config.bag, RecordedTopic(name=GROUND_TRUTH_TOPIC,
-                                                                         msgtype=bag_types[GROUND_TRUTH_TOPIC]))
+        if GROUND_TRUTH in bag_topics:  # after the graph has stopped: it never saw these
+            gt_copied = recorder.copy_from_bag(config.bag, RecordedTopic(name=GROUND_TRUTH,
+                                                                         msgtype=bag_types[GROUND_TRUTH]))
         recording_summary = {**recorder.close(), "ground_truth_copied": gt_copied,
                              "images": config.record_images}
         if recording_summary["error"]:

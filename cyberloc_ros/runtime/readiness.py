@@ -12,19 +12,38 @@ import sys
 import time
 from typing import Any, Mapping, Sequence
 
+from cyberloc_ros.tables import (
+    CANDIDATES,
+    CANDIDATE_INLIERS,
+    CORRESPONDENCES,
+    FEATURES,
+    FRAME_DONE,
+    IMAGE0,
+    IMAGE1,
+    KEYFRAMES,
+    KEYFRAME_CANDIDATES,
+    KEYFRAME_INLIERS,
+    ODOMETRY,
+    POSE,
+    RETRIEVAL,
+    SELECTED,
+    SELECTED_INLIERS,
+    TRACKS,
+)
+
 __all__ = ["READY_SUBSCRIPTIONS", "READY_SUBSCRIPTIONS_TRACKING", "unmatched_publishers", "wait_ready"]
 
 # Topic -> subscribers that must exist before replay starts (the collector adds one on images).
 READY_SUBSCRIPTIONS: dict[str, int] = {
-    "/cam0/image_rect": 2, "/cam1/image_rect": 1, "/cyberloc/features": 1, "/cyberloc/retrieval": 1,
-    "/cyberloc/correspondences": 1, "/cyberloc/candidates": 1, "/cyberloc/candidate_inliers": 1,
-    "/cyberloc/selected": 1, "/cyberloc/selected_inliers": 1, "/cyberloc/tracks": 2, "/slam/odometry": 1,
-    "/cyberloc/pose": 1, "/cyberloc/frame_done": 1,
+    IMAGE0: 2, IMAGE1: 1, FEATURES: 1, RETRIEVAL: 1,
+    CORRESPONDENCES: 1, CANDIDATES: 1, CANDIDATE_INLIERS: 1,
+    SELECTED: 1, SELECTED_INLIERS: 1, TRACKS: 2, ODOMETRY: 1,
+    POSE: 1, FRAME_DONE: 1,
 }
 # Tracking mode: the pnp node takes both images too, and retrieval + matcher take its keyframe requests.
 READY_SUBSCRIPTIONS_TRACKING: dict[str, int] = READY_SUBSCRIPTIONS | {
-    "/cam0/image_rect": 3, "/cam1/image_rect": 2, "/slam/odometry": 2, "/cyberloc/keyframes": 2,
-    "/cyberloc/keyframe_candidates": 1, "/cyberloc/keyframe_inliers": 1}
+    IMAGE0: 3, IMAGE1: 2, ODOMETRY: 2, KEYFRAMES: 2,
+    KEYFRAME_CANDIDATES: 1, KEYFRAME_INLIERS: 1}
 
 
 def unmatched_publishers(ledger: Any, nodes: Sequence[str], ready: Mapping[str, int]) -> dict[str, Any]:

@@ -12,7 +12,6 @@ from bagtools import START_NS, write_test_bag
 from cyberloc_ros.bagio import ANCHOR_KEY, bag_summary
 from cyberloc_ros.geometry import GeodeticAnchor
 from cyberloc_ros.recording import (
-    GROUND_TRUTH_TOPIC,
     RECORDED_TOPICS,
     RECORDING_KEY,
     RecordedTopic,
@@ -23,6 +22,7 @@ from cyberloc_ros.recording import (
     read_recording,
     write_run_dir,
 )
+from cyberloc_ros.tables import GROUND_TRUTH
 
 ANCHOR = GeodeticAnchor(lat_deg=48.15, lon_deg=11.57, height_m=520.25)
 PERIOD = 100_000_000
@@ -79,7 +79,7 @@ def recording(tmp_path: Path) -> dict[str, Any]:
         rec.write("/cyberloc/frame_done", _header_msg(ts, stamps[k], "ok"))
     rec.write("/cyberloc/pose", _pose_msg(ts, stamps[0], 0.0))  # backfilled: older stamp, written last
     rec.write("/diagnostics", _diagnostics_msg(ts, 0))  # zero stamp after the drive: the latest time seen
-    copied = rec.copy_from_bag(query.path, RecordedTopic(name=GROUND_TRUTH_TOPIC,
+    copied = rec.copy_from_bag(query.path, RecordedTopic(name=GROUND_TRUTH,
                                                          msgtype="geometry_msgs/msg/PoseStamped"))
     summary = rec.close()
     return {"path": tmp_path / "run" / "recording", "stamps": stamps, "query": query, "copied": copied,
@@ -91,7 +91,7 @@ def test_the_recording_is_a_rosbag2_folder_whose_log_times_are_the_drives_stamps
 
     path, stamps = recording["path"], recording["stamps"]
     assert sorted(p.name for p in path.iterdir()) == ["metadata.yaml", "recording.mcap"]
-    assert recording["copied"] == len(recording["query"].on(GROUND_TRUTH_TOPIC)) == 3
+    assert recording["copied"] == len(recording["query"].on(GROUND_TRUTH)) == 3
     assert recording["summary"]["error"] is None
     assert recording["summary"]["messages"]["/cyberloc/pose"] == 5
     ts = recording["typestore"]
@@ -109,7 +109,7 @@ def test_the_recording_is_a_rosbag2_folder_whose_log_times_are_the_drives_stamps
     assert [t for topic, t in seen] == sorted(t for _, t in seen)  # read back in log-time order
     summary = bag_summary(path)
     assert {t.name: t.count for t in summary.topics} == {"/cyberloc/pose": 5, "/cyberloc/frame_done": 5,
-                                                        "/diagnostics": 2, GROUND_TRUTH_TOPIC: 3,
+                                                        "/diagnostics": 2, GROUND_TRUTH: 3,
                                                         "/cyberloc/odometry": 0, "/cyberloc/path": 0}
     assert summary.geodetic_anchor == ANCHOR
 
@@ -148,7 +148,7 @@ def test_the_mcap_file_opens_on_its_own_with_complete_ros2msg_schemas_and_each_c
             if channel.topic == "/cyberloc/pose":
                 assert msg.header.frame_id == "map"
                 assert message.log_time == msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-    assert decoded == {"/cyberloc/pose": 5, "/cyberloc/frame_done": 5, "/diagnostics": 2, GROUND_TRUTH_TOPIC: 3}
+    assert decoded == {"/cyberloc/pose": 5, "/cyberloc/frame_done": 5, "/diagnostics": 2, GROUND_TRUTH: 3}
 
 
 def test_read_recording_gives_the_poses_the_finished_frames_and_the_ground_truth(recording: dict[str, Any],
