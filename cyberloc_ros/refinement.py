@@ -40,6 +40,7 @@ from gtsam.symbol_shorthand import X
 
 from cyberloc_ros.camera import PinholeCamera
 from cyberloc_ros.geometry import check_transform, invert_transform
+from cyberloc_ros.least_squares import levenberg_marquardt
 from cyberloc_ros.records import Candidate, FrameCandidates, TwoViewMatches, check_uv_points
 from cyberloc_ros.refinement_covariance import GROUPS as COVARIANCE_GROUPS
 from cyberloc_ros.refinement_covariance import (
@@ -618,38 +619,29 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
     keys = list(values.keys())
     eye = np.eye(6)
     zero = np.zeros(6)
-    lam = 1e-5
-    error = graph.error(values)
-    iterations = 0
-    while iterations < max_iterations:
-        iterations += 1
-        linear = graph.linearize(values)
-        accepted = False
-        while lam < 1e10:
-            damped = gtsam.GaussianFactorGraph()
-            damped.push_back(linear)
-            noise = gtsam.noiseModel.Isotropic.Sigma(6, 1.0 / math.sqrt(lam))
-            for key in keys:
-                damped.push_back(gtsam.JacobianFactor(key, eye, zero, noise))
-            try:
-                delta = damped.optimize(ordering)
-            except RuntimeError as err:
-                raise RefineError(f"refinement linear solve failed ({err}); a frame is probably constrained by "
-                                  "2D-2D matches only: give it odometry or a global pose") from err
-            candidate = values.retract(delta)
-            new_error = graph.error(candidate)
-            if math.isfinite(new_error) and new_error <= error:
-                accepted = True
-                lam = max(lam / 10.0, 1e-12)
-                break
-            lam *= 10.0
-        if not accepted:
-            break
-        decrease = error - new_error
-        values, error = candidate, new_error
-        if decrease <= relative_tol * error or decrease <= 1e-9 or error <= 1e-9:
-            break
-    return values, iterations
+
+    def try_step(current: gtsam.Values, linear: gtsam.GaussianFactorGraph,
+                 lam: float) -> tuple[gtsam.Values, float, None]:
+        damped = gtsam.GaussianFactorGraph()
+        damped.push_back(linear)
+        noise = gtsam.noiseModel.Isotropic.Sigma(6, 1.0 / math.sqrt(lam))
+        for key in keys:
+            damped.push_back(gtsam.JacobianFactor(key, eye, zero, noise))
+        try:
+            delta = damped.optimize(ordering)
+        except RuntimeError as err:
+            raise RefineError(f"refinement linear solve failed ({err}); a frame is probably constrained by "
+                              "2D-2D matches only: give it odometry or a global pose") from err
+        candidate = current.retract(delta)
+        return candidate, graph.error(candidate), None
+
+    def converged(decrease: float, error: float, _: None) -> bool:
+        return decrease <= relative_tol * error or decrease <= 1e-9 or error <= 1e-9
+
+    result = levenberg_marquardt(values, graph.error(values), linearize=graph.linearize, try_step=try_step,
+                                 converged=converged, max_iterations=max_iterations, initial_lambda=1e-5,
+                                 max_lambda=1e10, accept_equal=True)
+    return result.estimate, result.iterations
 
 
 def _marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Marginals:

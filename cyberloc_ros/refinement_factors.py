@@ -20,6 +20,7 @@ import gtsam
 import numpy as np
 
 from cyberloc_ros.camera import PinholeCamera
+from cyberloc_ros.least_squares import levenberg_marquardt
 
 __all__ = [
     "ROBUST_KERNELS",
@@ -295,27 +296,22 @@ def solve_pose_from_points(world_from_cam_init: np.ndarray, uv: np.ndarray, poin
         r = r.reshape(-1) / sigma_px
         return 0.5 * float(r @ r), r, (None if j is None else j.reshape(-1, 6) / sigma_px)
 
-    cost, r, j = cost_and_jac(pose, True)
-    lam = 1e-4
-    for _ in range(max_iterations):
-        h = j.T @ j
-        g = j.T @ r
-        improved = False
-        for _ in range(10):
-            step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -g)
-            cand = pose.retract(step)
-            new_cost, _, _ = cost_and_jac(cand, False)
-            if new_cost < cost:
-                improved = True
-                lam = max(lam / 10.0, 1e-12)
-                break
-            lam *= 10.0
-        if not improved:
-            break
-        decrease = cost - new_cost
-        pose = cand
-        cost, r, j = cost_and_jac(pose, True)
-        if decrease < tol * max(cost, 1.0) or float(np.abs(step).max()) < 1e-12:
-            break
-    return pose.matrix(), cost
+    def linearize(p: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray]:
+        _, r, j = cost_and_jac(p, True)
+        return j.T @ j, j.T @ r
+
+    def try_step(p: gtsam.Pose3, normal: tuple[np.ndarray, np.ndarray],
+                 lam: float) -> tuple[gtsam.Pose3, float, np.ndarray]:
+        h, g = normal
+        step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-12), -g)
+        cand = p.retract(step)
+        return cand, cost_and_jac(cand, False)[0], step
+
+    def converged(decrease: float, cost: float, step: np.ndarray) -> bool:
+        return decrease < tol * max(cost, 1.0) or float(np.abs(step).max()) < 1e-12
+
+    result = levenberg_marquardt(pose, cost_and_jac(pose, False)[0], linearize=linearize, try_step=try_step,
+                                 converged=converged, max_iterations=max_iterations, initial_lambda=1e-4,
+                                 max_tries=10)
+    return result.estimate.matrix(), result.cost
 
