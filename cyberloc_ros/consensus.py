@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -529,8 +529,6 @@ def skip_benefit(frames: Sequence[FrameCandidates], matches: Sequence[TwoViewMat
                  config: ConsensusConfig = ConsensusConfig(), max_skips: Sequence[int] = (1, 2, 3),
                  thresholds_m: Sequence[float] = (0.05, 0.1, 0.2, 0.5, 1.0, 3.0)) -> dict[int, dict[str, float]]:
     """Recall per max_skip (with `matches` holding consecutive and skip pairs) and frames changed vs max_skip=1."""
-    from dataclasses import replace
-
     results: dict[int, dict[str, float]] = {}
     base: np.ndarray | None = None
     for s in sorted(set([1, *max_skips])):

@@ -11,6 +11,8 @@ from typing import Protocol
 
 import numpy as np
 
+# cv2, onnxruntime and scipy are imported in the functions that use them: `cyberloc --help` imports
+# this module (the commands' configuration defaults), and must not pay for them.
 __all__ = [
     "PRESETS",
     "FeatureConfig",

@@ -47,6 +47,7 @@ from cyberloc_ros.pnp import (
     PnPResult,
     SolverError,
     camera_dict,
+    rig_reprojection_errors_px,
     solve_generalized_pnp_ransac,
     solve_pnp_ransac,
 )
@@ -700,8 +701,6 @@ def _solve_group(map_id: str, t: Correspondences, rig: StereoRig, config: Locali
 
 def prior_gate(t: Correspondences, rig: StereoRig, world_from_cam0: np.ndarray, gate_px: float) -> np.ndarray:
     """Rows of `t` whose point projects within `gate_px` of its pixel from the prior pose (both cameras)."""
-    from cyberloc_ros.pnp import rig_reprojection_errors_px
-
     pose = check_transform(world_from_cam0, "prior world_from_cam0")
     return np.flatnonzero(rig_reprojection_errors_px(pose, t.uv, t.points_in_world, t.camera, rig) < gate_px)
 

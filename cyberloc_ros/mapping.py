@@ -20,12 +20,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
+import cv2
 import numpy as np
 
 from cyberloc_ros.features import (
     FeatureConfig,
     Features,
+    OnnxPairMatcher,
     RootSiftExtractor,
+    _OnnxModel,
     make_extractor,
     match_descriptors,
     preprocess,
@@ -143,8 +146,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_feature_worker(fcfg: FeatureConfig) -> None:
-    import cv2
-
     cv2.setNumThreads(1)
     _WORKER["extractor"] = make_extractor(fcfg)
     _WORKER["pre"] = fcfg.preprocess
@@ -371,7 +372,6 @@ def _build_slam(session: SessionData, key_ns: np.ndarray, feats: list[Features],
                 K: np.ndarray, cfg: MappingConfig, pool: WorkerPool | None = None  # noqa: N803
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sequential KLT tracking over every frame; keyframe keypoints seed and join tracks."""
-    import cv2
     from scipy.spatial import cKDTree
 
     all_poses = session.interpolated_ground_truth()
@@ -460,8 +460,6 @@ def _dense_flow_matches(img_a: np.ndarray, img_b: np.ndarray, cfg: MappingConfig
     """Grid-node matches a -> b by DIS optical flow with a forward-backward check, snapped to b's grid.
 
     Returns grid node indices (M,) in a and in b (row-major over the grid)."""
-    import cv2
-
     g = cfg.dense_grid_px
     h, w = img_a.shape
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
@@ -493,8 +491,6 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
                  cfg: MappingConfig, pool: WorkerPool | None = None
                  ) -> tuple[list[Features], np.ndarray, np.ndarray, np.ndarray]:
     """Grid keypoints matched by a dense matcher over near pairs, triangulated; keypoints get RootSIFT."""
-    import cv2
-
     g = cfg.dense_grid_px
     h, w = images[0].shape
     hood = cfg.features.preprocess.hood_rows
@@ -504,8 +500,6 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
     near_pairs = [p for p in pairs if p[1] - p[0] <= cfg.dense_pairs_per_frame]
     matcher = None
     if cfg.dense_matcher_onnx:
-        from cyberloc_ros.features import OnnxPairMatcher
-
         matcher = OnnxPairMatcher(cfg.dense_matcher_onnx)
     pre = [preprocess(im, cfg.features.preprocess).local for im in images]
     pair_list, match_list = [], []
@@ -563,8 +557,6 @@ def _build_dense(images: list[np.ndarray], poses: np.ndarray, K: np.ndarray, pai
 
 def _stereo_depth(img0: np.ndarray, img1: np.ndarray, cfg: MappingConfig, stereo_model: Any) -> np.ndarray:
     """Disparity (px, NaN invalid) of a rectified pair: SGBM with a left-right check, or an ONNX model."""
-    import cv2
-
     if stereo_model is not None:
         x0 = img0.astype(np.float32)[None, None] / 255.0
         x1 = img1.astype(np.float32)[None, None] / 255.0
@@ -637,8 +629,6 @@ def _keypoint_disparity(img0: np.ndarray, img1: np.ndarray, uv: np.ndarray, cfg:
 def _build_disparity(session: SessionData, key_ns: np.ndarray, poses: np.ndarray, feats: list[Features],
                      cfg: MappingConfig, pool: WorkerPool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A 3D point for every database keypoint with a valid stereo disparity (bilinear, consistent)."""
-    from cyberloc_ros.features import _OnnxModel
-
     rig = session.rig
     fx, cx, cy, fy = rig.cam0.fx, rig.cam0.cx, rig.cam0.cy, rig.cam0.fy
     baseline = rig.baseline_m

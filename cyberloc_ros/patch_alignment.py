@@ -19,6 +19,7 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator
 
+import cv2
 import numpy as np
 
 if TYPE_CHECKING:
@@ -46,8 +47,6 @@ _REF_CACHE = 128  # reference frames (float32, 1.3 MB each at 800 x 400) kept be
 def _padded(img: np.ndarray) -> np.ndarray:
     """(H+2p, W+2p) float32 intensities, border-reflected by `_PAD_PX`: sampling inside the border gives
     what sampling the unpadded image with BORDER_REFLECT gives, so frames can share one atlas."""
-    import cv2
-
     return cv2.copyMakeBorder(np.asarray(img, np.float32), _PAD_PX, _PAD_PX, _PAD_PX, _PAD_PX, cv2.BORDER_REFLECT)
 
 
@@ -56,8 +55,6 @@ def _templates(img: np.ndarray, uv: np.ndarray, patch: "_Patch") -> np.ndarray:
 
     One bilinear sample of the patch grid grown by a pixel; the differences of neighbouring samples
     are the bilinear samples of the image's central differences."""
-    import cv2
-
     h = patch.half_size_px + 1
     o = np.arange(-h, h + 1, dtype=np.float32)
     xs = (uv[:, 0:1] + o).astype(np.float32)
@@ -201,8 +198,6 @@ class WorkerPool:
 
 
 def _init_worker() -> None:
-    import cv2
-
     cv2.setNumThreads(1)
 
 
@@ -271,8 +266,6 @@ def _align_batch(atlas: np.ndarray, slot: np.ndarray, tpl: np.ndarray, uv_init: 
     warp block: dW = (H0^-1 J0^T W r)_warp / gain, with J0 the Jacobian at gain 1. The update is
     composed inversely: M <- M (I + dA)^-1, t <- t - M dt.
     """
-    import cv2
-
     n, n_px = tpl.shape[1], len(patch.ox)
     ox, oy, w = patch.ox, patch.oy, patch.w
     slot_h = atlas.shape[0] // (int(slot.max()) + 1)

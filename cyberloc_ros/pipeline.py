@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cyberloc_ros.consensus import PRESETS as CONSENSUS_PRESETS
-from cyberloc_ros.consensus import ConsensusConfig, select_consensus, select_greedy
+from cyberloc_ros.consensus import ConsensusConfig, ConsensusWindow, select_consensus, select_greedy
 from cyberloc_ros.geometry import invert_transform
 from cyberloc_ros.keyframes import KeyframeController, KeyframeRequest, tracker_config
 from cyberloc_ros.localization import (
@@ -233,7 +233,6 @@ def stream_poses(res: BatchResult, config: BatchConfig, *, late_keyframes: bool 
 
     With `late_keyframes`, each late keyframe result (``res.late_keyframes``) reaches the refiner
     just before the frame it came before, as the refiner node takes ``/cyberloc/keyframe_candidates``."""
-    from cyberloc_ros.consensus import ConsensusWindow
     from cyberloc_ros.online_refiner import OnlineRefiner
 
     window = ConsensusWindow(config.consensus, camera=res.camera)

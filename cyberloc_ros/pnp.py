@@ -23,6 +23,8 @@ from cyberloc_ros.camera import PinholeCamera, StereoRig
 from cyberloc_ros.geometry import invert_transform, make_transform
 from cyberloc_ros.records import check_uv_points
 
+# cv2 and poselib are imported in the functions that use them: `cyberloc --help` imports this module
+# (the commands' configuration defaults), and must not pay for them.
 __all__ = [
     "BACKENDS",
     "PRESETS",

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# cv2 is imported in the function that uses it: `cyberloc --help` imports this module (the commands'
+# configuration defaults), and must not pay for it.
 __all__ = [
     "RetrievalDatabase",
     "RetrievalError",

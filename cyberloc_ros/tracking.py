@@ -31,19 +31,26 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from cyberloc_ros.camera import StereoRig
 from cyberloc_ros.geometry import invert_transform
-from cyberloc_ros.pnp import MIN_CORRESPONDENCES, PnPConfig, SolverError, rig_reprojection_errors_px, \
-    solve_generalized_pnp_ransac, solve_pnp_ransac
+from cyberloc_ros.localization import KINDS, Correspondences, remove_duplicate_matches
+from cyberloc_ros.pnp import (
+    MIN_CORRESPONDENCES,
+    PnPConfig,
+    SolverError,
+    camera_dict,
+    rig_reprojection_errors_px,
+    solve_generalized_pnp_ransac,
+    solve_pnp_ransac,
+)
 from cyberloc_ros.records import Candidate, TwoViewMatches
 
-if TYPE_CHECKING:
-    from cyberloc_ros.localization import Correspondences
-
+# cv2, poselib and patch_alignment (which needs cv2) are imported in the functions that use them:
+# `cyberloc --help` imports this module (the commands' configuration defaults), and must not pay for them.
 __all__ = ["KEYFRAME_POLICY_PARAMETERS", "MapTracker", "OdometryAnchor", "TrackedFrame", "TrackDrift", "TrackingConfig",
            "TrackingError", "check_against_keyframe", "keyframe_seeds", "merge_keyframe", "seed_rows",
            "spread_rows", "tracking_lost", "tracking_prior", "with_keyframe_policy", "withhold_tracked"]
@@ -136,8 +143,6 @@ class TrackingConfig:
     pnp: PnPConfig = field(default_factory=_tracking_pnp)
 
     def __post_init__(self) -> None:
-        from cyberloc_ros.localization import KINDS
-
         if self.seed_kinds is not None and (not self.seed_kinds or any(k not in KINDS for k in self.seed_kinds)):
             raise TrackingError(f"tracking config seed_kinds={self.seed_kinds}: expected map kinds among "
                                 f"{', '.join(KINDS)} (or None = every kind)")
@@ -428,8 +433,6 @@ def seed_rows(uv: np.ndarray, points: np.ndarray, camera: np.ndarray, query_kp: 
               rank: np.ndarray | None = None) -> np.ndarray:
     """Rows whose point projects within `max_error_px` of its pixel under the pose, one per query keypoint:
     the one of lowest `rank` (N,) (default: all equal), then of least error; rows of negative rank never."""
-    from cyberloc_ros.localization import remove_duplicate_matches
-
     err = rig_reprojection_errors_px(world_from_cam0, uv, points, camera, rig)
     rank = np.zeros(len(err), np.int64) if rank is None else np.asarray(rank, np.int64)
     good = np.flatnonzero((err < max_error_px) & (rank >= 0))
@@ -761,8 +764,6 @@ class MapTracker:
         if self.config.epipolar_px is not None and len(uv_a) >= 8:
             import poselib
 
-            from cyberloc_ros.pnp import camera_dict
-
             cam = camera_dict(self.rig.cam0)
             _, info = poselib.estimate_relative_pose(uv_a, uv_b, cam, cam,
                                                      {"max_epipolar_error": float(self.config.epipolar_px),
@@ -842,14 +843,12 @@ def spread_rows(uv: np.ndarray, n: int, width: int, height: int, grid: tuple[int
     return np.sort(np.lexsort((cell, rank))[:n])
 
 
-def keyframe_seeds(correspondences: "Correspondences", candidates: Sequence[Candidate], rig: StereoRig,
+def keyframe_seeds(correspondences: Correspondences, candidates: Sequence[Candidate], rig: StereoRig,
                    max_error_px: float, max_seeds: int | None = None, kinds: Sequence[str] | None = None
                    ) -> dict[str, tuple[list[np.ndarray], list[np.ndarray]]]:
     """Per map with a keyframe pose: its correspondences that fit the pose, as tracker seeds (cam0, cam1);
     at most `max_seeds` per map and camera, spread over the image (:func:`spread_rows`). `kinds`: only
     points of these map kinds, a query keypoint's point of an earlier kind first (default: every kind)."""
-    from cyberloc_ros.localization import KINDS
-
     out: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
     ids = list(correspondences.map_ids)
     unknown = [k for k in (kinds or ()) if k not in KINDS]

@@ -9,9 +9,11 @@ stamp that never went in).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -22,7 +24,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from cyberloc_ros.bagio import ANCHOR_KEY, BagMessage, bag_summary, iter_raw_messages
+from cyberloc_ros.bagio import BagError, BagMessage, bag_summary, cdr_header_stamp_ns, iter_raw_messages
+from cyberloc_ros.replay import LoopedMessages, ReplayConfig, loop_shift_ns, plan_replay
 from cyberloc_ros.tables import IMAGE0, IMAGE_TOPICS, INFO_TOPICS, ODOMETRY
 
 __all__ = ["GROUPS", "KILL_NODES", "BagScenario", "FaultRow", "RssVerdict", "bag_scenarios", "first_error_line",
@@ -53,8 +56,6 @@ def rewrite_bag(src: Path, dst: Path, *, frames: int | None = None, transform: T
     every lap); returns the messages written per topic.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
-
-    from cyberloc_ros.replay import LoopedMessages, ReplayConfig, plan_replay
 
     ts = _typestore()
     summary = bag_summary(src)
@@ -95,8 +96,6 @@ def _set_stamp(obj: Any, stamp_ns: int) -> None:
 
 
 def _stamp_of(msg: BagMessage) -> int:
-    from cyberloc_ros.bagio import cdr_header_stamp_ns
-
     return cdr_header_stamp_ns(msg.data)
 
 
@@ -334,8 +333,6 @@ def _published_image_stamps(bag: Path, loops: int = 1, loop_shift_ns: int = 0) -
 
 def _looped_stamps(bag: Path, loops: int) -> list[int]:
     """The cam0 stamps of `bag` laid end to end `loops` times (as rewrite_bag and the replay's --loops do)."""
-    from cyberloc_ros.replay import loop_shift_ns
-
     s = bag_summary(bag)
     shift = loop_shift_ns(s, s.start_ns or 0, None, IMAGE_TOPICS[0]) if loops > 1 else 0
     return _published_image_stamps(bag, loops, shift)
@@ -363,7 +360,6 @@ def _interesting_counters(report: dict[str, Any]) -> dict[str, int]:
 def pose_errors(bag: Path, report: Mapping[str, Any], poses: Mapping[int, np.ndarray]) -> dict[str, Any]:
     """Translation errors (m) of `poses` against the bag's ground truth; a lap k > 0 of a ``--loops`` replay is
     compared with lap 0 (the same frames, stamps shifted by k * loop_shift_ns). Empty without ground truth."""
-    from cyberloc_ros.bagio import BagError
     from cyberloc_ros.geometry import GeodeticAnchor
     from cyberloc_ros.session import load_session
 
@@ -476,8 +472,6 @@ def run_bag_scenario(sc: BagScenario, src: Path, maps: Sequence[Path], work: Pat
                      single_process: bool | None = None) -> FaultRow:
     """Write the scenario's bag, localize it (single-process at rate 0 unless told, the multi-process graph at a
     real rate), judge the run: accounting, fabricated poses and, with `resume_frame`, that the graph went on."""
-    import shutil
-
     from cyberloc_ros.evaluation import read_tum
 
     bag, run = work / "bags" / sc.slug, work / "runs" / sc.slug
@@ -516,8 +510,6 @@ def run_bag_scenario(sc: BagScenario, src: Path, maps: Sequence[Path], work: Pat
 
 def _bad_bags(src: Path, work: Path, want: Callable[[str], bool] = lambda name: True) -> list[tuple[str, Path]]:
     """(name, bag dir) of bags that must be refused before the graph starts (those `want` picks)."""
-    import shutil
-
     root = work / "bad_bags"
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
@@ -543,8 +535,6 @@ def _bad_bags(src: Path, work: Path, want: Callable[[str], bool] = lambda name: 
 
 def _bad_maps(good: Path, work: Path, want: Callable[[str], bool] = lambda name: True) -> list[tuple[str, Path]]:
     """(name, map dir) of maps that must be refused before the graph starts (those `want` picks)."""
-    import shutil
-
     root = work / "bad_maps"
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
@@ -685,8 +675,6 @@ def _window(src: Path, work: Path, frames: int | None) -> Path:
 
 def _trigger_stamp(bag: Path, frame: int, rate: float) -> int:
     """The stamp of `frame` of the bag, in the second lap of the looped replay at a real rate."""
-    from cyberloc_ros.replay import loop_shift_ns
-
     stamps = _cam0_stamps_by_frame(bag)
     stamp = stamps[min(frame, len(stamps) - 1)]
     if rate > 0:
@@ -718,8 +706,6 @@ def run_kill_row(node: str, src: Path, maps: Sequence[Path], work: Path, *, rate
     is asked (so it is outstanding), the consensus and refiner nodes when a frame is finished (the refiner's
     window then holds the frames before it). The orchestrator restarts it, the graph resumes, every frame is
     accounted for; the row reports whether a keyframe was outstanding and the recovery times."""
-    import shutil
-
     from cyberloc_ros.bench.injection import Injection, run_observed
 
     bag = _window(src, work, frames)
@@ -776,9 +762,6 @@ def run_stall_row(src: Path, maps: Sequence[Path], work: Path, *, rate: float = 
     At rate 0 the output must not change at all (poses.tum byte-identical to an unstalled run of the same
     bag); at a real rate the frames due meanwhile are dropped at the replay and counted, and new frames are
     posed after it."""
-    import hashlib
-    import shutil
-
     from cyberloc_ros.bench.injection import Injection, run_observed
 
     bag = _window(src, work, frames)
@@ -823,9 +806,6 @@ def run_stall_row(src: Path, maps: Sequence[Path], work: Path, *, rate: float = 
 def run_determinism_row(src: Path, maps: Sequence[Path], work: Path, *, frames: int = FRAMES,
                         single_process: bool = False) -> FaultRow:
     """Two ``--rate 0`` runs of one bag: byte-identical poses.tum."""
-    import hashlib
-    import shutil
-
     bag = work / "bags" / f"window{frames}"
     if not bag.is_dir():
         rewrite_bag(src, bag, frames=frames)
@@ -951,8 +931,6 @@ def view_coverage(report: Mapping[str, Any]) -> dict[str, Any]:
 
 def overload_loops(src: Path, rate: float, *, min_replay_s: float = OVERLOAD_MIN_REPLAY_S) -> int:
     """Loops of bag `src` so that the replay at `rate` lasts at least `min_replay_s` of wall time."""
-    from cyberloc_ros.replay import loop_shift_ns
-
     s = bag_summary(src)
     loop_s = loop_shift_ns(s, s.start_ns or 0, None, IMAGE_TOPICS[0]) / 1e9
     return max(1, math.ceil(min_replay_s * rate / loop_s))
@@ -962,8 +940,6 @@ def run_overload_row(rate: float, src: Path, maps: Sequence[Path], work: Path, *
                      require_rss: bool = True) -> FaultRow:
     """Replay `loops` laps of `src` at `rate` x the recorded speed: bounded queues, every drop counted, RSS flat
     after warm-up, latency bounded. Without `require_rss` a replay too short to judge memory is not failed."""
-    import shutil
-
     run = work / "runs" / f"overload_{rate:g}x"
     shutil.rmtree(run, ignore_errors=True)
     t0 = time.monotonic()

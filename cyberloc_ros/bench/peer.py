@@ -47,10 +47,11 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from cyberloc_ros.bench.provenance import write_result
-from cyberloc_ros.evaluation import THRESHOLDS_M, Recall, evaluate_poses
+from cyberloc_ros.evaluation import THRESHOLDS_M, Recall, evaluate_poses, read_tum
 from cyberloc_ros.features import match_descriptors
 from cyberloc_ros.geometry import GeodeticAnchor, invert_transform
 from cyberloc_ros.retrieval import RetrievalDatabase, VladVocabulary, learn_vocabulary, vlad
+from cyberloc_ros.session import SessionError, load_session
 
 __all__ = [
     "PYCOLMAP_VERSION",
@@ -259,8 +260,6 @@ class PeerModel:
 
 def _check_references(references: Sequence[Path | str], anchor: GeodeticAnchor) -> list[str]:
     """Session names of the reference bags, each checked for ground truth (poses only: one quick pass)."""
-    from cyberloc_ros.session import SessionError, load_session
-
     names = []
     for bag in references:
         try:
@@ -285,7 +284,6 @@ def build_reference_model(references: Sequence[Path | str], config: PeerConfig, 
     With `work_dir` the COLMAP database and the model (COLMAP binary files) are kept there."""
     pycolmap = _pycolmap()
     pycolmap.set_random_seed(int(config.seed))
-    from cyberloc_ros.session import load_session
 
     session_names = _check_references(references, anchor)
     say = echo or (lambda _msg: None)
@@ -506,8 +504,6 @@ class PeerResult:
 
 def _query_frames(query: Path | str, ground_truth: Path | str, anchor: GeodeticAnchor,
                   config: PeerConfig) -> tuple[Any, dict[int, np.ndarray], list[int]]:
-    from cyberloc_ros.session import SessionError, load_session
-
     try:
         session = load_session(query, ground_truth=False, anchor=anchor)
     except SessionError as exc:
@@ -620,9 +616,6 @@ def run_graph(map_dirs: Sequence[Path | str], query: Path | str, run_dir: Path |
 def graph_row(run_dir: Path | str, ground_truth: Path | str, stamps_ns: Sequence[int]) -> tuple[Recall, dict[str, Any]]:
     """The graph run's streamed poses (poses.tum, its report's map frame) scored on exactly `stamps_ns`
     (a frame without a pose is a miss), with what the run says about itself."""
-    from cyberloc_ros.evaluation import read_tum
-    from cyberloc_ros.session import load_session
-
     run_dir = Path(run_dir)
     if not (run_dir / "report.json").is_file() or not (run_dir / "poses.tum").is_file():
         raise PeerError(f"{run_dir} is not a finished `cyberloc localize` run (no report.json / poses.tum); "

@@ -48,6 +48,7 @@ import shutil
 from pathlib import Path
 from typing import Any, Iterator
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -480,8 +481,6 @@ _WORKER: dict[str, Any] = {}
 
 def _render_frames(frames: list[int]) -> int:
     """Render and write both cameras of `frames` of the session in _WORKER (runs in a worker)."""
-    import cv2
-
     scene, plan, look, rec = _WORKER["scene"], _WORKER["plan"], _WORKER["look"], _WORKER["rec"]
     for i in frames:
         ns = int(plan.frame_ns[i])
@@ -508,7 +507,6 @@ def _build_look(index: int) -> synth_render.SessionLook:
 
 @contextlib.contextmanager
 def _no_helper_threads() -> Iterator[None]:
-    import cv2
     from tqdm import tqdm
 
     threads, monitor = cv2.getNumThreads(), tqdm.monitor_interval

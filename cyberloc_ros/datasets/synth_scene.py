@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cyberloc_ros.camera import PinholeCamera, StereoRig
+from cyberloc_ros.datasets.synth_routes import PATHS, SPEED_PROFILES, path_xy, speed_profile
 from cyberloc_ros.geometry import (
     GeodeticAnchor,
     GeometryError,
@@ -186,8 +187,6 @@ class SynthConfig:
         if self.extra_queries and len(queries) >= self.sessions:
             raise bad("extra_queries", self.extra_queries, "leave at least one session as a reference")
         if self.route_name is not None:
-            from cyberloc_ros.datasets.synth_routes import PATHS
-
             if self.route_name not in PATHS:
                 raise bad("route_name", self.route_name, f"use one of {', '.join(sorted(PATHS))}")
             if self.trajectory:
@@ -1027,8 +1026,6 @@ def build_scene(cfg: SynthConfig, route: Route | None = None) -> Scene:
         if cfg.trajectory:
             route = route_from_trajectory(cfg.trajectory, cfg, drive_len + 2 * ROUTE_MARGIN_M)
         elif cfg.route_name:
-            from cyberloc_ros.datasets.synth_routes import path_xy
-
             route = route_from_path(path_xy(cfg.route_name), cfg, drive_len + 2 * ROUTE_MARGIN_M,
                                     source=f"route {cfg.route_name}", piece_m=REAL_ROUTE_PIECE_M,
                                     merge_per_m=REAL_ROUTE_MERGE_PER_M)
@@ -1187,8 +1184,6 @@ def _real_speed_drive(cfg: SynthConfig, coverage: tuple[float, float], lane: flo
     slow one crawls at 5 m/s where the real car stood). Frames dropped at the real sample's rate
     leave gaps of two frame periods; the frame index counts the periods.
     """
-    from cyberloc_ros.datasets.synth_routes import speed_profile
-
     v_src = speed_profile(profile)
     p = np.maximum(v_src, 0.0) / max(float(v_src.mean()), 1e-6)
     b = _drive_speed_exponent(v_src, target_mps)
@@ -1305,8 +1300,6 @@ def _sun_visibility(scene: Scene, plan: SessionPlan) -> np.ndarray:
 
 def _build_drive_scene(cfg: SynthConfig, route: Route, anchor: GeodeticAnchor) -> Scene:
     """The drive family: real-path route, varied blocks, real speed profiles and keyframe gaps, blind queries."""
-    from cyberloc_ros.datasets.synth_routes import SPEED_PROFILES
-
     b_s0, b_h, b_kind = _drive_buildings(cfg, route)
     posts = _merge(_posts(cfg, route), _drive_trees(cfg, route, b_s0, b_kind))
     spots = _parking_spots(cfg, route)

@@ -21,6 +21,7 @@ from cyberloc_ros.bagio import cdr_header_stamp_ns
 from cyberloc_ros.ledger import FrameLedger
 from cyberloc_ros.nodes.common import MATCHED_PREFIX, SUBSCRIBED_PREFIX, ImageCheck
 from cyberloc_ros.tables import DIAGNOSTICS, FRAME_DONE, IMAGE0, INFO0, POSE
+from msg_bridges import BridgeError, msg_stamp_ns, pose_with_covariance_stamped_to_record
 
 __all__ = ["CollectorNode"]
 
@@ -59,8 +60,6 @@ class CollectorNode(Node):
         self.ledger.malformed_image(stamp, f"image refused ({err.reason}): {err}")
 
     def _on_info(self, msg: object) -> None:
-        from msg_bridges import BridgeError, msg_stamp_ns
-
         if self._check.on_camera_info(msg) is None:
             try:
                 self.ledger.camera_info(msg_stamp_ns(msg.header))  # type: ignore[attr-defined]
@@ -68,8 +67,6 @@ class CollectorNode(Node):
                 return
 
     def _on_pose(self, msg: object) -> None:
-        from msg_bridges import BridgeError, pose_with_covariance_stamped_to_record
-
         try:
             rec = pose_with_covariance_stamped_to_record(msg, "cam0")
         except BridgeError as exc:
@@ -78,8 +75,6 @@ class CollectorNode(Node):
         self.ledger.pose(rec.stamp_ns, time.monotonic(), rec.parent_from_child, rec.covariance_ros)
 
     def _on_done(self, msg: object) -> None:
-        from msg_bridges import msg_stamp_ns
-
         status = str(getattr(msg, "frame_id", ""))
         self.ledger.done(msg_stamp_ns(msg), time.monotonic(),
                          None if status in ("", "ok") else status.removeprefix("no_pose:").strip())

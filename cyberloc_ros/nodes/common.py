@@ -54,7 +54,13 @@ from cyberloc_ros.localization import (
     LoadedMap,
     LocalizationConfig,
     LocalizationError,
+    QueryFrame,
+    extract_query_features,
     load_maps,
+    localize_keyframe,
+    match_to_maps,
+    retrieve,
+    solve_candidates,
 )
 from cyberloc_ros.mapstore import MapError, check_same_area
 from cyberloc_ros.pnp import SolverError
@@ -667,10 +673,7 @@ def warm_up(node: Node, maps: Sequence[LoadedMap], config: LocalizationConfig, d
     if not declare_parameter(node, "warm_up", True, "run the stages once on a synthetic image at start-up "
                                                     "(the first keyframe then does not pay the first-call costs)"):
         return
-    import cv2
-
-    from cyberloc_ros.localization import (QueryFrame, extract_query_features, localize_keyframe, match_to_maps,
-                                           retrieve, solve_candidates)
+    import cv2  # here, not at the top: the collector and recorder import this module and never need cv2
 
     t0 = time.perf_counter()
     try:

@@ -66,6 +66,7 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.serialization import deserialize_message
@@ -150,8 +151,6 @@ class _Request:
 
 def gray8(image: np.ndarray, what: str) -> np.ndarray:
     """An image as (H, W) uint8 for optical flow (colour to gray, 16-bit scaled); NodeInputError else."""
-    import cv2
-
     a = np.asarray(image)
     if a.ndim == 3 and a.shape[2] in (3, 4):
         a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY if a.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)

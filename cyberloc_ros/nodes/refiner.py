@@ -55,7 +55,18 @@ from cyberloc_ros.records import Candidate
 from cyberloc_ros.refinement import COVARIANCE_METHODS, RefineConfig, RefineError
 from cyberloc_ros.refinement import PRESETS as REFINE_PRESETS
 from cyberloc_ros.sync import SyncGroup
-from msg_bridges import TableMessage
+from msg_bridges import (
+    BridgeError,
+    OdometryRecord,
+    StampedPoseWithCovariance,
+    TableMessage,
+    camera_info_to_pinhole,
+    make_header,
+    odometry_to_record,
+    record_to_odometry,
+    record_to_pose_with_covariance_stamped,
+    transform_to_pose,
+)
 from cyberloc_ros.tables import (
     CANDIDATE_DTYPE,
     FRAME_DONE,
@@ -210,8 +221,6 @@ class RefinerNode(Node):
         return out
 
     def _on_info(self, msg: object) -> None:
-        from msg_bridges import BridgeError, camera_info_to_pinhole
-
         try:
             camera = camera_info_to_pinhole(msg)
         except BridgeError as err:
@@ -224,8 +233,6 @@ class RefinerNode(Node):
                 self.diag.error("camera_info", err)
 
     def _on_odometry(self, msg: object) -> None:
-        from msg_bridges import BridgeError, odometry_to_record
-
         try:
             rec = odometry_to_record(msg)
             if rec.stamp_ns == 0:
@@ -307,15 +314,6 @@ class RefinerNode(Node):
     def _publish(self, stamp: int, map_from_cam0: np.ndarray, cov: np.ndarray | None, *, tf: bool = True) -> None:
         from geometry_msgs.msg import PoseStamped
 
-        from msg_bridges import (
-            OdometryRecord,
-            StampedPoseWithCovariance,
-            make_header,
-            record_to_odometry,
-            record_to_pose_with_covariance_stamped,
-            transform_to_pose,
-        )
-
         body = self.body_frame
         pose, cov_b = (map_from_cam0, cov) if body == "cam0" else body_pose_and_covariance(map_from_cam0, cov,
                                                                                           self.base_from_cam0)
@@ -339,8 +337,6 @@ class RefinerNode(Node):
     def _publish_tf(self, stamp: int, map_from_odom: np.ndarray) -> None:
         from geometry_msgs.msg import TransformStamped, Vector3
         from tf2_msgs.msg import TFMessage
-
-        from msg_bridges import make_header, transform_to_pose
 
         p = transform_to_pose(map_from_odom)
         tf = TransformStamped(header=make_header(stamp, MAP_FRAME), child_frame_id="odom")

@@ -31,6 +31,15 @@ import numpy as np
 
 from cyberloc_ros import tables as T
 from cyberloc_ros.dds import ensure_host_local_dds
+from msg_bridges import (
+    OdometryRecord,
+    msg_stamp_ns,
+    numpy_to_image,
+    pinhole_to_camera_info,
+    rclpy_types,
+    record_to_odometry,
+    structured_to_pointcloud2,
+)
 
 __all__ = ["ROGUE_TOPICS", "main", "malformed_messages"]
 
@@ -63,8 +72,6 @@ def _valid_rows(topic: str, n: int) -> np.ndarray:
 
 def _tables(topic: str, stamp: int, types: Any) -> Iterator[tuple[str, Any]]:
     """(kind, PointCloud2) of every malformed table of `topic` at `stamp`."""
-    from msg_bridges import structured_to_pointcloud2
-
     dtype = _table_dtype(topic)
     n = 1 if T.TABLE_TOPICS[topic] == "selected" else 3
 
@@ -111,8 +118,6 @@ def _images(topic: str, stamp: int, types: Any) -> Iterator[tuple[str, Any]]:
     """(kind, Image or raw CDR bytes) of every malformed image at `stamp`."""
     from rclpy.serialization import serialize_message
 
-    from msg_bridges import numpy_to_image
-
     def img(h: int, w: int) -> Any:
         return numpy_to_image(np.zeros((h, w), np.uint8), "mono8", stamp, topic.split("/")[1], types)
 
@@ -138,7 +143,6 @@ def _images(topic: str, stamp: int, types: Any) -> Iterator[tuple[str, Any]]:
 def _infos(stamp: int, types: Any) -> Iterator[tuple[str, Any]]:
     """(kind, CameraInfo) of camera infos that describe no rectified pinhole camera."""
     from cyberloc_ros.camera import PinholeCamera
-    from msg_bridges import pinhole_to_camera_info
 
     cam = PinholeCamera(width=800, height=400, fx=500.0, fy=500.0, cx=400.0, cy=200.0)
 
@@ -166,8 +170,6 @@ def _infos(stamp: int, types: Any) -> Iterator[tuple[str, Any]]:
 
 def _odometry(stamp: int, types: Any) -> Iterator[tuple[str, Any]]:
     """(kind, Odometry) of odometry no SLAM publishes."""
-    from msg_bridges import OdometryRecord, record_to_odometry
-
     z = np.zeros((6, 6))
     rec = OdometryRecord(stamp_ns=max(stamp, 1), parent_frame="odom", child_frame="cam0", parent_from_child=np.eye(4),
                          pose_covariance_ros=z, linear_velocity=np.zeros(3), angular_velocity=np.zeros(3),
@@ -197,8 +199,6 @@ def _odometry(stamp: int, types: Any) -> Iterator[tuple[str, Any]]:
 
 def malformed_messages(topic: str, stamp: int, types: Any = None) -> list[tuple[str, Any]]:
     """Every malformed message of `topic` the rogue sends at `stamp`: (kind, message or raw CDR bytes)."""
-    from msg_bridges import rclpy_types
-
     t = types or rclpy_types()
     if topic in T.TABLE_TOPICS:
         return list(_tables(topic, stamp, t))
@@ -213,8 +213,6 @@ def malformed_messages(topic: str, stamp: int, types: Any = None) -> list[tuple[
 
 def _large(topic: str, stamp: int) -> tuple[str, Any] | None:
     """A message of `topic` that really is large (and malformed): memory must stay bounded."""
-    from msg_bridges import numpy_to_image, rclpy_types, structured_to_pointcloud2
-
     if topic in (T.IMAGE0, T.IMAGE1):  # valid apart from its size: 2000 x 2000 is not the camera's
         return "large_image", numpy_to_image(np.zeros((2000, 2000), np.uint8), "mono8", stamp, "cam0",
                                              rclpy_types())
@@ -242,8 +240,6 @@ def run(*, duration_s: float, rate_hz: float, match_stamps: bool, large_every: i
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo
-
-    from msg_bridges import msg_stamp_ns
 
     rclpy.init()
     node = rclpy.create_node("cyberloc_rogue")

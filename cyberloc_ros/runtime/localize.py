@@ -23,10 +23,23 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from cyberloc_ros.bagio import ANCHOR_KEY
-from cyberloc_ros.recording import IMAGE_TOPIC, RECORDED_TOPICS, RECORDING_KEY, RecordedTopic
-from cyberloc_ros.runtime.domain import DomainChoice
-from cyberloc_ros.runtime.readiness import READY_SUBSCRIPTIONS, READY_SUBSCRIPTIONS_TRACKING
+from cyberloc_ros.bagio import ANCHOR_KEY, BagError, bag_summary
+from cyberloc_ros.recording import (
+    IMAGE_TOPIC,
+    RECORDED_TOPICS,
+    RECORDING_KEY,
+    RecordedTopic,
+    RecordingError,
+    RunRecorder,
+    prepare_recording_path,
+)
+from cyberloc_ros.runtime.domain import DomainChoice, DomainError, choose_domain
+from cyberloc_ros.runtime.readiness import (
+    READY_SUBSCRIPTIONS,
+    READY_SUBSCRIPTIONS_TRACKING,
+    unmatched_publishers,
+    wait_ready,
+)
 from cyberloc_ros.tables import (
     FRAME_DONE,
     GROUND_TRUTH,
@@ -214,9 +227,7 @@ def format_start_banner(domain: DomainChoice, *, recording: Path | None = None,
 
 def _validate(config: LocalizeConfig) -> tuple[Any, list[Any], set[str], dict[str, str]]:
     """The bag summary, the opened maps, the bag's topics and their types; LocalizeError on bad input."""
-    from cyberloc_ros.bagio import BagError, bag_summary
     from cyberloc_ros.mapstore import MapError, MapStore, check_same_area
-    from cyberloc_ros.recording import RecordingError, prepare_recording_path
     from cyberloc_ros.tracking import TrackingConfig, TrackingError, with_keyframe_policy
 
     if config.keyframe_interval_s < 0:
@@ -266,8 +277,6 @@ def run_localization(config: LocalizeConfig, *, progress: Callable[[RunProgress]
     """
     from cyberloc_ros.evaluation import write_tum
     from cyberloc_ros.orchestrator import write_params_file
-    from cyberloc_ros.recording import RecordingError, RunRecorder
-    from cyberloc_ros.runtime.domain import DomainError, choose_domain
     from cyberloc_ros.runtime.resources import node_environment
 
     say = echo or (lambda _: None)
@@ -385,7 +394,6 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
     from cyberloc_ros.ledger import FrameLedger
     from cyberloc_ros.nodes.collector import CollectorNode
     from cyberloc_ros.orchestrator import GRAPH_NODES, NodeProcess, ProcessGraph, RestartPolicy, RestartWatch
-    from cyberloc_ros.runtime.readiness import unmatched_publishers, wait_ready
     from cyberloc_ros.runtime.resources import RssMonitor
     from msg_bridges import make_header
 
