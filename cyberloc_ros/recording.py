@@ -23,12 +23,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from cyberloc_ros.bagio import ANCHOR_KEY, BagError, header_stamp_ns, iter_raw_messages, open_bag
+from cyberloc_ros.bagio import ANCHOR_KEY, BagError, cdr_header_stamp_ns, iter_raw_messages, open_bag
 from cyberloc_ros.geometry import GeodeticAnchor
 from cyberloc_ros.tables import (
     DIAGNOSTICS,
     DIAGNOSTICS_QOS_DEPTH,
     FRAME_DONE,
+    GROUND_TRUTH,
     IMAGE0,
     POSE,
     POSE_ODOMETRY,
@@ -37,7 +38,6 @@ from cyberloc_ros.tables import (
 )
 
 __all__ = [
-    "GROUND_TRUTH_TOPIC",
     "IMAGE_TOPIC",
     "RECORDED_TOPICS",
     "RECORDING_KEY",
@@ -52,7 +52,6 @@ __all__ = [
 ]
 
 RECORDING_KEY = "cyberloc.recording"  # custom data of the bag: what was run (JSON); marks a cyberloc recording
-GROUND_TRUTH_TOPIC = "/ground_truth/pose"
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}  # rosbag2's "infinite" duration in metadata.yaml
 
 
@@ -205,7 +204,7 @@ class RunRecorder:
             return
         if log_time_ns is None:
             try:
-                log_time_ns = header_stamp_ns(raw)
+                log_time_ns = cdr_header_stamp_ns(raw)
             except BagError:
                 log_time_ns = 0
         with self._lock:
@@ -280,7 +279,7 @@ def read_recording(path: Path) -> RecordedRun:
     from rosbags.typesys import Stores, get_typestore
 
     from msg_bridges import BridgeError, pose_to_transform, pose_with_covariance_stamped_to_record
-    from msg_bridges import header_stamp_ns as msg_stamp_ns
+    from msg_bridges import msg_stamp_ns
 
     if not is_recording(path):
         raise RecordingError(f"{path} is not a cyberloc recording (a rosbag2 folder whose metadata has "
@@ -294,7 +293,7 @@ def read_recording(path: Path) -> RecordedRun:
     try:
         with open_bag(path) as b:
             custom = dict(b.custom_data)
-            wanted = [t for t in (POSE, FRAME_DONE, GROUND_TRUTH_TOPIC) if t in b.topics]
+            wanted = [t for t in (POSE, FRAME_DONE, GROUND_TRUTH) if t in b.topics]
             for msg in b.messages(wanted):
                 counts[msg.topic] = counts.get(msg.topic, 0) + 1
                 m = ts.deserialize_cdr(msg.data, msg.msgtype)

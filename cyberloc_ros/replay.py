@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from cyberloc_ros.bagio import BagMessage, BagSummary, header_stamp_ns, msgtype_has_header, shift_header_stamp
+from cyberloc_ros.bagio import BagMessage, BagSummary, cdr_header_stamp_ns, msgtype_has_header, shift_header_stamp
+from cyberloc_ros.tables import CLOCK, IMAGE0, IMAGE_TOPICS, INFO_TOPICS
 
 __all__ = [
     "DEFAULT_PACE_TOPIC",
@@ -41,7 +42,7 @@ __all__ = [
     "write_report",
 ]
 
-DEFAULT_PACE_TOPIC = "/cam0/image_rect"
+DEFAULT_PACE_TOPIC = IMAGE0
 _NS = 1_000_000_000
 
 
@@ -51,7 +52,7 @@ class ReplayError(ValueError):
 
 def _check_topic_name(name: str, what: str) -> None:
     if not name or any(c.isspace() for c in name):
-        raise ReplayError(f"{what} {name!r} is not a valid topic name; give a name like '/cam0/image_rect'")
+        raise ReplayError(f"{what} {name!r} is not a valid topic name; give a name like {DEFAULT_PACE_TOPIC!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -74,7 +75,7 @@ class ReplayConfig:
     stop_ns: int | None = None
     topics: tuple[str, ...] = ()
     publish_clock: bool = True
-    clock_topic: str = "/clock"
+    clock_topic: str = CLOCK
     pace_topic: str = DEFAULT_PACE_TOPIC
     ack_topic: str | None = None
     max_in_flight: int = 2
@@ -85,8 +86,7 @@ class ReplayConfig:
     max_batch: int = 64
     summary_path: Path | None = None
     every: int = 1  # replay every N-th frame of the frame topics (images and camera infos) only
-    frame_topics: tuple[str, ...] = ("/cam0/image_rect", "/cam1/image_rect", "/cam0/camera_info",
-                                     "/cam1/camera_info")
+    frame_topics: tuple[str, ...] = (*IMAGE_TOPICS, *INFO_TOPICS)
     # (topic, n): with wait_for_subscribers, wait until `topic` has n subscribers, not just one (e.g. a
     # recorder next to the consumer: starting when only one matched loses the other's first frames).
     min_subscribers: tuple[tuple[str, int], ...] = ()
@@ -187,7 +187,7 @@ class ReplayPlan:
 
     def frame_stamp_ns(self, message: BagMessage) -> int:
         """The stamp an acknowledgement of this frame carries: its header stamp, else its log time."""
-        return header_stamp_ns(message.data) if self.frame_stamp_from_header else message.log_time_ns
+        return cdr_header_stamp_ns(message.data) if self.frame_stamp_from_header else message.log_time_ns
 
 
 def plan_replay(config: ReplayConfig, summary: BagSummary) -> ReplayPlan:
@@ -290,7 +290,7 @@ class LoopedMessages:
         if self.loop == 0:
             self.messages_in_first_loop += 1
             if self.loops > 1 and msgtype_has_header(msg.msgtype):
-                stamp = header_stamp_ns(msg.data)
+                stamp = cdr_header_stamp_ns(msg.data)
                 if stamp:
                     lo, hi = self._stamp_range.get(msg.topic, (stamp, stamp))
                     self._stamp_range[msg.topic] = (min(lo, stamp), max(hi, stamp))
@@ -343,7 +343,7 @@ def decimate_frames(messages: Iterable[BagMessage], every: int, frame_topics: It
         if m.topic not in topics or not msgtype_has_header(m.msgtype):
             yield m
             continue
-        stamp = header_stamp_ns(m.data)
+        stamp = cdr_header_stamp_ns(m.data)
         keep = decided.get(stamp)
         if keep is None:
             keep = decided[stamp] = count % every == 0
@@ -520,7 +520,7 @@ class ReplayScheduler:
         fewer than max_in_flight frames are unacknowledged; every message of a dropped frame is skipped."""
         if msg.topic not in self._frame_topics or not msgtype_has_header(msg.msgtype):
             return True
-        stamp = header_stamp_ns(msg.data)
+        stamp = cdr_header_stamp_ns(msg.data)
         keep = self._kept.get(stamp)
         if keep is None:
             keep = self._kept[stamp] = len(self._in_flight) < self.max_in_flight

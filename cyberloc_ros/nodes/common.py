@@ -47,14 +47,20 @@ from rclpy.qos import (
 from cyberloc_ros import tables
 from cyberloc_ros.camera import CameraError, StereoRig
 from cyberloc_ros.consensus import ConsensusError
-from cyberloc_ros.features import FeatureError, Features
+from cyberloc_ros.features import FeatureError
 from cyberloc_ros.geometry import GeometryError
 from cyberloc_ros.localization import PRESETS as LOCALIZATION_PRESETS
 from cyberloc_ros.localization import (
     LoadedMap,
     LocalizationConfig,
     LocalizationError,
+    QueryFrame,
+    extract_query_features,
     load_maps,
+    localize_keyframe,
+    match_to_maps,
+    retrieve,
+    solve_candidates,
 )
 from cyberloc_ros.mapstore import MapError, check_same_area
 from cyberloc_ros.pnp import SolverError
@@ -84,7 +90,7 @@ from msg_bridges import (
     camera_info_to_pinhole,
     camera_infos_to_stereo_rig,
     check_image_layout,
-    header_stamp_ns,
+    msg_stamp_ns,
     image_layout_from_cdr,
     structured_to_pointcloud2,
     table_from_pointcloud2,
@@ -109,7 +115,6 @@ __all__ = [
     "declare_parameter",
     "declare_tracking",
     "decode_table",
-    "features_from_table",
     "features_to_table",
     "publish_table",
     "retrieval_from_table",
@@ -303,13 +308,13 @@ def topic_key(topic: str) -> str:
 
 MATCHED_PREFIX = "matched:"  # /diagnostics keys: subscriptions matched per publisher (Diagnostics.matched)
 SUBSCRIBED_PREFIX = "subscribed:"  # /diagnostics keys: publishers matched per subscription (Diagnostics.matched)
-MATCH_IGNORED_TOPICS = frozenset({"/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static"})
+MATCH_IGNORED_TOPICS = frozenset({tables.DIAGNOSTICS, "/rosout", "/parameter_events", tables.TF, tables.TF_STATIC})
 
 
 class Diagnostics:
     """One node's counters, per-stage timings and last error, published as a DiagnosticArray."""
 
-    def __init__(self, node: Node, *, period_s: float = 1.0, topic: str = "/diagnostics") -> None:
+    def __init__(self, node: Node, *, period_s: float = 1.0, topic: str = tables.DIAGNOSTICS) -> None:
         self._node = node
         self.counts: Counter[str] = Counter()
         self.timings: dict[str, _Timing] = {}
@@ -459,7 +464,7 @@ class RigFromInfos:
                 self._rig = rig
             self._stale = False
         if self._rig is None:
-            need = ("/cam0/camera_info and /cam1/camera_info" if self.stereo else tables.INFO0)
+            need = (f"{tables.INFO0} and {tables.INFO1}" if self.stereo else tables.INFO0)
             raise NodeInputError(f"no valid {need} received yet; cannot solve PnP")
         return self._rig
 
@@ -529,7 +534,7 @@ class StampSync:
     def add_message(self, key: str, msg: Any) -> None:
         """Add a message under its header stamp; a bad stamp is counted as error ``stamp_<key>`` and dropped."""
         try:
-            stamp = header_stamp_ns(msg.header)
+            stamp = msg_stamp_ns(msg.header)
         except BridgeError as err:
             self._diagnostics.error(f"stamp_{key}", err)
             return
@@ -585,19 +590,6 @@ def decode_table(msg: Any, dtype: np.dtype, topic: str) -> np.ndarray:
 def publish_table(publisher: Any, table: np.ndarray, stamp_ns: int, frame_id: str) -> None:
     """Publish a table as PointCloud2 with the given header."""
     publisher.publish(structured_to_pointcloud2(table, stamp_ns, frame_id))
-
-
-def features_from_table(msg: Any, topic: str, limits: TableLimits | None = None) -> Features:
-    """Features of a features table message (see :func:`cyberloc_ros.tables.features_from_table`).
-
-    A PointCloud2 is checked now, with `limits` (default: the descriptor size it carries).
-    """
-    if not isinstance(msg, TableMessage):
-        if limits is None:
-            size = next((int(f.count) for f in msg.fields if str(f.name) == "desc"), 0)
-            limits = TableLimits(descriptor_size=size)
-        msg = table_from_pointcloud2(msg, topic, limits)
-    return tables.features_from_table(msg.table, topic, limits)
 
 
 # ---------------------------------------------------------------------------- images
@@ -684,10 +676,7 @@ def warm_up(node: Node, maps: Sequence[LoadedMap], config: LocalizationConfig, d
     if not declare_parameter(node, "warm_up", True, "run the stages once on a synthetic image at start-up "
                                                     "(the first keyframe then does not pay the first-call costs)"):
         return
-    import cv2
-
-    from cyberloc_ros.localization import (QueryFrame, extract_query_features, localize_keyframe, match_to_maps,
-                                           retrieve, solve_candidates)
+    import cv2  # here, not at the top: the collector and recorder import this module and never need cv2
 
     t0 = time.perf_counter()
     try:

@@ -66,6 +66,7 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.serialization import deserialize_message
@@ -150,8 +151,6 @@ class _Request:
 
 def gray8(image: np.ndarray, what: str) -> np.ndarray:
     """An image as (H, W) uint8 for optical flow (colour to gray, 16-bit scaled); NodeInputError else."""
-    import cv2
-
     a = np.asarray(image)
     if a.ndim == 3 and a.shape[2] in (3, 4):
         a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY if a.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)
@@ -442,7 +441,7 @@ class PnPNode(PipelineNode):
         size = (rig.cam0.height, rig.cam0.width)
         if image0.shape != size:
             raise NodeInputError(f"{IMAGE0} at {stamp} ns is {image0.shape[1]}x{image0.shape[0]} but "
-                                 f"/cam0/camera_info says {size[1]}x{size[0]}")
+                                 f"{INFO0} says {size[1]}x{size[0]}")
         image1 = None
         if self.config.use_stereo_generalized:
             msg1 = group.items.get("image1")
@@ -453,7 +452,7 @@ class PnPNode(PipelineNode):
                     image1 = gray8(image_to_numpy(msg1), f"{IMAGE1} at {stamp} ns")
                     if image1.shape != (rig.cam1.height, rig.cam1.width):
                         raise NodeInputError(f"{IMAGE1} at {stamp} ns is {image1.shape[1]}x{image1.shape[0]} but "
-                                             f"/cam1/camera_info says {rig.cam1.width}x{rig.cam1.height}")
+                                             f"{INFO1} says {rig.cam1.width}x{rig.cam1.height}")
                 except PIPELINE_ERRORS as err:
                     self.diagnostics.error("image1", err)
                     image1 = None
