@@ -46,6 +46,9 @@ class FrameLedger:
     node_matched: dict[str, dict[str, int]] = field(default_factory=dict)
     # node name -> {topic: publishers its subscription of that topic has matched} (latest /diagnostics)
     node_subscribed: dict[str, dict[str, int]] = field(default_factory=dict)
+    # node name -> when (time.monotonic()) its latest /diagnostics arrived: the run waits for one more round
+    # after the last frame, so the report's counters include that frame's work
+    node_reported_s: dict[str, float] = field(default_factory=dict)
     # images the graph's entry rejects by stamp (the retrieval node applies the same StampGate)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     gate: StampGate = field(default_factory=StampGate)

@@ -81,6 +81,7 @@ class CollectorNode(Node):
 
     def _on_diag(self, msg: object) -> None:
         for st in getattr(msg, "status", []):
+            self.ledger.node_reported_s[str(st.hardware_id)] = time.monotonic()
             self.ledger.counters(str(st.hardware_id), {kv.key: kv.value for kv in st.values if not kv.key.startswith(
                 ("time_", MATCHED_PREFIX, SUBSCRIBED_PREFIX))})
             for prefix, into in ((MATCHED_PREFIX, self.ledger.node_matched),

@@ -74,6 +74,11 @@ class LocalizeError(ValueError):
     """A run that cannot start or did not become ready: the message names the input or the cause and the fix."""
 
 
+# At most this long after the last frame the run waits for every node's next /diagnostics (published once a
+# second), so the report's counters are complete.
+DIAGNOSTICS_SETTLE_S = 2.5
+
+
 @dataclass(frozen=True, kw_only=True)
 class LocalizeConfig:
     """Everything one run takes (``cyberloc localize``'s flags, one field each)."""
@@ -553,6 +558,14 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
             tick(None)
             time.sleep(0.25)
         t_end = time.monotonic()
+        # Counters come once a second on /diagnostics: one more report from every node that reported, so the
+        # report's counters include the last frames' work (bounded: a node that has died does not hold the run).
+        settle = t_end + 0.05
+        deadline = t_end + DIAGNOSTICS_SETTLE_S
+        while (time.monotonic() < deadline
+               and any(t < settle for t in list(ledger.node_reported_s.values()))):
+            tick(None)
+            time.sleep(0.05)
     finally:
         if replay_proc is not None and replay_proc.poll() is None:
             replay_proc.terminate()
