@@ -560,7 +560,9 @@ def _run_graph(config: LocalizeConfig, domain: DomainChoice, params: Path, env: 
         t_end = time.monotonic()
         # Counters come once a second on /diagnostics: one more report from every node that reported, so the
         # report's counters include the last frames' work (bounded: a node that has died does not hold the run).
-        settle = t_end + 0.05
+        last_done = max((e.done_wall_s for e in list(ledger.entries.values()) if e.done_wall_s is not None),
+                        default=t_end)
+        settle = last_done + 0.05  # a report after the last frame was acknowledged counts its work
         deadline = t_end + DIAGNOSTICS_SETTLE_S
         while (time.monotonic() < deadline
                and any(t < settle for t in list(ledger.node_reported_s.values()))):

@@ -261,8 +261,6 @@ def test_ground_truth_folder_converts_and_its_poses_are_the_true_poses_in_the_ma
             assert np.abs(got[:3, :3] - expected[:3, :3]).max() < 1e-5
 
 
-@pytest.mark.xfail(strict=False, reason="converting a recording without GNSS with the defaults lands with helper "
-                                        "H1's branch (today: 'invalid geodetic anchor')")
 def test_a_blind_query_converts_with_the_defaults_and_has_no_ground_truth(scene_dir: Path, scene,
                                                                           tmp_path: Path) -> None:
     from cyberloc_ros.bagio import open_bag
@@ -275,8 +273,6 @@ def test_a_blind_query_converts_with_the_defaults_and_has_no_ground_truth(scene_
         assert "/ground_truth/pose" not in b.topics and "/cam0/image_rect" in b.topics
 
 
-@pytest.mark.xfail(strict=False, reason="load_session of a bag converted with --no-images (no camera_info) lands "
-                                        "with helper H1's branch")
 def test_evaluate_scores_against_the_ground_truth_bag_of_a_blind_query(scene_dir: Path, scene,
                                                                         tmp_path: Path) -> None:
     from cyberloc_ros.datasets.convert import ConvertConfig, convert_recording
