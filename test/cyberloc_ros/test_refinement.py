@@ -382,11 +382,11 @@ def test_a_late_global_pose_put_into_the_window_pulls_the_next_frames_onto_it():
     assert refiner.estimate(frames[0].stamp_ns) is None
 
 
-def _online_refiner(prob, missing_odometry=()):
+def _online_refiner(prob, missing_odometry=(), config=None):
     """An OnlineRefiner fed the problem's odometry (chained relative poses), except for the given frames."""
     from cyberloc_ros.online_refiner import OnlineRefiner
 
-    refiner = OnlineRefiner(CAM)
+    refiner = OnlineRefiner(CAM, config)
     odom = np.eye(4)
     for k, f in enumerate(prob.frames):
         if k:
@@ -754,16 +754,11 @@ def _shifted(f, shift_m, map_id="look-alike"):
 
 
 def _drive_with_a_wrong_first_fix(relocalize: bool, fixes_every: int = 6) -> tuple[list, object, object]:
-    from cyberloc_ros.online_refiner import OnlineRefiner, OnlineRefinerConfig
+    from cyberloc_ros.online_refiner import OnlineRefinerConfig
 
     prob = make_synthetic_problem(70, np.random.default_rng(31), no_pose_fraction=0.0, outlier_fraction=0.0,
                                   odom_scale_bias=0.0)
-    refiner = OnlineRefiner(CAM, OnlineRefinerConfig(relocalize=relocalize, estimate_odometry_scale=False))
-    odom = np.eye(4)
-    for k, f in enumerate(prob.frames):
-        if k:
-            odom = odom @ f.cam_prev_from_cam
-        refiner.add_odometry(f.stamp_ns, odom)
+    refiner = _online_refiner(prob, config=OnlineRefinerConfig(relocalize=relocalize, estimate_odometry_scale=False))
     errors = []
     for k, f in enumerate(prob.frames):
         # The drive starts on a look-alike place 70 m off; later, full localizations every few frames are right.
@@ -784,15 +779,8 @@ def test_a_wrong_first_fix_is_left_once_several_later_global_poses_place_the_dri
 
 
 def test_look_alike_fixes_that_agree_with_each_other_do_not_move_a_trajectory_its_own_poses_support():
-    from cyberloc_ros.online_refiner import OnlineRefiner
-
     prob = make_synthetic_problem(80, np.random.default_rng(32), no_pose_fraction=0.0, outlier_fraction=0.0)
-    refiner = OnlineRefiner(CAM)
-    odom = np.eye(4)
-    for k, f in enumerate(prob.frames):
-        if k:
-            odom = odom @ f.cam_prev_from_cam
-        refiner.add_odometry(f.stamp_ns, odom)
+    refiner = _online_refiner(prob)
     errors = []
     for k, f in enumerate(prob.frames):
         # Right fixes every 2 frames; every 7th frame a repeating facade 12 m on gives a fix just as consistent.
@@ -813,16 +801,9 @@ def test_relocalization_vote_settings_are_checked():
 
 
 def test_at_a_real_rate_late_keyframe_results_vote_too_and_the_drive_continues_from_the_one_that_relocalizes():
-    from cyberloc_ros.online_refiner import OnlineRefiner
-
     prob = make_synthetic_problem(70, np.random.default_rng(33), no_pose_fraction=0.0, outlier_fraction=0.0,
                                   odom_scale_bias=0.0)
-    refiner = OnlineRefiner(CAM)
-    odom = np.eye(4)
-    for k, f in enumerate(prob.frames):
-        if k:
-            odom = odom @ f.cam_prev_from_cam
-        refiner.add_odometry(f.stamp_ns, odom)
+    refiner = _online_refiner(prob)
     errors, used = [], []
     for k, f in enumerate(prob.frames):
         if k >= 9 and k % 6 == 3:  # the full localization of frame k - 3 comes now, right (the first fix was not)
